@@ -1,0 +1,353 @@
+"""Agents' demonstrations: data types, vectorised rollouts, the expert set,
+the KD-BIRL training set, state-action encodings and safe storage.
+
+Protocol (METHODS.md section 3): trajectories of ``horizon`` steps start from
+the model's start distribution; the optimal agent samples uniformly among the
+actions within ``1e-8`` of ``max_a Q``; the Boltzmann agent samples from
+``softmax(alpha Q)``. Trajectories are cut into ``(s, a, s', a')`` pairs,
+keeping trajectory ids; the last pair of each trajectory has no ``a'``
+(stored as ``-1``). A set of ``n`` pairs takes ``ceil(n / horizon)`` whole
+trajectories and keeps the first ``n`` pairs.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from kdbirl import io
+from kdbirl._validate import check_float, check_int, check_seed
+from kdbirl.envs.mdp import TabularMDP
+from kdbirl.planning import boltzmann_policy, greedy_policy, value_iteration
+from kdbirl.rewards import RewardFamily, check_reward
+
+Agent = Literal["optimal", "boltzmann"]
+Encoding = Literal["coords_move", "onehot"]
+
+
+def _check_long(name: str, t: Tensor, n: int | None = None) -> Tensor:
+    t = torch.as_tensor(t)
+    if t.ndim != 1 or (n is not None and t.shape[0] != n):
+        raise ValueError(f"{name}: got shape {tuple(t.shape)}, expected [{n if n is not None else 'n'}]")
+    if t.is_floating_point():
+        raise ValueError(f"{name}: got dtype {t.dtype}, expected an integer tensor")
+    return t.long()
+
+
+@dataclass(frozen=True)
+class Trajectories:
+    """``N`` trajectories of equal length ``T``."""
+
+    states: Tensor
+    """``[N, T + 1]`` long: ``s_0 .. s_T``."""
+    actions: Tensor
+    """``[N, T]`` long: ``a_0 .. a_{T-1}``."""
+
+    def __post_init__(self) -> None:
+        if self.states.ndim != 2 or self.actions.ndim != 2:
+            raise ValueError("states, actions: expected [N, T + 1] and [N, T] tensors")
+        if self.states.shape[0] != self.actions.shape[0] or self.states.shape[1] != self.actions.shape[1] + 1:
+            raise ValueError(
+                f"states: got shape {tuple(self.states.shape)} with actions {tuple(self.actions.shape)}, expected [N, T + 1] and [N, T]"
+            )
+
+    def to_pairs(self) -> Demonstrations:
+        """All ``(s_t, a_t, s_{t+1}, a_{t+1})`` in trajectory order."""
+        N, T = self.actions.shape
+        next_actions = torch.cat([self.actions[:, 1:], torch.full((N, 1), -1, dtype=torch.long)], dim=1)
+        ids = torch.arange(N).repeat_interleave(T)
+        return Demonstrations(
+            states=self.states[:, :-1].reshape(-1),
+            actions=self.actions.reshape(-1),
+            next_states=self.states[:, 1:].reshape(-1),
+            next_actions=next_actions.reshape(-1),
+            trajectory_ids=ids,
+        )
+
+
+@dataclass(frozen=True)
+class Demonstrations:
+    """``n`` state-action pairs with their successors and trajectory ids."""
+
+    states: Tensor
+    """``[n]`` long state indices ``s``."""
+    actions: Tensor
+    """``[n]`` long actions ``a``."""
+    next_states: Tensor
+    """``[n]`` long ``s'``."""
+    next_actions: Tensor
+    """``[n]`` long ``a'``; ``-1`` where the trajectory ends (no next action)."""
+    trajectory_ids: Tensor
+    """``[n]`` long id of the trajectory each pair comes from."""
+
+    def __post_init__(self) -> None:
+        n = torch.as_tensor(self.states).shape[0] if torch.as_tensor(self.states).ndim == 1 else None
+        for name in ("states", "actions", "next_states", "next_actions", "trajectory_ids"):
+            object.__setattr__(self, name, _check_long(name, getattr(self, name), n))
+
+    def __len__(self) -> int:
+        return self.states.shape[0]
+
+    def validate_for(self, n_states: int, n_actions: int) -> None:
+        """Raise ``ValueError`` if any state or action is out of range."""
+        if len(self) == 0:
+            raise ValueError("demonstrations: got an empty set, expected at least one pair")
+        for name, t, hi, lo in (
+            ("states", self.states, n_states, 0),
+            ("next_states", self.next_states, n_states, 0),
+            ("actions", self.actions, n_actions, 0),
+            ("next_actions", self.next_actions, n_actions, -1),
+        ):
+            bad = (t < lo) | (t >= hi)
+            if bad.any():
+                raise ValueError(
+                    f"demonstrations.{name}: value {int(t[bad][0])} out of range, expected [{max(lo, 0)}, {hi})"
+                )
+
+    def subset(self, index: Tensor | slice) -> Demonstrations:
+        return Demonstrations(
+            self.states[index], self.actions[index], self.next_states[index],
+            self.next_actions[index], self.trajectory_ids[index],
+        )
+
+    def quadruples(self) -> Demonstrations:
+        """Only the pairs that have a next action (AVRIL's ``(s, a, s', a')``)."""
+        return self.subset(self.next_actions >= 0)
+
+    def to_tensors(self, prefix: str = "") -> dict[str, Tensor]:
+        return {
+            f"{prefix}states": self.states, f"{prefix}actions": self.actions,
+            f"{prefix}next_states": self.next_states, f"{prefix}next_actions": self.next_actions,
+            f"{prefix}trajectory_ids": self.trajectory_ids,
+        }
+
+    @classmethod
+    def from_tensors(cls, tensors: dict[str, Tensor], prefix: str = "") -> Demonstrations:
+        return cls(*(tensors[f"{prefix}{k}"] for k in ("states", "actions", "next_states", "next_actions", "trajectory_ids")))
+
+    def save(self, path: str | Path, metadata: dict | None = None) -> None:
+        """Write atomically to a safetensors file."""
+        io.save_tensors(path, self.to_tensors(), kind="demonstrations", metadata=metadata)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Demonstrations:
+        tensors, _ = io.load_tensors(path, kind="demonstrations")
+        return cls.from_tensors(tensors)
+
+
+@dataclass(frozen=True)
+class TrainingSet:
+    """KD-BIRL's training set: pairs from agents optimal for ``K`` known rewards."""
+
+    pairs: Demonstrations
+    """``m`` pairs."""
+    reward_params: Tensor
+    """``[K, d]`` float64 parameters of the training rewards."""
+    rewards: Tensor
+    """``[K, S]`` float64 the training rewards over states."""
+    reward_index: Tensor
+    """``[m]`` long, which reward produced each pair."""
+    model: TabularMDP = field(repr=False, compare=False)
+    """The model the pairs were generated on (not saved; pass it to :meth:`load`)."""
+
+    def __post_init__(self) -> None:
+        m, K = len(self.pairs), self.reward_params.shape[0]
+        if self.rewards.shape != (K, self.model.n_states):
+            raise ValueError(f"rewards: got shape {tuple(self.rewards.shape)}, expected ({K}, {self.model.n_states})")
+        idx = _check_long("reward_index", self.reward_index, m)
+        if m and (idx.min() < 0 or idx.max() >= K):
+            raise ValueError(f"reward_index: values must lie in [0, {K})")
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    @property
+    def pair_reward_params(self) -> Tensor:
+        """``[m, d]`` the parameters of the reward behind each pair."""
+        return self.reward_params[self.reward_index]
+
+    def save(self, path: str | Path, metadata: dict | None = None) -> None:
+        tensors = self.pairs.to_tensors("pairs.")
+        tensors.update(reward_params=self.reward_params, rewards=self.rewards, reward_index=self.reward_index)
+        io.save_tensors(path, tensors, kind="training_set", metadata=metadata)
+
+    @classmethod
+    def load(cls, path: str | Path, model: TabularMDP) -> TrainingSet:
+        tensors, _ = io.load_tensors(path, kind="training_set")
+        return cls(
+            Demonstrations.from_tensors(tensors, "pairs."),
+            tensors["reward_params"], tensors["rewards"], tensors["reward_index"], model,
+        )
+
+
+def _generator(seed: int | torch.Generator) -> torch.Generator:
+    if isinstance(seed, torch.Generator):
+        return seed
+    return torch.Generator().manual_seed(check_seed("seed", seed))
+
+
+def _sample(probs: Tensor, generator: torch.Generator) -> Tensor:
+    """One categorical draw per row of ``probs [N, C]`` by inverse CDF."""
+    u = torch.rand(probs.shape[0], 1, dtype=probs.dtype, generator=generator)
+    idx = (probs.cumsum(-1) < u).sum(-1)
+    return idx.clamp_(max=probs.shape[-1] - 1)
+
+
+def rollout(
+    model: TabularMDP,
+    policies: Tensor,
+    n_trajectories: int,
+    horizon: int,
+    *,
+    seed: int | torch.Generator = 0,
+) -> tuple[Trajectories, Tensor]:
+    """Roll out ``n_trajectories`` per policy, all policies at once.
+
+    Args:
+        policies: ``[K, S, A]`` stochastic policies (or ``[S, A]``).
+        n_trajectories: per policy.
+        horizon: steps per trajectory ``T``.
+        seed: integer seed or a ``torch.Generator``.
+
+    Returns:
+        ``(trajectories, policy_index)``: ``K * n_trajectories`` trajectories,
+        grouped by policy, and ``[K * n_trajectories]`` the policy of each.
+    """
+    n_trajectories = check_int("n_trajectories", n_trajectories, minimum=1)
+    horizon = check_int("horizon", horizon, minimum=1)
+    gen = _generator(seed)
+    pol = policies[None] if policies.ndim == 2 else policies
+    K, S, A = pol.shape
+    if (S, A) != (model.n_states, model.n_actions):
+        raise ValueError(f"policies: got shape {tuple(policies.shape)}, expected [K, {model.n_states}, {model.n_actions}]")
+    pol = pol.to(torch.float64)
+    owner = torch.arange(K).repeat_interleave(n_trajectories)
+    N = owner.shape[0]
+    states = torch.empty(N, horizon + 1, dtype=torch.long)
+    actions = torch.empty(N, horizon, dtype=torch.long)
+    s = _sample(model.start_distribution.expand(N, S), gen)
+    P = model.transitions.to(torch.float64)
+    for t in range(horizon):
+        states[:, t] = s
+        a = _sample(pol[owner, s], gen)
+        actions[:, t] = a
+        s = _sample(P[s, a], gen)
+    states[:, horizon] = s
+    return Trajectories(states, actions), owner
+
+
+def agent_policy(model: TabularMDP, rewards: Tensor, agent: Agent = "optimal", alpha: float = 1.0, **vi_kwargs) -> Tensor:
+    """Policies ``[K, S, A]`` of the optimal or Boltzmann agent for rewards ``[K, S]``."""
+    R = check_reward("rewards", rewards, model.n_states).reshape(-1, model.n_states)
+    q = value_iteration(model, R, **vi_kwargs).q_values
+    if agent == "optimal":
+        return greedy_policy(q)
+    if agent == "boltzmann":
+        return boltzmann_policy(q, alpha)
+    raise ValueError(f"agent: got {agent!r}, expected 'optimal' or 'boltzmann'")
+
+
+def expert_demonstrations(
+    model: TabularMDP,
+    reward: Tensor,
+    n_pairs: int,
+    *,
+    horizon: int,
+    agent: Agent = "optimal",
+    alpha: float = 1.0,
+    seed: int | torch.Generator = 0,
+) -> Demonstrations:
+    """``n_pairs`` pairs from the optimal (or Boltzmann) agent for ``reward [S]``."""
+    n_pairs = check_int("n_pairs", n_pairs, minimum=1)
+    horizon = check_int("horizon", horizon, minimum=1)
+    if agent == "boltzmann":
+        check_float("alpha", alpha, low=0.0, low_open=True)
+    reward = check_reward("reward", reward, model.n_states)
+    if reward.ndim != 1:
+        raise ValueError(f"reward: got shape {tuple(reward.shape)}, expected [{model.n_states}]")
+    policy = agent_policy(model, reward, agent, alpha)
+    trajs, _ = rollout(model, policy, math.ceil(n_pairs / horizon), horizon, seed=seed)
+    return trajs.to_pairs().subset(slice(0, n_pairs))
+
+
+def training_set(
+    model: TabularMDP,
+    family: RewardFamily,
+    n_rewards: int,
+    n_pairs: int,
+    *,
+    horizon: int,
+    agent: Agent = "optimal",
+    alpha: float = 1.0,
+    seed: int | torch.Generator = 0,
+    chunk_size: int = 256,
+    show_progress: bool = True,
+) -> TrainingSet:
+    """Draw ``K = n_rewards`` parameters from the prior, solve them in batches,
+    roll out, and keep ``m = n_pairs`` pairs in all (``ceil(m / K)`` per reward,
+    the surplus trimmed from the last rewards' trajectories' ends).
+    """
+    K = check_int("n_rewards", n_rewards, minimum=1)
+    m = check_int("n_pairs", n_pairs, minimum=1)
+    horizon = check_int("horizon", horizon, minimum=1)
+    gen = _generator(seed)
+    params = family.sample_prior(K, generator=gen)
+    rewards = family.rewards(params)
+    per_reward = math.ceil(m / K)
+    n_traj = math.ceil(per_reward / horizon)
+    parts, owners = [], []
+    for start in tqdm(range(0, K, chunk_size), desc="training set", unit="chunk", disable=not show_progress):
+        R = rewards[start : start + chunk_size]
+        pol = agent_policy(model, R, agent, alpha)
+        trajs, owner = rollout(model, pol, n_traj, horizon, seed=gen)
+        pairs = trajs.to_pairs()
+        # keep the first `per_reward` pairs of each reward, in trajectory order
+        pair_owner = owner.repeat_interleave(horizon)
+        rank = torch.arange(len(pairs)) - (pair_owner * n_traj * horizon)
+        keep = rank < per_reward
+        ids = pairs.trajectory_ids + start * n_traj
+        parts.append(Demonstrations(pairs.states, pairs.actions, pairs.next_states,
+                                    pairs.next_actions, ids).subset(keep))
+        owners.append(pair_owner[keep] + start)
+    pairs = _concat(parts)
+    owner = torch.cat(owners)
+    if len(pairs) > m:  # drop the surplus evenly from the end of the rewards' blocks
+        excess = len(pairs) - m
+        rank = torch.arange(len(pairs)) % per_reward
+        drop = (rank == per_reward - 1) & (owner >= K - excess)
+        pairs, owner = pairs.subset(~drop), owner[~drop]
+    return TrainingSet(pairs, params, rewards, owner, model)
+
+
+def _concat(parts: list[Demonstrations]) -> Demonstrations:
+    return Demonstrations(*(torch.cat([getattr(p, k) for p in parts]) for k in
+                            ("states", "actions", "next_states", "next_actions", "trajectory_ids")))
+
+
+def encode_pairs(model: TabularMDP, states: Tensor, actions: Tensor, encoding: Encoding = "coords_move") -> Tensor:
+    """Encode pairs as vectors ``[n, d_x]`` (float64).
+
+    - ``coords_move``: ``(coords(s), move(a))``, e.g. ``(x, y, dx, dy)`` on Gridworld.
+    - ``onehot``: one-hot state (``S``) then one-hot action (``A``).
+    """
+    states, actions = torch.as_tensor(states).long(), torch.as_tensor(actions).long()
+    if encoding == "coords_move":
+        if model.action_moves is None:
+            raise ValueError("encoding: 'coords_move' needs a model with action_moves; use 'onehot'")
+        return torch.cat([model.state_coords[states], model.action_moves[actions]], dim=-1)
+    if encoding == "onehot":
+        return torch.cat([
+            torch.nn.functional.one_hot(states, model.n_states),
+            torch.nn.functional.one_hot(actions, model.n_actions),
+        ], dim=-1).to(torch.float64)
+    raise ValueError(f"encoding: got {encoding!r}, expected 'coords_move' or 'onehot'")
+
+
+def state_occupancy(pairs: Demonstrations, n_states: int) -> Tensor:
+    """``[S]`` share of the pairs in each state (the paper's demonstration density)."""
+    return torch.bincount(pairs.states, minlength=n_states).to(torch.float64) / max(len(pairs), 1)

@@ -1,0 +1,127 @@
+"""Safe, atomic storage of tensors with JSON metadata.
+
+Every artifact the project writes (datasets, likelihoods, posteriors, trained
+networks) goes through :func:`save_tensors` / :func:`load_tensors`: safetensors
+for the arrays (no pickle anywhere), a JSON header carrying a ``kind``, a
+format version and a SHA-256 of the tensor bytes, and a write to a temporary
+file followed by ``os.replace`` so that a killed run never leaves a
+half-written file that looks whole.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+FORMAT_VERSION = 1
+_META_KEY = "kdbirl"
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Text version of :func:`atomic_write_bytes` (UTF-8)."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _digest(tensors: Mapping[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().contiguous().cpu()
+        h.update(name.encode())
+        h.update(str(t.dtype).encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def save_tensors(
+    path: str | os.PathLike,
+    tensors: Mapping[str, torch.Tensor],
+    *,
+    kind: str,
+    metadata: Mapping[str, Any] | None = None,
+    version: int = FORMAT_VERSION,
+) -> None:
+    """Save named tensors plus JSON-serialisable ``metadata`` atomically.
+
+    Args:
+        path: destination file (conventionally ``*.safetensors``).
+        tensors: name -> tensor; moved to CPU and made contiguous.
+        kind: what the file holds (checked on load), e.g. ``"training_set"``.
+        metadata: JSON-serialisable extra information.
+        version: format version of ``kind`` (checked on load).
+    """
+    cpu = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
+    header = {
+        "kind": kind,
+        "version": version,
+        "sha256": _digest(cpu),
+        "metadata": dict(metadata or {}),
+    }
+    data = st_save(cpu, metadata={_META_KEY: json.dumps(header)})
+    atomic_write_bytes(path, data)
+
+
+def load_tensors(
+    path: str | os.PathLike, *, kind: str, version: int = FORMAT_VERSION
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Load a file written by :func:`save_tensors`.
+
+    Returns:
+        ``(tensors, metadata)``.
+
+    Raises:
+        ValueError: the file is missing, truncated, corrupted, of another kind
+            or of another format version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"path: {str(path)!r} does not exist or is not a file")
+    raw = path.read_bytes()
+    if len(raw) < 8:
+        raise ValueError(f"path: {str(path)!r} is truncated ({len(raw)} bytes)")
+    header_len = int.from_bytes(raw[:8], "little")
+    if header_len <= 0 or 8 + header_len > len(raw):
+        raise ValueError(f"path: {str(path)!r} is truncated or not a safetensors file")
+    try:
+        meta = json.loads(raw[8 : 8 + header_len]).get("__metadata__", {})
+        header = json.loads(meta[_META_KEY])
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"path: {str(path)!r} has no valid kdbirl header ({exc})") from None
+    if header.get("kind") != kind:
+        raise ValueError(f"path: {str(path)!r} holds kind {header.get('kind')!r}, expected {kind!r}")
+    if header.get("version") != version:
+        raise ValueError(
+            f"path: {str(path)!r} has format version {header.get('version')!r}, expected {version}"
+        )
+    try:
+        tensors = st_load(raw)
+    except (SafetensorError, Exception) as exc:  # safetensors raises several types
+        raise ValueError(f"path: {str(path)!r} is truncated or corrupted ({exc})") from None
+    if _digest(tensors) != header.get("sha256"):
+        raise ValueError(f"path: {str(path)!r} is corrupted (checksum mismatch)")
+    return tensors, header["metadata"]

@@ -1,0 +1,165 @@
+"""Batched planning on a tabular MDP (torch): value iteration, Q values,
+greedy and Boltzmann policies, exact policy evaluation.
+
+Convention: state rewards ``R [K, S]`` received in the state the agent acts
+in, ``Q(s, a) = R(s) + gamma * sum_s' P(s' | s, a) V(s')``. Everything is
+batched over ``K`` rewards: one sweep of value iteration for all of them is a
+single gather-multiply (sparse models such as Gridworld) or one
+``(S*A, S) @ (S, K)`` product (dense models).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from kdbirl._validate import check_float, check_int
+from kdbirl.envs.mdp import TabularMDP
+from kdbirl.rewards import check_reward
+
+
+class PlanningError(RuntimeError):
+    """Value or policy iteration did not converge within its iteration cap."""
+
+
+@dataclass(frozen=True)
+class PlanningResult:
+    """Values of ``K`` rewards solved together."""
+
+    values: Tensor
+    """``[K, S]`` optimal state values (``[S]`` for a single reward)."""
+    q_values: Tensor
+    """``[K, S, A]`` optimal action values (``[S, A]`` for a single reward)."""
+    iterations: int
+    """Sweeps performed."""
+    residual: float
+    """Largest Bellman residual ``max |V_{t+1} - V_t|`` at the last sweep."""
+
+
+def _expected_next(model: TabularMDP, values: Tensor) -> Tensor:
+    """``E[V(s') | s, a]`` for each reward: ``[K, S] -> [K, S, A]``."""
+    S, A = model.n_states, model.n_actions
+    index, prob = model.successors()
+    if index.shape[-1] * 4 <= S:  # sparse: gather the few successors
+        gathered = values[:, index.reshape(-1)].reshape(values.shape[0], S, A, -1)
+        return (gathered * prob.to(values.dtype)).sum(-1)
+    P = model.transitions.to(values.dtype).reshape(S * A, S)
+    return (values @ P.T).reshape(values.shape[0], S, A)
+
+
+def q_from_values(model: TabularMDP, rewards: Tensor, values: Tensor) -> Tensor:
+    """One Bellman backup: ``Q [K, S, A]`` from ``R [K, S]`` and ``V [K, S]``."""
+    return rewards[:, :, None] + model.gamma * _expected_next(model, values)
+
+
+def value_iteration(
+    model: TabularMDP,
+    rewards: Tensor,
+    *,
+    tol: float = 1e-10,
+    max_iter: int = 10_000,
+    initial_values: Tensor | None = None,
+) -> PlanningResult:
+    """Solve ``K`` MDPs that differ only in their rewards, at once.
+
+    Args:
+        model: the tabular model.
+        rewards: ``[K, S]`` or ``[S]`` state rewards.
+        tol: stop when the sup-norm change of ``V`` in one sweep is below
+            ``tol``; the value error is then below ``tol * gamma / (1 - gamma)``.
+        max_iter: iteration cap.
+        initial_values: optional ``[K, S]`` warm start.
+
+    Raises:
+        PlanningError: not converged after ``max_iter`` sweeps.
+    """
+    tol = check_float("tol", tol, low=0.0, low_open=True)
+    max_iter = check_int("max_iter", max_iter, minimum=1)
+    R = check_reward("rewards", rewards, model.n_states)
+    single = R.ndim == 1
+    R = R.reshape(-1, model.n_states)
+    V = R.clone() if initial_values is None else initial_values.reshape(R.shape).to(R.dtype).clone()
+    residual = float("inf")
+    for it in range(1, max_iter + 1):
+        Q = q_from_values(model, R, V)
+        V_new = Q.amax(-1)
+        residual = float((V_new - V).abs().max())
+        V = V_new
+        if residual < tol:
+            break
+    else:
+        raise PlanningError(
+            f"value iteration did not converge in max_iter={max_iter} sweeps (residual {residual:.3e} >= tol {tol:.1e})"
+        )
+    Q = q_from_values(model, R, V)
+    if single:
+        return PlanningResult(V[0], Q[0], it, residual)
+    return PlanningResult(V, Q, it, residual)
+
+
+def optimal_action_mask(q_values: Tensor, *, tol: float = 1e-8) -> Tensor:
+    """``[..., S, A]`` bool: actions within ``tol`` of the best, per state (ties kept)."""
+    return q_values >= q_values.amax(-1, keepdim=True) - tol
+
+
+def greedy_policy(q_values: Tensor, *, tol: float = 1e-8) -> Tensor:
+    """Stochastic policy ``[..., S, A]`` uniform over the near-optimal actions.
+
+    Sampling from it is the optimal agent of METHODS.md section 3: greedy in
+    ``Q`` with ties (within ``tol``) broken uniformly at random.
+    """
+    mask = optimal_action_mask(q_values, tol=tol).to(q_values.dtype)
+    return mask / mask.sum(-1, keepdim=True)
+
+
+def deterministic_greedy(q_values: Tensor, *, tol: float = 1e-8) -> Tensor:
+    """``[..., S]`` long: the first near-optimal action per state."""
+    return optimal_action_mask(q_values, tol=tol).to(torch.int8).argmax(-1)
+
+
+def boltzmann_policy(q_values: Tensor, alpha: float) -> Tensor:
+    """``pi(a|s) ~ exp(alpha Q(s, a))``, ``[..., S, A]``."""
+    alpha = check_float("alpha", alpha, low=0.0, low_open=True)
+    return torch.softmax(alpha * q_values, dim=-1)
+
+
+def policy_transitions(model: TabularMDP, policy: Tensor) -> Tensor:
+    """``P_pi [K, S, S]`` of policies ``[K, S, A]`` (or deterministic ``[K, S]``)."""
+    P = model.transitions.to(torch.float64)
+    if policy.dtype in (torch.int64, torch.int32, torch.int8):
+        policy = torch.nn.functional.one_hot(policy.long(), model.n_actions).to(torch.float64)
+    return torch.einsum("ksa,sat->kst", policy.to(torch.float64), P)
+
+
+def policy_evaluation(model: TabularMDP, policy: Tensor, rewards: Tensor) -> Tensor:
+    """Exact values ``V^pi = (I - gamma P_pi)^{-1} R``.
+
+    Args:
+        policy: ``[K, S, A]`` stochastic or ``[K, S]`` deterministic (or unbatched).
+        rewards: ``[K, S]`` or ``[S]`` (broadcast over the policies).
+
+    Returns:
+        ``[K, S]`` values (``[S]`` if both inputs are unbatched).
+    """
+    single = policy.ndim == (2 if policy.is_floating_point() else 1)
+    pol = policy[None] if single else policy
+    R = check_reward("rewards", rewards, model.n_states)
+    P_pi = policy_transitions(model, pol)
+    K, S = P_pi.shape[0], model.n_states
+    eye = torch.eye(S, dtype=torch.float64).expand(K, S, S)
+    R = R.expand(K, S) if R.ndim == 1 else R
+    V = torch.linalg.solve(eye - model.gamma * P_pi, R.unsqueeze(-1)).squeeze(-1)
+    return V[0] if single and rewards.ndim == 1 else V
+
+
+def policy_q_values(model: TabularMDP, policy: Tensor, rewards: Tensor) -> Tensor:
+    """``Q^pi [K, S, A]`` by exact policy evaluation then one backup."""
+    R = check_reward("rewards", rewards, model.n_states)
+    V = policy_evaluation(model, policy, R)
+    return q_from_values(model, R.reshape(-1, model.n_states), V.reshape(-1, model.n_states))
+
+
+def expected_return(model: TabularMDP, policy: Tensor, rewards: Tensor) -> Tensor:
+    """``rho0^T V^pi_R``: ``[K]`` (or a scalar)."""
+    return policy_evaluation(model, policy, rewards) @ model.start_distribution
