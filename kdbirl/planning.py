@@ -9,6 +9,7 @@ single gather-multiply (sparse models such as Gridworld) or one
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -37,20 +38,45 @@ class PlanningResult:
     """Largest Bellman residual ``max |V_{t+1} - V_t|`` at the last sweep."""
 
 
-def _expected_next(model: TabularMDP, values: Tensor) -> Tensor:
-    """``E[V(s') | s, a]`` for each reward: ``[K, S] -> [K, S, A]``."""
+def _backup_operator(model: TabularMDP):
+    """``V [S, K] -> E[V(s') | s, a] [S * A, K]``, the fastest form for the model.
+
+    Deterministic models (one successor per pair) gather rows of ``V``;
+    small models use one dense ``(S*A, S) @ (S, K)`` product; large sparse
+    ones a CSR product. Measured on 2 cores (scripts/bench_planning.py): dense
+    wins up to a few hundred states, CSR beyond. Cached on the model.
+    """
+    cached = getattr(model, "_backup", None)
+    if cached is not None:
+        return cached
     S, A = model.n_states, model.n_actions
     index, prob = model.successors()
-    if index.shape[-1] * 4 <= S:  # sparse: gather the few successors
-        gathered = values[:, index.reshape(-1)].reshape(values.shape[0], S, A, -1)
-        return (gathered * prob.to(values.dtype)).sum(-1)
-    P = model.transitions.to(values.dtype).reshape(S * A, S)
-    return (values @ P.T).reshape(values.shape[0], S, A)
+    if index.shape[-1] == 1:
+        rows = index.reshape(S * A)
+
+        def op(V: Tensor) -> Tensor:
+            return V.index_select(0, rows)
+    elif S <= 256:
+        dense = model.transitions.reshape(S * A, S).contiguous()
+
+        def op(V: Tensor) -> Tensor:
+            return dense.to(V.dtype) @ V
+    else:
+        with warnings.catch_warnings():  # torch marks CSR as beta; the product we use is stable
+            warnings.simplefilter("ignore", UserWarning)
+            csr = model.transitions.reshape(S * A, S).to_sparse_csr()
+
+        def op(V: Tensor) -> Tensor:
+            return csr.to(V.dtype) @ V
+    object.__setattr__(model, "_backup", op)
+    return op
 
 
 def q_from_values(model: TabularMDP, rewards: Tensor, values: Tensor) -> Tensor:
     """One Bellman backup: ``Q [K, S, A]`` from ``R [K, S]`` and ``V [K, S]``."""
-    return rewards[:, :, None] + model.gamma * _expected_next(model, values)
+    S, A = model.n_states, model.n_actions
+    nxt = _backup_operator(model)(values.T.contiguous()).reshape(S, A, -1).permute(2, 0, 1)
+    return rewards[:, :, None] + model.gamma * nxt
 
 
 def value_iteration(
@@ -78,24 +104,27 @@ def value_iteration(
     max_iter = check_int("max_iter", max_iter, minimum=1)
     R = check_reward("rewards", rewards, model.n_states)
     single = R.ndim == 1
-    R = R.reshape(-1, model.n_states)
-    V = R.clone() if initial_values is None else initial_values.reshape(R.shape).to(R.dtype).clone()
+    S, A = model.n_states, model.n_actions
+    op = _backup_operator(model)
+    Rt = R.reshape(-1, S).T.contiguous()  # [S, K]: rows of V are contiguous, which the gathers like
+    Vt = Rt.clone() if initial_values is None else initial_values.reshape(-1, S).T.to(R.dtype).contiguous()
     residual = float("inf")
     for it in range(1, max_iter + 1):
-        Q = q_from_values(model, R, V)
-        V_new = Q.amax(-1)
-        residual = float((V_new - V).abs().max())
-        V = V_new
+        Q = op(Vt).mul_(model.gamma).view(S, A, -1).add_(Rt[:, None, :])
+        V_new = Q.amax(1)
+        residual = float((V_new - Vt).abs().max())
+        Vt = V_new
         if residual < tol:
             break
     else:
         raise PlanningError(
             f"value iteration did not converge in max_iter={max_iter} sweeps (residual {residual:.3e} >= tol {tol:.1e})"
         )
-    Q = q_from_values(model, R, V)
+    V = Vt.T
+    Q = q_from_values(model, R.reshape(-1, S), V)
     if single:
         return PlanningResult(V[0], Q[0], it, residual)
-    return PlanningResult(V, Q, it, residual)
+    return PlanningResult(V.contiguous(), Q.contiguous(), it, residual)
 
 
 def optimal_action_mask(q_values: Tensor, *, tol: float = 1e-8) -> Tensor:

@@ -1,0 +1,16 @@
+import pyro
+import pytest
+import torch
+
+
+@pytest.fixture(autouse=True)
+def _isolate_pyro():
+    """Pyro's global parameter store is cleared around every test (Pyro's own habit)."""
+    pyro.clear_param_store()
+    yield
+    pyro.clear_param_store()
+
+
+@pytest.fixture(autouse=True)
+def _few_threads():
+    torch.set_num_threads(2)
