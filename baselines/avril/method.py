@@ -1,0 +1,157 @@
+"""AVRIL as a project method: tabular problems in, the shared Posterior out.
+
+The harness's reward lives on states, so the Posterior is built from the
+encoder evaluated at every state of the model:
+
+- state-only reward (default): ``R(s) ~ N(mu(s), sigma(s)^2)``;
+- state-action reward: the state reward is the average over actions of the
+  independent Gaussians ``R(s, a) ~ N(mu_a(s), sigma_a(s)^2)``, i.e.
+  ``N(mean_a mu_a(s), sum_a sigma_a(s)^2 / A^2)``; it does not depend on the
+  Q network.
+
+The policy reported (``extras["policy"]``) is greedy in the Q network, never
+read off the reward (the misuse METHODS.md section 6 warns about).
+"""
+from __future__ import annotations
+
+import time
+from typing import Literal
+
+import numpy as np
+import pydantic
+import torch
+from torch import Tensor
+
+from baselines.avril.data import quadruples_from_demonstrations
+from baselines.avril.model import AVRIL
+from kdbirl._validate import check_seed
+from kdbirl.envs.mdp import TabularMDP
+from kdbirl.methods import Method, MethodSettings, Problem
+from kdbirl.planning import deterministic_greedy
+from kdbirl.posterior import Posterior
+
+StateEncoding = Literal["onehot", "coords"]
+_CURVE_POINTS = 50
+
+
+def encode_states(model: TabularMDP, encoding: StateEncoding = "onehot") -> Tensor:
+    """Observation vector of every state, ``[S, d]`` float32.
+
+    - ``onehot``: the ``S x S`` identity (``d = S``); suits the nonparametric
+      reward, one free value per state.
+    - ``coords``: the model's ``state_coords`` (``(x, y)`` on Gridworld),
+      each column centred and scaled to unit standard deviation over states
+      (a constant column is only centred).
+    """
+    if encoding == "onehot":
+        return torch.eye(model.n_states, dtype=torch.float32)
+    if encoding == "coords":
+        coords = model.state_coords.to(torch.float64)
+        std = coords.std(dim=0, unbiased=False)
+        return ((coords - coords.mean(dim=0)) / torch.where(std > 0, std, torch.ones_like(std))).to(torch.float32)
+    raise ValueError(f"encoding: got {encoding!r}, expected 'onehot' or 'coords'")
+
+
+def state_reward_moments(net: AVRIL, state_observations: Tensor) -> tuple[Tensor, Tensor]:
+    """``(mean, std)`` ``[S]`` float64 of the state reward under the encoder (see the module docstring)."""
+    mu, sigma = net.reward(state_observations)
+    mu, sigma = mu.to(torch.float64), sigma.to(torch.float64)
+    if net.state_only:
+        return mu, sigma
+    A = mu.shape[-1]
+    return mu.mean(-1), sigma.square().sum(-1).sqrt() / A
+
+
+class AVRILSettings(MethodSettings):
+    """Settings of :class:`AVRILMethod`; defaults as in :class:`~baselines.avril.model.AVRIL`."""
+
+    encoding: StateEncoding = "onehot"
+    """State observations fed to both networks (:func:`encode_states`)."""
+    state_only: bool = True
+    """State-only reward ``R(s)``; ``False`` learns ``R(s, a)`` (see the module docstring)."""
+    hidden: int = pydantic.Field(64, ge=1)
+    """Units per hidden layer."""
+    gamma: float | None = pydantic.Field(None, gt=0.0, le=1.0)
+    """Discount in the TD term; ``None`` uses the model's gamma (1.0 when ``released``)."""
+    lam: float = pydantic.Field(1.0, gt=0.0)
+    """Weight of the TD term."""
+    beta: float = pydantic.Field(1.0, gt=0.0)
+    """Inverse temperature of the action likelihood."""
+    lr: float = pydantic.Field(1e-4, gt=0.0)
+    batch_size: int = pydantic.Field(64, ge=1)
+    steps: int = pydantic.Field(5000, ge=1)
+    """Adam updates."""
+    released: bool = False
+    """Reproduce the released code: no gamma in the TD term, ``lam = beta = 1``."""
+    n_samples: int = pydantic.Field(1000, ge=1)
+    """Reward samples drawn from the Gaussian posterior."""
+    num_threads: int | None = pydantic.Field(1, ge=1)
+    """Torch threads while training (see :meth:`AVRIL.fit`); ``None`` leaves torch's setting alone."""
+
+
+class AVRILMethod(Method):
+    """AVRIL (Chan and van der Schaar, 2021) on a tabular problem."""
+
+    name = "avril"
+    Settings = AVRILSettings
+
+    network: AVRIL | None = None
+    """The networks trained by the last :meth:`fit` (save them with :meth:`AVRIL.save`)."""
+
+    def build(self, problem: Problem) -> AVRIL:
+        """The untrained network for ``problem``, with the settings' hyperparameters."""
+        s = self.settings
+        if s.gamma is not None:
+            gamma = s.gamma
+        else:
+            gamma = None if s.released else problem.model.gamma
+        return AVRIL(
+            obs_dim=encode_states(problem.model, s.encoding).shape[1], n_actions=problem.model.n_actions,
+            state_only=s.state_only, hidden=s.hidden, gamma=gamma, lam=s.lam, beta=s.beta,
+            lr=s.lr, batch_size=s.batch_size, steps=s.steps, released=s.released,
+        )
+
+    def fit(self, problem: Problem, *, seed: int = 0, show_progress: bool = True) -> Posterior:
+        """Train on ``problem.expert`` and summarise the encoder at every state.
+
+        Returns:
+            A Posterior with ``mean_override``/``std_override`` ``[S]`` the
+            encoder's Gaussian, ``reward_samples`` ``[n_samples, S]`` drawn from
+            it, ``extras`` ``{"gaussian", "policy" [S] (greedy in Q),
+            "q_values" [S, A]}``, final full-data loss terms and a loss curve
+            in ``diagnostics``, and ``timings`` ``{"fit", "sample"}``.
+        """
+        seed = check_seed("seed", seed)
+        fit_seed, sample_seed = (int(v) for v in np.random.SeedSequence(seed).generate_state(2))
+        model = problem.model
+        problem.expert.validate_for(model.n_states, model.n_actions)
+        state_obs = encode_states(model, self.settings.encoding)
+        data = quadruples_from_demonstrations(problem.expert, state_obs)
+        net = self.build(problem)
+
+        start = time.perf_counter()
+        net.fit(*data.astuple(), seed=fit_seed, show_progress=show_progress, num_threads=self.settings.num_threads)
+        fit_seconds = time.perf_counter() - start
+        self.network = net
+
+        start = time.perf_counter()
+        mean, std = state_reward_moments(net, state_obs)
+        generator = torch.Generator().manual_seed(sample_seed)
+        noise = torch.randn(self.settings.n_samples, model.n_states, dtype=torch.float64, generator=generator)
+        samples = mean + std * noise
+        q_values = net.q_values(state_obs).to(torch.float64)
+        sample_seconds = time.perf_counter() - start
+
+        stride = max(1, net.steps // _CURVE_POINTS)
+        diagnostics = {
+            "final_" + k: v for k, v in net.evaluate_loss(data).items()
+        } | {"loss_curve": net.history[::stride, -1].tolist(), "steps": net.steps, "td_gamma": net.gamma}
+        return Posterior(
+            method=self.name,
+            reward_samples=samples,
+            mean_override=mean,
+            std_override=std,
+            diagnostics=diagnostics,
+            timings={"fit": fit_seconds, "sample": sample_seconds},
+            extras={"gaussian": torch.ones(1), "policy": deterministic_greedy(q_values), "q_values": q_values},
+        )
