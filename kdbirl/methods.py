@@ -70,7 +70,6 @@ class Method:
 
 
 _REGISTRY: dict[str, type[Method]] = {}
-_DISCOVERED = False
 
 
 def register_method(name: str, cls: type[Method]) -> None:
@@ -78,26 +77,22 @@ def register_method(name: str, cls: type[Method]) -> None:
     _REGISTRY[name] = cls
 
 
-def _discover() -> None:
-    global _DISCOVERED
-    if _DISCOVERED:
-        return
-    _DISCOVERED = True
-    for ep in entry_points(group="kdbirl.methods"):
-        if ep.name not in _REGISTRY:
-            _REGISTRY[ep.name] = ep.load()
+def _entry_points() -> dict:
+    return {ep.name: ep for ep in entry_points(group="kdbirl.methods")}
 
 
 def available_methods() -> list[str]:
-    _discover()
-    return sorted(_REGISTRY)
+    """Names of the registered methods (entry points are listed, not imported)."""
+    return sorted(set(_REGISTRY) | set(_entry_points()))
 
 
 def get_method(name: str) -> type[Method]:
-    """The method class registered as ``name``."""
-    _discover()
+    """The method class registered as ``name`` (an entry point is imported on first use)."""
     if name not in _REGISTRY:
-        raise ValueError(f"methods.{name}: unknown method, expected one of {sorted(_REGISTRY)}")
+        eps = _entry_points()
+        if name not in eps:
+            raise ValueError(f"methods.{name}: unknown method, expected one of {available_methods()}")
+        _REGISTRY[name] = eps[name].load()
     return _REGISTRY[name]
 
 

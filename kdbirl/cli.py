@@ -1,0 +1,62 @@
+"""Command line: ``kdbirl run CONFIG --out DIR`` and ``kdbirl report DIR [DIR...]``.
+
+Invalid input (a config that does not validate, a missing results folder)
+exits with code 2 and one line naming the key, the value and what was
+expected, and writes nothing.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="kdbirl", description="Bayesian IRL experiments: KD-BIRL, AVRIL, BIRL.")
+    sub = p.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run an experiment config and write DIR/results.json")
+    run.add_argument("configs", nargs="+", type=Path, help="YAML experiment file(s)")
+    run.add_argument("--out", type=Path, required=True,
+                     help="output folder (with several configs: one subfolder per config name)")
+    run.add_argument("--no-progress", action="store_true", help="turn progress bars off")
+    rep = sub.add_parser("report", help="write report.md and figures from result folders")
+    rep.add_argument("dirs", nargs="+", type=Path, help="folders holding results.json")
+    rep.add_argument("--out", type=Path, default=None, help="report folder (default: the first DIR)")
+    return p
+
+
+def _fail(message: str) -> int:
+    print(f"kdbirl: error: {message}", file=sys.stderr)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    from kdbirl.config import load_config
+
+    if args.command == "run":
+        from kdbirl.harness import run_experiment
+
+        try:  # validate everything before writing anything
+            cfgs = [load_config(path) for path in args.configs]
+        except ValueError as exc:
+            return _fail(str(exc))
+        for cfg in cfgs:
+            out = args.out if len(cfgs) == 1 else args.out / cfg.name
+            path = run_experiment(cfg, out, show_progress=False if args.no_progress else None)
+            print(f"wrote {path}")
+        return 0
+    from kdbirl.harness import load_results
+    from kdbirl.report import write_report
+
+    try:
+        results = [load_results(d) for d in args.dirs]
+    except ValueError as exc:
+        return _fail(str(exc))
+    path = write_report(results, args.out or args.dirs[0])
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

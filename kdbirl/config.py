@@ -1,0 +1,202 @@
+"""Experiment configuration: a strict YAML schema (pydantic; unknown keys are
+errors). The schema is documented in ``configs/README.md``.
+
+Method settings are validated by each method's own ``Settings`` model, found
+through the method registry, so a user's method validates the same way.
+A methods key is a registered method name, optionally with a label after
+``@`` (``kdbirl@grid``) so one method can appear with several settings.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any, Literal
+
+import pydantic
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt, model_validator
+
+from kdbirl.methods import MethodSettings, get_method
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class EnvConfig(_Strict):
+    size: int = Field(4, ge=2)
+    slip: float = Field(0.0, ge=0.0, le=1.0)
+    gamma: float = Field(0.9, gt=0.0, lt=1.0)
+    horizon: PositiveInt | None = None
+    """Trajectory length of every agent; ``None``: ``2 * size``."""
+
+
+class PriorConfig(_Strict):
+    low: float | list[float] | None = None
+    high: float | list[float] | None = None
+
+
+class RewardConfig(_Strict):
+    family: Literal["linear", "nonparametric"] = "linear"
+    true: list[float] | None = None
+    """Linear: ``beta``; nonparametric: one value per state (``s = x * size + y``)."""
+    target: tuple[int, int] | None = None
+    """Nonparametric only: reward 1 at cell ``(x, y)``, 0 elsewhere."""
+    prior: PriorConfig | None = None
+
+    @model_validator(mode="after")
+    def _one_truth(self) -> RewardConfig:
+        if (self.true is None) == (self.target is None):
+            raise ValueError(f"reward.true: got {self.true}, expected exactly one of 'true' and 'target'")
+        if self.target is not None and self.family != "nonparametric":
+            raise ValueError(f"reward.target: got {list(self.target)}, expected 'true' for the linear family")
+        return self
+
+
+class DemosConfig(_Strict):
+    expert_pairs: PositiveInt = 30
+    agent: Literal["optimal", "boltzmann"] = "optimal"
+    alpha: float = Field(1.0, gt=0.0)
+    training_pairs: PositiveInt = 1000
+    training_rewards: PositiveInt = 100
+
+
+class SweepConfig(_Strict):
+    key: Literal["env.size", "demos.expert_pairs", "demos.training_pairs", "env.slip"]
+    values: list[float | int] = Field(min_length=1)
+
+
+class ExperimentConfig(_Strict):
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    seeds: list[int] = Field([0], min_length=1)
+    env: EnvConfig = EnvConfig()
+    reward: RewardConfig
+    demos: DemosConfig = DemosConfig()
+    methods: dict[str, dict[str, Any]] = Field(min_length=1)
+    sweep: SweepConfig | None = None
+    show_progress: bool = True
+
+    @model_validator(mode="after")
+    def _check(self) -> ExperimentConfig:
+        if any(s < 0 for s in self.seeds):
+            raise ValueError(f"seeds: got {self.seeds}, expected non-negative integers")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds: got {self.seeds}, expected distinct values")
+        sizes = [self.env.size]
+        if self.sweep is not None and self.sweep.key == "env.size":
+            sizes = [int(v) for v in self.sweep.values]
+        for size in sizes:
+            S = size * size
+            if self.reward.family == "linear" and self.reward.true is not None and len(self.reward.true) != 2:
+                raise ValueError(f"reward.true: got {len(self.reward.true)} values, expected 2 (beta)")
+            if self.reward.family == "nonparametric" and self.reward.true is not None and len(self.reward.true) != S:
+                raise ValueError(f"reward.true: got {len(self.reward.true)} values, expected {S} (one per state)")
+            if self.reward.target is not None and not all(0 <= c < size for c in self.reward.target):
+                raise ValueError(f"reward.target: got {list(self.reward.target)}, expected cells in [0, {size})")
+        return self
+
+    def method_settings(self) -> dict[str, MethodSettings]:
+        """Validated settings per methods key."""
+        out = {}
+        for key, settings in self.methods.items():
+            name = key.split("@", 1)[0]
+            cls = get_method(name)
+            try:
+                out[key] = cls.Settings(**(settings or {}))
+            except pydantic.ValidationError as exc:
+                raise ConfigError.from_pydantic(exc, prefix=f"methods.{key}") from None
+        return out
+
+    def with_sweep_value(self, value: float | int) -> ExperimentConfig:
+        """The config with the sweep's key set to ``value`` (validated again)."""
+        data = self.model_dump()
+        section, field = self.sweep.key.split(".")  # type: ignore[union-attr]
+        data[section][field] = value
+        try:
+            return ExperimentConfig(**data)
+        except pydantic.ValidationError as exc:
+            raise ConfigError.from_pydantic(exc) from None
+
+
+class _Raw(str):
+    def __repr__(self) -> str:
+        return str(self)
+
+
+class ConfigError(ValueError):
+    """A config that does not validate: ``key``, the bad ``value`` and what was expected."""
+
+    def __init__(self, key: str, value: Any, expected: str) -> None:
+        self.key, self.value, self.expected = key, value, expected
+        super().__init__(f"{key}: got {value!r}, expected {expected}")
+
+    @classmethod
+    def from_pydantic(cls, exc: pydantic.ValidationError, prefix: str = "") -> ConfigError:
+        err = exc.errors()[0]
+        # drop pydantic's union-branch tags ("constrained-float", "literal['a']") from the location
+        loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and ("-" in p or "[" in p)))
+        key = ".".join(p for p in (prefix, loc) if p) or "config"
+        msg = err["msg"].removeprefix("Value error, ")
+        value = err.get("input")
+        ours = re.match(r"^([\w.\[\]]+): got (.*), expected (.*)$", msg)
+        if ours:  # raised by our own validators, already in key/value/expected form
+            inner = ".".join(p for p in (prefix, ours.group(1)) if p)
+            return cls(inner, _Raw(ours.group(2)), ours.group(3))
+        if err["type"] == "extra_forbidden":
+            return cls(key, value, "no such key (unknown keys are errors)")
+        if err["type"] == "missing":
+            return cls(key, None, "a value (this key is required)")
+        if isinstance(value, dict) and err["type"] == "value_error":
+            return cls(key or "config", "...", msg)
+        return cls(key, value, msg[0].lower() + msg[1:] if msg else "a valid value")
+
+
+class _KeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that keeps mapping keys such as ``true`` as text.
+
+    YAML 1.1 reads an unquoted ``true`` as a boolean, and the schema's
+    ``reward.true`` key would otherwise arrive as ``True``. Values are loaded
+    exactly as by ``yaml.safe_load``; nothing but plain data is constructed.
+    """
+
+    def construct_mapping(self, node, deep=False):
+        for key_node, _ in node.value:
+            if isinstance(key_node, yaml.ScalarNode) and key_node.tag == "tag:yaml.org,2002:bool":
+                key_node.tag = "tag:yaml.org,2002:str"
+        return super().construct_mapping(node, deep)
+
+
+def load_config(path: str | Path) -> ExperimentConfig:
+    """Read and validate a YAML experiment file (``yaml.safe_load``).
+
+    Raises:
+        ConfigError: the file is missing, not YAML, or does not validate.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError("config", str(path), "an existing YAML file")
+    try:
+        data = yaml.load(path.read_text(), Loader=_KeyLoader)  # a SafeLoader: see _KeyLoader
+    except yaml.YAMLError as exc:
+        raise ConfigError("config", str(path), f"valid YAML ({str(exc).splitlines()[0]})") from None
+    return parse_config(data)
+
+
+def parse_config(data: Any) -> ExperimentConfig:
+    """Validate a config mapping (experiment and every method's settings)."""
+    if not isinstance(data, dict):
+        raise ConfigError("config", type(data).__name__, "a mapping at the top level")
+    try:
+        cfg = ExperimentConfig(**data)
+    except pydantic.ValidationError as exc:
+        raise ConfigError.from_pydantic(exc) from None
+    except ValueError as exc:  # a method name unknown to the registry
+        raise ConfigError("config", "...", str(exc)) from None
+    try:
+        cfg.method_settings()
+    except ConfigError:
+        raise
+    except ValueError as exc:
+        key = str(exc).split(":", 1)[0]
+        raise ConfigError(key, key.rsplit(".", 1)[-1], f"a registered method ({str(exc).split(', ', 1)[-1]})") from None
+    return cfg

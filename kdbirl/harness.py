@@ -1,0 +1,195 @@
+"""The evaluation harness: one config, every method, identical environments
+and expert demonstrations per seed, one ``results.json``.
+
+Each finished (sweep value, seed) run is written atomically to
+``DIR/runs/<run id>.json`` as soon as it ends; ``results.json`` is written
+atomically once every run is there. A run killed half-way therefore leaves
+no ``results.json``, and running the same config again skips the runs
+already written (their config hash must match) and completes.
+The format of ``results.json`` is documented in ``configs/README.md``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+import time
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm.auto import tqdm
+
+from kdbirl import io, metrics
+from kdbirl.config import ExperimentConfig
+from kdbirl.demos import expert_demonstrations
+from kdbirl.envs import gridworld_model
+from kdbirl.methods import Problem, get_method
+from kdbirl.posterior import Posterior
+from kdbirl.rewards import make_reward_family
+
+RESULTS_FORMAT_VERSION = 1
+
+
+def _versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("kdbirl", "torch", "pyro-ppl", "gymnasium", "numpy", "pydantic"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out
+
+
+def config_hash(cfg: ExperimentConfig) -> str:
+    return hashlib.sha256(json.dumps(cfg.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def true_reward(cfg: ExperimentConfig, model, family) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``(reward [S], true parameters [d] or None)`` of a config."""
+    r = cfg.reward
+    if r.target is not None:
+        reward = torch.zeros(model.n_states, dtype=torch.float64)
+        reward[r.target[0] * cfg.env.size + r.target[1]] = 1.0
+        return reward, reward.clone()
+    theta = torch.tensor(r.true, dtype=torch.float64)
+    return family.rewards(theta), theta
+
+
+def _scalars(d: dict[str, Any]) -> dict[str, Any]:
+    """JSON-ready diagnostics: scalars and short lists (long traces are thinned)."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, (int, float, str, bool)) or v is None:
+            out[k] = v
+        elif isinstance(v, list) and all(isinstance(x, (int, float)) for x in v):
+            out[k] = v if len(v) <= 64 else v[:: max(1, len(v) // 64)]
+    return out
+
+
+def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> dict[str, Any]:
+    """One seed of one config: expert data, every method, every metric."""
+    env = cfg.env
+    model = gridworld_model(env.size, slip=env.slip, gamma=env.gamma)
+    prior = cfg.reward.prior
+    family = make_reward_family(cfg.reward.family, model, prior.low if prior else None, prior.high if prior else None)
+    reward, true_params = true_reward(cfg, model, family)
+    horizon = env.horizon or 2 * env.size
+    t0 = time.perf_counter()
+    expert = expert_demonstrations(model, reward, cfg.demos.expert_pairs, horizon=horizon, agent=cfg.demos.agent,
+                                   alpha=cfg.demos.alpha, seed=seed)
+    expert_s = time.perf_counter() - t0
+    problem = Problem(model, family, expert, horizon, cfg.demos.agent, cfg.demos.alpha,
+                      cfg.demos.training_pairs, cfg.demos.training_rewards)
+    posteriors: dict[str, Posterior] = {}
+    totals: dict[str, float] = {}
+    for key, settings in cfg.method_settings().items():
+        method = get_method(key.split("@", 1)[0])(settings)
+        t1 = time.perf_counter()
+        posteriors[key] = method.fit(problem, seed=seed, show_progress=show_progress)
+        totals[key] = time.perf_counter() - t1
+    reference = next((p for p in posteriors.values() if p.weights is not None), None)
+    entry: dict[str, Any] = {
+        "seed": seed,
+        "state_coords": model.state_coords.long().tolist(),
+        "true_reward": reward.tolist(),
+        "true_params": None if true_params is None else true_params.tolist(),
+        "expert_pairs": torch.stack([expert.states, expert.actions], 1).tolist(),
+        "expert_data_s": expert_s,
+        "methods": {},
+    }
+    for key, post in posteriors.items():
+        ref = reference if reference is not None and post is not reference else None
+        m = metrics.summarize(model, reward, post, true_params=true_params if cfg.reward.family == "linear" else None,
+                              reference=ref)
+        t = post.timings
+        rec: dict[str, Any] = {
+            "method": post.method,
+            "metrics": m,
+            "runtime_s": {"data": t.get("data", 0.0), "fit": t.get("fit", 0.0), "sample": t.get("sample", 0.0),
+                          "total": totals[key]},
+            "posterior_mean_reward": post.mean_reward.tolist(),
+            "posterior_std_reward": post.std_reward.tolist(),
+            "diagnostics": _scalars(post.diagnostics),
+        }
+        if post.mean_params is not None:
+            rec["posterior_mean_params"] = post.mean_params.tolist()
+        if "policy" in post.extras:
+            rec["policy"] = post.extras["policy"].long().tolist()
+        if post.weights is not None and post.param_samples is not None and post.param_samples.shape[1] == 2:
+            n = int(round(post.weights.numel() ** 0.5))
+            rec["grid"] = {"axes": [post.param_samples.reshape(n, n, 2)[:, 0, 0].tolist(),
+                                    post.param_samples.reshape(n, n, 2)[0, :, 1].tolist()],
+                           "probs": post.weights.reshape(n, n).tolist()}
+        entry["methods"][key] = rec
+    return entry
+
+
+def _plan(cfg: ExperimentConfig) -> list[tuple[str, ExperimentConfig, Any, int]]:
+    """``(run id, config, sweep value, seed)`` for every run of a config."""
+    variants = [(None, cfg)] if cfg.sweep is None else [(v, cfg.with_sweep_value(v)) for v in cfg.sweep.values]
+    plan = []
+    for value, c in variants:
+        for seed in cfg.seeds:
+            rid = f"seed-{seed}" if value is None else f"{cfg.sweep.key}={value}-seed-{seed}"  # type: ignore[union-attr]
+            plan.append((rid, c, value, seed))
+    return plan
+
+
+def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress: bool | None = None) -> Path:
+    """Run every (sweep value, seed) of ``cfg`` and write ``out_dir/results.json``.
+
+    Returns:
+        The path of ``results.json``.
+    """
+    out = Path(out_dir)
+    progress = cfg.show_progress if show_progress is None else show_progress
+    digest = config_hash(cfg)
+    runs_dir = out / "runs"
+    entries = []
+    plan = _plan(cfg)
+    for rid, c, value, seed in tqdm(plan, desc=f"{cfg.name}", unit="run", disable=not progress):
+        path = runs_dir / f"{rid}.json"
+        if path.is_file():
+            try:
+                saved = json.loads(path.read_text())
+                if saved.get("config_hash") == digest:
+                    entries.append(saved["run"])
+                    continue
+            except (json.JSONDecodeError, KeyError):
+                pass  # rewritten below
+        entry = run_one(c, seed, show_progress=progress)
+        if value is not None:
+            entry["sweep"] = {"key": cfg.sweep.key, "value": value}  # type: ignore[union-attr]
+        io.atomic_write_text(path, json.dumps({"config_hash": digest, "run": entry}))
+        entries.append(entry)
+    first = entries[0]
+    results = {
+        "format_version": RESULTS_FORMAT_VERSION,
+        "config": cfg.model_dump(mode="json"),
+        "config_hash": digest,
+        "versions": _versions(),
+        "env": {"state_coords": first["state_coords"], "size": cfg.env.size},
+        "runs": entries,
+    }
+    target = out / "results.json"
+    io.atomic_write_text(target, json.dumps(results, indent=1))
+    return target
+
+
+def load_results(path: str | Path) -> dict[str, Any]:
+    """Read a ``results.json`` (or the folder holding one), checking its format."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "results.json"
+    if not path.is_file():
+        raise ValueError(f"results: {str(path)!r} does not exist (run `kdbirl run` first)")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"results: {str(path)!r} is not valid JSON ({exc})") from None
+    if data.get("format_version") != RESULTS_FORMAT_VERSION:
+        raise ValueError(f"results: {str(path)!r} has format_version {data.get('format_version')!r}, "
+                         f"expected {RESULTS_FORMAT_VERSION}")
+    return data
