@@ -47,12 +47,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wrote {path}")
         return 0
     from kdbirl.harness import load_results
-    from kdbirl.report import write_report
 
     try:
         results = [load_results(d) for d in args.dirs]
     except ValueError as exc:
         return _fail(str(exc))
+    from kdbirl.report import write_report
+
     path = write_report(results, args.out or args.dirs[0])
     print(f"wrote {path}")
     return 0

@@ -192,6 +192,9 @@ def parse_config(data: Any) -> ExperimentConfig:
         raise ConfigError.from_pydantic(exc) from None
     except ValueError as exc:  # a method name unknown to the registry
         raise ConfigError("config", "...", str(exc)) from None
+    if cfg.sweep is not None:  # every swept variant must validate too, before anything runs
+        for value in cfg.sweep.values:
+            cfg.with_sweep_value(value)
     try:
         cfg.method_settings()
     except ConfigError:

@@ -1,0 +1,11 @@
+# A small grid-size sweep for the main job: wall time and EVD of every method as l grows.
+name: sweep-size-small
+seeds: [0, 1]
+env: {size: 4, slip: 0.0, gamma: 0.9}
+reward: {family: linear, true: [1.0, 1.0]}
+demos: {expert_pairs: 30, agent: optimal, training_pairs: 1000, training_rewards: 100}
+sweep: {key: env.size, values: [4, 6, 8]}
+methods:
+  kdbirl: {inference: nuts, num_samples: 500, warmup_steps: 300}
+  avril: {}
+  birl: {alpha: 1.0, step_size: 0.05, steps: 5000, burn_in: 1000}
