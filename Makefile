@@ -3,14 +3,15 @@
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
-CONFIG ?= configs/default.yaml
+CONFIGS ?= $(wildcard configs/default/*.yaml)
 OUT ?= runs/default
 
-.PHONY: report test bench venv clean
+BENCH := scripts/bench_planning.py scripts/bench_likelihood.py scripts/bench_inference.py scripts/bench_avril.py scripts/bench_birl.py
+
+.PHONY: report test test-fast bench venv clean
 
 $(VENV)/.installed: setup.cfg constraints.txt pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
 	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 	touch $@
@@ -18,11 +19,17 @@ $(VENV)/.installed: setup.cfg constraints.txt pyproject.toml
 venv: $(VENV)/.installed
 
 report: venv
-	$(PY) -m kdbirl.cli run $(CONFIG) --out $(OUT)
-	$(PY) -m kdbirl.cli report $(OUT)
+	$(PY) -m kdbirl.cli run $(CONFIGS) --out $(OUT)
+	$(PY) -m kdbirl.cli report $(OUT)/*/ --out $(OUT)
 
 test: venv
 	$(PY) -m pytest -q
+
+test-fast: venv
+	$(PY) -m pytest -q -m "not slow"
+
+bench: venv
+	for b in $(BENCH); do echo "== $$b"; $(PY) $$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) runs
