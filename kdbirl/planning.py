@@ -192,3 +192,67 @@ def policy_q_values(model: TabularMDP, policy: Tensor, rewards: Tensor) -> Tenso
 def expected_return(model: TabularMDP, policy: Tensor, rewards: Tensor) -> Tensor:
     """``rho0^T V^pi_R``: ``[K]`` (or a scalar)."""
     return policy_evaluation(model, policy, rewards) @ model.start_distribution
+
+
+@dataclass(frozen=True)
+class PolicyIterationResult:
+    """Optimal deterministic policies of ``K`` rewards solved together."""
+
+    policy: Tensor
+    """``[K, S]`` long (``[S]`` for a single reward)."""
+    values: Tensor
+    """``[K, S]`` exact values of ``policy``."""
+    q_values: Tensor
+    """``[K, S, A]`` action values of ``policy``; ``Q*`` up to ``tol / (1 - gamma)``."""
+    iterations: int
+    """Policy evaluations performed."""
+
+
+def policy_iteration(
+    model: TabularMDP,
+    rewards: Tensor,
+    *,
+    initial_policy: Tensor | None = None,
+    tol: float = 1e-10,
+    max_iter: int = 1000,
+) -> PolicyIterationResult:
+    """Howard's policy iteration: evaluate exactly, improve greedily, until stable.
+
+    A state switches action only if its current action is more than ``tol``
+    below the best, so ties never cycle and the returned policy is greedy for
+    its own values within ``tol``; then ``||V* - V^pi|| <= tol / (1 - gamma)``.
+
+    Args:
+        model: the tabular model.
+        rewards: ``[K, S]`` or ``[S]`` state rewards.
+        initial_policy: ``[K, S]`` or ``[S]`` long warm start; all-``stay``
+            (action 0) when omitted.
+        tol: greediness tolerance on ``Q``.
+        max_iter: cap on policy evaluations.
+
+    Raises:
+        PlanningError: still improving after ``max_iter`` evaluations.
+    """
+    tol = check_float("tol", tol, low=0.0)
+    max_iter = check_int("max_iter", max_iter, minimum=1)
+    R = check_reward("rewards", rewards, model.n_states)
+    single = R.ndim == 1
+    R = R.reshape(-1, model.n_states)
+    if initial_policy is None:
+        pi = torch.zeros(R.shape, dtype=torch.long)
+    else:
+        pi = torch.as_tensor(initial_policy).long().reshape(-1, model.n_states).expand(R.shape).clone()
+        if (pi < 0).any() or (pi >= model.n_actions).any():
+            raise ValueError(f"initial_policy: actions must lie in [0, {model.n_actions})")
+    for it in range(1, max_iter + 1):
+        V = policy_evaluation(model, pi, R)
+        Q = q_from_values(model, R, V)
+        stable = Q.gather(-1, pi[..., None]).squeeze(-1) >= Q.amax(-1) - tol
+        if stable.all():
+            break
+        pi = torch.where(stable, pi, Q.argmax(-1))
+    else:
+        raise PlanningError(f"policy iteration did not stabilise in max_iter={max_iter} evaluations")
+    if single:
+        return PolicyIterationResult(pi[0], V[0], Q[0], it)
+    return PolicyIterationResult(pi, V, Q, it)
