@@ -5,12 +5,11 @@ from baselines.birl.likelihood import ExpertCounts, boltzmann_log_likelihood
 from baselines.birl.method import BIRLMethod, BIRLSettings
 from baselines.birl.policywalk import PolicyWalk
 from baselines.birl.tracking import (
-    FeatureRewardTracker, PolicyTracker, StateRewardTracker, TrackerCache, make_tracker, policy_iteration,
-    track_optimal_q,
+    FeatureRewardTracker, PolicyTracker, StateRewardTracker, TrackerCache, make_tracker, track_optimal_q,
 )
 
 __all__ = [
     "BIRLMethod", "BIRLSettings", "ExpertCounts", "FeatureRewardTracker", "PolicyTracker", "PolicyWalk",
-    "StateRewardTracker", "TrackerCache", "boltzmann_log_likelihood", "make_tracker", "policy_iteration",
+    "StateRewardTracker", "TrackerCache", "boltzmann_log_likelihood", "make_tracker",
     "track_optimal_q",
 ]

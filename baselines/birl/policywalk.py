@@ -43,8 +43,9 @@ from tqdm.auto import tqdm
 from baselines.birl.diagnostics import chain_diagnostics
 from baselines.birl.likelihood import ExpertCounts
 from baselines.birl.tracking import (
-    TrackerCache, make_tracker, policy_iteration, reward_jacobian, track_optimal_q,
+    TrackerCache, make_tracker, reward_jacobian, track_optimal_q,
 )
+from kdbirl.planning import policy_iteration
 from kdbirl._validate import check_float, check_int, check_seed
 from kdbirl.demos import Demonstrations
 from kdbirl.envs.mdp import TabularMDP

@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from kdbirl.envs.mdp import TabularMDP
-from kdbirl.planning import PlanningError, PolicyIterationResult, policy_iteration  # noqa: F401  (re-exported)
+from kdbirl.planning import PlanningError, policy_iteration
 from kdbirl.rewards import FeatureReward, NonparametricReward, RewardFamily
 
 

@@ -4,7 +4,8 @@ import torch
 
 from baselines.birl import BIRLMethod, ExpertCounts, PolicyWalk, boltzmann_log_likelihood, make_tracker
 from baselines.birl.diagnostics import effective_sample_size
-from baselines.birl.tracking import policy_iteration, track_optimal_q
+from baselines.birl.tracking import track_optimal_q
+from kdbirl.planning import policy_iteration
 from kdbirl.demos import Demonstrations, expert_demonstrations
 from kdbirl.envs import gridworld_model
 from kdbirl.methods import Problem, get_method
