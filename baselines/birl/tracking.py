@@ -23,7 +23,7 @@ warm-started from ``pi``, re-plans (:func:`track_optimal_q`). Two trackers:
   changes are collective (a move of a weight turns many states at once), and
   the few policies a chain visits are cached (:class:`TrackerCache`).
 
-:func:`policy_iteration` is the general batched planner (torch) the sampler
+:func:`kdbirl.planning.policy_iteration` is the general batched planner (torch) the sampler
 uses for its first policy; it belongs in :mod:`kdbirl.planning`.
 """
 from __future__ import annotations
@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from kdbirl.envs.mdp import TabularMDP
-from kdbirl.planning import PlanningError, policy_iteration
+from kdbirl.planning import PlanningError
 from kdbirl.rewards import FeatureReward, NonparametricReward, RewardFamily
 
 
