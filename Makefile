@@ -20,7 +20,7 @@ venv: $(VENV)/.installed
 
 report: venv
 	$(PY) -m kdbirl.cli run $(CONFIGS) --out $(OUT)
-	$(PY) -m kdbirl.cli report $(OUT)/*/ --out $(OUT)
+	$(PY) -m kdbirl.cli report $(OUT)/*/results.json --out $(OUT)
 
 test: venv
 	$(PY) -m pytest -q

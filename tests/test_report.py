@@ -1,0 +1,289 @@
+"""The report on hand-made results dicts shaped exactly like the harness output.
+
+Three experiments on a 3x3 grid, seeds 0 and 1: ``lin`` (linear, methods
+``kdbirl@grid``, ``kdbirl``, ``avril``), ``np`` (nonparametric, ``kdbirl`` and
+``avril``) and ``sweep`` (linear, ``env.size`` in {3, 4}). Per-seed numbers
+are chosen so that every mean ± sample std is known by hand, e.g. EVD 1 and 3
+give ``2 ± 1.41``.
+"""
+from __future__ import annotations
+
+import copy
+import re
+from pathlib import Path
+
+import pytest
+
+from kdbirl.report import mean_pm_std, write_report
+
+SEEDS = (0, 1)
+
+
+def _coords(size: int) -> list[list[int]]:
+    return [[x, y] for x in range(size) for y in range(size)]
+
+
+def _linear_reward(size: int, beta=(-1.0, 1.0)) -> list[float]:
+    return [beta[0] * x + beta[1] * y for x, y in _coords(size)]
+
+
+def _method(name: str, evd: float, total: float, size: int, *, grid: bool = False,
+            params: list[float] | None = None) -> dict:
+    S = size * size
+    rec = {
+        "method": name,
+        "metrics": {"evd": evd, "evd_posterior": 2 * evd, "nevd": evd / 10, "action_loss": 0.25, "pearson": 0.5,
+                    "epic": 0.4, "coverage_90": 0.9},
+        "runtime_s": {"data": 0.0, "fit": total / 2, "sample": total / 2, "total": total},
+        "posterior_mean_reward": [0.1 * s for s in range(S)],
+        "posterior_std_reward": [0.01 * (s + 1) for s in range(S)],
+        "diagnostics": {"steps": 10},
+    }
+    if params is not None:
+        rec["posterior_mean_params"] = params
+        rec["metrics"]["cosine"] = 0.8
+    if grid:
+        axis = [-1.0, 0.0, 1.0]
+        rec["grid"] = {"axes": [axis, axis], "probs": [[0.0, 0.1, 0.3], [0.0, 0.1, 0.2], [0.0, 0.1, 0.2]]}
+    return rec
+
+
+def _run(seed: int, size: int, family: str, methods: dict[str, dict], sweep: dict | None = None) -> dict:
+    S = size * size
+    true = _linear_reward(size) if family == "linear" else [1.0 if s == S - 1 else 0.0 for s in range(S)]
+    run = {
+        "seed": seed,
+        "state_coords": _coords(size),
+        "true_reward": true,
+        "true_params": [-1.0, 1.0] if family == "linear" else list(true),
+        "expert_pairs": [[s % S, 0] for s in range(2, 12)],
+        "expert_data_s": 0.01,
+        "methods": methods,
+    }
+    if sweep is not None:
+        run["sweep"] = sweep
+    return run
+
+
+def _results(name: str, family: str, runs: list[dict], methods: list[str], sweep: dict | None = None) -> dict:
+    reward = {"family": family, "true": [-1.0, 1.0] if family == "linear" else None,
+              "target": [2, 2] if family == "nonparametric" else None, "prior": None}
+    return {
+        "format_version": 1,
+        "config": {"name": name, "seeds": list(SEEDS), "env": {"size": 3, "slip": 0.0, "gamma": 0.9, "horizon": None},
+                   "reward": reward,
+                   "demos": {"expert_pairs": 10, "agent": "optimal", "alpha": 1.0, "training_pairs": 200,
+                             "training_rewards": 20},
+                   "methods": {k: {} for k in methods}, "sweep": sweep, "show_progress": False},
+        "versions": {"python": "3.11", "kdbirl": "0.1.0", "torch": "2.13.0"},
+        "env": {"state_coords": runs[0]["state_coords"], "size": 3},
+        "runs": runs,
+    }
+
+
+def _linear_methods(i: int, size: int = 3) -> dict[str, dict]:
+    return {
+        "kdbirl@grid": _method("kdbirl-grid", (0.5, 0.7)[i], (0.1, 0.3)[i], size, grid=True, params=[-0.5, 0.5]),
+        "kdbirl": _method("kdbirl-svi", (1.0, 3.0)[i], (10.0, 14.0)[i], size, params=[-0.6, 0.4]),
+        "avril": _method("avril", (0.2, 0.4)[i], (1.0, 1.0)[i], size),
+    }
+
+
+def linear_results() -> dict:
+    return _results("lin", "linear", [_run(s, 3, "linear", _linear_methods(i)) for i, s in enumerate(SEEDS)],
+                    ["kdbirl@grid", "kdbirl", "avril"])
+
+
+def nonparametric_results() -> dict:
+    runs = [_run(s, 3, "nonparametric", {"kdbirl": _method("kdbirl-svi", (2.0, 4.0)[i], 5.0, 3),
+                                         "avril": _method("avril", (6.0, 8.0)[i], (0.5, 0.7)[i], 3)})
+            for i, s in enumerate(SEEDS)]
+    return _results("np", "nonparametric", runs, ["kdbirl", "avril"])
+
+
+def sweep_results() -> dict:
+    sweep = {"key": "env.size", "values": [3, 4]}
+    runs = [_run(s, size, "linear", _linear_methods(i, size), sweep={"key": "env.size", "value": size})
+            for size in (3, 4) for i, s in enumerate(SEEDS)]
+    return _results("sweep", "linear", runs, ["kdbirl@grid", "kdbirl", "avril"], sweep=sweep)
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("report")
+    return write_report([linear_results(), nonparametric_results(), sweep_results()], out)
+
+
+def _section(text: str, name: str) -> str:
+    start = text.index(f"## Experiment `{name}`")
+    end = text.find("\n## ", start + 1)
+    return text[start:] if end < 0 else text[start:end]
+
+
+def _row(section: str, label: str) -> list[str]:
+    line = next(line for line in section.splitlines() if line.startswith(f"| {label} |"))
+    return [cell.strip() for cell in line.strip("|").split("|")][1:]
+
+
+# ---------------------------------------------------------------- numbers
+
+@pytest.mark.parametrize(("values", "text"), [
+    ([1.0, 3.0], "2 ± 1.41"),
+    ([5.0], "5"),
+    ([0.0, 0.0], "0 ± 0"),
+    ([1.0, float("nan"), 3.0], "2 ± 1.41 (2/3 finite)"),
+    ([], "—"),
+    ([20000.0, 30000.0], "2.5e+04 ± 7.07e+03"),
+])
+def test_mean_pm_std_is_sample_std_to_three_significant_digits(values, text):
+    assert mean_pm_std(values) == text
+
+
+# ---------------------------------------------------------------- files
+
+def test_report_references_exactly_the_pngs_it_wrote(report):
+    text = report.read_text()
+    referenced = set(re.findall(r"\]\((figures/[^)]+\.png)\)", text))
+    written = {p.relative_to(report.parent).as_posix() for p in (report.parent / "figures").glob("*.png")}
+    assert referenced == written
+    for rel in written:
+        assert (report.parent / rel).read_bytes().startswith(b"\x89PNG")
+
+
+def test_every_experiment_kind_gets_its_figures(report):
+    names = {p.name for p in (report.parent / "figures").glob("*.png")}
+    assert {"fig1_lin.png", "fig2_lin.png", "fig3_np.png", "fig1_sweep.png", "fig2_sweep.png",
+            "scaling_sweep.png"} <= names
+    assert "fig1_lin_sweep.png" in names  # the paper's layout: a row per linear experiment
+    assert not any(n.startswith(("fig1_np", "fig2_np", "scaling_lin", "scaling_np")) for n in names)
+
+
+def test_no_temporary_files_are_left(report):
+    assert [p.name for p in report.parent.rglob("*") if p.name.endswith(".tmp")] == []
+
+
+def test_report_opens_with_title_summary_and_versions(report):
+    text = report.read_text()
+    assert text.startswith("# ")
+    assert "| `lin` | linear, β = [-1, 1] | 3 | 10 | 200 | 20 | 0, 1 | `kdbirl@grid`, `kdbirl`, `avril` | — |" \
+        in text
+    assert "| `sweep` | linear, β = [-1, 1] | 3, 4 (swept) | 10 |" in text and "env.size ∈ {3, 4}" in text
+    assert "| `np` | 3.11 | 0.1.0 | 2.13.0 |" in text
+
+
+# ---------------------------------------------------------------- tables
+
+def test_metric_table_is_mean_and_sample_std_over_seeds(report):
+    section = _section(report.read_text(), "lin")
+    assert _row(section, "EVD ↓") == ["0.6 ± 0.141", "2 ± 1.41", "0.3 ± 0.141"]
+    assert _row(section, "posterior EVD ↓") == ["1.2 ± 0.283", "4 ± 2.83", "0.6 ± 0.283"]
+    assert _row(section, "cosine(β̂, β) ↑") == ["0.8 ± 0", "0.8 ± 0", "—"]  # AVRIL has no beta
+
+
+def test_timing_table_has_every_phase(report):
+    section = _section(report.read_text(), "lin")
+    assert _row(section, "total (s)") == ["0.2 ± 0.141", "12 ± 2.83", "1 ± 0"]
+    assert _row(section, "fit (s)") == ["0.1 ± 0.0707", "6 ± 1.41", "0.5 ± 0"]
+    for phase in ("data (s)", "sample (s)"):
+        assert len(_row(section, phase)) == 3
+
+
+def test_sweep_gets_a_table_per_value(report):
+    section = _section(report.read_text(), "sweep")
+    assert "### Metrics (env.size = 3)" in section and "### Metrics (env.size = 4)" in section
+    assert "### Timings (env.size = 4)" in section
+
+
+# ---------------------------------------------------------------- headlines
+
+def test_headline_names_lowest_evd_and_fastest_method_with_numbers(report):
+    lin = _section(report.read_text(), "lin")
+    assert "lowest mean EVD: `avril` (0.3; next `kdbirl@grid` at 0.6)" in lin
+    assert "fastest mean total time: `kdbirl@grid` (0.2 s; slowest `kdbirl` at 12 s)" in lin
+    np_section = _section(report.read_text(), "np")
+    assert "lowest mean EVD: `kdbirl` (3; next `avril` at 7)" in np_section
+    assert "fastest mean total time: `avril` (0.6 s" in np_section
+
+
+def test_headline_reports_ties(tmp_path):
+    res = linear_results()
+    for run in res["runs"]:
+        run["methods"]["kdbirl"]["metrics"]["evd"] = 0.0
+        run["methods"]["avril"]["metrics"]["evd"] = 0.0
+    text = write_report([res], tmp_path).read_text()
+    assert "lowest mean EVD: a tie between `kdbirl` and `avril` (0; next `kdbirl@grid` at 0.6)" in text
+
+
+# ---------------------------------------------------------------- validation
+
+def test_empty_results_list_raises(tmp_path):
+    with pytest.raises(ValueError, match="results"):
+        write_report([], tmp_path)
+    assert not (tmp_path / "report.md").exists()
+
+
+def _drop(path: tuple):
+    def edit(res: dict) -> None:
+        node = res
+        for key in path[:-1]:
+            node = node[key]
+        del node[path[-1]]
+    return edit
+
+
+@pytest.mark.parametrize(("path", "message"), [
+    (("runs",), r"results\[0\]\.runs: missing"),
+    (("config", "name"), r"results\[0\]\.config\.name: missing"),
+    (("config", "demos", "training_rewards"), r"config\.demos\.training_rewards: missing"),
+    (("runs", 1, "true_reward"), r"results\[0\]\.runs\[1\]\.true_reward: missing"),
+    (("runs", 0, "methods", "avril", "metrics"), r"runs\[0\]\.methods\['avril'\]\.metrics: missing"),
+    (("runs", 0, "methods", "kdbirl", "runtime_s", "total"), r"runtime_s\.total: missing"),
+    (("runs", 0, "methods", "kdbirl@grid", "grid", "probs"), r"grid\.probs: missing"),
+])
+def test_missing_key_raises_value_error_naming_it(tmp_path, path, message):
+    res = copy.deepcopy(linear_results())
+    _drop(path)(res)
+    with pytest.raises(ValueError, match=message):
+        write_report([res], tmp_path)
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+def test_sweeping_config_needs_sweep_in_every_run(tmp_path):
+    res = sweep_results()
+    del res["runs"][2]["sweep"]
+    with pytest.raises(ValueError, match=r"runs\[2\]\.sweep: missing"):
+        write_report([res], tmp_path)
+
+
+def test_reward_of_wrong_length_raises(tmp_path):
+    res = linear_results()
+    res["runs"][0]["methods"]["avril"]["posterior_mean_reward"] = [0.0] * 4
+    with pytest.raises(ValueError, match=r"posterior_mean_reward: got 4 values, expected 9"):
+        write_report([res], tmp_path)
+
+
+def test_duplicate_experiment_names_get_distinct_figures(tmp_path):
+    report = write_report([nonparametric_results(), nonparametric_results()], tmp_path)
+    names = {p.name for p in (tmp_path / "figures").glob("*.png")}
+    assert {"fig3_np.png", "fig3_np-2.png"} <= names
+    assert "## Experiment `np-2`" in report.read_text()
+
+
+# ---------------------------------------------------------------- helpers
+
+def test_grid_map_puts_state_x_times_size_plus_y_at_column_x_row_y():
+    from kdbirl.report import _grid_of
+
+    grid = _grid_of(list(range(9)), _coords(3))
+    assert grid[2, 0] == 2  # (x, y) = (0, 2): s = 0 * 3 + 2
+    assert grid[0, 2] == 6  # (x, y) = (2, 0): s = 2 * 3 + 0
+
+
+def test_kdbirl_result_shown_prefers_mcmc_then_plain_key():
+    from kdbirl.report import _kdbirl_key
+
+    svi, nuts, grid = {"method": "kdbirl-svi"}, {"method": "kdbirl-nuts"}, {"method": "kdbirl-grid", "grid": {}}
+    assert _kdbirl_key({"kdbirl@grid": grid, "kdbirl": svi, "kdbirl@nuts": nuts}) == "kdbirl@nuts"
+    assert _kdbirl_key({"kdbirl@grid": grid, "kdbirl": svi}) == "kdbirl"
+    assert _kdbirl_key({"kdbirl@grid": grid, "avril": {"method": "avril"}}) == "kdbirl@grid"
+    assert _kdbirl_key({"avril": {"method": "avril"}}) is None
