@@ -9,6 +9,7 @@ import gymnasium as gym
 
 from kdbirl.demos import Demonstrations, TrainingSet, Trajectories, encode_pairs, expert_demonstrations, training_set
 from kdbirl.envs import GridworldEnv, TabularMDP, gridworld_model
+from kdbirl.likelihood import CKDELikelihood
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import FeatureReward, LinearReward, NonparametricReward, RewardFamily, make_reward_family
 
@@ -17,10 +18,6 @@ __version__ = "0.1.0"
 if "kdbirl/Gridworld-v0" not in gym.registry:
     gym.register(id="kdbirl/Gridworld-v0", entry_point="kdbirl.envs.gridworld:GridworldEnv")
 
-try:  # the likelihood module is optional at import time while it is built
-    from kdbirl.likelihood import CKDELikelihood  # noqa: F401
-except ImportError:  # pragma: no cover
-    pass
 
 __all__ = [
     "CKDELikelihood", "Demonstrations", "FeatureReward", "GridworldEnv", "LinearReward",

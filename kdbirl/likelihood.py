@@ -28,28 +28,33 @@ computes it once per expert set, in float64, and caches it with one extra row
 more work than the ``n x m`` by ``m x B`` product of the unmerged formula, and
 no ``B x n x m`` tensor is ever formed.
 
-The log-space reduction is a matrix product of ``exp(G - max_k G)`` (shifted
-per expert row) with ``exp(lk - max_k lk)`` (shifted per reward), with the
-shifts added back after the log, so an expert pair far from every training
-pair stays finite. Where that product underflows (both shifts large at once,
-detected as a scaled sum below ``sqrt(finfo.tiny)``), the entry is recomputed
-exactly as a logsumexp; so the result is exact in log space in every case.
-Small problems (one reward, as in NUTS) skip the product and take the
-logsumexp directly.
+The log-space reduction is a matrix product of ``exp(G - max_k G + s)``
+(shifted per expert row, cached) with ``exp(lk - max_k lk + s)`` (shifted per
+reward), the shifts added back after the log, so an expert pair far from every
+training pair stays finite. The scale ``s`` and a floor keep every nonzero
+product a normal float (see :func:`_scales`); entries whose scaled sum is too
+small to be accurate to about ``eps`` (both shifts large at once) are
+recomputed exactly as logsumexps, so the result is accurate in log space in
+every case. With the cosine distance and ``2 / h'`` inside the float range
+(true at the paper's ``h' = 0.03``), ``lk`` needs no per-reward shift at all.
 
 Memory: the temporaries of one call are bounded by ``memory_budget_bytes``
-(default 256 MiB) by chunking over rewards and, when one reward against all
-``K`` training rewards would not fit, over training rewards too (partial
-results combined with ``logaddexp``). The cache itself holds ``(n_u + 1) x K``
-values. When gradients are recorded, each chunk's saved intermediates (about
+(default 256 MiB; chunks are also capped at 64 MiB, beyond which they gain
+nothing) by chunking over rewards and, when one reward against all ``K``
+training rewards would not fit, over training rewards too (partial results
+combined with ``logaddexp``). The cache holds ``2 (n_u + 1) K`` values. When
+gradients are recorded, each chunk's saved intermediates (about
 ``B_chunk x (K_chunk + n_u)`` values) live until ``backward``.
+
+Devices: the training data are merged on the CPU; move the module with
+``.to(device)`` (and ``.to(dtype)``) like any other.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence, Union
+from typing import Any, Callable, Iterator, NamedTuple, Sequence, Union
 
 import torch
 from torch import Tensor, nn
@@ -74,7 +79,10 @@ FORMAT_VERSION = 1
 
 COSINE_NORM_EPS = 1e-12
 """Norms are clamped to at least this in the cosine distance (see :func:`cosine_distance`)."""
+_DATA_BUFFERS = ("train_unique_inputs", "training_rewards", "pair_input_index", "pair_reward_index", "pair_counts")
+_EXPERT_BUFFERS = ("expert_inputs", "expert_inverse", "expert_weights", "expert_log_kernel")
 _RULE_SAMPLE_SIZE = 2048
+_CHUNK_CAP_BYTES = 64 * 2**20  # bigger chunks gain nothing and each allocation costs fresh pages
 _DIRECT_MAX_ELEMENTS = 2**15  # below this many terms a broadcast logsumexp beats a product
 
 
@@ -83,7 +91,7 @@ _DIRECT_MAX_ELEMENTS = 2**15  # below this many terms a broadcast logsumexp beat
 
 def _unit(z: Tensor) -> Tensor:
     """Rows scaled to unit norm; a zero row stays zero (norm clamped to ``COSINE_NORM_EPS``)."""
-    return z * torch.rsqrt(z.square().sum(-1, keepdim=True).clamp_min(COSINE_NORM_EPS**2))
+    return z / torch.linalg.vector_norm(z, dim=-1, keepdim=True).clamp_min(COSINE_NORM_EPS)
 
 
 def cosine_distance(a: Tensor, b: Tensor) -> Tensor:
@@ -153,8 +161,8 @@ def _metric_name(metric: MetricLike) -> str:
 class MergedPairs:
     """Training pairs merged by input and by reward, with counts.
 
-    Built by :func:`merge_training_pairs`; every reward and every input occurs
-    in at least one combination.
+    Built by :func:`merge_training_pairs` (on the CPU); every reward and every
+    input occurs in at least one combination.
     """
 
     unique_inputs: Tensor
@@ -214,9 +222,9 @@ def merge_training_pairs(train_inputs: Any, reward_params: Any, reward_index: An
     Returns:
         The :class:`MergedPairs` (float64 inputs and rewards).
     """
-    inputs = _check_matrix("train_inputs", train_inputs).to(torch.float64)
-    params = _check_matrix("reward_params", reward_params).to(torch.float64)
-    index = torch.as_tensor(reward_index)
+    inputs = _check_matrix("train_inputs", train_inputs).detach().cpu().to(torch.float64)
+    params = _check_matrix("reward_params", reward_params).detach().cpu().to(torch.float64)
+    index = torch.as_tensor(reward_index).cpu()
     m = inputs.shape[0]
     if index.ndim != 1 or index.shape[0] != m or index.is_floating_point() or index.dtype == torch.bool:
         raise ValueError(
@@ -311,7 +319,13 @@ def rule_of_thumb_bandwidth(
     metric = _resolve_metric("metric", metric)
     if rule not in BANDWIDTH_RULES:
         raise ValueError(f"rule: got {rule!r}, expected one of {BANDWIDTH_RULES}")
-    counts = torch.ones(points.shape[0], dtype=torch.long) if counts is None else torch.as_tensor(counts).long()
+    counts = torch.ones(points.shape[0], dtype=torch.long) if counts is None else torch.as_tensor(counts)
+    if counts.shape != (points.shape[0],) or counts.is_floating_point() or bool((counts < 1).any()):
+        raise ValueError(
+            f"counts: got shape {tuple(counts.shape)} and dtype {counts.dtype}, expected [{points.shape[0]}] "
+            "integers >= 1 (one per row of points)"
+        )
+    counts = counts.long()
     n, d = int(counts.sum()), points.shape[1]
     if n < 2:
         raise ValueError(f"points: got a sample of size {n}, expected at least 2 for a rule-of-thumb bandwidth")
@@ -350,11 +364,15 @@ class CKDELikelihood(nn.Module):
     ``pair_input_index``, ``pair_reward_index``, ``pair_counts`` (``[P]``), and
     once :meth:`set_expert` has run, the expert cache ``expert_inputs [n, d_x]``,
     ``expert_inverse [n]``, ``expert_weights [n_u + 1]`` and
-    ``expert_log_kernel [n_u + 1, K]``. Hyperparameters (bandwidths, metrics)
-    are not in ``state_dict()``; :meth:`save` / :meth:`load` keep everything.
+    ``expert_log_kernel [n_u + 1, K]`` (plus two derived, unsaved buffers of
+    the same size). ``load_state_dict`` adopts the checkpoint's data and
+    expert set (their shapes may differ). Hyperparameters (bandwidths,
+    metrics) are not in ``state_dict()``; :meth:`save` / :meth:`load` keep
+    everything.
     """
 
-    _direct_max_elements = 0  # product path always; tests may raise it
+    # test hook: reductions with at most this many terms use a plain broadcast logsumexp
+    _direct_max_elements = 0
 
     def __init__(
         self,
@@ -404,19 +422,38 @@ class CKDELikelihood(nn.Module):
         self.register_buffer("pair_input_index", merged.pair_input_index)
         self.register_buffer("pair_reward_index", merged.pair_reward_index)
         self.register_buffer("pair_counts", merged.pair_counts)
-        self.register_buffer("_log_reward_counts", merged.reward_counts().to(dtype).log(), persistent=False)
-        center = merged.rewards.mean(0).to(dtype) if self._reward_metric == "euclidean" else None
-        self.register_buffer("_reward_center", center, persistent=False)
-        self.register_buffer(
-            "_prepared_rewards", _prepare(self._reward_metric, self.training_rewards, center), persistent=False)
-        for name in ("expert_inputs", "expert_inverse", "expert_weights", "expert_log_kernel"):
+        for name in _EXPERT_BUFFERS:
             self.register_buffer(name, None)
-        # derived from expert_log_kernel (see _cache_scaled_kernel); not saved
-        self.register_buffer("_expert_row_max", None, persistent=False)
-        self.register_buffer("_expert_scaled_kernel_T", None, persistent=False)
+        # derived buffers (not saved): prepared training rewards, and the scaled expert kernel
+        for name in ("_reward_center", "_prepared_rewards", "_reward_sq_norms", "_expert_row_offset",
+                     "_expert_scaled_kernel_T"):
+            self.register_buffer(name, None, persistent=False)
+        self._derive_reward_buffers()
         self.register_load_state_dict_post_hook(_after_load_state_dict)
         self._state_bandwidth = self._resolve_bandwidth("state_bandwidth", state_bandwidth, merged)
         self._reward_bandwidth = self._resolve_bandwidth("reward_bandwidth", reward_bandwidth, merged)
+
+    @torch.no_grad()
+    def _derive_reward_buffers(self) -> None:
+        rewards = self.training_rewards
+        center = rewards.mean(0) if self._reward_metric == "euclidean" else None
+        self._reward_center = center
+        self._prepared_rewards = _prepare(self._reward_metric, rewards, center)
+        self._reward_sq_norms = self._prepared_rewards.square().sum(1)
+
+    def _load_from_state_dict(self, state_dict: dict, prefix: str, *args: Any, **kwargs: Any) -> None:
+        # the data buffers' shapes depend on the data: take the checkpoint's (no expert set in it: none here)
+        for name in _DATA_BUFFERS + _EXPERT_BUFFERS:
+            value = state_dict.get(prefix + name)
+            if value is None:
+                if name in _EXPERT_BUFFERS:
+                    self._buffers[name] = None
+                continue
+            current = self._buffers.get(name)
+            if current is None or current.shape != value.shape:
+                like = self.training_rewards if value.is_floating_point() else self.pair_counts
+                self._buffers[name] = torch.empty(value.shape, dtype=like.dtype, device=like.device)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @classmethod
     def from_merged(cls, merged: MergedPairs, **kwargs: Any) -> CKDELikelihood:
@@ -546,11 +583,9 @@ class CKDELikelihood(nn.Module):
     @torch.no_grad()
     def _cache_expert(self, x: Tensor) -> None:
         ref = self.train_unique_inputs
-        x = x.to(device=ref.device, dtype=ref.dtype)
+        x = x.to(device=ref.device, dtype=ref.dtype, copy=True)  # never alias the caller's tensor
         unique, inverse, counts = torch.unique(x, dim=0, return_inverse=True, return_counts=True)
-        reward_counts = torch.zeros(self.num_training_rewards, dtype=torch.float64, device=ref.device)
-        reward_counts.index_add_(0, self.pair_reward_index, self.pair_counts.double())
-        log_kernel = torch.cat([self._state_log_kernel(unique), reward_counts.log()[None]])
+        log_kernel = self._state_log_kernel(unique)
         weights = torch.cat([counts, counts.new_tensor([-x.shape[0]])])
         self.expert_inputs = x
         self.expert_inverse = inverse
@@ -560,35 +595,51 @@ class CKDELikelihood(nn.Module):
 
     @torch.no_grad()
     def _cache_scaled_kernel(self, log_kernel: Tensor) -> None:
-        """Row maxima ``[n_u + 1]`` and ``exp(G - max) ^T [K, n_u + 1]`` of the cached kernel."""
-        row_max = log_kernel.amax(1)
+        """Offsets ``max_k G - 2 s`` ``[n_u + 1]`` and the factor ``exp(G - max + s)^T [K, n_u + 1]``."""
         dtype = self.expert_log_kernel.dtype
-        self._expert_row_max = row_max.to(dtype)
-        self._expert_scaled_kernel_T = torch.exp(log_kernel - row_max[:, None]).T.contiguous().to(dtype)
+        row_max, scaled_T = _scaled_kernel(log_kernel, dtype)
+        self._expert_row_offset = row_max - 2.0 * _scales(dtype, log_kernel.shape[1])[0]
+        self._expert_scaled_kernel_T = scaled_T
+
+    def _apply(self, fn: Callable, recurse: bool = True) -> CKDELikelihood:
+        # .to() / .double() / .cuda() land here; the scaled kernel depends on the dtype
+        super()._apply(fn, recurse)
+        if self.expert_log_kernel is not None:
+            self._cache_scaled_kernel(self.expert_log_kernel.double())
+        return self
 
     def _state_log_kernel(self, expert_unique: Tensor) -> Tensor:
-        """``G [n_u, K]``: ``logsumexp_{u in k}(-d_s(x_i, x_u)^2 / (2h) + log c_uk)``, in float64."""
+        """``[n_u + 1, K]`` float64: rows ``G_ik = logsumexp_{u in k}(-d_s(x_i, x_u)^2 / (2h) + log c_uk)``,
+        then the row ``log n_k``."""
         train = self.train_unique_inputs.double()
         center = train.mean(0) if self._state_metric == "euclidean" else None
         xs = _prepare(self._state_metric, expert_unique.double(), center)
         train = _prepare(self._state_metric, train, center)
-        pin, pk = self.pair_input_index, self.pair_reward_index
-        log_counts = self.pair_counts.double().log()
-        n_u, U, P, K = xs.shape[0], train.shape[0], pin.shape[0], self.num_training_rewards
-        budget = max(1, self._memory_budget_bytes // 8)
-        p_step = max(1, min(P, budget // 4 - U))
-        rows = max(1, min(n_u, budget // (U + 4 * p_step + 2 * K)))
-        out = torch.empty(n_u, K, dtype=torch.float64, device=xs.device)
+        counts = self.pair_counts.double()
+        pad_input, pad_log_count, block_reward = _reward_blocks(
+            self.pair_input_index, self.pair_reward_index, counts.log())
+        flat_input = pad_input.reshape(-1)
+        flat_log_count = None if bool((pad_log_count == 0).all()) else pad_log_count.reshape(-1)
+        n_u, U, K = xs.shape[0], train.shape[0], self.num_training_rewards
+        out = torch.empty(n_u + 1, K, dtype=torch.float64, device=xs.device)
+        rows = max(1, min(n_u, self._chunk_elements(8) // (U + 2 * flat_input.shape[0])))
+        coef = -0.5 / self._state_bandwidth
         for r0 in range(0, n_u, rows):
-            sq = _prepared_squared_distance(self._state_metric, xs[r0:r0 + rows], train)
-            log_state = sq.mul_(-0.5 / self._state_bandwidth)
-            acc = None
-            for p0 in range(0, P, p_step):
-                part = _segment_logsumexp(
-                    log_state[:, pin[p0:p0 + p_step]] + log_counts[p0:p0 + p_step], pk[p0:p0 + p_step], K)
-                acc = part if acc is None else torch.logaddexp(acc, part)
-            out[r0:r0 + rows] = acc
+            log_state, row_term = _log_state_kernel(self._state_metric, xs[r0:r0 + rows], train, coef)
+            blocks = log_state[:, flat_input]
+            if flat_log_count is not None:
+                blocks.add_(flat_log_count)
+            G = _logsumexp_(blocks.view(-1, *pad_input.shape))
+            if block_reward is not None:
+                G = _segment_logsumexp(G, block_reward, K)
+            out[r0:r0 + G.shape[0]] = G if row_term is None else G.add_(row_term)
+        out[n_u] = torch.zeros(K, dtype=torch.float64, device=xs.device).index_add_(
+            0, self.pair_reward_index, counts).log_()
         return out
+
+    def _chunk_elements(self, itemsize: int) -> int:
+        """Elements of temporaries one chunk may use: the budget, capped at ``_CHUNK_CAP_BYTES``."""
+        return max(1, min(self._memory_budget_bytes, _CHUNK_CAP_BYTES) // itemsize)
 
     def _use_expert(self, expert_inputs: Tensor | None) -> None:
         if expert_inputs is None:
@@ -619,6 +670,10 @@ class CKDELikelihood(nn.Module):
         Returns:
             ``[B]`` log-likelihoods (a scalar for one ``[d_r]`` reward), in the
             module's dtype, differentiable in ``rewards``.
+
+        The exact recomputation of underflowing entries is a data-dependent
+        branch, so a ``torch.jit.trace`` of this call would freeze it: use it
+        eagerly (Pyro's ``jit_compile=False``).
         """
         self._use_expert(expert_inputs)
         R, single = self._check_rewards(rewards)
@@ -647,7 +702,7 @@ class CKDELikelihood(nn.Module):
         d_r = self.training_rewards.shape[1]
         if R.ndim not in (1, 2) or R.shape[-1] != d_r:
             raise ValueError(f"rewards: got shape {tuple(R.shape)}, expected [B, {d_r}] or [{d_r}]")
-        if R.is_floating_point() and not bool(torch.isfinite(R).all()):
+        if R.is_floating_point() and not _all_finite(R):
             raise ValueError("rewards: contains NaN or inf, expected finite values")
         ref = self.training_rewards
         R = R.to(device=ref.device, dtype=ref.dtype)
@@ -661,7 +716,7 @@ class CKDELikelihood(nn.Module):
         training rewards are split (``K_c < K``), ``2 (n_u + 1) K_c`` for the
         chunk's scaled state kernel (otherwise the cached one is used).
         """
-        budget = max(1, self._memory_budget_bytes // self.training_rewards.element_size())
+        budget = self._chunk_elements(self.training_rewards.element_size())
         rows, K = self.expert_log_kernel.shape[0], self.training_rewards.shape[0]
         if 4 * K + 4 * rows <= budget:
             k_step, fixed = K, 0
@@ -672,64 +727,106 @@ class CKDELikelihood(nn.Module):
         return b_step, k_step
 
     def _log_numerators(self, R: Tensor) -> Iterator[Tensor]:
-        """For chunks of rewards ``R [B, d_r]``: ``[B_c, n_u + 1]`` ``logsumexp_k(G_ik + lk_k(R))``.
+        """For chunks of rewards ``R [B, d_r]``, tensors ``L [B_c, n_u + 1]`` with
+        ``L_bi + c_b = logsumexp_k(G_ik + lk_k(R_b))`` for some per-reward constant ``c_b``.
 
-        The last column (the cached ``log n_k`` row) is the normaliser.
+        The last column (the cached ``log n_k`` row) gives the normaliser.
+        :meth:`forward` and :meth:`per_pair` do not depend on ``c_b`` (the
+        expert weights sum to zero; per-pair values are differences with the
+        last column), so a per-reward shift never has to be added back.
         """
-        B = R.shape[0]
+        B, K = R.shape[0], self.training_rewards.shape[0]
         if B == 0:
             yield R.new_zeros(0, self.expert_log_kernel.shape[0])
             return
         b_step, k_step = self._plan(B)
-        K = self.training_rewards.shape[0]
         Rp = _prepare(self._reward_metric, R, self._reward_center)
-        shared = (self.expert_log_kernel, self._expert_row_max, self._expert_scaled_kernel_T) if k_step == K else None
+        if k_step == K:
+            chunk = self._cached_chunk()
+            for b0 in range(0, B, b_step):
+                yield self._reduce(Rp if b_step >= B else Rp[b0:b0 + b_step], 0, chunk)[0]
+            return
         for b0 in range(0, B, b_step):
             acc = None
             for k0 in range(0, K, k_step):
-                chunk = shared if shared is not None else self._kernel_chunk(k0, k0 + k_step)
-                part = self._reduce(Rp[b0:b0 + b_step], k0, chunk)
-                acc = part if acc is None else torch.logaddexp(acc, part)
+                L, shift = self._reduce(Rp[b0:b0 + b_step], k0, self._kernel_chunk(k0, k0 + k_step))
+                L = L if shift is None else L + shift
+                acc = L if acc is None else torch.logaddexp(acc, L)
             yield acc
 
-    def _kernel_chunk(self, k0: int, k1: int) -> tuple[Tensor, Tensor, Tensor]:
-        """Columns ``k0:k1`` of the cached kernel, their row maxima and scaled exp (transposed)."""
+    def _cached_chunk(self) -> _KernelChunk:
+        G = self.expert_log_kernel
+        return _KernelChunk(G, self._expert_row_offset, self._expert_scaled_kernel_T, *_scales(G.dtype, G.shape[1]))
+
+    def _kernel_chunk(self, k0: int, k1: int) -> _KernelChunk:
+        """Columns ``k0:k1`` of the cached kernel with their own scaling (when ``K`` is split)."""
         G = self.expert_log_kernel[:, k0:k1]
-        row_max = G.amax(1)
-        return G, row_max, torch.exp(G - row_max[:, None]).T
+        scales = _scales(G.dtype, G.shape[1])
+        row_max, scaled_T = _scaled_kernel(G, G.dtype)
+        return _KernelChunk(G, row_max - 2.0 * scales[0], scaled_T, *scales)
 
-    def _reduce(self, Rp: Tensor, k0: int, chunk: tuple[Tensor, Tensor, Tensor]) -> Tensor:
-        """``[B_c, n_u + 1]`` ``logsumexp_k(G_ik + lk_k)`` over the columns of one kernel chunk.
+    def _reduce(self, Rp: Tensor, k0: int, chunk: _KernelChunk) -> tuple[Tensor, Tensor | None]:
+        """``(L [B_c, n_u + 1], shift [B_c, 1] or None)`` with ``L + shift = logsumexp_k(G_ik + lk_k)``
+        over the chunk's training rewards (``None`` meaning 0).
 
-        A product of exponentials shifted per expert row and per reward. A
-        scaled sum of at least ``tiny * K_c / eps`` has a relative error of at
-        most about ``eps`` from terms that underflowed (each off by at most
-        ``tiny``); smaller sums are recomputed exactly.
+        A matrix product of the scaled factors of :func:`_scales`; sums below
+        its threshold are recomputed exactly.
         """
-        G, row_max, scaled_T = chunk
-        train = self._prepared_rewards[k0:k0 + G.shape[1]]
-        log_reward = _prepared_squared_distance(self._reward_metric, Rp, train) * (-0.5 / self._reward_bandwidth)
-        if Rp.shape[0] * G.numel() <= self._direct_max_elements:
-            return torch.logsumexp(log_reward[:, None, :] + G, dim=-1)
-        col_max = log_reward.detach().amax(1, keepdim=True)
-        scaled = torch.exp(log_reward - col_max) @ scaled_T
-        info = torch.finfo(scaled.dtype)
-        threshold = info.tiny * G.shape[1] / info.eps
-        out = scaled.clamp_min(threshold).log() + col_max + row_max
-        underflow = scaled < threshold
-        if bool(underflow.any()):
-            out = self._exact_entries(out, underflow, log_reward, G)
-        return out
+        if Rp.shape[0] * chunk.G.numel() <= self._direct_max_elements:
+            lk = self._log_reward_kernel(Rp, k0, k0 + chunk.G.shape[1])
+            return torch.logsumexp(lk[:, None, :] + chunk.G, dim=-1), None
+        factor, shift = self._reward_factor(Rp, k0, chunk)
+        scaled = factor @ chunk.scaled_T
+        if float(scaled.detach().amin()) >= chunk.threshold:
+            return scaled.log() + chunk.offset, shift
+        underflow = scaled < chunk.threshold
+        L = scaled.clamp_min(chunk.threshold).log() + chunk.offset
+        return self._exact_entries(L, underflow, Rp, k0, chunk.G, shift), shift
 
-    def _exact_entries(self, out: Tensor, mask: Tensor, log_reward: Tensor, G: Tensor) -> Tensor:
-        """Recompute the entries of ``out`` where ``mask`` is set as exact logsumexps."""
+    def _log_reward_kernel(self, Rp: Tensor, k0: int, k1: int) -> Tensor:
+        """Exact ``lk [B_c, k1 - k0] = -d_r(R, R_k)^2 / (2 h')`` for prepared rewards."""
+        sq = _prepared_squared_distance(self._reward_metric, Rp, self._prepared_rewards[k0:k1])
+        return sq * (-0.5 / self._reward_bandwidth)
+
+    def _reward_factor(self, Rp: Tensor, k0: int, chunk: _KernelChunk) -> tuple[Tensor, Tensor | None]:
+        """``exp(lk - shift + s)`` ``[B_c, K_c]`` (argument clamped below at the floor) and ``shift [B_c, 1]``.
+
+        ``shift`` is ``max_k lk`` (``None``: no shift, for the cosine
+        distance when ``lk`` in ``[-2 / h', 0]`` already fits the float range).
+        """
+        train = self._prepared_rewards[k0:k0 + chunk.G.shape[1]]
+        coef = -0.5 / self._reward_bandwidth
+        metric = self._reward_metric
+        if metric == "cosine" and -4.0 * coef <= chunk.scale - chunk.floor:
+            cos_minus_one = torch.addmm(Rp.new_full((), -1.0), Rp, train.T)
+            arg = torch.addcmul(Rp.new_full((), chunk.scale), cos_minus_one, cos_minus_one, value=coef)
+            return torch.exp(arg), None
+        row_sq = None
+        if metric == "euclidean" and Rp.shape[0] * train.shape[0] * train.shape[1] > _DIRECT_MAX_ELEMENTS:
+            # |R_k|^2 - 2 R.R_k; the missing |R|^2 is a per-reward constant, carried in the shift
+            sq = torch.addmm(self._reward_sq_norms[k0:k0 + train.shape[0]], Rp, train.T, alpha=-2.0)
+            row_sq = Rp.square().sum(1, keepdim=True)
+        else:
+            sq = _prepared_squared_distance(metric, Rp, train)
+        least = sq.detach().amin(1, keepdim=True)
+        arg = torch.add(Rp.new_full((), chunk.scale), sq - least, alpha=coef)
+        shift = coef * (least if row_sq is None else least + row_sq)
+        return torch.exp(arg.clamp_min(chunk.floor)), shift
+
+    def _exact_entries(
+        self, L: Tensor, mask: Tensor, Rp: Tensor, k0: int, G: Tensor, shift: Tensor | None
+    ) -> Tensor:
+        """``L`` with the entries where ``mask`` is set recomputed as exact logsumexps (minus ``shift``)."""
         b, i = mask.nonzero(as_tuple=True)
+        rows, local = torch.unique(b, return_inverse=True)
+        lk = self._log_reward_kernel(Rp[rows], k0, k0 + G.shape[1])
         step = max(1, self._memory_budget_bytes // (2 * G.shape[1] * G.element_size()))
-        exact = [
-            torch.logsumexp(log_reward[b[s:s + step]] + G[i[s:s + step]], dim=1)
-            for s in range(0, b.shape[0], step)
-        ]
-        return out.index_put((b, i), torch.cat(exact))
+        exact = torch.cat([
+            torch.logsumexp(lk[local[s:s + step]] + G[i[s:s + step]], dim=1) for s in range(0, b.shape[0], step)
+        ])
+        if shift is not None:
+            exact = exact - shift[b, 0]
+        return L.index_put((b, i), exact)
 
     # -- storage ------------------------------------------------------------------
 
@@ -741,16 +838,14 @@ class CKDELikelihood(nn.Module):
         version. A callable metric is recorded as ``"callable"``; pass it again
         to :meth:`load`.
         """
-        tensors = {
-            name: getattr(self, name)
-            for name in ("train_unique_inputs", "training_rewards", "pair_input_index", "pair_reward_index", "pair_counts")
-        }
+        tensors = {name: getattr(self, name) for name in _DATA_BUFFERS}
         if self.expert_inputs is not None:
             tensors["expert_inputs"] = self.expert_inputs
         meta = {
             "state_bandwidth": self._state_bandwidth, "reward_bandwidth": self._reward_bandwidth,
             "state_metric": _metric_name(self._state_metric), "reward_metric": _metric_name(self._reward_metric),
-            "memory_budget_bytes": self._memory_budget_bytes, "dtype": str(self.training_rewards.dtype).removeprefix("torch."),
+            "memory_budget_bytes": self._memory_budget_bytes,
+            "dtype": str(self.training_rewards.dtype).removeprefix("torch."),
             "encoding": self.encoding,
         }
         io.save_tensors(path, tensors, kind=FORMAT_KIND, metadata=meta, version=FORMAT_VERSION)
@@ -785,11 +880,20 @@ class CKDELikelihood(nn.Module):
         return lik
 
 
+def _all_finite(t: Tensor) -> bool:
+    if t.numel() <= 16:  # one host round trip instead of two kernels (the NUTS path)
+        return all(math.isfinite(v) for v in t.detach().reshape(-1).tolist())
+    return bool(torch.isfinite(t).all())
+
+
 def _after_load_state_dict(module: nn.Module, incompatible_keys: Any) -> None:
-    """After ``load_state_dict`` the cache may hold another expert set: re-derive it."""
+    """After ``load_state_dict`` the data and the expert set may be others: re-derive what depends on them."""
     module._expert_source = None
+    module._derive_reward_buffers()
     if module.expert_log_kernel is not None:
         module._cache_scaled_kernel(module.expert_log_kernel.double())
+    else:
+        module._expert_row_offset = module._expert_scaled_kernel_T = None
 
 
 def _default_dtype(*tensors: Any) -> torch.dtype:
@@ -800,6 +904,98 @@ def _default_dtype(*tensors: Any) -> torch.dtype:
     for other in dtypes[1:]:
         dtype = torch.promote_types(dtype, other)
     return dtype
+
+
+class _KernelChunk(NamedTuple):
+    """Columns of the cached state kernel, ready for the shifted product (see :func:`_scales`)."""
+
+    G: Tensor  # [r, K_c] log kernel
+    offset: Tensor  # [r] row maxima minus 2 s
+    scaled_T: Tensor  # [K_c, r] exp(G - max + s), flushed below the floor
+    scale: float
+    floor: float
+    threshold: float
+
+
+def _scales(dtype: torch.dtype, k: int) -> tuple[float, float, float]:
+    """Scale ``s``, floor and threshold of the shifted product over ``k`` training rewards.
+
+    Both factors are ``exp(x - max + s)`` with ``x - max + s`` clamped below
+    at ``floor = log(sqrt(tiny))`` (the state-kernel factor is flushed to 0
+    there): every nonzero product is then a normal number (subnormal operands
+    slow matrix products down a hundredfold), and with
+    ``s = (log(max_float) - log(k) - 1) / 2`` a sum of ``k`` products cannot
+    overflow. A clamped or flushed term is off by less than ``sqrt(tiny) e^s``,
+    so a sum of at least ``threshold = k sqrt(tiny) e^s / eps`` is accurate to
+    about ``eps`` relative; below it the entry is recomputed exactly.
+    """
+    info = torch.finfo(dtype)
+    scale = 0.5 * (math.log(info.max) - math.log(max(k, 1)) - 1.0)
+    floor = 0.5 * math.log(info.tiny)
+    return scale, floor, max(k, 1) * math.exp(floor + scale) / info.eps
+
+
+def _scaled_kernel(log_kernel: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """Row maxima ``[r]`` and the factor ``exp(G - max + s)^T [k, r]`` (flushed below the floor), in ``dtype``."""
+    scale, floor, _ = _scales(dtype, log_kernel.shape[1])
+    row_max = log_kernel.amax(1, keepdim=True)
+    arg = log_kernel - row_max
+    arg.add_(scale)
+    flushed = arg < floor
+    scaled = arg.clamp_min_(floor).exp_().masked_fill_(flushed, 0.0).to(dtype)
+    return row_max[:, 0].to(dtype), scaled.T.contiguous()
+
+
+def _logsumexp_(values: Tensor) -> Tensor:
+    """In-place logsumexp over the last dimension (``values`` is overwritten); rows need one finite entry."""
+    top = values.amax(-1, keepdim=True)
+    return values.sub_(top).exp_().sum(-1).log_().add_(top[..., 0])
+
+
+def _log_state_kernel(metric: MetricLike, x: Tensor, train: Tensor, coef: float) -> tuple[Tensor, Tensor | None]:
+    """``coef * d_s(x, u)^2`` ``[r, U]`` for prepared points, less a per-row term returned apart (``[r, 1]`` or None).
+
+    For the Euclidean metric the row term ``coef |x|^2`` is left out of the
+    ``[r, U]`` matrix (one ``addmm`` pass) and added after the reduction over
+    ``u``, which it does not depend on.
+    """
+    if metric == "euclidean":
+        log_state = torch.addmm((coef * train.square().sum(1))[None], x, train.T, alpha=-2.0 * coef)
+        return log_state, coef * x.square().sum(1, keepdim=True)
+    return _prepared_squared_distance(metric, x, train).mul_(coef), None
+
+
+def _reward_blocks(
+    pair_input_index: Tensor, pair_reward_index: Tensor, log_counts: Tensor
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Group the ``P`` (input, reward) combinations by reward into padded blocks.
+
+    Blocks have ``L = ceil(P / K)`` slots; a reward with more combinations
+    spans several blocks, so there are at most ``2 K`` blocks and ``4 P`` slots.
+
+    Returns:
+        ``pad_input [K_b, L]`` (input of each slot), ``pad_log_count [K_b, L]``
+        (``log c``, ``-inf`` in padding slots) and ``block_reward [K_b]``, or
+        ``None`` when block ``k`` is reward ``k``.
+    """
+    P, K = pair_reward_index.shape[0], int(pair_reward_index.max()) + 1
+    slots = -(-P // K)
+    order = torch.argsort(pair_reward_index, stable=True)
+    reward = pair_reward_index[order]
+    per_reward = torch.bincount(reward, minlength=K)
+    blocks_per_reward = -(-per_reward // slots)
+    first_pair = torch.cumsum(per_reward, 0) - per_reward
+    first_block = torch.cumsum(blocks_per_reward, 0) - blocks_per_reward
+    rank = torch.arange(P, device=order.device) - first_pair[reward]
+    block, slot = first_block[reward] + rank // slots, rank % slots
+    n_blocks = int(blocks_per_reward.sum())
+    pad_input = torch.zeros(n_blocks, slots, dtype=torch.long, device=order.device)
+    pad_input[block, slot] = pair_input_index[order]
+    pad_log_count = torch.full((n_blocks, slots), -math.inf, dtype=log_counts.dtype, device=order.device)
+    pad_log_count[block, slot] = log_counts[order]
+    if n_blocks == K:
+        return pad_input, pad_log_count, None
+    return pad_input, pad_log_count, torch.repeat_interleave(torch.arange(K, device=order.device), blocks_per_reward)
 
 
 def _segment_logsumexp(values: Tensor, segment: Tensor, n_segments: int) -> Tensor:
