@@ -10,6 +10,7 @@ single gather-multiply (sparse models such as Gridworld) or one
 from __future__ import annotations
 
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -18,6 +19,26 @@ from torch import Tensor
 from kdbirl._validate import check_float, check_int
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.rewards import check_reward
+
+
+# Below this many Q entries per sweep, torch's intra-op threads cost more in
+# synchronisation than they save (measured with scripts/bench_planning.py: on
+# 2 busy cores the l = 8, K = 1000 gather sweep ran 30x slower on 2 threads).
+_SMALL_SWEEP = 2**21
+
+
+@contextmanager
+def _threads_for(n_entries: int):
+    """Run small sweeps on one thread; restore the caller's setting after."""
+    before = torch.get_num_threads()
+    if n_entries > _SMALL_SWEEP or before == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 class PlanningError(RuntimeError):
@@ -79,6 +100,28 @@ def q_from_values(model: TabularMDP, rewards: Tensor, values: Tensor) -> Tensor:
     return rewards[:, :, None] + model.gamma * nxt
 
 
+_CACHE_BYTES = 4 * 2**20
+
+
+def _sweeps(model: TabularMDP, Rt: Tensor, Vt: Tensor, tol: float, max_iter: int) -> tuple[Tensor, int, float]:
+    """Value iteration on ``[S, k]`` columns until the sup-norm change is below ``tol``."""
+    S, A = model.n_states, model.n_actions
+    op = _backup_operator(model)
+    Rt, Vt = Rt.contiguous(), Vt.contiguous()
+    residual = float("inf")
+    with _threads_for(S * A * Rt.shape[1]):
+        for it in range(1, max_iter + 1):
+            # rewards are state-only, so max_a Q = R + gamma * max_a E[V(s') | s, a]
+            V_new = torch.add(Rt, op(Vt).view(S, A, -1).amax(1), alpha=model.gamma)
+            residual = float((V_new - Vt).abs().max())
+            Vt = V_new
+            if residual < tol:
+                return Vt, it, residual
+    raise PlanningError(
+        f"value iteration did not converge in max_iter={max_iter} sweeps (residual {residual:.3e} >= tol {tol:.1e})"
+    )
+
+
 def value_iteration(
     model: TabularMDP,
     rewards: Tensor,
@@ -105,21 +148,17 @@ def value_iteration(
     R = check_reward("rewards", rewards, model.n_states)
     single = R.ndim == 1
     S, A = model.n_states, model.n_actions
-    op = _backup_operator(model)
     Rt = R.reshape(-1, S).T.contiguous()  # [S, K]: rows of V are contiguous, which the gathers like
     Vt = Rt.clone() if initial_values is None else initial_values.reshape(-1, S).T.to(R.dtype).contiguous()
-    residual = float("inf")
-    for it in range(1, max_iter + 1):
-        Q = op(Vt).mul_(model.gamma).view(S, A, -1).add_(Rt[:, None, :])
-        V_new = Q.amax(1)
-        residual = float((V_new - Vt).abs().max())
-        Vt = V_new
-        if residual < tol:
-            break
-    else:
-        raise PlanningError(
-            f"value iteration did not converge in max_iter={max_iter} sweeps (residual {residual:.3e} >= tol {tol:.1e})"
-        )
+    # Solve the rewards in column blocks whose sweep fits in cache: on large grids a
+    # whole-batch sweep is memory-bound (l = 32: 5120 x K doubles per sweep).
+    block = max(1, _CACHE_BYTES // (S * A * Rt.element_size()))
+    iterations, residual = 0, 0.0
+    for start in range(0, Rt.shape[1], block):
+        cols = slice(start, start + block)
+        Vt[:, cols], it, res = _sweeps(model, Rt[:, cols], Vt[:, cols], tol, max_iter)
+        iterations, residual = max(iterations, it), max(residual, res)
+    it = iterations
     V = Vt.T
     Q = q_from_values(model, R.reshape(-1, S), V)
     if single:
