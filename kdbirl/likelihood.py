@@ -35,7 +35,10 @@ training pair stays finite. The scale ``s`` and a floor keep every nonzero
 product a normal float (see :func:`_scales`); entries whose scaled sum is too
 small to be accurate to about ``eps`` (both shifts large at once) are
 recomputed exactly as logsumexps, so the result is accurate in log space in
-every case. With the cosine distance and ``2 / h'`` inside the float range
+every case. One reward per call (NUTS) on CPU buffers takes a fast path
+(:meth:`CKDELikelihood._single_reward`): the same arithmetic in NumPy with a
+hand-written gradient, falling back to the general path where it does not
+apply. With the cosine distance and ``2 / h'`` inside the float range
 (true at the paper's ``h' = 0.03``), ``lk`` needs no per-reward shift at all.
 
 Memory: the temporaries of one call are bounded by ``memory_budget_bytes``
@@ -56,6 +59,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, NamedTuple, Sequence, Union
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -417,6 +421,7 @@ class CKDELikelihood(nn.Module):
         self.memory_budget_bytes = memory_budget_bytes
         self.encoding = encoding
         self._expert_source: tuple[Tensor, int] | None = None
+        self._fast_cache: tuple | None = None
         self.register_buffer("train_unique_inputs", merged.unique_inputs.to(dtype))
         self.register_buffer("training_rewards", merged.rewards.to(dtype))
         self.register_buffer("pair_input_index", merged.pair_input_index)
@@ -676,6 +681,10 @@ class CKDELikelihood(nn.Module):
         eagerly (Pyro's ``jit_compile=False``).
         """
         self._use_expert(expert_inputs)
+        if isinstance(rewards, Tensor) and rewards.ndim == 1 and rewards.shape[0] == self.training_rewards.shape[1]:
+            value = self._single_reward(rewards)
+            if value is not None:
+                return value
         R, single = self._check_rewards(rewards)
         parts = [chunk @ self.expert_weights for chunk in self._log_numerators(R)]
         out = parts[0] if len(parts) == 1 else torch.cat(parts)
@@ -696,6 +705,96 @@ class CKDELikelihood(nn.Module):
         parts = [(c[:, :-1] - c[:, -1:])[:, self.expert_inverse] for c in self._log_numerators(R)]
         out = parts[0] if len(parts) == 1 else torch.cat(parts)
         return out[0] if single else out
+
+    # -- the one-reward fast path (NUTS) -----------------------------------------
+
+    def _single_reward(self, rewards: Tensor) -> Tensor | None:
+        """``log L(R)`` for one CPU reward ``[d_r]`` with a hand-written gradient, or ``None`` (general path).
+
+        The NUTS case: one reward per call, where the general path's dozen
+        small tensor operations and their backward cost several times the
+        arithmetic. The same quantities are computed in NumPy on the buffers'
+        memory, with the general path's arithmetic (the same scaled product
+        with the cached state-kernel factor, the same shifts and clamps), and
+        the gradient is chained by hand; one autograd node carries it. With
+        ``P_ik = softmax_k(G_ik + lk_k)`` the derivative in the reward kernel is
+        ``g_k = sum_i w_i P_ik = f_k (S (w / s))_k`` for the factor
+        ``f = exp(lk - shift + s)``, the cached ``S = exp(G - max + s)^T`` and the
+        product ``s = f S``; then ``d lk_k / d cos_k = 2 coef (cos_k - 1)``
+        (cosine, through the unit vector ``R / max(|R|, eps)``) or
+        ``d lk_k / d R = 2 coef (R - R_k)`` (Euclidean), with ``coef = -1 / (2 h')``.
+        Applies to the built-in reward metrics, float64/float32 CPU buffers,
+        a reward of the buffers' dtype, and one chunk over all ``K`` training
+        rewards; ``None`` also when a product entry needs the exact
+        recomputation.
+        """
+        ref = self.training_rewards
+        if rewards.dtype != ref.dtype or rewards.device.type != "cpu":
+            return None
+        fast = self._fast_arrays()
+        if fast is None:
+            return None
+        R = rewards.detach().numpy()
+        if not math.isfinite(float(R.sum())):
+            return None  # the general path raises the error
+        metric, train, S, offset, w, center, coef, scale, floor, threshold, eps = fast[1:]
+        live = None
+        if metric == "cosine":
+            norm = math.sqrt(float(R @ R))
+            nc = norm if norm >= eps else eps
+            unit = R / nc
+            cm1 = train @ unit - 1.0
+            if -4.0 * coef <= scale - floor:
+                factor = np.exp(coef * (cm1 * cm1) + scale)
+            else:  # as _reward_factor: shift by the largest lk, clamp at the floor
+                sq = cm1 * cm1
+                arg = coef * (sq - sq.min()) + scale
+                live = arg >= floor
+                factor = np.exp(np.maximum(arg, floor))
+        else:
+            diff = (R - center) - train  # [K, d]
+            sq = np.einsum("kd,kd->k", diff, diff)
+            arg = coef * (sq - sq.min()) + scale
+            live = arg >= floor
+            factor = np.exp(np.maximum(arg, floor))
+        scaled = factor @ S  # [r]
+        if float(scaled.min()) < threshold:
+            return None
+        value = torch.from_numpy(np.asarray((np.log(scaled) + offset) @ w))
+        if not (rewards.requires_grad and torch.is_grad_enabled()):
+            return value
+        g = (S @ (w / scaled)) * factor  # d log L / d lk_k
+        if live is not None:
+            g = np.where(live, g, 0.0)
+        if metric == "cosine":
+            g_unit = (g * cm1) @ train * (2.0 * coef)
+            grad = g_unit / nc if norm < eps else (g_unit - (g_unit @ unit) * unit) / nc
+        else:
+            grad = (g @ diff) * (2.0 * coef)
+        return _SingleRewardLogLik.apply(rewards, value, torch.from_numpy(np.asarray(grad, dtype=R.dtype)))
+
+    def _fast_arrays(self) -> tuple | None:
+        """NumPy views of what :meth:`_single_reward` needs, cached while the buffers and settings stay."""
+        key = (self._expert_scaled_kernel_T, self._prepared_rewards, self.expert_weights, self._reward_center,
+               self._reward_bandwidth, self._memory_budget_bytes, self._direct_max_elements)
+        fast = self._fast_cache
+        if fast is None or not all(a is b for a, b in zip(fast[0], key)):
+            self._fast_cache = fast = self._build_fast_arrays(key)
+        return fast if fast[1] is not None else None
+
+    def _build_fast_arrays(self, key: tuple) -> tuple | None:
+        ref, S = self.training_rewards, self._expert_scaled_kernel_T
+        metric = self._reward_metric
+        K, d = ref.shape
+        if (S is None or ref.device.type != "cpu" or ref.dtype not in (torch.float64, torch.float32)
+                or self._direct_max_elements > 0 or metric not in METRICS or self._plan(1)[1] != K
+                or (metric == "euclidean" and K * d > _DIRECT_MAX_ELEMENTS)):
+            return (key, None)
+        chunk = self._cached_chunk()
+        center = None if self._reward_center is None else self._reward_center.numpy()
+        return (key, metric, self._prepared_rewards.numpy(), S.numpy(), chunk.offset.numpy(),
+                self.expert_weights.numpy(), center, -0.5 / self._reward_bandwidth, chunk.scale, chunk.floor,
+                chunk.threshold, COSINE_NORM_EPS)
 
     def _check_rewards(self, rewards: Tensor) -> tuple[Tensor, bool]:
         R = rewards if isinstance(rewards, Tensor) else as_tensor("rewards", rewards)
@@ -904,6 +1003,19 @@ def _default_dtype(*tensors: Any) -> torch.dtype:
     for other in dtypes[1:]:
         dtype = torch.promote_types(dtype, other)
     return dtype
+
+
+class _SingleRewardLogLik(torch.autograd.Function):
+    """A value with a precomputed gradient: ``apply(R, value, grad)`` is ``value`` with ``d value / dR = grad``."""
+
+    @staticmethod
+    def forward(ctx: Any, R: Tensor, value: Tensor, grad: Tensor) -> Tensor:
+        ctx.grad = grad  # not an input or output of this node: no need for save_for_backward
+        return value
+
+    @staticmethod
+    def backward(ctx: Any, grad_output: Tensor) -> tuple[Tensor, None, None]:
+        return grad_output * ctx.grad, None, None
 
 
 class _KernelChunk(NamedTuple):

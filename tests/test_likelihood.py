@@ -564,3 +564,156 @@ def test_from_training_set_merges_by_reward_and_matches_per_pair_rewards() -> No
     expert = inputs[:7]
     rewards = data.reward_params[:3]
     np.testing.assert_allclose(lik(expert, rewards).numpy(), per_pair(expert, rewards).numpy(), rtol=1e-12)
+
+
+# ----------------------------------------------------------------------------- the one-reward fast path
+
+
+def _general_value_and_grad(lik: CKDELikelihood, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Value and gradient by the general path (a ``[1, d_r]`` batch never takes the fast path)."""
+    r = R.detach().clone().requires_grad_(True)
+    value = lik(None, r[None])[0]
+    (grad,) = torch.autograd.grad(value, r)
+    return value.detach(), grad
+
+
+def _fast_value_and_grad(lik: CKDELikelihood, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    r = R.detach().clone().requires_grad_(True)
+    value = lik(None, r)
+    assert value.shape == () and value.grad_fn is not None and "SingleReward" in type(value.grad_fn).__name__
+    (grad,) = torch.autograd.grad(value, r)
+    return value.detach(), grad
+
+
+@pytest.mark.parametrize("metric", ["cosine", "euclidean"])
+@pytest.mark.parametrize("h_r", [0.03, 0.001, 0.4])  # 0.001: the cosine factor needs the shift and floor clamp
+def test_single_reward_fast_path_equals_the_general_path(metric: str, h_r: float) -> None:
+    expert, train, params, index = paper_problem(4)
+    lik = build(train, params, index, reward_metric=metric, reward_bandwidth=h_r)
+    lik.set_expert(expert)
+    gen = torch.Generator().manual_seed(7)
+    scales = [1e-3, 0.3, 1.0, 3.0, 1e3] + ([1e-13, 1e6] if metric == "cosine" else [])  # 1e-13: clamped norm
+    checked = 0
+    for scale in scales:
+        for _ in range(8):
+            R = torch.randn(2, generator=gen, dtype=torch.float64) * scale
+            if lik._single_reward(R) is None:  # only where the exact recomputation is needed
+                continue
+            v_fast, g_fast = _fast_value_and_grad(lik, R)
+            v_ref, g_ref = _general_value_and_grad(lik, R)
+            assert abs(float(v_fast - v_ref)) <= 1e-12 * max(1.0, abs(float(v_ref)))
+            # the general path's own rounding in the gradient grows like eps |coef| |R - R_k| n (Euclidean, far away)
+            noise = 1e-13 * (1.0 + (scale / h_r if metric == "euclidean" else 0.0))
+            assert float((g_fast - g_ref).abs().max()) <= 1e-12 * max(1.0, float(g_ref.abs().max())) + noise
+            checked += 1
+    assert checked >= 30
+    zero = torch.zeros(2, dtype=torch.float64)  # the cosine's singular point: the clamped branch, finite gradient
+    v_fast, g_fast = _fast_value_and_grad(lik, zero)
+    v_ref, g_ref = _general_value_and_grad(lik, zero)
+    assert abs(float(v_fast - v_ref)) <= 1e-12 * abs(float(v_ref))
+    torch.testing.assert_close(g_fast, g_ref, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("metric", ["cosine", "euclidean"])
+def test_gradcheck_of_the_single_reward_fast_path(metric: str) -> None:
+    expert, train, params, index, rewards = small_problem(2, d_r=3)
+    lik = build(train, params, index, state_bandwidth=0.3, reward_bandwidth=0.2, reward_metric=metric)
+    lik.set_expert(expert)
+    for R in rewards:
+        r = R.clone().requires_grad_(True)
+        assert lik._single_reward(r) is not None
+        assert torch.autograd.gradcheck(lambda x: lik(None, x), (r,))
+
+
+def test_single_reward_fast_path_without_gradients_and_in_float32() -> None:
+    expert, train, params, index = paper_problem(5)
+    lik = build(train, params, index)
+    lik.set_expert(expert)
+    R = torch.tensor([0.4, -0.7], dtype=torch.float64, requires_grad=True)
+    with torch.no_grad():
+        value = lik(None, R)
+        ref = lik(None, R[None])[0]
+    assert value.grad_fn is None and float(value) == pytest.approx(float(ref), rel=1e-14)
+    lik32 = build(train, params, index, dtype=torch.float32)
+    lik32.set_expert(expert)
+    r32 = R.detach().float().requires_grad_(True)
+    v32 = lik32(None, r32)
+    (g32,) = torch.autograd.grad(v32, r32)
+    v64, g64 = _general_value_and_grad(lik, R)
+    assert v32.dtype == torch.float32 and g32.dtype == torch.float32
+    assert float(v32.detach()) == pytest.approx(float(v64), rel=1e-4)
+    torch.testing.assert_close(g32.double(), g64, rtol=1e-3, atol=1e-3)
+
+
+def test_single_reward_fast_path_follows_settings_and_falls_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    expert, train, params, index, rewards = small_problem(3)
+    lik = build(train, params, index, state_bandwidth=0.3, reward_bandwidth=0.2)
+    lik.set_expert(expert)
+    R = rewards[1]
+    assert lik._single_reward(R) is not None
+    for change in ("reward_bandwidth", "state_bandwidth", "expert", "dtype"):
+        if change == "reward_bandwidth":
+            lik.reward_bandwidth = 0.05
+        elif change == "state_bandwidth":
+            lik.state_bandwidth = 0.5
+        elif change == "expert":
+            lik.set_expert(expert[:4])
+        else:
+            lik = lik.to(torch.float32).double()
+        fast = lik._single_reward(R)
+        assert fast is not None and float(fast) == pytest.approx(float(lik(None, R[None])[0]), rel=1e-13), change
+    lik.memory_budget_bytes = 100  # the general path splits the training rewards: no fast path
+    assert lik._plan(1)[1] < lik.num_training_rewards and lik._single_reward(R) is None
+    assert float(lik(None, R)) == pytest.approx(float(lik(None, R[None])[0]), rel=1e-12)
+    lik.memory_budget_bytes = 2**28
+    lik._direct_max_elements = 10**9  # the test hook of the broadcast reduction: no fast path
+    assert lik._single_reward(R) is None
+    lik._direct_max_elements = 0
+    callable_lik = build(train, params, index, reward_metric=cosine_distance)
+    callable_lik.set_expert(expert)
+    assert callable_lik._single_reward(R) is None
+    builtin = build(train, params, index)
+    builtin.set_expert(expert)
+    assert float(callable_lik(None, R)) == pytest.approx(float(builtin(None, R)), rel=1e-12)
+    with pytest.raises(ValueError, match="rewards"):
+        lik(None, torch.tensor([math.nan, 0.0], dtype=torch.float64))
+
+
+def test_single_reward_with_an_underflowing_product_takes_the_exact_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    train = torch.tensor([[0.0], [40.0]], dtype=torch.float64)
+    pair_rewards = torch.tensor([[40.0], [0.0]], dtype=torch.float64)
+    calls = []
+    original = CKDELikelihood._exact_entries
+    monkeypatch.setattr(CKDELikelihood, "_exact_entries", lambda self, *a: calls.append(1) or original(self, *a))
+    lik = CKDELikelihood(train, pair_rewards, state_bandwidth=1.0, reward_bandwidth=1.0, reward_metric="euclidean")
+    value = lik(torch.zeros(1, 1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64))
+    assert calls and float(value) == pytest.approx(math.log(2.0) - 800.0, rel=1e-12)
+
+
+def test_direct_potential_uses_the_fast_path_and_matches_pyros_gradient(monkeypatch: pytest.MonkeyPatch) -> None:
+    from pyro.infer.mcmc.util import initialize_model
+    from pyro.ops.integrator import potential_grad
+
+    from kdbirl.inference import direct_potential, make_model
+
+    import pyro.distributions as dist
+
+    expert, train, params, index = paper_problem(6)
+    lik = build(train, params, index)
+    lik.set_expert(expert)
+    general = []
+    original = CKDELikelihood._log_numerators
+    monkeypatch.setattr(CKDELikelihood, "_log_numerators", lambda self, R: general.append(1) or original(self, R))
+    prior = dist.Uniform(-torch.ones(2, dtype=torch.float64), torch.ones(2, dtype=torch.float64)).to_event(1)
+    model = make_model(lambda theta: lik(None, theta), prior)
+    _, pyro_potential, transforms, _ = initialize_model(model)
+    potential = direct_potential(model, transforms["theta"])
+    general.clear()
+    gen = torch.Generator().manual_seed(0)
+    for u in 3 * torch.randn(20, 2, dtype=torch.float64, generator=gen):
+        grads, energy = potential_grad(potential, {"theta": u.clone()})
+        assert not general, "direct_potential did not take the one-reward fast path"
+        ref_grads, ref_energy = potential_grad(pyro_potential, {"theta": u.clone()})
+        assert float(energy) == pytest.approx(float(ref_energy), rel=1e-12, abs=1e-12)
+        torch.testing.assert_close(grads["theta"], ref_grads["theta"], rtol=1e-12, atol=1e-12)
+        general.clear()
