@@ -32,6 +32,9 @@ def _fail(message: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    from kdbirl.threads import use_single_thread
+
+    use_single_thread()  # small tensors: one thread is faster, and see kdbirl.threads for MKL
     from kdbirl.config import load_config
 
     if args.command == "run":

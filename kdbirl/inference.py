@@ -238,7 +238,7 @@ def run_mcmc(
     max_tree_depth: int = 10,
     potential: Literal["auto", "direct", "pyro"] = "auto",
     jit_compile: bool = False,
-    num_threads: int | None = 1,
+    num_threads: int | None = None,
     seed: int = 0,
     show_progress: bool = True,
 ) -> InferenceResult:
@@ -273,7 +273,9 @@ def run_mcmc(
             needed later. It works with ``pyro.factor`` on torch 2.13 (which
             deprecates ``torch.jit.trace`` with a warning) and is no faster
             than the direct potential at the paper's size.
-        num_threads: torch threads while sampling (restored afterwards);
+        num_threads: torch threads while sampling, restored afterwards (``None``, the
+            default, leaves them alone: see :mod:`kdbirl.threads` for why the
+            entry points set one thread per process instead);
             one-reward gradients are far too small for intra-op threads.
             ``None`` leaves the setting alone.
         seed: chain ``c`` uses ``seed + c``.
@@ -397,7 +399,7 @@ def run_svi(
     convergence_tol: float = 1e-3,
     flow_transforms: int = 2,
     flow_hidden: int = 32,
-    num_threads: int | None = 1,
+    num_threads: int | None = None,
     seed: int = 0,
     show_progress: bool = True,
 ) -> InferenceResult:

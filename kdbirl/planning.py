@@ -10,7 +10,6 @@ single gather-multiply (sparse models such as Gridworld) or one
 from __future__ import annotations
 
 import warnings
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -19,26 +18,6 @@ from torch import Tensor
 from kdbirl._validate import check_float, check_int
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.rewards import check_reward
-
-
-# Below this many Q entries per sweep, torch's intra-op threads cost more in
-# synchronisation than they save (measured with scripts/bench_planning.py: on
-# 2 busy cores the l = 8, K = 1000 gather sweep ran 30x slower on 2 threads).
-_SMALL_SWEEP = 2**21
-
-
-@contextmanager
-def _threads_for(n_entries: int):
-    """Run small sweeps on one thread; restore the caller's setting after."""
-    before = torch.get_num_threads()
-    if n_entries > _SMALL_SWEEP or before == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 class PlanningError(RuntimeError):
@@ -109,14 +88,13 @@ def _sweeps(model: TabularMDP, Rt: Tensor, Vt: Tensor, tol: float, max_iter: int
     op = _backup_operator(model)
     Rt, Vt = Rt.contiguous(), Vt.contiguous()
     residual = float("inf")
-    with _threads_for(S * A * Rt.shape[1]):
-        for it in range(1, max_iter + 1):
-            # rewards are state-only, so max_a Q = R + gamma * max_a E[V(s') | s, a]
-            V_new = torch.add(Rt, op(Vt).view(S, A, -1).amax(1), alpha=model.gamma)
-            residual = float((V_new - Vt).abs().max())
-            Vt = V_new
-            if residual < tol:
-                return Vt, it, residual
+    for it in range(1, max_iter + 1):
+        # rewards are state-only, so max_a Q = R + gamma * max_a E[V(s') | s, a]
+        V_new = torch.add(Rt, op(Vt).view(S, A, -1).amax(1), alpha=model.gamma)
+        residual = float((V_new - Vt).abs().max())
+        Vt = V_new
+        if residual < tol:
+            return Vt, it, residual
     raise PlanningError(
         f"value iteration did not converge in max_iter={max_iter} sweeps (residual {residual:.3e} >= tol {tol:.1e})"
     )

@@ -19,6 +19,7 @@ import torch
 
 from baselines.avril import AVRIL, AVRILMethod, encode_states, quadruples_from_demonstrations
 from kdbirl.demos import expert_demonstrations
+from kdbirl.threads import use_single_thread
 from kdbirl.envs import gridworld_model, state_index
 from kdbirl.methods import Problem
 from kdbirl.planning import deterministic_greedy, optimal_action_mask, value_iteration
@@ -66,6 +67,8 @@ def main() -> None:
     parser.add_argument("--compare", action="store_true", help="also run the 5000-step paper/released comparison")
     parser.add_argument("--seeds", type=int, default=3, help="training seeds for --compare")
     args = parser.parse_args()
+    if args.threads == 1:
+        use_single_thread()  # see kdbirl.threads
 
     problem, reward = goal_problem(seed=0)
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, threads {args.threads}")

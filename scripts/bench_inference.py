@@ -36,6 +36,7 @@ from kdbirl.envs import gridworld_model
 from kdbirl.inference import direct_potential, grid_posterior, make_model, prior_distribution, run_mcmc
 from kdbirl.pipeline import KDBIRL, KDBIRLSettings
 from kdbirl.rewards import LinearReward
+from kdbirl.threads import use_single_thread
 
 # ---------------------------------------------------------------- seeding and the problem
 EXPERT_SEED, TRAINING_SEED = 100, 0
@@ -148,18 +149,14 @@ def profile(repeats: int) -> None:
     def gradient_of(potential):
         return lambda: potential_grad(potential, {"theta": init["theta"].clone()})
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        rows = [
-            ("CKDE likelihood alone, value + gradient", per_call(
-                lambda: torch.autograd.grad(log_likelihood(theta), theta))),
-            ("direct potential (box form), value + gradient", per_call(gradient_of(direct))),
-            ("Pyro's traced potential, value + gradient", per_call(gradient_of(pyro_potential))),
-            ("Pyro's traced potential under JIT", per_call(gradient_of(jit_potential))),
-        ]
-    finally:
-        torch.set_num_threads(threads)
+    use_single_thread()
+    rows = [
+        ("CKDE likelihood alone, value + gradient", per_call(
+            lambda: torch.autograd.grad(log_likelihood(theta), theta))),
+        ("direct potential (box form), value + gradient", per_call(gradient_of(direct))),
+        ("Pyro's traced potential, value + gradient", per_call(gradient_of(pyro_potential))),
+        ("Pyro's traced potential under JIT", per_call(gradient_of(jit_potential))),
+    ]
     print("profile, ms per gradient at the paper size (1 thread, min over repeats of 300 calls):")
     for name, ms in rows:
         print(f"  {name:<50} {ms:.3f}")

@@ -14,6 +14,7 @@ from kdbirl.demos import training_set
 from kdbirl.envs import gridworld_model
 from kdbirl.planning import value_iteration
 from kdbirl.rewards import LinearReward
+from kdbirl.threads import use_single_thread
 
 
 def _time(fn, repeat: int = 1) -> float:
@@ -31,6 +32,7 @@ def main() -> None:
     parser.add_argument("--loop-sample", type=int, default=100,
                         help="single solves actually timed at l=32; the loop time is scaled to --rewards")
     args = parser.parse_args()
+    use_single_thread()  # see kdbirl.threads; both sides of the comparison run on one thread
     torch.manual_seed(0)
     K = args.rewards
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")

@@ -1,6 +1,8 @@
 import pyro
 import pytest
-import torch
+
+
+from kdbirl.threads import use_single_thread
 
 
 @pytest.fixture(autouse=True)
@@ -13,4 +15,4 @@ def _isolate_pyro():
 
 @pytest.fixture(autouse=True)
 def _few_threads():
-    torch.set_num_threads(2)
+    use_single_thread()

@@ -85,7 +85,7 @@ class AVRILSettings(MethodSettings):
     """Reproduce the released code: no gamma in the TD term, ``lam = beta = 1``."""
     n_samples: int = pydantic.Field(1000, ge=1)
     """Reward samples drawn from the Gaussian posterior."""
-    num_threads: int | None = pydantic.Field(1, ge=1)
+    num_threads: int | None = pydantic.Field(None, ge=1)
     """Torch threads while training (see :meth:`AVRIL.fit`); ``None`` leaves torch's setting alone."""
 
 

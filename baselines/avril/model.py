@@ -201,7 +201,7 @@ class AVRIL(nn.Module):
         *,
         seed: int = 0,
         show_progress: bool = True,
-        num_threads: int | None = 1,
+        num_threads: int | None = None,
     ) -> AVRIL:
         """Train both networks from scratch on quadruples ``(s, a, s', a')``.
 
@@ -238,7 +238,8 @@ class AVRIL(nn.Module):
         try:
             self._train(data, seed, show_progress)
         finally:
-            torch.set_num_threads(previous_threads)
+            if torch.get_num_threads() != previous_threads:  # see kdbirl.threads: restoring >= 2 is unsafe
+                torch.set_num_threads(previous_threads)
         return self
 
     def _train(self, data: Quadruples, seed: int, show_progress: bool) -> None:
