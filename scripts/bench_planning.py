@@ -48,8 +48,10 @@ def main() -> None:
         print(f"{f'value iteration l={size} slip={slip}, batched':<42}{batched:>10.3f}")
         print(f"{f'  loop of {K} single solves{scaled}':<42}{loop:>10.3f}")
         speedup = loop / batched
-        target = ">= 20x" if size == 8 else "(reported)"
-        status = ("PASS" if speedup >= 20 else "FAIL") if size == 8 else ""
+        # the issue's target is set on the paper's Gridworld: l = 8, deterministic
+        paper = size == 8 and slip == 0.0
+        target = ">= 20x" if paper else "(reported)"
+        status = ("PASS" if speedup >= 20 else "FAIL") if paper else ""
         print(f"{f'  speed-up':<42}{speedup:>9.1f}x{target:>22}{status:>8}")
     model = gridworld_model(8)
     fam = LinearReward(model)
