@@ -108,3 +108,15 @@ def test_tiny_end_to_end_run_of_every_method(tiny_config, tmp_path):
     assert results["runs"][0]["methods"]["kdbirl@grid"]["metrics"]["cosine"] > 0.8
     assert main(["report", str(out)]) == 0
     assert (out / "report.md").is_file()
+
+
+def test_script_wrappers_exit_2_on_invalid_input(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(TINY.replace("size: 3", "size: 1"))
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, str(root / "scripts/run_experiment.py"), str(bad), "--out", str(tmp_path / "o")],
+                         capture_output=True, text=True)
+    assert run.returncode == 2 and "env.size: got 1" in run.stderr
+    rep = subprocess.run([sys.executable, str(root / "scripts/make_report.py"), str(tmp_path / "missing")],
+                         capture_output=True, text=True)
+    assert rep.returncode == 2 and "does not exist" in rep.stderr
