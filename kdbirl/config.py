@@ -17,6 +17,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt, model_validator
 
 from kdbirl.methods import MethodSettings, get_method
+from kdbirl.rewards import FeatureSpec, feature_kinds
 
 
 class _Strict(BaseModel):
@@ -36,12 +37,52 @@ class PriorConfig(_Strict):
     high: float | list[float] | None = None
 
 
+class FeaturesConfig(_Strict):
+    """``reward.features``: which feature matrix the ``features`` family uses.
+
+    ``kind`` is a registered feature kind (:func:`kdbirl.rewards.feature_kinds`:
+    ``coords``, ``rbf``, and any an environment registers), or ``null`` for the
+    environment's default features. ``rbf`` needs ``count`` and ``width``.
+    """
+
+    kind: str | None = None
+    count: int | None = Field(None, ge=1)
+    """``D``, the number of features (``rbf``: bumps on a regular lattice)."""
+    width: float | None = Field(None, gt=0.0)
+    """``rbf``: the bumps' standard deviation, in units of the unit square."""
+
+    @model_validator(mode="after")
+    def _kind_settings(self) -> FeaturesConfig:
+        if self.kind == "rbf":
+            for key in ("count", "width"):
+                if getattr(self, key) is None:
+                    raise ValueError(f"reward.features.{key}: got None, expected a value for kind 'rbf'")
+        if self.kind in (None, "coords") and (self.count is not None or self.width is not None):
+            key = "count" if self.count is not None else "width"
+            raise ValueError(f"reward.features.{key}: got {getattr(self, key)}, expected no {key} for kind "
+                             f"{self.kind!r} (its features are fixed)")
+        if self.kind is not None and self.kind not in feature_kinds():
+            raise ValueError(f"reward.features.kind: got {self.kind!r}, expected one of {list(feature_kinds())} "
+                             f"or null (the environment's features)")
+        return self
+
+    def spec(self) -> FeatureSpec:
+        return FeatureSpec(self.kind, self.count, self.width)
+
+    def known_dim(self) -> int | None:
+        """``D`` where the config alone fixes it (``rbf``: ``count``; ``coords``: 2 on a grid)."""
+        return self.count if self.kind == "rbf" else 2 if self.kind == "coords" else None
+
+
 class RewardConfig(_Strict):
-    family: Literal["linear", "nonparametric"] = "linear"
+    family: Literal["linear", "nonparametric", "features"] = "linear"
     true: list[float] | None = None
-    """Linear: ``beta``; nonparametric: one value per state (``s = x * size + y``)."""
+    """Linear: ``beta``; features: ``w`` (one weight per feature); nonparametric:
+    one value per state (``s = x * size + y``)."""
     target: tuple[int, int] | None = None
     """Nonparametric only: reward 1 at cell ``(x, y)``, 0 elsewhere."""
+    features: FeaturesConfig | None = None
+    """Family ``features`` only; ``None``: the environment's default features."""
     prior: PriorConfig | None = None
 
     @model_validator(mode="after")
@@ -49,8 +90,21 @@ class RewardConfig(_Strict):
         if (self.true is None) == (self.target is None):
             raise ValueError(f"reward.true: got {self.true}, expected exactly one of 'true' and 'target'")
         if self.target is not None and self.family != "nonparametric":
-            raise ValueError(f"reward.target: got {list(self.target)}, expected 'true' for the linear family")
+            raise ValueError(f"reward.target: got {list(self.target)}, expected 'true' for the {self.family} family")
+        if self.features is not None and self.family != "features":
+            raise ValueError(f"reward.features: got {self.features.model_dump()}, expected it only with "
+                             f"family 'features' (got family {self.family!r})")
+        if self.family == "features" and self.true is not None:
+            dim = (self.features or FeaturesConfig()).known_dim()
+            if dim is not None and len(self.true) != dim:
+                raise ValueError(f"reward.true: got {len(self.true)} values, expected {dim} (one per feature)")
         return self
+
+    def feature_spec(self) -> FeatureSpec | None:
+        """The :class:`~kdbirl.rewards.FeatureSpec` of a ``features`` family, else ``None``."""
+        if self.family != "features":
+            return None
+        return (self.features or FeaturesConfig()).spec()
 
 
 class DemosConfig(_Strict):

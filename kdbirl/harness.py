@@ -22,12 +22,12 @@ import torch
 from tqdm.auto import tqdm
 
 from kdbirl import io, metrics
-from kdbirl.config import ExperimentConfig
+from kdbirl.config import ConfigError, ExperimentConfig
 from kdbirl.demos import expert_demonstrations
 from kdbirl.envs import gridworld_model
 from kdbirl.methods import Problem, get_method
 from kdbirl.posterior import Posterior
-from kdbirl.rewards import make_reward_family
+from kdbirl.rewards import RewardFamily, make_reward_family
 
 RESULTS_FORMAT_VERSION = 1
 
@@ -46,15 +46,49 @@ def config_hash(cfg: ExperimentConfig) -> str:
     return hashlib.sha256(json.dumps(cfg.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()[:16]
 
 
-def true_reward(cfg: ExperimentConfig, model, family) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """``(reward [S], true parameters [d] or None)`` of a config."""
+def reward_family(cfg: ExperimentConfig, model) -> RewardFamily:
+    """The config's reward family on ``model`` (its prior box unless the family's default).
+
+    Raises:
+        ValueError: a setting the feature kind or the prior box rejects, naming its key.
+    """
+    prior = cfg.reward.prior
+    return make_reward_family(cfg.reward.family, model, prior.low if prior else None,
+                              prior.high if prior else None, features=cfg.reward.feature_spec())
+
+
+def true_reward(cfg: ExperimentConfig, model, family: RewardFamily) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``(reward [S], true parameters [d] or None)`` of a config.
+
+    Raises:
+        ConfigError: ``reward.true`` does not have one value per parameter of
+            the family (checked here for families whose size only the
+            environment knows).
+    """
     r = cfg.reward
     if r.target is not None:
         reward = torch.zeros(model.n_states, dtype=torch.float64)
         reward[r.target[0] * cfg.env.size + r.target[1]] = 1.0
         return reward, reward.clone()
+    if len(r.true) != family.dim:
+        raise ConfigError("reward.true", len(r.true), f"{family.dim} values (one per parameter of the "
+                          f"{family.name} family)")
     theta = torch.tensor(r.true, dtype=torch.float64)
     return family.rewards(theta), theta
+
+
+def check_reward_config(cfg: ExperimentConfig) -> None:
+    """Build every variant's reward family and true reward once, before anything runs.
+
+    Catches what only the environment can decide (the length of ``reward.true``
+    for the environment's default features, a feature kind's own settings).
+
+    Raises:
+        ValueError: naming the key (a :class:`ConfigError` where it is the config's).
+    """
+    for _, c, _, _ in _plan(cfg)[:: len(cfg.seeds)]:
+        model = gridworld_model(c.env.size, slip=c.env.slip, gamma=c.env.gamma)
+        true_reward(c, model, reward_family(c, model))
 
 
 def _scalars(d: dict[str, Any]) -> dict[str, Any]:
@@ -72,8 +106,7 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
     """One seed of one config: expert data, every method, every metric."""
     env = cfg.env
     model = gridworld_model(env.size, slip=env.slip, gamma=env.gamma)
-    prior = cfg.reward.prior
-    family = make_reward_family(cfg.reward.family, model, prior.low if prior else None, prior.high if prior else None)
+    family = reward_family(cfg, model)
     reward, true_params = true_reward(cfg, model, family)
     horizon = env.horizon or 2 * env.size
     t0 = time.perf_counter()
@@ -101,7 +134,7 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
     }
     for key, post in posteriors.items():
         ref = reference if reference is not None and post is not reference else None
-        m = metrics.summarize(model, reward, post, true_params=true_params if cfg.reward.family == "linear" else None,
+        m = metrics.summarize(model, reward, post, true_params=true_params if family.basis is not None else None,
                               reference=ref)
         t = post.timings
         rec: dict[str, Any] = {
@@ -149,6 +182,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
     runs_dir = out / "runs"
     entries = []
     plan = _plan(cfg)
+    check_reward_config(cfg)
     for rid, c, value, seed in tqdm(plan, desc=f"{cfg.name}", unit="run", disable=not progress):
         path = runs_dir / f"{rid}.json"
         if path.is_file():

@@ -532,6 +532,9 @@ def grid_posterior(
         else:
             log_prior = prior_d.log_prob(points)
         log_density = loglik + log_prior
+    if not torch.isfinite(log_density).any():
+        raise ValueError("log_likelihood: is -inf or NaN at every grid point, expected a finite value somewhere")
+    # points the likelihood excludes (-inf: a reward distance undefined there) get mass 0
     probs = torch.softmax(log_density + log_trapezoid, dim=0)
     return GridPosterior(axes, points, log_density, probs)
 

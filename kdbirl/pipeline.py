@@ -29,7 +29,9 @@ and ``training_pairs``) take the reward family's default from
 """
 from __future__ import annotations
 
+import math
 import time
+from dataclasses import dataclass
 from typing import Any, Literal, Union
 
 import pydantic
@@ -38,7 +40,7 @@ import torch
 from kdbirl.demos import Agent, Demonstrations, encode_pairs, training_set
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.inference import grid_posterior, make_model, prior_distribution, run_mcmc, run_svi
-from kdbirl.likelihood import CKDELikelihood
+from kdbirl.likelihood import CKDELikelihood, cosine_distance, euclidean_distance
 from kdbirl.methods import Method, MethodSettings, Problem
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import RewardFamily
@@ -57,6 +59,77 @@ FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
 def family_default(family: RewardFamily, key: str) -> Any:
     """The default of ``key`` for ``family`` (a family not listed gets the linear one)."""
     return FAMILY_DEFAULTS.get(family.name, FAMILY_DEFAULTS["linear"])[key]
+
+
+NEIGHBOUR_REWARDS = 10
+"""Training rewards that should fall inside one reward kernel (the sizing rule's K)."""
+MATCHES_PER_STATE = 2.0
+"""Training pairs from neighbouring rewards that should land on each state (the rule's m)."""
+_SHARE_DRAWS = 4096
+
+
+@dataclass(frozen=True)
+class TrainingSetSize:
+    """KD-BIRL's training-set size and why (:func:`training_set_size`)."""
+
+    training_rewards: int
+    """``K``."""
+    training_pairs: int
+    """``m``."""
+    kernel_share: float
+    """``f``: mean reward-kernel weight between two prior draws (the share of the
+    training rewards that inform any one reward)."""
+    kernel_cells: float
+    """States one state kernel spans (1 when ``sqrt(h)`` is below the grid spacing)."""
+
+
+def reward_kernel_share(family: RewardFamily, reward_bandwidth: float, metric: str) -> float:
+    """``f = E[exp(-d_r(theta, theta')^2 / (2 h'))]`` for independent prior draws.
+
+    A Monte Carlo mean over 4096 pairs drawn with a fixed seed (deterministic).
+    """
+    gen = torch.Generator().manual_seed(0)
+    a, b = family.sample_prior(_SHARE_DRAWS, gen), family.sample_prior(_SHARE_DRAWS, gen)
+    dist = cosine_distance if metric == "cosine" else euclidean_distance
+    d = dist(a[:, None, :], b[:, None, :]).reshape(-1)
+    return float(torch.exp(-d.pow(2) / (2.0 * reward_bandwidth)).mean())
+
+
+def training_set_size(family: RewardFamily, model: TabularMDP, *, reward_bandwidth: float, state_bandwidth: float,
+                      metric: str, agent: Agent = "optimal") -> TrainingSetSize:
+    """The sizing rule for K and m that keeps the CKDE informed as the grid grows.
+
+    The likelihood scores an expert pair ``(s, a)`` under a reward ``R`` by the
+    training pairs at ``(s, a)`` (within the state kernel) from the training
+    rewards near ``R`` (within the reward kernel). With ``f`` the share of
+    training rewards inside one reward kernel (:func:`reward_kernel_share`,
+    a function of the family's dimension ``d``, its box, the metric and
+    ``h'``) and ``c`` the states one state kernel spans
+    (``max(1, (2 sqrt(h))^2)`` on unit-spaced 2-D coordinates):
+
+    - ``K = max(K_family, ceil(NEIGHBOUR_REWARDS / f))``: enough rewards that
+      about ten inform any one reward;
+    - ``m = max(m_family, ceil(MATCHES_PER_STATE * S * A_eff / (f * c)))``:
+      enough pairs that each state (and, for Boltzmann agents, each of its
+      ``A_eff = A`` actions; 1 for optimal agents, whose action a state and a
+      nearby reward fix) receives about two pairs from those rewards.
+
+    ``K_family, m_family`` are the family's floors (:data:`FAMILY_DEFAULTS`,
+    the paper's 100 and 1000 for feature families), so on the paper's 4 x 4 and
+    8 x 8 linear problems the rule gives the paper's values. The nonparametric
+    family is not sized by the rule: its S-dimensional reward kernel has no
+    neighbours at any affordable K (``f`` is about 1e-6 on 8 x 8), so it keeps
+    its floors. ``docs/scale.md`` has the measurements behind the constants.
+    """
+    K0, m0 = family_default(family, "training_rewards"), family_default(family, "training_pairs")
+    cells = max(1.0, 4.0 * state_bandwidth)
+    if family.name == "nonparametric":
+        return TrainingSetSize(K0, m0, math.nan, cells)
+    f = reward_kernel_share(family, reward_bandwidth, metric)
+    actions = model.n_actions if agent == "boltzmann" else 1
+    K = max(K0, math.ceil(NEIGHBOUR_REWARDS / f))
+    m = max(m0, math.ceil(MATCHES_PER_STATE * model.n_states * actions / (f * cells)))
+    return TrainingSetSize(K, m, f, cells)
 
 
 class KDBIRLSettings(MethodSettings):
@@ -136,6 +209,17 @@ class KDBIRL:
         self.horizon, self.agent, self.alpha = horizon, agent, alpha
         self.settings = settings if settings is not None else KDBIRLSettings(**kwargs)
         self.likelihood: CKDELikelihood | None = None
+        self._check_start()
+
+    def _check_start(self) -> None:
+        """Reject a sampler start where the reward distance is undefined (the box's centre
+        is the zero vector for the usual symmetric box under the cosine)."""
+        s = self.settings
+        if s.inference in ("nuts", "hmc") and s.init_strategy == "median":
+            centre = (self.family.low + self.family.high) / 2
+            if not bool(self.family.distance_defined(centre[None], s.reward_metric or self.family.reward_metric)[0]):
+                raise ValueError(f"init_strategy: got 'median', expected 'uniform' or 'sample' for this prior box: "
+                                 f"its median {centre.tolist()} is where the reward distance is undefined")
 
     @property
     def reward_bandwidth(self) -> float | str:
@@ -169,8 +253,14 @@ class KDBIRL:
         lik.set_expert(encode_pairs(self.model, expert.states, expert.actions, s.encoding))
         t_fit = time.perf_counter() - t0 - t_data
 
+        metric = s.reward_metric or self.family.reward_metric
+
         def log_likelihood(theta: torch.Tensor) -> torch.Tensor:
-            return lik(None, theta)
+            # no mass where the reward distance is undefined (the zero vector under the
+            # cosine): the clamped cosine there scores every training reward alike
+            ll = lik(None, theta)
+            defined = self.family.distance_defined(theta.detach(), metric)
+            return ll if bool(defined.all()) else torch.where(defined, ll, torch.full_like(ll, -math.inf))
 
         t1 = time.perf_counter()
         theta, weights, num_chains, diagnostics, extras = self._infer(log_likelihood, seed, show_progress)
