@@ -21,10 +21,10 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from kdbirl import io
-from kdbirl._validate import check_float, check_int, check_seed
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.planning import boltzmann_policy, greedy_policy, value_iteration
 from kdbirl.rewards import RewardFamily, check_reward
+from kdbirl.validate import check_float, check_int, check_seed
 
 Agent = Literal["optimal", "boltzmann"]
 Encoding = Literal["coords_move", "onehot"]

@@ -44,7 +44,7 @@ from torch.distributions import Independent, Uniform
 from torch.distributions.transforms import Transform
 from tqdm.auto import tqdm
 
-from kdbirl._validate import check_float, check_int, check_seed
+from kdbirl.validate import check_float, check_int, check_seed
 from kdbirl.rewards import RewardFamily
 
 Prior = Literal["uniform", "gaussian"]

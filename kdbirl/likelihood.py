@@ -64,7 +64,7 @@ import torch
 from torch import Tensor, nn
 
 from kdbirl import io
-from kdbirl._validate import as_tensor, check_float, check_int, check_seed
+from kdbirl.validate import as_tensor, check_float, check_int, check_seed
 
 Metric = Callable[[Tensor, Tensor], Tensor]
 """A distance ``(a [..., p, d], b [..., q, d]) -> [..., p, q]`` (not squared)."""

@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from kdbirl._validate import as_tensor, check_float, check_int
+from kdbirl.validate import as_tensor, check_float, check_int
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.planning import (
     deterministic_greedy,

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from kdbirl._validate import check_float, check_int
+from kdbirl.validate import check_float, check_int
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.rewards import check_reward
 

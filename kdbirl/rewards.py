@@ -11,8 +11,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from kdbirl._validate import as_tensor
 from kdbirl.envs.mdp import TabularMDP
+from kdbirl.validate import as_tensor
 
 
 class RewardFamily:

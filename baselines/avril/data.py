@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from kdbirl._validate import as_tensor
 from kdbirl.demos import Demonstrations
+from kdbirl.validate import as_tensor
 
 _NO_QUADRUPLES = (
     "every trajectory has a single step, so there is no (s, a, s', a') quadruple; "

@@ -24,11 +24,11 @@ from torch import Tensor
 
 from baselines.avril.data import quadruples_from_demonstrations
 from baselines.avril.model import AVRIL
-from kdbirl._validate import check_seed
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.methods import Method, MethodSettings, Problem
 from kdbirl.planning import deterministic_greedy
 from kdbirl.posterior import Posterior
+from kdbirl.validate import check_seed
 
 StateEncoding = Literal["onehot", "coords"]
 _CURVE_POINTS = 50

@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 from baselines.avril.data import Quadruples
 from baselines.avril.losses import avril_loss_terms
 from kdbirl import io
-from kdbirl._validate import check_float, check_int, check_seed
+from kdbirl.validate import check_float, check_int, check_seed
 
 PAPER_GAMMA = 0.9
 FILE_KIND = "avril"

@@ -46,7 +46,7 @@ from baselines.birl.tracking import (
     TrackerCache, make_tracker, reward_jacobian, track_optimal_q,
 )
 from kdbirl.planning import policy_iteration
-from kdbirl._validate import check_float, check_int, check_seed
+from kdbirl.validate import check_float, check_int, check_seed
 from kdbirl.demos import Demonstrations
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.planning import value_iteration

@@ -18,8 +18,8 @@ import torch
 from gymnasium import spaces
 from torch import Tensor
 
-from kdbirl._validate import check_float, check_int
 from kdbirl.envs.mdp import TabularMDP
+from kdbirl.validate import check_float, check_int
 
 ACTION_MOVES = ((0, 0), (0, 1), (1, 0), (-1, 0), (0, -1))
 ACTION_NAMES = ("stay", "up", "right", "left", "down")

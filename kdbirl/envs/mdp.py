@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from kdbirl._validate import check_float
+from kdbirl.validate import check_float
 
 
 @dataclass(frozen=True)

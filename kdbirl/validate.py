@@ -1,4 +1,13 @@
-"""Boundary checks shared by public constructors: one clear ValueError each."""
+"""Boundary checks for public constructors and config fields: one clear ValueError each.
+
+This is the public home of input validation, used alike by the core (``kdbirl``), the
+baselines and anything that plugs in a new environment, method or inference algorithm.
+What belongs here: small, dependency-free checks that turn a caller's value into the
+expected type or raise ONE ``ValueError`` naming the field, the value and what was
+expected (integers, bounded floats, seeds, tensors of a given rank). What does not:
+checks that need domain knowledge (a reward's dimension, a config's schema) - those live
+beside the thing they check and call these helpers.
+"""
 from __future__ import annotations
 
 import numbers
