@@ -34,8 +34,8 @@ from typing import Any, Callable
 import torch
 from torch import Tensor
 
-from kdbirl._validate import as_tensor, check_float, check_int
 from kdbirl.envs.mdp import TabularMDP
+from kdbirl.validate import as_tensor, check_float, check_int
 
 SINGULAR_NORM = 1e-12
 """Parameter vectors with a norm at most this have no direction: the cosine
