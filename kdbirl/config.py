@@ -111,8 +111,10 @@ class DemosConfig(_Strict):
     expert_pairs: PositiveInt = 30
     agent: Literal["optimal", "boltzmann"] = "optimal"
     alpha: float = Field(1.0, gt=0.0)
-    training_pairs: PositiveInt = 1000
-    training_rewards: PositiveInt = 100
+    training_pairs: PositiveInt | Literal["auto"] = "auto"
+    """KD-BIRL's ``m``; ``auto``: its sizing rule (:func:`kdbirl.pipeline.training_set_size`)."""
+    training_rewards: PositiveInt | Literal["auto"] = "auto"
+    """KD-BIRL's ``K``; ``auto``: its sizing rule (the paper's 1000 and 100 on its own problems)."""
 
 
 class SweepConfig(_Strict):

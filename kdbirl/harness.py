@@ -114,7 +114,7 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
                                    alpha=cfg.demos.alpha, seed=seed)
     expert_s = time.perf_counter() - t0
     problem = Problem(model, family, expert, horizon, cfg.demos.agent, cfg.demos.alpha,
-                      cfg.demos.training_pairs, cfg.demos.training_rewards)
+                      *(None if v == "auto" else v for v in (cfg.demos.training_pairs, cfg.demos.training_rewards)))
     posteriors: dict[str, Posterior] = {}
     totals: dict[str, float] = {}
     for key, settings in cfg.method_settings().items():

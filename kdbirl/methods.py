@@ -37,10 +37,10 @@ class Problem:
     """The agent model behind demonstrations (``optimal`` or ``boltzmann``)."""
     alpha: float = 1.0
     """Boltzmann confidence, when ``agent == "boltzmann"``."""
-    training_pairs: int = 1000
-    """KD-BIRL's training-set size ``m``."""
-    training_rewards: int = 100
-    """KD-BIRL's number of training rewards ``K``."""
+    training_pairs: int | None = None
+    """KD-BIRL's training-set size ``m``; ``None``: its sizing rule."""
+    training_rewards: int | None = None
+    """KD-BIRL's number of training rewards ``K``; ``None``: its sizing rule."""
 
 
 class MethodSettings(pydantic.BaseModel):

@@ -6,9 +6,11 @@
 The likelihood needs no planning once fitted; the only MDP solves are the
 ``K`` batched ones that build the training set.
 
-Family defaults. Settings left at ``None`` (and ``KDBIRL``'s ``training_rewards``
-and ``training_pairs``) take the reward family's default from
-:data:`FAMILY_DEFAULTS`:
+Family defaults. Settings left at ``None`` take the reward family's default
+from :data:`FAMILY_DEFAULTS`; ``KDBIRL``'s ``training_rewards`` and
+``training_pairs`` left at ``None`` come from the sizing rule
+:func:`training_set_size`, whose floors are these defaults (so the paper's
+4 x 4 and 8 x 8 problems get the paper's K and m, and larger grids more pairs):
 
 - ``linear`` (and ``features``): the paper's ``K = 100`` rewards, ``m = 1000``
   pairs, ``h' = 0.03``.
@@ -185,9 +187,11 @@ class KDBIRL:
         model: the environment's tabular model.
         family: the reward family (its box is the prior).
         training_rewards: ``K`` rewards drawn from the prior for the training
-            set; ``None``: the family's default (100 linear, 1000 nonparametric).
-        training_pairs: ``m`` training pairs in all; ``None``: the family's
-            default (1000 linear, 10000 nonparametric).
+            set; ``None``: the sizing rule (:func:`training_set_size`; the
+            paper's 100 on its linear problems, 1000 nonparametric).
+        training_pairs: ``m`` training pairs in all; ``None``: the sizing rule
+            (the paper's 1000 on its linear problems up to 8 x 8, 10000
+            nonparametric, about ``2 S / f`` beyond).
         horizon: trajectory length of the training agents.
         agent, alpha: the training agents (``optimal`` by default).
         settings: a :class:`KDBIRLSettings`, or
@@ -204,12 +208,26 @@ class KDBIRL:
         if settings is not None and kwargs:
             raise ValueError(f"settings: got a KDBIRLSettings and the fields {sorted(kwargs)}, expected one or the other")
         self.model, self.family = model, family
-        self.training_rewards = family_default(family, "training_rewards") if training_rewards is None else training_rewards
-        self.training_pairs = family_default(family, "training_pairs") if training_pairs is None else training_pairs
         self.horizon, self.agent, self.alpha = horizon, agent, alpha
         self.settings = settings if settings is not None else KDBIRLSettings(**kwargs)
+        self.sizing: TrainingSetSize | None = None
+        if training_rewards is None or training_pairs is None:
+            self.sizing = self._sizing_rule()
+        self.training_rewards = self.sizing.training_rewards if training_rewards is None else training_rewards
+        self.training_pairs = self.sizing.training_pairs if training_pairs is None else training_pairs
         self.likelihood: CKDELikelihood | None = None
         self._check_start()
+
+    def _sizing_rule(self) -> TrainingSetSize:
+        """:func:`training_set_size` for these settings (a rule-of-thumb ``h'`` or ``h``
+        counts as the family's default ``h'`` and the paper's ``h = 0.03``: they are
+        only known once the training set exists)."""
+        s = self.settings
+        h_r = s.reward_bandwidth if isinstance(s.reward_bandwidth, float) else family_default(self.family,
+                                                                                            "reward_bandwidth")
+        h_s = s.state_bandwidth if isinstance(s.state_bandwidth, float) else 0.03
+        return training_set_size(self.family, self.model, reward_bandwidth=h_r, state_bandwidth=h_s,
+                                 metric=s.reward_metric or self.family.reward_metric, agent=self.agent)
 
     def _check_start(self) -> None:
         """Reject a sampler start where the reward distance is undefined (the box's centre

@@ -1,0 +1,69 @@
+"""KD-BIRL past the paper's sizes: no mass where the cosine is undefined, the sizing rule."""
+import math
+
+import pytest
+import torch
+
+from kdbirl import metrics
+from kdbirl.demos import expert_demonstrations
+from kdbirl.envs import gridworld_model
+from kdbirl.pipeline import KDBIRL, training_set_size
+from kdbirl.rewards import FeatureSpec, LinearReward, NonparametricReward, make_reward_family
+
+
+def test_grid_posterior_at_l32_does_not_collapse_onto_the_zero_reward():
+    # the issue's case: l = 32, beta = [0.5, 1], n = 30, K = 100, m = 1000, exact grid; before the
+    # fix the grid put all its mass on beta = 0 (mean ~4e-13, nEVD 1.0)
+    model = gridworld_model(32)
+    family = LinearReward(model)
+    beta = torch.tensor([0.5, 1.0], dtype=torch.float64)
+    reward = family.rewards(beta)
+    nevds = []
+    for seed in range(3):
+        expert = expert_demonstrations(model, reward, 30, horizon=64, seed=seed)
+        post = KDBIRL(model, family, training_rewards=100, training_pairs=1000, horizon=64,
+                      inference="grid").fit(expert, seed=seed, show_progress=False)
+        zero = post.param_samples.norm(dim=-1) <= 1e-12  # the grid point at the origin
+        assert zero.sum() == 1 and post.weights[zero].item() == 0.0
+        mean = post.mean_params
+        assert mean.norm() > 0.1
+        assert metrics.cosine_similarity(mean, beta) > 0.5
+        nevds.append(metrics.normalized_evd(model, reward, family.rewards(mean)))
+    assert sorted(nevds)[1] == pytest.approx(0.0, abs=1e-9)  # median seed: optimal
+    assert sum(nevds) / 3 < 0.15
+
+
+def test_prior_draws_and_sampler_starts_avoid_the_undefined_cosine():
+    family = make_reward_family("linear", gridworld_model(4), low=[0.0, 0.0], high=[1.0, 1.0])
+    assert not family.distance_defined(torch.zeros(1, 2))[0]
+    assert family.distance_defined(torch.tensor([[1e-6, 0.0]]))[0]
+    assert NonparametricReward(4).distance_defined(torch.zeros(1, 4))[0]  # Euclidean: defined everywhere
+    with pytest.raises(ValueError, match="init_strategy: got 'median'"):
+        KDBIRL(gridworld_model(4), LinearReward(gridworld_model(4)), inference="nuts", init_strategy="median")
+    degenerate = make_reward_family("linear", gridworld_model(4), low=[-1.0, 0.0], high=[1.0, 1e-13])
+    draws = degenerate.sample_prior(2000, torch.Generator().manual_seed(0))
+    assert degenerate.distance_defined(draws).all()
+
+
+def test_sizing_rule_gives_paper_values_at_paper_sizes_and_grows_with_states():
+    sizes = {}
+    for l in (4, 8, 32, 64):
+        model = gridworld_model(l)
+        sizes[l] = training_set_size(LinearReward(model), model, reward_bandwidth=0.03, state_bandwidth=0.03,
+                                     metric="cosine")
+    assert (sizes[4].training_rewards, sizes[4].training_pairs) == (100, 1000)
+    assert (sizes[8].training_rewards, sizes[8].training_pairs) == (100, 1000)
+    # m grows like S beyond the floor: 2 S / f pairs
+    f = sizes[64].kernel_share
+    assert 0.15 < f < 0.3
+    assert sizes[64].training_pairs == math.ceil(2 * 4096 / f)
+    assert sizes[64].training_pairs / sizes[32].training_pairs == pytest.approx(4.0, rel=1e-3)
+    model = gridworld_model(16)
+    rbf = make_reward_family("features", model, features=FeatureSpec("rbf", 4, 0.25))
+    four = training_set_size(rbf, model, reward_bandwidth=0.03, state_bandwidth=0.03, metric="cosine")
+    assert four.kernel_share < sizes[64].kernel_share and four.training_rewards > 100  # d = 4: fewer neighbours
+    wide = training_set_size(rbf, model, reward_bandwidth=0.03, state_bandwidth=1.0, metric="cosine")
+    assert wide.kernel_cells == 4.0 and wide.training_pairs < four.training_pairs
+    boltz = training_set_size(rbf, model, reward_bandwidth=0.03, state_bandwidth=0.03, metric="cosine",
+                              agent="boltzmann")
+    assert boltz.training_pairs == pytest.approx(5 * four.training_pairs, rel=1e-3)
