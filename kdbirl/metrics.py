@@ -38,7 +38,7 @@ from kdbirl.rewards import check_reward
 
 __all__ = [
     "action_loss", "cosine_similarity", "coverage", "epic_distance", "evd", "normalized_evd", "pearson",
-    "posterior_coverage", "posterior_evd", "sbc_histogram", "sbc_ranks", "seconds_per_effective_sample",
+    "posterior_coverage", "posterior_evd", "posterior_wasserstein1", "sbc_histogram", "sbc_ranks", "seconds_per_effective_sample",
     "summarize", "wasserstein1",
 ]
 
@@ -162,10 +162,18 @@ def _systematic_subsample(weights: Tensor, max_samples: int) -> tuple[Tensor, Te
     return indices, counts.to(torch.float64) / max_samples
 
 
+def _evd_subsample(weights: Tensor, max_samples: int) -> tuple[Tensor, Tensor]:
+    """``(indices [M], weights [M])`` of the samples posterior EVD averages over."""
+    keep = torch.nonzero(weights > 0).squeeze(-1)
+    if keep.shape[0] > max_samples:
+        return _systematic_subsample(weights, max_samples)
+    return keep, weights[keep]
+
+
 def posterior_evd(
     model: TabularMDP,
     true_reward: Tensor,
-    reward_samples: Tensor,
+    reward_samples: Tensor | Posterior,
     weights: Tensor | None = None,
     *,
     max_samples: int = 1000,
@@ -183,27 +191,35 @@ def posterior_evd(
     Args:
         model: the tabular model.
         true_reward: ``[S]`` the true reward.
-        reward_samples: ``[N, S]`` posterior reward samples.
+        reward_samples: ``[N, S]`` posterior reward samples, or a
+            :class:`Posterior` (its weights are used; of a lazy one only the
+            subsample's rewards are formed).
         weights: ``[N]`` non-negative sample weights (normalised here), or
-            ``None`` for equal weights.
+            ``None`` for equal weights; not with a :class:`Posterior`.
         max_samples: the most samples solved.
         tie_tol: see :func:`evd`.
 
     Returns:
         The weighted mean EVD (a float >= 0).
     """
-    samples = check_reward("reward_samples", reward_samples, model.n_states)
-    if samples.ndim != 2 or samples.shape[0] == 0:
-        raise ValueError(f"reward_samples: got shape {tuple(samples.shape)}, expected [N >= 1, {model.n_states}]")
     max_samples = check_int("max_samples", max_samples, minimum=1)
-    N = samples.shape[0]
-    w = torch.full((N,), 1.0 / N, dtype=torch.float64) if weights is None else _probabilities("weights", weights, N)
-    keep = torch.nonzero(w > 0).squeeze(-1)
-    if keep.shape[0] > max_samples:
-        keep, w_keep = _systematic_subsample(w, max_samples)
+    if isinstance(reward_samples, Posterior):
+        if weights is not None:
+            raise ValueError("weights: got weights and a Posterior, expected the Posterior's own")
+        post = reward_samples
+        if post.n_states != model.n_states:
+            raise ValueError(f"reward_samples: has {post.n_states} states, expected the model's {model.n_states}")
+        keep, w_keep = _evd_subsample(post._w(), max_samples)
+        rows = post.rewards_at(keep)
     else:
-        w_keep = w[keep]
-    per_sample = evd(model, true_reward, samples[keep], tie_tol=tie_tol)
+        samples = check_reward("reward_samples", reward_samples, model.n_states)
+        if samples.ndim != 2 or samples.shape[0] == 0:
+            raise ValueError(f"reward_samples: got shape {tuple(samples.shape)}, expected [N >= 1, {model.n_states}]")
+        N = samples.shape[0]
+        w = torch.full((N,), 1.0 / N, dtype=torch.float64) if weights is None else _probabilities("weights", weights, N)
+        keep, w_keep = _evd_subsample(w, max_samples)
+        rows = samples[keep]
+    per_sample = evd(model, true_reward, rows, tie_tol=tie_tol)
     return float(w_keep @ per_sample / w_keep.sum())
 
 
@@ -369,16 +385,27 @@ def epic_distance(
         The distance, a float in [0, 1].
     """
     S, A = model.n_states, model.n_actions
-    if weighting == "uniform":
-        w = torch.full((S * A * S,), 1.0 / (S * A * S), dtype=torch.float64)
-    elif weighting == "transitions":
-        w = model.transitions.to(torch.float64).reshape(-1) / (S * A)
-    else:
+    if weighting not in ("uniform", "transitions"):
         raise ValueError(f"weighting: got {weighting!r}, expected 'uniform' or 'transitions'")
     R_a = _transition_reward("reward_a", reward_a, model)
     R_b = _transition_reward("reward_b", reward_b, model)
-    C_a, C_b = canonicalize(model, R_a).reshape(-1), canonicalize(model, R_b).reshape(-1)
     scale_a, scale_b = float(R_a.abs().max()), float(R_b.abs().max())
+    if R_a.stride(-1) == 0 and R_b.stride(-1) == 0:
+        # two state rewards: C(R)(s, a, s') = gamma (R(s') - mean R) depends on s' alone, so the
+        # correlation over triples is the one over next states under their marginal weight
+        # (O(S * A) instead of an [S, A, S] tensor: 10 GB at l = 128)
+        r_a, r_b = R_a[:, 0, 0], R_b[:, 0, 0]
+        C_a, C_b = model.gamma * (r_a - r_a.mean()), model.gamma * (r_b - r_b.mean())
+        if weighting == "uniform":
+            w = torch.full((S,), 1.0 / S, dtype=torch.float64)
+        else:
+            index, prob = model.successors()
+            w = torch.zeros(S, dtype=torch.float64).index_add_(0, index.reshape(-1), prob.reshape(-1).double())
+            w = w / (S * A)
+    else:
+        w = (torch.full((S * A * S,), 1.0 / (S * A * S), dtype=torch.float64) if weighting == "uniform"
+             else model.transitions.to(torch.float64).reshape(-1) / (S * A))
+        C_a, C_b = canonicalize(model, R_a).reshape(-1), canonicalize(model, R_b).reshape(-1)
     if _is_constant(C_a, w, scale_a) and _is_constant(C_b, w, scale_b):
         return 0.0
     rho = _weighted_pearson(C_a, C_b, w, scale_a, scale_b)
@@ -521,6 +548,24 @@ def wasserstein1(
     return float(torch.stack(per_coordinate).mean())
 
 
+def posterior_wasserstein1(a: Posterior, b: Posterior) -> float:
+    """:func:`wasserstein1` between two posteriors' reward samples, mean over states.
+
+    Zero-weight samples are dropped (they change no CDF) and the states are
+    taken a block at a time, so a lazy posterior's ``[N, S]`` rewards are
+    never formed whole.
+    """
+    if a.n_states != b.n_states:
+        raise ValueError(f"b: has {b.n_states} states, expected {a.n_states} like a")
+    wa, wb = a._w(), b._w()
+    ka, kb = torch.nonzero(wa > 0).squeeze(-1), torch.nonzero(wb > 0).squeeze(-1)
+    total = 0.0
+    for states in a.state_blocks(ka.shape[0] + kb.shape[0]):
+        width = states.stop - states.start
+        total += width * wasserstein1(a.reward_columns(states, ka), b.reward_columns(states, kb), wa[ka], wb[kb])
+    return total / a.n_states
+
+
 # --------------------------------------------------------------------------- cost
 
 
@@ -581,9 +626,7 @@ def summarize(
     r_hat = posterior.mean_reward
     out = {
         "evd": evd(model, r_true, r_hat),
-        "evd_posterior": posterior_evd(
-            model, r_true, posterior.reward_samples, posterior.weights, max_samples=max_samples
-        ),
+        "evd_posterior": posterior_evd(model, r_true, posterior, max_samples=max_samples),
         "nevd": normalized_evd(model, r_true, r_hat),
         "action_loss": action_loss(model, r_true, r_hat),
         "pearson": pearson(r_true, r_hat),
@@ -595,7 +638,5 @@ def summarize(
     if reference is not None:
         if reference.n_states != model.n_states:
             raise ValueError(f"reference: has {reference.n_states} states, expected the model's {model.n_states}")
-        out["w1_reference"] = wasserstein1(
-            posterior.reward_samples, reference.reward_samples, posterior.weights, reference.weights
-        )
+        out["w1_reference"] = posterior_wasserstein1(posterior, reference)
     return {k: float(v) for k, v in out.items()}  # type: ignore[arg-type]

@@ -286,10 +286,16 @@ class KDBIRL:
         diagnostics.update(training_rewards=self.training_rewards, training_pairs=self.training_pairs,
                            state_bandwidth=lik.state_bandwidth, reward_bandwidth=lik.reward_bandwidth)
         return Posterior(
-            method=f"kdbirl-{s.inference}", reward_samples=self.family.rewards(theta.to(torch.float64)),
-            param_samples=theta, weights=weights, num_chains=num_chains, diagnostics=diagnostics,
+            method=f"kdbirl-{s.inference}", param_samples=theta, **self._reward_samples(theta), weights=weights, num_chains=num_chains, diagnostics=diagnostics,
             timings={"data": t_data, "fit": t_fit, "sample": t_sample}, extras=extras,
         )
+
+    def _reward_samples(self, theta: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The posterior's rewards: a basis for families linear in theta (kept lazy), else samples."""
+        basis = self.family.basis
+        if basis is not None:
+            return {"reward_basis": basis}
+        return {"reward_samples": self.family.rewards(theta.to(torch.float64))}
 
     def _infer(self, log_likelihood, seed: int, show_progress: bool):
         """``(theta [N, d], weights [N] or None, num_chains, diagnostics, extras)``."""

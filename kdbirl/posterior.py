@@ -1,41 +1,55 @@
 """The posterior result every method returns (KD-BIRL, AVRIL, BIRL).
 
-A :class:`Posterior` holds reward samples over states ``[N, S]`` (and the
-parameter samples behind them where the method has parameters), optional
-sample weights (the exact grid posterior is a weighted set of grid points),
-diagnostics and timings. Summaries (mean, standard deviation, central
-credible intervals) are computed from the samples unless the method knows
-them in closed form (AVRIL's Gaussian), in which case it passes them in.
+A :class:`Posterior` holds posterior samples, optional sample weights (the
+exact grid posterior is a weighted set of grid points), diagnostics and
+timings. The samples are either
+
+- reward samples over states ``[N, S]`` (methods without parameters, or with
+  parameters the rewards are not linear in), or
+- parameter samples ``[N, d]`` and a ``reward_basis [S, d]`` with
+  ``R = theta @ reward_basis.T`` (families linear in their parameters). The
+  ``[N, S]`` reward matrix is then never stored: the mean and standard
+  deviation come from the parameters' moments, and credible intervals are
+  computed a block of states at a time (:meth:`Posterior.reward_columns`),
+  so a 10201-point grid posterior at l = 128 costs 160 kB, not 1.3 GB.
+
+Summaries are computed from the samples unless the method knows them in
+closed form (AVRIL's Gaussian), in which case it passes them in.
 """
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import torch
 from torch import Tensor
 
 from kdbirl import io
 
+FORMAT_VERSION = 2
+"""Posterior files: 2 adds ``reward_basis`` (lazy rewards); version 1 files still load."""
+_READABLE_VERSIONS = (2, 1)
+_BLOCK_ELEMENTS = 1 << 22
+"""Reward values materialised at once by the lazy summaries (32 MiB of float64)."""
+
 
 def _weighted_quantile(x: Tensor, w: Tensor, q: float) -> Tensor:
-    """Column-wise quantile of ``x [N, S]`` under weights ``w [N]`` (sum one)."""
-    order = torch.argsort(x, dim=0)
-    xs = torch.gather(x, 0, order)
-    cw = torch.cumsum(w[order], dim=0)
-    idx = (cw < q).sum(0).clamp(max=x.shape[0] - 1)
-    return xs.gather(0, idx[None]).squeeze(0)
+    """Column-wise quantile of ``x [N, S]`` under weights ``w [N]`` (sum one): the
+    smallest sample whose cumulative weight reaches ``q``."""
+    xs, order = torch.sort(x.T.contiguous(), dim=-1)  # [S, N]: sorting contiguous rows is the fast layout
+    cw = torch.cumsum(w[order], dim=-1)
+    idx = (cw < q).sum(-1).clamp(max=x.shape[0] - 1)
+    return xs.gather(-1, idx[:, None]).squeeze(-1)
 
 
-@dataclass
 class Posterior:
     """A posterior over rewards, from any method.
 
-    Attributes:
+    Args:
         method: the method's name (``kdbirl-nuts``, ``avril``, ``birl``, ...).
-        reward_samples: ``[N, S]`` float64 reward samples over states.
+        reward_samples: ``[N, S]`` float64 reward samples over states, or
+            ``None`` when ``reward_basis`` gives them.
         param_samples: ``[N, d]`` float64 parameter samples, or ``None``.
         weights: ``[N]`` normalised sample weights, or ``None`` for equal weights.
         num_chains: chains the samples are laid out in (chain-major), for diagnostics.
@@ -43,60 +57,122 @@ class Posterior:
         diagnostics: scalars or lists (R-hat, ESS, divergences, ELBO, acceptance, ...).
         timings: seconds, e.g. ``{"fit": .., "sample": ..}``.
         extras: tensors a method adds (``policy`` ``[S]``, ``log_density`` ``[N]``, ...).
+        reward_basis: ``[S, d]`` with ``R = param_samples @ reward_basis.T``; then
+            ``reward_samples`` must be ``None`` and is computed on demand.
     """
 
-    method: str
-    reward_samples: Tensor
-    param_samples: Tensor | None = None
-    weights: Tensor | None = None
-    num_chains: int = 1
-    mean_override: Tensor | None = None
-    std_override: Tensor | None = None
-    diagnostics: dict[str, Any] = field(default_factory=dict)
-    timings: dict[str, float] = field(default_factory=dict)
-    extras: dict[str, Tensor] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        R = torch.as_tensor(self.reward_samples, dtype=torch.float64)
-        if R.ndim != 2 or R.shape[0] == 0:
-            raise ValueError(f"reward_samples: got shape {tuple(R.shape)}, expected [N >= 1, S]")
-        self.reward_samples = R
-        N = R.shape[0]
-        if self.param_samples is not None:
-            p = torch.as_tensor(self.param_samples, dtype=torch.float64)
-            if p.ndim != 2 or p.shape[0] != N:
-                raise ValueError(f"param_samples: got shape {tuple(p.shape)}, expected [{N}, d]")
-            self.param_samples = p
-        if self.weights is not None:
-            w = torch.as_tensor(self.weights, dtype=torch.float64)
+    def __init__(self, method: str, reward_samples: Tensor | None = None, param_samples: Tensor | None = None,
+                 weights: Tensor | None = None, num_chains: int = 1, mean_override: Tensor | None = None,
+                 std_override: Tensor | None = None, diagnostics: dict[str, Any] | None = None,
+                 timings: dict[str, float] | None = None, extras: dict[str, Tensor] | None = None,
+                 reward_basis: Tensor | None = None) -> None:
+        self.method = method
+        self.num_chains = num_chains
+        self.mean_override, self.std_override = mean_override, std_override
+        self.diagnostics = dict(diagnostics or {})
+        self.timings = dict(timings or {})
+        self.extras = dict(extras or {})
+        self.param_samples = None if param_samples is None else torch.as_tensor(param_samples, dtype=torch.float64)
+        if reward_basis is not None:
+            if reward_samples is not None:
+                raise ValueError("reward_samples: got samples and a reward_basis, expected one or the other")
+            basis = torch.as_tensor(reward_basis, dtype=torch.float64)
+            p = self.param_samples
+            if p is None or p.ndim != 2 or p.shape[0] == 0 or basis.ndim != 2 or basis.shape[1] != p.shape[1]:
+                raise ValueError(f"reward_basis: got shape {tuple(basis.shape)}, expected [S, d] with param_samples "
+                                 f"[N >= 1, d] (got {None if p is None else tuple(p.shape)})")
+            self.reward_basis: Tensor | None = basis
+            self._rewards: Tensor | None = None
+        else:
+            if reward_samples is None:
+                raise ValueError("reward_samples: got None, expected [N, S] samples (or param_samples and a reward_basis)")
+            R = torch.as_tensor(reward_samples, dtype=torch.float64)
+            if R.ndim != 2 or R.shape[0] == 0:
+                raise ValueError(f"reward_samples: got shape {tuple(R.shape)}, expected [N >= 1, S]")
+            self.reward_basis, self._rewards = None, R
+            if self.param_samples is not None and (self.param_samples.ndim != 2 or
+                                                   self.param_samples.shape[0] != R.shape[0]):
+                raise ValueError(f"param_samples: got shape {tuple(self.param_samples.shape)}, "
+                                 f"expected [{R.shape[0]}, d]")
+        N = self.n_samples
+        if weights is not None:
+            w = torch.as_tensor(weights, dtype=torch.float64)
             if w.shape != (N,) or (w < 0).any() or not torch.isclose(w.sum(), torch.ones((), dtype=w.dtype)):
                 raise ValueError(f"weights: expected [{N}] non-negative values summing to one")
-            self.weights = w
+            weights = w
+        self.weights: Tensor | None = weights
         if N % self.num_chains:
             raise ValueError(f"num_chains: {self.num_chains} does not divide the {N} samples")
 
+    # ------------------------------------------------------------------ samples
+
+    @property
+    def is_lazy(self) -> bool:
+        """True when rewards are computed from parameters (``reward_basis``) on demand."""
+        return self.reward_basis is not None
+
+    @property
+    def n_samples(self) -> int:
+        return self.param_samples.shape[0] if self.is_lazy else self._rewards.shape[0]  # type: ignore[union-attr]
+
     @property
     def n_states(self) -> int:
-        return self.reward_samples.shape[1]
+        return self.reward_basis.shape[0] if self.is_lazy else self._rewards.shape[1]  # type: ignore[union-attr]
+
+    @property
+    def reward_samples(self) -> Tensor:
+        """``[N, S]`` reward samples (materialised on each access for a lazy posterior)."""
+        if self._rewards is not None:
+            return self._rewards
+        return self.param_samples @ self.reward_basis.T  # type: ignore[operator, union-attr]
+
+    def rewards_at(self, index: Tensor) -> Tensor:
+        """``[M, S]`` rewards of the samples ``index [M]``, without forming the rest."""
+        if self._rewards is not None:
+            return self._rewards[index]
+        return self.param_samples[index] @ self.reward_basis.T  # type: ignore[index, union-attr]
+
+    def reward_columns(self, states: slice, index: Tensor | None = None) -> Tensor:
+        """``[N, s]`` rewards of a block of states (of the samples ``index`` if given)."""
+        if self._rewards is not None:
+            R = self._rewards[:, states]
+            return R if index is None else R[index]
+        p = self.param_samples if index is None else self.param_samples[index]  # type: ignore[index]
+        return p @ self.reward_basis[states].T  # type: ignore[index]
+
+    def state_blocks(self, n_rows: int) -> Iterator[slice]:
+        """Slices of states whose ``[n_rows, block]`` reward block fits ``_BLOCK_ELEMENTS``."""
+        step = max(1, _BLOCK_ELEMENTS // max(1, n_rows))
+        for start in range(0, self.n_states, step):
+            yield slice(start, min(start + step, self.n_states))
 
     def _w(self) -> Tensor:
-        N = self.reward_samples.shape[0]
+        N = self.n_samples
         return self.weights if self.weights is not None else torch.full((N,), 1.0 / N, dtype=torch.float64)
+
+    # ------------------------------------------------------------------ summaries
 
     @property
     def mean_reward(self) -> Tensor:
         """``[S]`` posterior mean reward."""
         if self.mean_override is not None:
             return self.mean_override
-        return self._w() @ self.reward_samples
+        if self.is_lazy:
+            return self.reward_basis @ (self._w() @ self.param_samples)  # type: ignore[operator]
+        return self._w() @ self._rewards
 
     @property
     def std_reward(self) -> Tensor:
         """``[S]`` posterior standard deviation of the reward per state."""
         if self.std_override is not None:
             return self.std_override
-        dev = self.reward_samples - (self._w() @ self.reward_samples)
-        return (self._w() @ dev.pow(2)).sqrt()
+        w = self._w()
+        if self.is_lazy:  # Var[phi_s . theta] = phi_s^T Cov[theta] phi_s
+            dev = self.param_samples - w @ self.param_samples  # type: ignore[operator]
+            cov = (dev * w[:, None]).T @ dev
+            return ((self.reward_basis @ cov) * self.reward_basis).sum(-1).clamp_min(0.0).sqrt()  # type: ignore
+        dev = self._rewards - (w @ self._rewards)
+        return (w @ dev.pow(2)).sqrt()
 
     @property
     def mean_params(self) -> Tensor | None:
@@ -104,7 +180,12 @@ class Posterior:
         return None if self.param_samples is None else self._w() @ self.param_samples
 
     def credible_interval(self, level: float = 0.9) -> tuple[Tensor, Tensor]:
-        """Central credible interval per state, ``([S], [S])``."""
+        """Central credible interval per state, ``([S], [S])``.
+
+        Samples with zero weight (most of a grid posterior's points) are
+        dropped first, which leaves every quantile unchanged; the rest are
+        sorted a block of states at a time, so no ``[N, S]`` matrix is formed.
+        """
         if not 0.0 < level < 1.0:
             raise ValueError(f"level: got {level}, expected a number in (0, 1)")
         lo, hi = (1 - level) / 2, (1 + level) / 2
@@ -112,34 +193,51 @@ class Posterior:
             normal = torch.distributions.Normal(self.mean_override, self.std_override.clamp_min(1e-300))
             return normal.icdf(torch.tensor(lo)), normal.icdf(torch.tensor(hi))
         w = self._w()
-        return _weighted_quantile(self.reward_samples, w, lo), _weighted_quantile(self.reward_samples, w, hi)
+        keep = torch.nonzero(w > 0).squeeze(-1)
+        w = w[keep]
+        lower, upper = [], []
+        for states in self.state_blocks(keep.shape[0]):
+            R = self.reward_columns(states, keep)
+            lower.append(_weighted_quantile(R, w, lo))
+            upper.append(_weighted_quantile(R, w, hi))
+        return torch.cat(lower), torch.cat(upper)
 
     def chains(self, params: bool = True) -> Tensor:
         """Samples as ``[C, N / C, d]`` (parameters, else rewards)."""
         x = self.param_samples if params and self.param_samples is not None else self.reward_samples
         return x.reshape(self.num_chains, -1, x.shape[-1])
 
+    # ------------------------------------------------------------------ files
+
     def save(self, path: str | Path) -> None:
-        """Write atomically (safetensors + JSON metadata)."""
-        tensors = {"reward_samples": self.reward_samples}
-        for name in ("param_samples", "weights", "mean_override", "std_override"):
+        """Write atomically (safetensors + JSON metadata; format version 2)."""
+        tensors = {} if self.is_lazy else {"reward_samples": self._rewards}
+        for name in ("param_samples", "weights", "mean_override", "std_override", "reward_basis"):
             if getattr(self, name) is not None:
                 tensors[name] = getattr(self, name)
         tensors.update({f"extras.{k}": v for k, v in self.extras.items()})
         meta = {"method": self.method, "num_chains": self.num_chains,
                 "diagnostics": self.diagnostics, "timings": self.timings}
-        io.save_tensors(path, tensors, kind="posterior", metadata=json.loads(json.dumps(meta, default=float)))
+        io.save_tensors(path, tensors, kind="posterior", metadata=json.loads(json.dumps(meta, default=float)),
+                        version=FORMAT_VERSION)
 
     @classmethod
     def load(cls, path: str | Path) -> Posterior:
-        tensors, meta = io.load_tensors(path, kind="posterior")
+        """Read a file written by :meth:`save` (format 2, or format 1 of earlier releases)."""
+        for version in _READABLE_VERSIONS:
+            try:
+                tensors, meta = io.load_tensors(path, kind="posterior", version=version)
+                break
+            except ValueError as exc:
+                if "format version" not in str(exc) or version == _READABLE_VERSIONS[-1]:
+                    raise
         extras = {k[len("extras."):]: v for k, v in tensors.items() if k.startswith("extras.")}
         return cls(
-            method=meta["method"], reward_samples=tensors["reward_samples"],
+            method=meta["method"], reward_samples=tensors.get("reward_samples"),
             param_samples=tensors.get("param_samples"), weights=tensors.get("weights"),
             num_chains=meta["num_chains"], mean_override=tensors.get("mean_override"),
             std_override=tensors.get("std_override"), diagnostics=meta["diagnostics"],
-            timings=meta["timings"], extras=extras,
+            timings=meta["timings"], extras=extras, reward_basis=tensors.get("reward_basis"),
         )
 
     def to_inference_data(self):
@@ -154,3 +252,7 @@ class Posterior:
         if self.param_samples is not None:
             post["theta"] = self.chains(params=True).numpy()
         return az.from_dict(posterior=post)
+
+    def __repr__(self) -> str:
+        kind = "lazy" if self.is_lazy else "materialised"
+        return f"Posterior(method={self.method!r}, samples={self.n_samples}, states={self.n_states}, {kind})"
