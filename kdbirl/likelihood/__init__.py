@@ -1,0 +1,102 @@
+"""The conditional kernel density (CKDE) likelihood of KD-BIRL (METHODS.md section 4).
+
+With Gaussian kernels in the paper's variance convention (``h`` and ``h'``
+play the role of variances), for expert pairs ``x_i`` (``i = 1..n``) and
+training pairs ``(x_j, R_j)`` (``j = 1..m``)::
+
+    log w_j(R)     = -d_r(R, R_j)^2 / (2 h') - logsumexp_l(-d_r(R, R_l)^2 / (2 h'))
+    log p(x_i | R) = logsumexp_j(-d_s(x_i, x_j)^2 / (2 h) + log w_j(R))
+    log L(R)       = sum_i log p(x_i | R)                          (paper eq. 3)
+
+No other constant is added (no Gaussian normalisers), so two correct
+implementations agree to rounding error.
+
+How it is computed. Training pairs are merged: ``U`` unique training inputs,
+``K`` distinct training rewards, and ``P`` unique (input, reward)
+combinations with counts ``c_uk``; identical expert pairs are merged too
+(``n_u`` unique, with counts). Grouping the sum over ``j`` by reward::
+
+    log p(x_i | R) = logsumexp_k(G_ik + lk_k(R)) - logsumexp_k(log n_k + lk_k(R))
+    G_ik           = logsumexp_{u in reward k}(-d_s(x_i, x_u)^2 / (2 h) + log c_uk)
+    lk_k(R)        = -d_r(R, R_k)^2 / (2 h'),   n_k = number of pairs of reward k
+
+``G`` (``[n_u, K]``) does not depend on the reward: :meth:`CKDELikelihood.set_expert`
+computes it once per expert set, in float64, and caches it with one extra row
+``log n_k`` so that the normaliser comes out of the same reduction. A call for
+``B`` rewards then costs one ``B x K`` reward-kernel matrix and one log-space
+``(n_u + 1) x K`` by ``K x B`` reduction; since ``K <= P <= m`` this is never
+more work than the ``n x m`` by ``m x B`` product of the unmerged formula, and
+no ``B x n x m`` tensor is ever formed.
+
+The log-space reduction is a matrix product of ``exp(G - max_k G + s)``
+(shifted per expert row, cached) with ``exp(lk - max_k lk + s)`` (shifted per
+reward), the shifts added back after the log, so an expert pair far from every
+training pair stays finite. The scale ``s`` and a floor keep every nonzero
+product a normal float (see :func:`kdbirl.likelihood.kernels._scales`); entries whose scaled sum is too
+small to be accurate to about ``eps`` (both shifts large at once) are
+recomputed exactly as logsumexps, so the result is accurate in log space in
+every case. One reward per call (NUTS) on CPU buffers takes a fast path
+(:mod:`kdbirl.likelihood.fast_path`): the same arithmetic in NumPy with a
+hand-written gradient, falling back to the general path
+(:mod:`kdbirl.likelihood.general_path`) where it does not apply. With the cosine distance and ``2 / h'`` inside the float range
+(true at the paper's ``h' = 0.03``), ``lk`` needs no per-reward shift at all.
+
+Memory: the temporaries of one call are bounded by ``memory_budget_bytes``
+(default 256 MiB; chunks are also capped at 64 MiB, beyond which they gain
+nothing) by chunking over rewards and, when one reward against all ``K``
+training rewards would not fit, over training rewards too (partial results
+combined with ``logaddexp``). The cache holds ``2 (n_u + 1) K`` values. When
+gradients are recorded, each chunk's saved intermediates (about
+``B_chunk x (K_chunk + n_u)`` values) live until ``backward``.
+
+Devices: the training data are merged on the CPU; move the module with
+``.to(device)`` (and ``.to(dtype)``) like any other.
+
+The package, one concept per module (each imports only those above it):
+
+- :mod:`~kdbirl.likelihood.distances`: the metrics ``d_s``, ``d_r`` and prepared points;
+- :mod:`~kdbirl.likelihood.pairs`: training pairs merged by input and reward;
+- :mod:`~kdbirl.likelihood.bandwidth`: rules of thumb for ``h`` and ``h'``;
+- :mod:`~kdbirl.likelihood.kernels`: the shifted products and grouped logsumexps;
+- :mod:`~kdbirl.likelihood.storage`: the safetensors file format;
+- :mod:`~kdbirl.likelihood.general_path` and :mod:`~kdbirl.likelihood.fast_path`: the
+  batched evaluation and the one-reward path beside it;
+- :mod:`~kdbirl.likelihood.ckde`: the :class:`CKDELikelihood` module that ties them;
+- :mod:`~kdbirl.likelihood.cross_validation`: choosing ``(h, h')`` with it.
+"""
+from __future__ import annotations
+
+from kdbirl.likelihood.bandwidth import BANDWIDTH_RULES, DEFAULT_BANDWIDTH, rule_of_thumb_bandwidth
+from kdbirl.likelihood.ckde import DEFAULT_MEMORY_BUDGET_BYTES, CKDELikelihood
+from kdbirl.likelihood.cross_validation import DEFAULT_CV_GRID, BandwidthSelection, select_bandwidths_cv
+from kdbirl.likelihood.distances import (
+    COSINE_NORM_EPS,
+    METRICS,
+    Metric,
+    MetricLike,
+    cosine_distance,
+    euclidean_distance,
+)
+from kdbirl.likelihood.pairs import MergedPairs, merge_training_pairs
+from kdbirl.likelihood.storage import FORMAT_KIND, FORMAT_VERSION
+
+__all__ = [
+    "BANDWIDTH_RULES",
+    "COSINE_NORM_EPS",
+    "DEFAULT_BANDWIDTH",
+    "DEFAULT_CV_GRID",
+    "DEFAULT_MEMORY_BUDGET_BYTES",
+    "FORMAT_KIND",
+    "FORMAT_VERSION",
+    "METRICS",
+    "BandwidthSelection",
+    "CKDELikelihood",
+    "MergedPairs",
+    "Metric",
+    "MetricLike",
+    "cosine_distance",
+    "euclidean_distance",
+    "merge_training_pairs",
+    "rule_of_thumb_bandwidth",
+    "select_bandwidths_cv",
+]

@@ -1,0 +1,476 @@
+"""The ``CKDELikelihood`` module: construction, the expert cache and the general evaluation path.
+
+The formula and how it is computed are in the package docstring
+(:mod:`kdbirl.likelihood`). This module holds the ``nn.Module`` with its buffers,
+the reward-independent expert cache (:meth:`CKDELikelihood.set_expert`) and the
+general, batched, memory-bounded evaluation (:meth:`CKDELikelihood.forward`,
+:meth:`CKDELikelihood.per_pair`). The batched evaluation itself is in
+:mod:`kdbirl.likelihood.general_path`, the one-reward fast path beside it in
+:mod:`kdbirl.likelihood.fast_path` (both mixed into the class); the numerics of the shifted product in
+:mod:`kdbirl.likelihood.kernels`; the file format in :mod:`kdbirl.likelihood.storage`.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from torch import Tensor, nn
+
+from kdbirl.likelihood.bandwidth import DEFAULT_BANDWIDTH, _check_bandwidth, rule_of_thumb_bandwidth
+from kdbirl.likelihood.distances import Metric, MetricLike, _metric_name, _prepare, _resolve_metric
+from kdbirl.likelihood.fast_path import _FastPath
+from kdbirl.likelihood.general_path import _GeneralPath
+from kdbirl.likelihood.kernels import (
+    _log_state_kernel,
+    _logsumexp_,
+    _reward_blocks,
+    _scaled_kernel,
+    _scales,
+    _segment_logsumexp,
+)
+from kdbirl.likelihood.pairs import MergedPairs, _check_matrix, _merge_pair_rewards, merge_training_pairs
+from kdbirl.likelihood.storage import DATA_BUFFERS, read_likelihood, save_likelihood
+from kdbirl.validate import as_tensor, check_int
+
+DEFAULT_MEMORY_BUDGET_BYTES = 256 * 2**20
+"""Bound on one call's temporaries (256 MiB)."""
+_EXPERT_BUFFERS = ("expert_inputs", "expert_inverse", "expert_weights", "expert_log_kernel")
+_CHUNK_CAP_BYTES = 64 * 2**20  # bigger chunks gain nothing and each allocation costs fresh pages
+
+
+class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
+    """The KD-BIRL log-likelihood ``log L(R) = sum_i log p_hat(x_i | R)`` as a module.
+
+    Args:
+        train_inputs: ``[m, d_x]`` encoded training pairs ``x_j``.
+        train_rewards: ``[m, d_r]`` parameters of the reward ``R_j`` behind
+            each pair (pairs sharing a reward are merged by value).
+        state_bandwidth: ``h`` (variance convention); a positive number, or
+            ``"silverman"`` / ``"scott"`` (see :func:`rule_of_thumb_bandwidth`,
+            computed on the ``m`` training inputs). Default 0.03 (the paper's).
+        reward_bandwidth: ``h'``; a positive number or a rule name (computed
+            on the ``K`` distinct training rewards). Default 0.03 (the paper's).
+        state_metric: ``d_s``: ``"euclidean"`` (default), ``"cosine"``, or a
+            callable distance ``(a [..., p, d], b [..., q, d]) -> [..., p, q]``.
+        reward_metric: ``d_r``: ``"cosine"`` (default, the paper's choice for
+            linear rewards), ``"euclidean"`` (nonparametric rewards) or a callable.
+        memory_budget_bytes: bound on one call's temporaries (default 256 MiB).
+        dtype: floating dtype of the buffers; default: that of the training
+            tensors if floating, else float64. ``.to(dtype)`` changes it later.
+
+    Buffers: ``train_unique_inputs [U, d_x]``, ``training_rewards [K, d_r]``,
+    ``pair_input_index``, ``pair_reward_index``, ``pair_counts`` (``[P]``), and
+    once :meth:`set_expert` has run, the expert cache ``expert_inputs [n, d_x]``,
+    ``expert_inverse [n]``, ``expert_weights [n_u + 1]`` and
+    ``expert_log_kernel [n_u + 1, K]`` (plus two derived, unsaved buffers of
+    the same size). ``load_state_dict`` adopts the checkpoint's data and
+    expert set (their shapes may differ). Hyperparameters (bandwidths,
+    metrics) are not in ``state_dict()``; :meth:`save` / :meth:`load` keep
+    everything.
+    """
+
+    # test hook: reductions with at most this many terms use a plain broadcast logsumexp
+    _direct_max_elements = 0
+
+    def __init__(
+        self,
+        train_inputs: Tensor,
+        train_rewards: Tensor,
+        *,
+        state_bandwidth: float | str = DEFAULT_BANDWIDTH,
+        reward_bandwidth: float | str = DEFAULT_BANDWIDTH,
+        state_metric: MetricLike = "euclidean",
+        reward_metric: MetricLike = "cosine",
+        memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET_BYTES,
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        super().__init__()
+        if dtype is None:
+            dtype = _default_dtype(train_inputs, train_rewards)
+        self._setup(
+            _merge_pair_rewards(train_inputs, train_rewards),
+            state_bandwidth=state_bandwidth, reward_bandwidth=reward_bandwidth,
+            state_metric=state_metric, reward_metric=reward_metric,
+            memory_budget_bytes=memory_budget_bytes, dtype=dtype,
+        )
+
+    # -- construction -------------------------------------------------------------
+
+    def _setup(
+        self,
+        merged: MergedPairs,
+        *,
+        state_bandwidth: float | str = DEFAULT_BANDWIDTH,
+        reward_bandwidth: float | str = DEFAULT_BANDWIDTH,
+        state_metric: MetricLike = "euclidean",
+        reward_metric: MetricLike = "cosine",
+        memory_budget_bytes: int = DEFAULT_MEMORY_BUDGET_BYTES,
+        dtype: torch.dtype = torch.float64,
+        encoding: str | None = None,
+    ) -> None:
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise ValueError(f"dtype: got {dtype!r}, expected a floating torch.dtype")
+        self._state_metric = _resolve_metric("state_metric", state_metric)
+        self._reward_metric = _resolve_metric("reward_metric", reward_metric)
+        self.memory_budget_bytes = memory_budget_bytes
+        self.encoding = encoding
+        self._expert_source: tuple[Tensor, int] | None = None
+        self._fast_cache: tuple | None = None
+        self.register_buffer("train_unique_inputs", merged.unique_inputs.to(dtype))
+        self.register_buffer("training_rewards", merged.rewards.to(dtype))
+        self.register_buffer("pair_input_index", merged.pair_input_index)
+        self.register_buffer("pair_reward_index", merged.pair_reward_index)
+        self.register_buffer("pair_counts", merged.pair_counts)
+        for name in _EXPERT_BUFFERS:
+            self.register_buffer(name, None)
+        # derived buffers (not saved): prepared training rewards, and the scaled expert kernel
+        for name in ("_reward_center", "_prepared_rewards", "_reward_sq_norms", "_expert_row_offset",
+                     "_expert_scaled_kernel_T"):
+            self.register_buffer(name, None, persistent=False)
+        self._derive_reward_buffers()
+        self.register_load_state_dict_post_hook(_after_load_state_dict)
+        self._state_bandwidth = self._resolve_bandwidth("state_bandwidth", state_bandwidth, merged)
+        self._reward_bandwidth = self._resolve_bandwidth("reward_bandwidth", reward_bandwidth, merged)
+
+    @torch.no_grad()
+    def _derive_reward_buffers(self) -> None:
+        rewards = self.training_rewards
+        center = rewards.mean(0) if self._reward_metric == "euclidean" else None
+        self._reward_center = center
+        self._prepared_rewards = _prepare(self._reward_metric, rewards, center)
+        self._reward_sq_norms = self._prepared_rewards.square().sum(1)
+
+    def _load_from_state_dict(self, state_dict: dict, prefix: str, *args: Any, **kwargs: Any) -> None:
+        # the data buffers' shapes depend on the data: take the checkpoint's (no expert set in it: none here)
+        for name in DATA_BUFFERS + _EXPERT_BUFFERS:
+            value = state_dict.get(prefix + name)
+            if value is None:
+                if name in _EXPERT_BUFFERS:
+                    self._buffers[name] = None
+                continue
+            current = self._buffers.get(name)
+            if current is None or current.shape != value.shape:
+                like = self.training_rewards if value.is_floating_point() else self.pair_counts
+                self._buffers[name] = torch.empty(value.shape, dtype=like.dtype, device=like.device)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    @classmethod
+    def from_merged(cls, merged: MergedPairs, **kwargs: Any) -> CKDELikelihood:
+        """Build from already merged training pairs (keyword arguments as the constructor)."""
+        self = cls.__new__(cls)
+        nn.Module.__init__(self)
+        kwargs.setdefault("dtype", torch.float64)
+        self._setup(merged, **kwargs)
+        return self
+
+    @classmethod
+    def from_training_set(cls, training_set: Any, *, encoding: str = "coords_move", **kwargs: Any) -> CKDELikelihood:
+        """Build from a :class:`kdbirl.demos.TrainingSet`, merging pairs by reward.
+
+        Uses the ``K`` distinct ``training_set.reward_params`` with
+        ``training_set.reward_index`` directly (no reward row per pair).
+
+        Args:
+            training_set: has ``pairs.states``, ``pairs.actions`` (``[m]``),
+                ``reward_params [K, d_r]``, ``reward_index [m]`` and ``model``.
+            encoding: pair encoding for :func:`kdbirl.demos.encode_pairs`;
+                encode the expert pairs the same way.
+            **kwargs: as the constructor (bandwidths, metrics, budget, dtype).
+        """
+        from kdbirl.demos import encode_pairs
+
+        pairs = training_set.pairs
+        inputs = encode_pairs(training_set.model, pairs.states, pairs.actions, encoding)
+        merged = merge_training_pairs(inputs, training_set.reward_params, training_set.reward_index)
+        return cls.from_merged(merged, encoding=encoding, **kwargs)
+
+    def _resolve_bandwidth(self, name: str, value: Any, merged: MergedPairs | None = None) -> float:
+        value = _check_bandwidth(name, value)
+        if isinstance(value, float):
+            return value
+        merged = merged if merged is not None else self.merged_pairs()
+        if name == "state_bandwidth":
+            return rule_of_thumb_bandwidth(
+                merged.unique_inputs, value, metric=self._state_metric, counts=merged.input_counts())
+        return rule_of_thumb_bandwidth(merged.rewards, value, metric=self._reward_metric)
+
+    def merged_pairs(self) -> MergedPairs:
+        """The merged training pairs (float64, on the CPU)."""
+        return MergedPairs(
+            self.train_unique_inputs.detach().cpu().double(), self.training_rewards.detach().cpu().double(),
+            self.pair_input_index.cpu(), self.pair_reward_index.cpu(), self.pair_counts.cpu())
+
+    # -- properties ---------------------------------------------------------------
+
+    @property
+    def state_bandwidth(self) -> float:
+        """``h`` (variance convention). Setting it recomputes the expert cache."""
+        return self._state_bandwidth
+
+    @state_bandwidth.setter
+    def state_bandwidth(self, value: float | str) -> None:
+        previous, self._state_bandwidth = self._state_bandwidth, self._resolve_bandwidth("state_bandwidth", value)
+        if self.expert_inputs is not None and self._state_bandwidth != previous:
+            self._cache_expert(self.expert_inputs)
+
+    @property
+    def reward_bandwidth(self) -> float:
+        """``h'`` (variance convention); the expert cache does not depend on it."""
+        return self._reward_bandwidth
+
+    @reward_bandwidth.setter
+    def reward_bandwidth(self, value: float | str) -> None:
+        self._reward_bandwidth = self._resolve_bandwidth("reward_bandwidth", value)
+
+    @property
+    def memory_budget_bytes(self) -> int:
+        """Bound on the temporaries of one call, in bytes."""
+        return self._memory_budget_bytes
+
+    @memory_budget_bytes.setter
+    def memory_budget_bytes(self, value: int) -> None:
+        self._memory_budget_bytes = check_int("memory_budget_bytes", value, minimum=1)
+
+    @property
+    def state_metric(self) -> MetricLike:
+        return self._state_metric
+
+    @property
+    def reward_metric(self) -> MetricLike:
+        return self._reward_metric
+
+    @property
+    def input_dim(self) -> int:
+        """``d_x``."""
+        return self.train_unique_inputs.shape[1]
+
+    @property
+    def reward_dim(self) -> int:
+        """``d_r``."""
+        return self.training_rewards.shape[1]
+
+    @property
+    def num_training_rewards(self) -> int:
+        """``K``, the number of distinct training rewards."""
+        return self.training_rewards.shape[0]
+
+    @property
+    def num_training_pairs(self) -> int:
+        """``m``."""
+        return int(self.pair_counts.sum())
+
+    def extra_repr(self) -> str:
+        return (
+            f"m={self.num_training_pairs}, unique_inputs={self.train_unique_inputs.shape[0]}, "
+            f"K={self.num_training_rewards}, d_x={self.input_dim}, d_r={self.reward_dim}, "
+            f"h={self._state_bandwidth:g}, h'={self._reward_bandwidth:g}, "
+            f"state_metric={_metric_name(self._state_metric)}, reward_metric={_metric_name(self._reward_metric)}"
+        )
+
+    # -- the expert cache ---------------------------------------------------------
+
+    def set_expert(self, expert_inputs: Tensor) -> None:
+        """Cache the reward-independent state kernel of an expert set.
+
+        Args:
+            expert_inputs: ``[n, d_x]`` encoded expert pairs (identical rows are merged).
+        """
+        x = _check_matrix("expert_inputs", expert_inputs, width=self.input_dim, width_of=" (the width of train_inputs)")
+        self._cache_expert(x)
+        self._expert_source = (expert_inputs, expert_inputs._version) if isinstance(expert_inputs, Tensor) else None
+
+    @torch.no_grad()
+    def _cache_expert(self, x: Tensor) -> None:
+        ref = self.train_unique_inputs
+        x = x.to(device=ref.device, dtype=ref.dtype, copy=True)  # never alias the caller's tensor
+        unique, inverse, counts = torch.unique(x, dim=0, return_inverse=True, return_counts=True)
+        log_kernel = self._state_log_kernel(unique)
+        weights = torch.cat([counts, counts.new_tensor([-x.shape[0]])])
+        self.expert_inputs = x
+        self.expert_inverse = inverse
+        self.expert_weights = weights.to(ref.dtype)
+        self.expert_log_kernel = log_kernel.to(ref.dtype)
+        self._cache_scaled_kernel(log_kernel)
+
+    @torch.no_grad()
+    def _cache_scaled_kernel(self, log_kernel: Tensor) -> None:
+        """Offsets ``max_k G - 2 s`` ``[n_u + 1]`` and the factor ``exp(G - max + s)^T [K, n_u + 1]``."""
+        dtype = self.expert_log_kernel.dtype
+        row_max, scaled_T = _scaled_kernel(log_kernel, dtype)
+        self._expert_row_offset = row_max - 2.0 * _scales(dtype, log_kernel.shape[1])[0]
+        self._expert_scaled_kernel_T = scaled_T
+
+    def _apply(self, fn: Callable, recurse: bool = True) -> CKDELikelihood:
+        # .to() / .double() / .cuda() land here; the scaled kernel depends on the dtype
+        super()._apply(fn, recurse)
+        if self.expert_log_kernel is not None:
+            self._cache_scaled_kernel(self.expert_log_kernel.double())
+        return self
+
+    def _state_log_kernel(self, expert_unique: Tensor) -> Tensor:
+        """``[n_u + 1, K]`` float64: rows ``G_ik = logsumexp_{u in k}(-d_s(x_i, x_u)^2 / (2h) + log c_uk)``,
+        then the row ``log n_k``."""
+        train = self.train_unique_inputs.double()
+        center = train.mean(0) if self._state_metric == "euclidean" else None
+        xs = _prepare(self._state_metric, expert_unique.double(), center)
+        train = _prepare(self._state_metric, train, center)
+        counts = self.pair_counts.double()
+        pad_input, pad_log_count, block_reward = _reward_blocks(
+            self.pair_input_index, self.pair_reward_index, counts.log())
+        flat_input = pad_input.reshape(-1)
+        flat_log_count = None if bool((pad_log_count == 0).all()) else pad_log_count.reshape(-1)
+        n_u, U, K = xs.shape[0], train.shape[0], self.num_training_rewards
+        out = torch.empty(n_u + 1, K, dtype=torch.float64, device=xs.device)
+        rows = max(1, min(n_u, self._chunk_elements(8) // (U + 2 * flat_input.shape[0])))
+        coef = -0.5 / self._state_bandwidth
+        for r0 in range(0, n_u, rows):
+            log_state, row_term = _log_state_kernel(self._state_metric, xs[r0:r0 + rows], train, coef)
+            blocks = log_state[:, flat_input]
+            if flat_log_count is not None:
+                blocks.add_(flat_log_count)
+            G = _logsumexp_(blocks.view(-1, *pad_input.shape))
+            if block_reward is not None:
+                G = _segment_logsumexp(G, block_reward, K)
+            out[r0:r0 + G.shape[0]] = G if row_term is None else G.add_(row_term)
+        out[n_u] = torch.zeros(K, dtype=torch.float64, device=xs.device).index_add_(
+            0, self.pair_reward_index, counts).log_()
+        return out
+
+    def _chunk_elements(self, itemsize: int) -> int:
+        """Elements of temporaries one chunk may use: the budget, capped at ``_CHUNK_CAP_BYTES``."""
+        return max(1, min(self._memory_budget_bytes, _CHUNK_CAP_BYTES) // itemsize)
+
+    def _use_expert(self, expert_inputs: Tensor | None) -> None:
+        if expert_inputs is None:
+            if self.expert_log_kernel is None:
+                raise ValueError("expert_inputs: got None, but no expert set is cached; call set_expert() first")
+            return
+        src = self._expert_source
+        if src is not None and src[0] is expert_inputs and src[1] == expert_inputs._version:
+            return
+        cached = self.expert_inputs
+        if cached is not None and isinstance(expert_inputs, Tensor) and expert_inputs.shape == cached.shape:
+            if torch.equal(expert_inputs.to(cached), cached):
+                self._expert_source = (expert_inputs, expert_inputs._version)
+                return
+        self.set_expert(expert_inputs)
+
+    # -- evaluation ---------------------------------------------------------------
+
+    def forward(self, expert_inputs: Tensor | None, rewards: Tensor) -> Tensor:
+        """``log L(R) = sum_i log p_hat(x_i | R)``.
+
+        Args:
+            expert_inputs: ``[n, d_x]`` expert pairs, or ``None`` for the cached
+                set. The same tensor (or equal values) reuses the cache; a new
+                one replaces it.
+            rewards: ``[B, d_r]`` reward parameters, or one ``[d_r]`` vector.
+
+        Returns:
+            ``[B]`` log-likelihoods (a scalar for one ``[d_r]`` reward), in the
+            module's dtype, differentiable in ``rewards``.
+
+        The exact recomputation of underflowing entries is a data-dependent
+        branch, so a ``torch.jit.trace`` of this call would freeze it: use it
+        eagerly (Pyro's ``jit_compile=False``).
+        """
+        self._use_expert(expert_inputs)
+        if isinstance(rewards, Tensor) and rewards.ndim == 1 and rewards.shape[0] == self.training_rewards.shape[1]:
+            value = self._single_reward(rewards)
+            if value is not None:
+                return value
+        R, single = self._check_rewards(rewards)
+        parts = [chunk @ self.expert_weights for chunk in self._log_numerators(R)]
+        out = parts[0] if len(parts) == 1 else torch.cat(parts)
+        return out[0] if single else out
+
+    def per_pair(self, expert_inputs: Tensor | None, rewards: Tensor) -> Tensor:
+        """Per expert pair ``log p_hat(x_i | R)``; sums over pairs to :meth:`forward`.
+
+        Args:
+            expert_inputs: ``[n, d_x]`` or ``None`` (as :meth:`forward`).
+            rewards: ``[B, d_r]`` or one ``[d_r]`` vector.
+
+        Returns:
+            ``[B, n]`` (``[n]`` for one reward).
+        """
+        self._use_expert(expert_inputs)
+        R, single = self._check_rewards(rewards)
+        parts = [(c[:, :-1] - c[:, -1:])[:, self.expert_inverse] for c in self._log_numerators(R)]
+        out = parts[0] if len(parts) == 1 else torch.cat(parts)
+        return out[0] if single else out
+
+    def _check_rewards(self, rewards: Tensor) -> tuple[Tensor, bool]:
+        R = rewards if isinstance(rewards, Tensor) else as_tensor("rewards", rewards)
+        d_r = self.training_rewards.shape[1]
+        if R.ndim not in (1, 2) or R.shape[-1] != d_r:
+            raise ValueError(f"rewards: got shape {tuple(R.shape)}, expected [B, {d_r}] or [{d_r}]")
+        if R.is_floating_point() and not _all_finite(R):
+            raise ValueError("rewards: contains NaN or inf, expected finite values")
+        ref = self.training_rewards
+        R = R.to(device=ref.device, dtype=ref.dtype)
+        return (R[None], True) if R.ndim == 1 else (R, False)
+
+    # -- storage (the file format lives in kdbirl/likelihood/storage.py) ---------
+
+    def save(self, path: str | Path) -> None:
+        """Write the training data, hyperparameters and expert set to a safetensors file.
+
+        Written atomically (temporary file then ``os.replace``) through
+        :func:`kdbirl.io.save_tensors`, with JSON metadata carrying the format
+        version. A callable metric is recorded as ``"callable"``; pass it again
+        to :meth:`load`.
+        """
+        save_likelihood(self, path)
+
+    @classmethod
+    def load(
+        cls,
+        path: str | Path,
+        *,
+        state_metric: Metric | None = None,
+        reward_metric: Metric | None = None,
+    ) -> CKDELikelihood:
+        """Read a file written by :meth:`save` (never unpickles).
+
+        Args:
+            path: the file.
+            state_metric, reward_metric: the callables, where the saved module used them.
+
+        Raises:
+            ValueError: missing, truncated or corrupted file, another kind or
+                format version, or inconsistent contents.
+        """
+        saved = read_likelihood(path, state_metric=state_metric, reward_metric=reward_metric)
+        lik = cls.from_merged(saved.merged, **saved.settings)
+        if saved.expert_inputs is not None:
+            lik.set_expert(saved.expert_inputs)
+        return lik
+
+
+def _all_finite(t: Tensor) -> bool:
+    if t.numel() <= 16:  # one host round trip instead of two kernels (the NUTS path)
+        return all(math.isfinite(v) for v in t.detach().reshape(-1).tolist())
+    return bool(torch.isfinite(t).all())
+
+
+def _after_load_state_dict(module: nn.Module, incompatible_keys: Any) -> None:
+    """After ``load_state_dict`` the data and the expert set may be others: re-derive what depends on them."""
+    module._expert_source = None
+    module._derive_reward_buffers()
+    if module.expert_log_kernel is not None:
+        module._cache_scaled_kernel(module.expert_log_kernel.double())
+    else:
+        module._expert_row_offset = module._expert_scaled_kernel_T = None
+
+
+def _default_dtype(*tensors: Any) -> torch.dtype:
+    dtypes = [t.dtype for t in tensors if isinstance(t, Tensor) and t.is_floating_point()]
+    if not dtypes:
+        return torch.float64
+    dtype = dtypes[0]
+    for other in dtypes[1:]:
+        dtype = torch.promote_types(dtype, other)
+    return dtype

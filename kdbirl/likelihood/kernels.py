@@ -1,0 +1,122 @@
+"""The log-space numerics of the CKDE likelihood: shifted matrix products and grouped logsumexps.
+
+Pure functions of tensors, used by :class:`kdbirl.likelihood.CKDELikelihood`. The
+cached state kernel ``G [n_u + 1, K]`` and the reward kernel ``lk [B, K]`` meet in
+``logsumexp_k(G_ik + lk_k)``, computed as a matrix product of ``exp(G - max + s)``
+and ``exp(lk - shift + s)`` with the shifts added back after the log (see
+:func:`_scales` for why this is accurate and never overflows).
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from kdbirl.likelihood.distances import MetricLike, _prepared_squared_distance
+
+
+class _KernelChunk(NamedTuple):
+    """Columns of the cached state kernel, ready for the shifted product (see :func:`_scales`)."""
+
+    G: Tensor  # [r, K_c] log kernel
+    offset: Tensor  # [r] row maxima minus 2 s
+    scaled_T: Tensor  # [K_c, r] exp(G - max + s), flushed below the floor
+    scale: float
+    floor: float
+    threshold: float
+
+
+def _scales(dtype: torch.dtype, k: int) -> tuple[float, float, float]:
+    """Scale ``s``, floor and threshold of the shifted product over ``k`` training rewards.
+
+    Both factors are ``exp(x - max + s)`` with ``x - max + s`` clamped below
+    at ``floor = log(sqrt(tiny))`` (the state-kernel factor is flushed to 0
+    there): every nonzero product is then a normal number (subnormal operands
+    slow matrix products down a hundredfold), and with
+    ``s = (log(max_float) - log(k) - 1) / 2`` a sum of ``k`` products cannot
+    overflow. A clamped or flushed term is off by less than ``sqrt(tiny) e^s``,
+    so a sum of at least ``threshold = k sqrt(tiny) e^s / eps`` is accurate to
+    about ``eps`` relative; below it the entry is recomputed exactly.
+    """
+    info = torch.finfo(dtype)
+    scale = 0.5 * (math.log(info.max) - math.log(max(k, 1)) - 1.0)
+    floor = 0.5 * math.log(info.tiny)
+    return scale, floor, max(k, 1) * math.exp(floor + scale) / info.eps
+
+
+def _scaled_kernel(log_kernel: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """Row maxima ``[r]`` and the factor ``exp(G - max + s)^T [k, r]`` (flushed below the floor), in ``dtype``."""
+    scale, floor, _ = _scales(dtype, log_kernel.shape[1])
+    row_max = log_kernel.amax(1, keepdim=True)
+    arg = log_kernel - row_max
+    arg.add_(scale)
+    flushed = arg < floor
+    scaled = arg.clamp_min_(floor).exp_().masked_fill_(flushed, 0.0).to(dtype)
+    return row_max[:, 0].to(dtype), scaled.T.contiguous()
+
+
+def _logsumexp_(values: Tensor) -> Tensor:
+    """In-place logsumexp over the last dimension (``values`` is overwritten); rows need one finite entry."""
+    top = values.amax(-1, keepdim=True)
+    return values.sub_(top).exp_().sum(-1).log_().add_(top[..., 0])
+
+
+def _log_state_kernel(metric: MetricLike, x: Tensor, train: Tensor, coef: float) -> tuple[Tensor, Tensor | None]:
+    """``coef * d_s(x, u)^2`` ``[r, U]`` for prepared points, less a per-row term returned apart (``[r, 1]`` or None).
+
+    For the Euclidean metric the row term ``coef |x|^2`` is left out of the
+    ``[r, U]`` matrix (one ``addmm`` pass) and added after the reduction over
+    ``u``, which it does not depend on.
+    """
+    if metric == "euclidean":
+        log_state = torch.addmm((coef * train.square().sum(1))[None], x, train.T, alpha=-2.0 * coef)
+        return log_state, coef * x.square().sum(1, keepdim=True)
+    return _prepared_squared_distance(metric, x, train).mul_(coef), None
+
+
+def _reward_blocks(
+    pair_input_index: Tensor, pair_reward_index: Tensor, log_counts: Tensor
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Group the ``P`` (input, reward) combinations by reward into padded blocks.
+
+    Blocks have ``L = ceil(P / K)`` slots; a reward with more combinations
+    spans several blocks, so there are at most ``2 K`` blocks and ``4 P`` slots.
+
+    Returns:
+        ``pad_input [K_b, L]`` (input of each slot), ``pad_log_count [K_b, L]``
+        (``log c``, ``-inf`` in padding slots) and ``block_reward [K_b]``, or
+        ``None`` when block ``k`` is reward ``k``.
+    """
+    P, K = pair_reward_index.shape[0], int(pair_reward_index.max()) + 1
+    slots = -(-P // K)
+    order = torch.argsort(pair_reward_index, stable=True)
+    reward = pair_reward_index[order]
+    per_reward = torch.bincount(reward, minlength=K)
+    blocks_per_reward = -(-per_reward // slots)
+    first_pair = torch.cumsum(per_reward, 0) - per_reward
+    first_block = torch.cumsum(blocks_per_reward, 0) - blocks_per_reward
+    rank = torch.arange(P, device=order.device) - first_pair[reward]
+    block, slot = first_block[reward] + rank // slots, rank % slots
+    n_blocks = int(blocks_per_reward.sum())
+    pad_input = torch.zeros(n_blocks, slots, dtype=torch.long, device=order.device)
+    pad_input[block, slot] = pair_input_index[order]
+    pad_log_count = torch.full((n_blocks, slots), -math.inf, dtype=log_counts.dtype, device=order.device)
+    pad_log_count[block, slot] = log_counts[order]
+    if n_blocks == K:
+        return pad_input, pad_log_count, None
+    return pad_input, pad_log_count, torch.repeat_interleave(torch.arange(K, device=order.device), blocks_per_reward)
+
+
+def _segment_logsumexp(values: Tensor, segment: Tensor, n_segments: int) -> Tensor:
+    """``[r, n_segments]`` logsumexp of ``values [r, P]`` over columns grouped by ``segment [P]``.
+
+    Empty segments give ``-inf``.
+    """
+    index = segment.expand(values.shape[0], -1)
+    seg_max = values.new_full((values.shape[0], n_segments), -math.inf)
+    seg_max.scatter_reduce_(1, index, values, "amax")
+    total = values.new_zeros(values.shape[0], n_segments)
+    total.scatter_add_(1, index, torch.exp(values - seg_max.gather(1, index)))
+    return total.log_() + seg_max
