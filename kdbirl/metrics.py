@@ -10,10 +10,11 @@ standard set. Conventions:
   broken uniformly at random, i.e. :func:`kdbirl.planning.greedy_policy`.
   Returns of such a policy are therefore expectations over the random
   tie-breaking.
-- Values are exact: ``V^pi = (I - gamma P_pi)^{-1} R`` by
-  :func:`kdbirl.planning.policy_evaluation`. Value iteration only picks the
-  policy; the optimal return is the exact value of the optimal greedy policy,
-  so the two returns an EVD subtracts carry the same (tiny) rounding.
+- Values are ``V^pi = (I - gamma P_pi)^{-1} R`` to ``1e-10`` by
+  :func:`kdbirl.planning.policy_evaluation` (sweeps on the successor
+  structure, no dense solve). Value iteration only picks the policy; the
+  optimal return is the value of the optimal greedy policy, evaluated the
+  same way, so the two returns an EVD subtracts carry the same kind of error.
 """
 from __future__ import annotations
 
@@ -44,8 +45,6 @@ __all__ = [
 
 _DEGENERATE_RTOL = 1e-12
 """A vector counts as constant when its spread is below this times its magnitude."""
-_EVAL_ELEMENTS = 1 << 23
-"""Largest ``K * S * S`` solved in one batched policy evaluation (64 MiB of float64)."""
 
 
 # --------------------------------------------------------------------------- helpers
@@ -74,10 +73,7 @@ def _optimal_policy(model: TabularMDP, rewards: Tensor, tie_tol: float) -> Tenso
 
 def _returns(model: TabularMDP, policies: Tensor, reward: Tensor) -> Tensor:
     """``[K]`` exact returns ``rho0^T V^pi_R`` of policies ``[K, S, A]`` under one reward ``[S]``."""
-    S = model.n_states
-    chunk = max(1, _EVAL_ELEMENTS // (S * S))  # bounds the [K, S, S] systems solved at once
-    values = [policy_evaluation(model, p, reward.expand(p.shape[0], S)) for p in policies.split(chunk)]
-    return torch.cat(values) @ model.start_distribution
+    return policy_evaluation(model, policies, reward) @ model.start_distribution
 
 
 def _optimal_return(model: TabularMDP, true_reward: Tensor, tie_tol: float) -> Tensor:

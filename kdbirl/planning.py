@@ -1,5 +1,11 @@
 """Batched planning on a tabular MDP (torch): value iteration, Q values,
-greedy and Boltzmann policies, exact policy evaluation.
+greedy and Boltzmann policies, policy evaluation and policy iteration.
+
+Nothing here forms or factorises a dense ``S x S`` system: value iteration
+and policy evaluation work on the model's successor structure, ``O(S A)``
+per sweep, with stated error bounds, so they scale to large grids and are
+correct under any torch thread count (batched dense LU is not, see
+:mod:`kdbirl.threads`).
 
 Convention: state rewards ``R [K, S]`` received in the state the agent acts
 in, ``Q(s, a) = R(s) + gamma * sum_s' P(s' | s, a) V(s')``. Everything is
@@ -9,6 +15,7 @@ single gather-multiply (sparse models such as Gridworld) or one
 """
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -171,44 +178,252 @@ def boltzmann_policy(q_values: Tensor, alpha: float) -> Tensor:
 
 
 def policy_transitions(model: TabularMDP, policy: Tensor) -> Tensor:
-    """``P_pi [K, S, S]`` of policies ``[K, S, A]`` (or deterministic ``[K, S]``)."""
+    """Dense ``P_pi [K, S, S]`` of policies ``[K, S, A]`` (or deterministic ``[K, S]``).
+
+    For inspection and small models only (``K S^2`` memory); evaluation uses
+    the sparse :func:`policy_successors`.
+    """
     P = model.transitions.to(torch.float64)
-    if policy.dtype in (torch.int64, torch.int32, torch.int8):
+    if not policy.is_floating_point():
         policy = torch.nn.functional.one_hot(policy.long(), model.n_actions).to(torch.float64)
     return torch.einsum("ksa,sat->kst", policy.to(torch.float64), P)
 
 
-def policy_evaluation(model: TabularMDP, policy: Tensor, rewards: Tensor) -> Tensor:
-    """Exact values ``V^pi = (I - gamma P_pi)^{-1} R``.
+@dataclass(frozen=True)
+class PolicySuccessors:
+    """Rows of ``P_pi`` for ``K`` policies in padded sparse form."""
+
+    index: Tensor
+    """``[K, S, w]`` (or ``[1, S, w]``, shared by every policy) int64 next states."""
+    weight: Tensor
+    """``[K, S, w]`` float64 ``P_pi(s' | s)`` of those states (zero-padded); rows sum to one."""
+
+
+def _union_successors(model: TabularMDP) -> tuple[Tensor, Tensor]:
+    """Every state's successors under any action, cached on the model.
+
+    Returns:
+        ``(U [S, u], P_U [S, A, u])``: the ``u`` distinct states reachable from
+        ``s`` in one step (padded with ``s`` itself) and ``P(U[s, j] | s, a)``.
+        On Gridworld ``u = 5`` with or without slip, against ``A * k = 25``
+        padded entries of :meth:`TabularMDP.successors` with slip.
+    """
+    cached = getattr(model, "_union_successors", None)
+    if cached is not None:
+        return cached
+    index, prob = model.successors()  # [S, A, k]
+    S, A, k = index.shape
+    flat_index = torch.where(prob > 0, index, S).reshape(S, A * k)  # impossible entries sort last
+    values, order = flat_index.sort(dim=1)
+    first = torch.ones_like(values, dtype=torch.bool)
+    first[:, 1:] = values[:, 1:] != values[:, :-1]
+    slot = first.cumsum(1) - 1  # [S, A * k] position of each sorted entry in U[s]
+    u = int(torch.where(values < S, slot, -1).amax()) + 1
+    U = torch.arange(S).unsqueeze(1).repeat(1, u)
+    real = values < S
+    U[real.nonzero(as_tuple=True)[0], slot[real]] = values[real]
+    position = torch.empty_like(slot).scatter_(1, order, slot).reshape(S, A, k)
+    P_U = torch.zeros(S, A, u + 1, dtype=torch.float64)
+    P_U.scatter_add_(2, torch.where(prob > 0, position, u), prob.to(torch.float64))
+    result = (U, P_U[..., :u].contiguous())
+    object.__setattr__(model, "_union_successors", result)
+    return result
+
+
+def policy_successors(model: TabularMDP, policy: Tensor) -> PolicySuccessors:
+    """``P_pi`` of ``K`` policies on the model's successor structure, ``O(K S A)``.
+
+    On a deterministic model, deterministic policies (``[K, S]`` integer, or
+    stochastic ones with all mass on one action in every state) keep each
+    state's one successor: ``index [K, S, 1]``. Otherwise every policy mixes
+    the union of a state's successors over all actions
+    (:func:`_union_successors`), and ``index [1, S, u]`` is shared.
+
+    Args:
+        policy: ``[K, S, A]`` float or ``[K, S]`` integer.
+
+    Raises:
+        ValueError: wrong shape, actions out of range, or rows that are not distributions.
+    """
+    S, A = model.n_states, model.n_actions
+    if policy.is_floating_point():
+        if policy.ndim != 3 or policy.shape[1:] != (S, A):
+            raise ValueError(f"policy: got shape {tuple(policy.shape)}, expected [K, {S}, {A}] or [K, {S}]")
+        pi = policy.to(torch.float64)
+        if (pi < 0).any() or not torch.allclose(pi.sum(-1), torch.ones((), dtype=torch.float64), atol=1e-8):
+            raise ValueError("policy: rows must be probability distributions over the actions")
+        action = pi.argmax(-1) if bool(((pi > 0).sum(-1) == 1).all()) else None
+        mass = None if action is None else pi.gather(-1, action.unsqueeze(-1))  # [K, S, 1], one up to rounding
+    else:
+        if policy.ndim != 2 or policy.shape[1] != S:
+            raise ValueError(f"policy: got shape {tuple(policy.shape)}, expected [K, {S}, {A}] or [K, {S}]")
+        action, mass, pi = policy.long(), None, None
+        if (action < 0).any() or (action >= A).any():
+            raise ValueError(f"policy: actions must lie in [0, {A})")
+    states = torch.arange(S)
+    index, prob = model.successors()
+    if action is not None and index.shape[-1] == 1:
+        weight = prob[states, action].to(torch.float64)
+        return PolicySuccessors(index[states, action], weight if mass is None else weight * mass)
+    U, P_U = _union_successors(model)
+    if action is None:
+        return PolicySuccessors(U.unsqueeze(0), torch.einsum("ksa,sau->ksu", pi, P_U))
+    weight = P_U[states, action]
+    return PolicySuccessors(U.unsqueeze(0), weight if mass is None else weight * mass)
+
+
+_ROUNDING = 64 * torch.finfo(torch.float64).eps
+"""A sweep that changes ``V`` by less than this times ``max |V|`` has reached rounding."""
+
+
+def _evaluate_columns(gamma: float, index: Tensor, weight: Tensor, R: Tensor, V: Tensor, tol: float,
+                      max_iter: int) -> Tensor:
+    """Sweeps ``V <- R + gamma P_pi V`` until the error bound is below ``tol``.
+
+    Args:
+        index: ``[w, S]`` next states, the same for every column.
+        weight: ``[w, S, k]`` their probabilities per column.
+        R, V: ``[S, k]`` rewards and initial values (columns are rewards).
+    """
+    w, S = index.shape
+    flat = index.reshape(-1)
+    bound = float("inf")
+    for _ in range(max_iter):
+        # one gather of whole rows (the k columns of a state are contiguous), then one
+        # fused multiply-add per successor slot: several times faster than a sum over a
+        # short trailing axis
+        nxt = V.index_select(0, flat).view(w, S, -1)
+        acc = torch.mul(nxt[0], weight[0])
+        for j in range(1, w):
+            acc.addcmul_(nxt[j], weight[j])
+        V_new = torch.add(R, acc, alpha=gamma)
+        delta = V_new - V
+        V = V_new
+        # MacQueen's bounds: V^pi - V lies in gamma / (1 - gamma) [min delta, max delta] per
+        # column, so its midpoint is within half the span (never more than the sup-norm bound)
+        low, high = delta.amin(0), delta.amax(0)
+        bound = float((high - low).max()) * gamma / (2 * (1 - gamma))
+        if bound <= tol or float(delta.abs().max()) <= _ROUNDING * float(V.abs().max()):
+            return V + (low + high) * (gamma / (2 * (1 - gamma)))
+        if not math.isfinite(bound):
+            break
+    raise PlanningError(f"policy evaluation did not converge in max_iter={max_iter} sweeps "
+                        f"(error bound {bound:.3e} > tol {tol:.1e})")
+
+
+def _evaluate_paths(gamma: float, nxt: Tensor, R: Tensor, tol: float) -> Tensor:
+    """Exact values of deterministic dynamics, ``V = sum_t gamma^t R(f^t(s))``, by doubling.
+
+    With one successor per state (a deterministic policy on a deterministic
+    model) ``P_pi`` is a map ``f``; after ``n`` doublings ``acc`` holds the first
+    ``2^n`` terms of the series and ``f`` is ``f^(2^n)``, so ``log2`` of the
+    sweep count suffices. The remainder is at most ``gamma^(2^n) ||R|| / (1 - gamma)``.
+
+    Args:
+        nxt: ``[K, S]`` the successor of each state under each policy.
+        R: ``[K, S]`` rewards.
+    """
+    acc, f, g = R.clone(), nxt, gamma
+    scale = float(R.abs().max()) / (1 - gamma)
+    while g * scale > tol and g > _ROUNDING:
+        acc = torch.add(acc, acc.gather(1, f), alpha=g)
+        f = f.gather(1, f)
+        g = g * g
+    return acc
+
+
+def policy_evaluation(
+    model: TabularMDP,
+    policy: Tensor,
+    rewards: Tensor,
+    *,
+    tol: float = 1e-10,
+    max_iter: int = 100_000,
+    initial_values: Tensor | None = None,
+) -> Tensor:
+    """Values ``V^pi = (I - gamma P_pi)^{-1} R`` on the successor structure, to ``tol``.
+
+    No ``S x S`` system is formed or factorised: memory is ``O(K S w)`` with
+    ``w`` successors per state (:func:`policy_successors`), and the result
+    does not depend on torch's thread count (batched dense LU does, see
+    :mod:`kdbirl.threads`). Two routes, batched over rewards and policies:
+
+    - deterministic policies on a deterministic model (``P_pi`` is a map
+      ``f``): the series ``sum_t gamma^t R(f^t(s))`` by doubling, ``log2`` of
+      the sweep count in gathers; the remainder is below ``tol``;
+    - otherwise sweeps ``V <- R + gamma P_pi V`` (a ``gamma``-contraction in
+      the sup norm, ``O(S w)`` per sweep and reward) in column blocks that
+      fit in cache, from ``V_0 = R`` or ``initial_values``. After ``t``
+      sweeps ``V^pi - V_t`` lies between ``gamma / (1 - gamma)`` times the
+      smallest and the largest entry of ``V_t - V_{t-1}`` (MacQueen's
+      bounds, per reward); the loop stops when half that interval's width is
+      at most ``tol`` and returns its midpoint, or when a sweep changes ``V``
+      only by rounding (relative ``64 eps``). The bound shrinks at least as
+      fast as ``gamma^t``.
 
     Args:
         policy: ``[K, S, A]`` stochastic or ``[K, S]`` deterministic (or unbatched).
-        rewards: ``[K, S]`` or ``[S]`` (broadcast over the policies).
+        rewards: ``[K, S]`` or ``[S]``; a single policy or reward is broadcast.
+        tol: absolute bound on the error of every value.
+        max_iter: sweep cap; about ``log(tol (1 - gamma) / ||R||) / log(gamma)``
+            sweeps suffice (240 for ``gamma = 0.9``, ``tol = 1e-10``, ``||R|| = 1``).
+        initial_values: optional ``[K, S]`` start of the sweeps (policy
+            iteration passes the previous policy's values).
 
     Returns:
         ``[K, S]`` values (``[S]`` if both inputs are unbatched).
+
+    Raises:
+        PlanningError: the bound is still above ``tol`` after ``max_iter`` sweeps.
+        ValueError: bad policy, rewards or option.
     """
+    tol = check_float("tol", tol, low=0.0, low_open=True)
+    max_iter = check_int("max_iter", max_iter, minimum=1)
     single = policy.ndim == (2 if policy.is_floating_point() else 1)
-    pol = policy[None] if single else policy
+    succ = policy_successors(model, policy[None] if single else policy)
     R = check_reward("rewards", rewards, model.n_states)
-    P_pi = policy_transitions(model, pol)
-    K, S = P_pi.shape[0], model.n_states
-    eye = torch.eye(S, dtype=torch.float64).expand(K, S, S)
-    R = R.expand(K, S) if R.ndim == 1 else R
-    V = torch.linalg.solve(eye - model.gamma * P_pi, R.unsqueeze(-1)).squeeze(-1)
-    return V[0] if single and rewards.ndim == 1 else V
+    single = single and R.ndim == 1
+    S, Kp = model.n_states, succ.weight.shape[0]
+    Kr = 1 if R.ndim == 1 else R.shape[0]
+    if Kp != Kr and 1 not in (Kp, Kr):
+        raise ValueError(f"rewards: got {Kr} rewards for {Kp} policies, expected as many or one of either")
+    K = max(Kp, Kr)
+    R = R.reshape(-1, S).expand(K, S)
+    if succ.index.shape[0] > 1 or succ.index.shape[-1] == 1:
+        out = _evaluate_paths(model.gamma, succ.index[..., 0].expand(K, S), R.contiguous(), tol)
+        return out[0] if single else out
+    if initial_values is None:
+        V = R
+    else:
+        V = check_reward("initial_values", initial_values, S).reshape(-1, S).expand(K, S)
+    w = succ.index.shape[-1]
+    index = succ.index[0].T  # [w, S]
+    weight = succ.weight.expand(K, S, w)
+    block = max(1, _CACHE_BYTES // (S * w * 16))  # weights and gathered values of a block of columns
+    out = torch.empty(S, K, dtype=torch.float64)
+    Rt, Vt = R.T, V.T
+    for start in range(0, K, block):
+        cols = slice(start, min(start + block, K))
+        out[:, cols] = _evaluate_columns(model.gamma, index, weight[cols].permute(2, 1, 0).contiguous(),
+                                         Rt[:, cols].contiguous(), Vt[:, cols].contiguous(), tol, max_iter)
+    return out[:, 0] if single else out.T.contiguous()
 
 
-def policy_q_values(model: TabularMDP, policy: Tensor, rewards: Tensor) -> Tensor:
-    """``Q^pi [K, S, A]`` by exact policy evaluation then one backup."""
+def policy_q_values(model: TabularMDP, policy: Tensor, rewards: Tensor, *, tol: float = 1e-10) -> Tensor:
+    """``Q^pi [K, S, A]`` by :func:`policy_evaluation` (to ``tol``) then one backup."""
     R = check_reward("rewards", rewards, model.n_states)
-    V = policy_evaluation(model, policy, R)
-    return q_from_values(model, R.reshape(-1, model.n_states), V.reshape(-1, model.n_states))
+    V = policy_evaluation(model, policy, R, tol=tol)
+    return q_from_values(model, R.reshape(-1, model.n_states).expand(V.reshape(-1, model.n_states).shape),
+                         V.reshape(-1, model.n_states))
 
 
-def expected_return(model: TabularMDP, policy: Tensor, rewards: Tensor) -> Tensor:
-    """``rho0^T V^pi_R``: ``[K]`` (or a scalar)."""
-    return policy_evaluation(model, policy, rewards) @ model.start_distribution
+def expected_return(model: TabularMDP, policy: Tensor, rewards: Tensor, *, tol: float = 1e-10) -> Tensor:
+    """``rho0^T V^pi_R``: ``[K]`` (or a scalar), within ``tol``."""
+    return policy_evaluation(model, policy, rewards, tol=tol) @ model.start_distribution
+
+
+_PI_EVALUATION_TOL = 1e-12
+"""Error of policy iteration's evaluations: far below any greediness tolerance in use."""
 
 
 @dataclass(frozen=True)
@@ -233,11 +448,13 @@ def policy_iteration(
     tol: float = 1e-10,
     max_iter: int = 1000,
 ) -> PolicyIterationResult:
-    """Howard's policy iteration: evaluate exactly, improve greedily, until stable.
+    """Howard's policy iteration: evaluate, improve greedily, until stable.
 
-    A state switches action only if its current action is more than ``tol``
-    below the best, so ties never cycle and the returned policy is greedy for
-    its own values within ``tol``; then ``||V* - V^pi|| <= tol / (1 - gamma)``.
+    Each evaluation is :func:`policy_evaluation` to ``1e-12``, warm-started
+    from the previous policy's values. A state switches action only if its
+    current action is more than ``tol`` below the best, so ties never cycle
+    and the returned policy is greedy for its own values within ``tol`` (up
+    to the evaluation error); then ``||V* - V^pi|| <= tol / (1 - gamma)``.
 
     Args:
         model: the tabular model.
@@ -261,8 +478,9 @@ def policy_iteration(
         pi = torch.as_tensor(initial_policy).long().reshape(-1, model.n_states).expand(R.shape).clone()
         if (pi < 0).any() or (pi >= model.n_actions).any():
             raise ValueError(f"initial_policy: actions must lie in [0, {model.n_actions})")
+    V = None
     for it in range(1, max_iter + 1):
-        V = policy_evaluation(model, pi, R)
+        V = policy_evaluation(model, pi, R, tol=_PI_EVALUATION_TOL, initial_values=V)
         Q = q_from_values(model, R, V)
         stable = Q.gather(-1, pi[..., None]).squeeze(-1) >= Q.amax(-1) - tol
         if stable.all():

@@ -3,7 +3,8 @@ import torch
 
 from kdbirl.envs import gridworld_model
 from kdbirl.planning import (
-    PlanningError, boltzmann_policy, greedy_policy, optimal_action_mask, policy_evaluation, value_iteration,
+    PlanningError, _union_successors, boltzmann_policy, expected_return, greedy_policy, optimal_action_mask,
+    policy_evaluation, policy_q_values, policy_transitions, value_iteration,
 )
 
 
@@ -62,3 +63,86 @@ def test_non_convergence_is_reported():
 def test_reward_of_wrong_length_raises():
     with pytest.raises(ValueError, match="rewards"):
         value_iteration(gridworld_model(3), torch.ones(10, dtype=torch.float64))
+
+
+def _dense_values(model, policy, R):
+    """Reference ``(I - gamma P_pi)^{-1} R``, one unbatched float64 solve per policy."""
+    P = policy_transitions(model, policy)
+    eye = torch.eye(model.n_states, dtype=torch.float64)
+    return torch.stack([torch.linalg.solve(eye - model.gamma * P[k], R[k]) for k in range(P.shape[0])])
+
+
+@pytest.mark.parametrize("size,slip,gamma", [(4, 0.0, 0.9), (5, 0.1, 0.9), (4, 0.3, 0.95), (3, 1.0, 0.5)])
+def test_policy_evaluation_equals_dense_reference(size, slip, gamma):
+    model = gridworld_model(size, slip=slip, gamma=gamma)
+    S = model.n_states
+    R = torch.randn(6, S, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    q = value_iteration(model, R).q_values
+    policies = {
+        "greedy (ties kept)": greedy_policy(q),
+        "boltzmann": boltzmann_policy(q, 2.0),
+        "deterministic": q.argmax(-1),
+        "one-hot float": torch.nn.functional.one_hot(q.argmax(-1), model.n_actions).to(torch.float64),
+    }
+    for name, pi in policies.items():
+        V = policy_evaluation(model, pi, R)
+        assert (V - _dense_values(model, pi, R)).abs().max() < 1e-8, name
+    # a looser tolerance is honoured, and a warm start changes nothing beyond it
+    pi = policies["boltzmann"]
+    exact = _dense_values(model, pi, R)
+    assert (policy_evaluation(model, pi, R, tol=1e-4) - exact).abs().max() <= 1e-4
+    assert (policy_evaluation(model, pi, R, initial_values=exact + 1.0) - exact).abs().max() < 1e-8
+
+
+def test_policy_evaluation_broadcasts_policies_and_rewards():
+    model = gridworld_model(4, slip=0.2)
+    R = torch.randn(3, 16, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    pi = boltzmann_policy(value_iteration(model, R).q_values, 1.0)
+    one_reward = policy_evaluation(model, pi, R[0])
+    assert one_reward.shape == (3, 16)
+    torch.testing.assert_close(one_reward, _dense_values(model, pi, R[0].expand(3, 16)), atol=1e-8, rtol=0)
+    one_policy = policy_evaluation(model, pi[1], R)
+    torch.testing.assert_close(one_policy, _dense_values(model, pi[1:2].expand(3, 16, 5), R), atol=1e-8, rtol=0)
+    assert policy_evaluation(model, pi[1], R[1]).shape == (16,)
+    q = policy_q_values(model, pi, R)
+    assert q.shape == (3, 16, 5)
+    torch.testing.assert_close((pi * q).sum(-1), _dense_values(model, pi, R), atol=1e-8, rtol=0)
+    torch.testing.assert_close(expected_return(model, pi, R), _dense_values(model, pi, R) @ model.start_distribution,
+                               atol=1e-8, rtol=0)
+
+
+def test_union_successors_rebuild_the_transitions():
+    model = gridworld_model(4, slip=0.3)
+    U, P_U = _union_successors(model)
+    assert U.shape == (16, 5)  # a state and its four neighbours, with or without slip
+    rebuilt = torch.zeros(16, 5, 16, dtype=torch.float64).scatter_add_(2, U[:, None, :].expand(16, 5, 5), P_U)
+    torch.testing.assert_close(rebuilt, model.transitions, atol=1e-15, rtol=0)
+
+
+def test_policy_evaluation_reports_non_convergence_and_bad_input():
+    model = gridworld_model(4, slip=0.1, gamma=0.99)
+    pi = torch.full((16, 5), 0.2, dtype=torch.float64)
+    R = torch.randn(16, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    with pytest.raises(PlanningError, match="max_iter=3"):
+        policy_evaluation(model, pi, R, max_iter=3)
+    with pytest.raises(ValueError, match="tol"):
+        policy_evaluation(model, pi, R, tol=0.0)
+    with pytest.raises(ValueError, match="policy: got shape"):
+        policy_evaluation(model, pi[:, :4], R)
+    with pytest.raises(ValueError, match="policy: actions"):
+        policy_evaluation(model, torch.full((16,), 7), R)
+    with pytest.raises(ValueError, match="rewards: got 3 rewards for 2 policies"):
+        policy_evaluation(model, pi.expand(2, 16, 5), R.expand(3, 16))
+
+
+def test_policy_evaluation_scales_without_dense_systems():
+    # S = 4096: a dense [S, S] float64 system alone would take 128 MiB per policy
+    model = gridworld_model(64, slip=0.1)
+    R = torch.randn(2, model.n_states, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+    pi = torch.full((model.n_states, 5), 0.2, dtype=torch.float64)
+    V = policy_evaluation(model, pi, R)
+    # Bellman residual of the returned values, computed on the sparse successors
+    U, P_U = _union_successors(model)
+    P_pi = torch.einsum("sa,sau->su", pi, P_U)
+    bellman = R + model.gamma * (P_pi * V[:, U]).sum(-1)
+    assert (bellman - V).abs().max() < 1e-9
