@@ -134,14 +134,16 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
     }
     for key, post in posteriors.items():
         ref = reference if reference is not None and post is not reference else None
+        t2 = time.perf_counter()
         m = metrics.summarize(model, reward, post, true_params=true_params if family.basis is not None else None,
                               reference=ref)
+        metrics_s = time.perf_counter() - t2
         t = post.timings
         rec: dict[str, Any] = {
             "method": post.method,
             "metrics": m,
             "runtime_s": {"data": t.get("data", 0.0), "fit": t.get("fit", 0.0), "sample": t.get("sample", 0.0),
-                          "total": totals[key]},
+                          "total": totals[key], "metrics": metrics_s},
             "posterior_mean_reward": post.mean_reward.tolist(),
             "posterior_std_reward": post.std_reward.tolist(),
             "diagnostics": _scalars(post.diagnostics),

@@ -31,6 +31,7 @@ from kdbirl.planning import (
     greedy_policy,
     optimal_action_mask,
     policy_evaluation,
+    policy_iteration,
     policy_q_values,
     value_iteration,
 )
@@ -66,14 +67,55 @@ def _probabilities(name: str, weights: Any, n: int) -> Tensor:
     return w / w.sum()
 
 
-def _optimal_policy(model: TabularMDP, rewards: Tensor, tie_tol: float) -> Tensor:
+def _optimal_q(model: TabularMDP, rewards: Tensor, initial_policy: Tensor | None = None) -> Tensor:
+    """``[K, S, A]`` optimal action values of rewards ``[K, S]``.
+
+    On a deterministic model, policy iteration (each evaluation a doubling of
+    the policy's successor map, ``O(S log T)`` per reward; a few improvements
+    from a warm start) is much cheaper than the ~220 value-iteration sweeps at
+    ``gamma = 0.9``; otherwise value iteration. Both give ``Q*`` to about
+    ``1e-9``, well inside the tie tolerance.
+    """
+    if model.successors()[0].shape[-1] == 1:
+        return policy_iteration(model, rewards, initial_policy=initial_policy, tol=_PI_TOL).q_values
+    return value_iteration(model, rewards).q_values
+
+
+_PI_TOL = 1e-10
+"""Policy iteration's switching tolerance here (the greedy policy is optimal to ``1e-9``)."""
+
+
+def _optimal_policy(model: TabularMDP, rewards: Tensor, tie_tol: float,
+                    initial_policy: Tensor | None = None) -> Tensor:
     """``[K, S, A]`` uniform-over-ties greedy policies of rewards ``[K, S]``."""
-    return greedy_policy(value_iteration(model, rewards).q_values, tol=tie_tol)
+    return greedy_policy(_optimal_q(model, rewards, initial_policy), tol=tie_tol)
+
+
+def _deterministic_equivalent(model: TabularMDP, policies: Tensor) -> Tensor | None:
+    """``[K, S]`` deterministic policies with the same ``P_pi`` as ``policies [K, S, A]``, or ``None``.
+
+    On a deterministic model a policy that mixes only actions leading to the
+    same next state (Gridworld's ``stay`` and a move into a wall tie in every
+    edge state) moves like the deterministic policy taking any one of them,
+    which :func:`policy_evaluation` solves by doubling instead of sweeps.
+    """
+    index = model.successors()[0]
+    if index.shape[-1] != 1:
+        return None
+    nxt = index[..., 0]  # [S, A]
+    used = policies > 0
+    big = torch.iinfo(torch.long).max
+    lo = torch.where(used, nxt, big).amin(-1)
+    hi = torch.where(used, nxt, -1).amax(-1)
+    if not bool((lo == hi).all()):
+        return None
+    return used.to(torch.int8).argmax(-1)
 
 
 def _returns(model: TabularMDP, policies: Tensor, reward: Tensor) -> Tensor:
     """``[K]`` exact returns ``rho0^T V^pi_R`` of policies ``[K, S, A]`` under one reward ``[S]``."""
-    return policy_evaluation(model, policies, reward) @ model.start_distribution
+    det = _deterministic_equivalent(model, policies)
+    return policy_evaluation(model, policies if det is None else det, reward) @ model.start_distribution
 
 
 def _optimal_return(model: TabularMDP, true_reward: Tensor, tie_tol: float) -> Tensor:
@@ -215,7 +257,14 @@ def posterior_evd(
         w = torch.full((N,), 1.0 / N, dtype=torch.float64) if weights is None else _probabilities("weights", weights, N)
         keep, w_keep = _evd_subsample(w, max_samples)
         rows = samples[keep]
-    per_sample = evd(model, true_reward, rows, tie_tol=tie_tol)
+    r_true = _state_reward("true_reward", true_reward, model)
+    # policy iteration (deterministic models) starts every sample from the greedy policy of
+    # the samples' mean: a concentrated posterior's samples mostly share it
+    mean_reward = (w_keep / w_keep.sum()) @ rows
+    start = deterministic_greedy(_optimal_q(model, mean_reward[None]), tol=tie_tol)
+    best = _optimal_return(model, r_true, tie_tol)
+    achieved = _returns(model, _optimal_policy(model, rows, tie_tol, initial_policy=start), r_true)
+    per_sample = (best - achieved).clamp_min(0.0)
     return float(w_keep @ per_sample / w_keep.sum())
 
 
@@ -288,7 +337,7 @@ def action_loss(
     r_hat = r_hat.reshape(-1, model.n_states)
     q_true = policy_q_values(model, _optimal_policy(model, r_true[None], tol), r_true)[0]
     optimal = optimal_action_mask(q_true, tol=tol)  # [S, A]
-    chosen = deterministic_greedy(value_iteration(model, r_hat).q_values, tol=tol)  # [K, S]
+    chosen = deterministic_greedy(_optimal_q(model, r_hat), tol=tol)  # [K, S]
     states = torch.arange(model.n_states)
     wrong = ~optimal[states, chosen]
     return _as_output(wrong.to(torch.float64).mean(-1), single)

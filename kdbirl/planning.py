@@ -478,14 +478,23 @@ def policy_iteration(
         pi = torch.as_tensor(initial_policy).long().reshape(-1, model.n_states).expand(R.shape).clone()
         if (pi < 0).any() or (pi >= model.n_actions).any():
             raise ValueError(f"initial_policy: actions must lie in [0, {model.n_actions})")
-    V = None
+    # rewards whose policy is stable leave the batch: a posterior's samples mostly converge in
+    # a step or two from a shared warm start, and only the last few need the later evaluations
+    K, S = R.shape
+    V, Q = torch.empty(K, S, dtype=torch.float64), torch.empty(K, S, model.n_actions, dtype=torch.float64)
+    active, V_active = torch.arange(K), None
     for it in range(1, max_iter + 1):
-        V = policy_evaluation(model, pi, R, tol=_PI_EVALUATION_TOL, initial_values=V)
-        Q = q_from_values(model, R, V)
-        stable = Q.gather(-1, pi[..., None]).squeeze(-1) >= Q.amax(-1) - tol
-        if stable.all():
+        R_a, pi_a = R[active], pi[active]
+        V_a = policy_evaluation(model, pi_a, R_a, tol=_PI_EVALUATION_TOL, initial_values=V_active)
+        Q_a = q_from_values(model, R_a, V_a)
+        stable = Q_a.gather(-1, pi_a[..., None]).squeeze(-1) >= Q_a.amax(-1) - tol
+        done = stable.all(-1)
+        V[active[done]], Q[active[done]] = V_a[done], Q_a[done]
+        if bool(done.all()):
             break
-        pi = torch.where(stable, pi, Q.argmax(-1))
+        todo = ~done
+        pi[active[todo]] = torch.where(stable[todo], pi_a[todo], Q_a[todo].argmax(-1))
+        active, V_active = active[todo], V_a[todo]
     else:
         raise PlanningError(f"policy iteration did not stabilise in max_iter={max_iter} evaluations")
     if single:

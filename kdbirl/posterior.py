@@ -19,6 +19,7 @@ closed form (AVRIL's Gaussian), in which case it passes them in.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -34,9 +35,16 @@ _BLOCK_ELEMENTS = 1 << 22
 """Reward values materialised at once by the lazy summaries (32 MiB of float64)."""
 
 
-def _weighted_quantile(x: Tensor, w: Tensor, q: float) -> Tensor:
+def _weighted_quantile(x: Tensor, w: Tensor | None, q: float) -> Tensor:
     """Column-wise quantile of ``x [N, S]`` under weights ``w [N]`` (sum one): the
-    smallest sample whose cumulative weight reaches ``q``."""
+    smallest sample whose cumulative weight reaches ``q``.
+
+    ``w = None`` means equal weights: the ``ceil(q N)``-th smallest sample (up
+    to a ``1e-9`` slack for rounding in ``q N``), found by selection, not a sort.
+    """
+    if w is None:
+        k = min(x.shape[0], max(1, math.ceil(q * x.shape[0] - 1e-9)))
+        return torch.kthvalue(x.T.contiguous(), k, dim=-1).values
     xs, order = torch.sort(x.T.contiguous(), dim=-1)  # [S, N]: sorting contiguous rows is the fast layout
     cw = torch.cumsum(w[order], dim=-1)
     idx = (cw < q).sum(-1).clamp(max=x.shape[0] - 1)
@@ -192,9 +200,11 @@ class Posterior:
         if self.mean_override is not None and self.std_override is not None and self.extras.get("gaussian") is not None:
             normal = torch.distributions.Normal(self.mean_override, self.std_override.clamp_min(1e-300))
             return normal.icdf(torch.tensor(lo)), normal.icdf(torch.tensor(hi))
-        w = self._w()
-        keep = torch.nonzero(w > 0).squeeze(-1)
-        w = w[keep]
+        if self.weights is None:
+            keep, w = torch.arange(self.n_samples), None
+        else:
+            keep = torch.nonzero(self.weights > 0).squeeze(-1)
+            w = self.weights[keep]
         lower, upper = [], []
         for states in self.state_blocks(keep.shape[0]):
             R = self.reward_columns(states, keep)

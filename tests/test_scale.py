@@ -67,3 +67,31 @@ def test_sizing_rule_gives_paper_values_at_paper_sizes_and_grows_with_states():
     boltz = training_set_size(rbf, model, reward_bandwidth=0.03, state_bandwidth=0.03, metric="cosine",
                               agent="boltzmann")
     assert boltz.training_pairs == pytest.approx(5 * four.training_pairs, rel=1e-3)
+
+
+def _dense_return(model, policy, reward):
+    """rho0^T (I - gamma P_pi)^-1 R by one unbatched dense solve (the reference)."""
+    P_pi = torch.einsum("sa,sat->st", policy, model.transitions)
+    V = torch.linalg.solve(torch.eye(model.n_states, dtype=torch.float64) - model.gamma * P_pi, reward)
+    return float(model.start_distribution @ V)
+
+
+@pytest.mark.parametrize("size, slip", [(3, 0.0), (5, 0.0), (4, 0.2)])
+def test_iterative_evd_equals_dense_evd(size, slip):
+    from kdbirl.planning import greedy_policy, value_iteration
+
+    model = gridworld_model(size, slip=slip)
+    gen = torch.Generator().manual_seed(size)
+    truth = torch.rand(model.n_states, generator=gen, dtype=torch.float64)
+    estimates = torch.rand(6, model.n_states, generator=gen, dtype=torch.float64)
+    estimates[0] = truth  # EVD 0
+    estimates[1] = 0.0  # constant: the uniform policy
+    best = _dense_return(model, greedy_policy(value_iteration(model, truth).q_values), truth)
+    dense = torch.tensor([best - _dense_return(model, greedy_policy(value_iteration(model, r).q_values), truth)
+                          for r in estimates], dtype=torch.float64).clamp_min(0.0)
+    iterative = metrics.evd(model, truth, estimates)
+    torch.testing.assert_close(iterative, dense, rtol=0, atol=1e-8)
+    assert metrics.posterior_evd(model, truth, estimates) == pytest.approx(float(dense.mean()), abs=1e-8)
+    uniform = torch.full((model.n_states, model.n_actions), 1 / model.n_actions, dtype=torch.float64)
+    gap = best - _dense_return(model, uniform, truth)
+    torch.testing.assert_close(metrics.normalized_evd(model, truth, estimates), dense / gap, rtol=0, atol=1e-8)
