@@ -1,0 +1,245 @@
+"""ChEES-HMC: many HMC chains in lockstep, tuned from the population (METHODS.md section 11).
+
+Hoffman, Radul and Sountsov, "An Adaptive-MCMC Scheme for Setting Trajectory
+Lengths in Hamiltonian Monte Carlo" (AISTATS 2021). C chains are one
+``[C, d]`` tensor in the prior's unconstrained space and share one step size
+``eps`` and one trajectory length ``T``. Iteration ``t`` draws one jitter
+``u_t`` from the Halton sequence, shared by every chain, and runs
+``ceil(u_t T / eps)`` leapfrog steps: one batched log-density-and-gradient call
+per step for all chains.
+
+Warm-up (then frozen):
+
+- ``eps``: dual averaging on the harmonic mean of the chains' acceptance
+  probabilities, divergent chains left out, toward ``target_accept``
+  (0.651 by default, the optimum of Beskos et al. 2013);
+- ``T``: Adam (no momentum, ``beta_2 = 0.95``, as TFP) ascending the ChEES
+  criterion ``E[(|x' - E x'|^2 - |x - E x|^2)^2] / 4`` in ``log T``; the
+  per-chain gradient estimate is
+  ``u_t T (|x'_c|^2 - |x_c|^2) <x'_c, v'>`` with ``x_c`` and ``x'_c`` centred
+  across chains (the proposal mean weighted by acceptance), norms in the
+  metric of the mass matrix and ``v'`` the end-of-trajectory velocity, averaged
+  with acceptance weights over non-divergent chains. Each update is clipped
+  to ``+-0.35`` in ``log T``, and ``T`` is used clipped to ``[eps, max_leapfrog_steps eps]``;
+  the value frozen for sampling is a moving average of ``log T``
+  (BlackJAX's scheme);
+- the diagonal mass: the variance of the positions pooled over chains and
+  iterations of the windows ending at 25%, 50% and 75% of warm-up (the dual
+  averaging restarts after each change).
+
+A non-finite energy (e.g. a trajectory leaving the likelihood's domain) is a
+divergence with acceptance 0.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+from torch.distributions import Distribution
+from tqdm.auto import tqdm
+
+from kdbirl._validate import as_tensor, check_float, check_int, check_seed
+from kdbirl.inference import InferenceResult
+from kdbirl.samplers.base import LogDensity, UnconstrainedTarget, halton
+from kdbirl.samplers.summary import chain_summary
+from kdbirl.samplers.hmc import ChainState, DualAveraging, Transition, harmonic_mean_acceptance, hmc_step
+
+TARGET_ACCEPT = 0.651
+LOG_UPDATE_CLIP = 0.35
+"""Largest change of ``log T`` in one Adam step (TFP's and BlackJAX's value, about ``log(2) / 2``)."""
+MASS_WINDOWS = (0.25, 0.5, 0.75)
+"""Fractions of warm-up at which the diagonal mass is re-estimated."""
+
+
+@dataclass
+class _TrajectoryLength:
+    """Adam without momentum on ``log T``, ascending the ChEES gradient estimate."""
+
+    log_length: float
+    learning_rate: float
+    beta_2: float = 0.95
+    decay: float = 0.5
+
+    def __post_init__(self) -> None:
+        self.v, self.t, self.log_bar = 0.0, 0, self.log_length
+
+    def update(self, gradient: float) -> None:
+        self.t += 1
+        self.v = self.beta_2 * self.v + (1 - self.beta_2) * gradient**2
+        v_hat = self.v / (1 - self.beta_2**self.t)
+        step = self.learning_rate * gradient / (math.sqrt(v_hat) + 1e-8)
+        self.log_length += max(-LOG_UPDATE_CLIP, min(LOG_UPDATE_CLIP, step))
+        w = self.t ** -self.decay
+        self.log_bar = (1 - w) * self.log_bar + w * self.log_length
+
+
+def chees_gradient(start: Tensor, step: Transition, jitter: float, length: float, inverse_mass: Tensor) -> float:
+    """The ChEES gradient estimate with respect to ``log T`` (see the module docstring).
+
+    Args:
+        start: ``[C, d]`` positions before the trajectories.
+        step: the transition (proposals, end velocities, acceptance, divergences).
+        jitter, length: ``u_t`` and ``T`` of this iteration.
+        inverse_mass: ``[d]`` the diagonal ``M^{-1}`` the trajectories used.
+    """
+    ok = ~step.divergent
+    w = torch.where(ok, step.accept_prob, torch.zeros_like(step.accept_prob))
+    if float(w.sum()) <= 0.0:
+        return 0.0
+    proposal = torch.where(ok[:, None], step.proposal, torch.zeros_like(step.proposal))
+    proposal_c = proposal - (w[:, None] * proposal).sum(0) / w.sum()
+    start_c = start - start.mean(0)
+    # in the metric of the mass matrix (whitened by M^{1/2}): the norms weigh every coordinate alike, and the
+    # whitened <x', v'> is the plain <x', p'> (position and momentum are conjugate)
+    scale = inverse_mass.rsqrt()
+    change = (proposal_c * scale).square().sum(-1) - (start_c * scale).square().sum(-1)
+    per_chain = jitter * length * change * (proposal_c * step.velocity / inverse_mass).sum(-1)
+    return float((w * per_chain.nan_to_num(0.0)).sum() / w.sum())
+
+
+def sample_chees(
+    log_density: LogDensity,
+    prior: Distribution,
+    *,
+    num_chains: int = 64,
+    num_samples: int = 250,
+    warmup_steps: int = 250,
+    target_accept: float = TARGET_ACCEPT,
+    initial_step_size: float = 0.1,
+    learning_rate: float = 0.05,
+    max_leapfrog_steps: int = 1000,
+    init_radius: float = 2.0,
+    initial_positions: Tensor | None = None,
+    num_superchains: int = 4,
+    seed: int = 0,
+    show_progress: bool = True,
+) -> InferenceResult:
+    """Sample ``prior(theta) exp(log_density(theta))`` with ChEES-HMC.
+
+    Args:
+        log_density: ``theta [B, d] -> [B]``, differentiable.
+        prior: torch distribution over ``[d]`` (its support sets the unconstrained space).
+        num_chains: ``C >= 2`` chains, moved as one batch.
+        num_samples: draws per chain kept after warm-up.
+        warmup_steps: adaptation iterations (step size, trajectory length, mass), then frozen.
+        target_accept: the harmonic-mean acceptance the step size is tuned to, in ``(0, 1)``.
+        initial_step_size: where dual averaging starts.
+        learning_rate: Adam's rate on ``log T``.
+        max_leapfrog_steps: ``T`` is clipped to at most this many steps.
+        init_radius: chains start uniformly in ``(-r, r)^d`` in unconstrained
+            space (Pyro's default start for ``r = 2``), unless
+        initial_positions: ``[C, d]`` constrained starting points are given.
+        num_superchains: groups of consecutive chains for nested R-hat (must divide ``C``).
+        seed: seeds the start, momenta, Metropolis tests (same seed, same samples).
+        show_progress: a tqdm bar over iterations.
+
+    Returns:
+        :class:`~kdbirl.inference.InferenceResult` with ``samples [C, num_samples, d]``
+        (constrained) and diagnostics: split R-hat, bulk and tail ESS per
+        coordinate, nested R-hat, acceptance, the frozen step size and
+        trajectory length, divergences, gradient evaluations.
+
+    Raises:
+        ValueError: naming the argument, for fewer than 2 chains, a
+            ``target_accept`` outside ``(0, 1)``, or a ``log_density`` that
+            returns the wrong shape or NaN at the start.
+    """
+    num_chains = check_int("num_chains", num_chains, minimum=2)
+    num_samples = check_int("num_samples", num_samples, minimum=1)
+    warmup_steps = check_int("warmup_steps", warmup_steps, minimum=0)
+    check_float("target_accept", target_accept, low=0.0, high=1.0, low_open=True, high_open=True)
+    check_float("initial_step_size", initial_step_size, low=0.0, low_open=True)
+    check_float("learning_rate", learning_rate, low=0.0, low_open=True)
+    max_leapfrog_steps = check_int("max_leapfrog_steps", max_leapfrog_steps, minimum=1)
+    check_float("init_radius", init_radius, low=0.0, low_open=True)
+    num_superchains = check_int("num_superchains", num_superchains, minimum=1)
+    if num_chains % num_superchains:
+        raise ValueError(f"num_superchains: got {num_superchains}, expected a divisor of num_chains = {num_chains}")
+    generator = torch.Generator().manual_seed(check_seed("seed", seed))
+    target = UnconstrainedTarget(log_density, prior)
+    start = _start(target, num_chains, init_radius, initial_positions, generator)
+    target.check_start(start)
+
+    def grad_log_density(u: Tensor) -> tuple[Tensor, Tensor]:
+        ev = target.evaluate(u, grad=True)
+        return ev.log_target(), ev.grad_log_target()
+
+    state = ChainState(start, *grad_log_density(start))
+    inverse_mass = torch.ones(target.dim, dtype=target.dtype)
+    averaging = DualAveraging(initial_step_size, target_accept)
+    length = _TrajectoryLength(math.log(initial_step_size), learning_rate)
+    windows = {max(1, int(f * warmup_steps)) for f in MASS_WINDOWS} if warmup_steps >= 20 else set()
+    window: list[Tensor] = []
+    draws = torch.empty(num_chains, num_samples, target.dim, dtype=target.dtype)
+    stats = {"accept": 0.0, "divergences": 0, "warmup_divergences": 0, "leapfrog": 0}
+    t0 = time.perf_counter()
+    bar = tqdm(range(warmup_steps + num_samples), desc="ChEES-HMC", disable=not show_progress)
+    for it in bar:
+        warm = it < warmup_steps
+        eps = averaging.step_size if warm else averaging.final
+        # T is used clipped to [eps, max_leapfrog_steps eps]; the clip never feeds back into Adam's state, so
+        # the restart of dual averaging (a 10x step size for a few iterations) cannot drag T up
+        trajectory = min(max(math.exp(length.log_length if warm else length.log_bar), eps), max_leapfrog_steps * eps)
+        jitter = halton(it + 1)
+        n_steps = min(max(1, math.ceil(jitter * trajectory / eps)), max_leapfrog_steps)
+        step = hmc_step(grad_log_density, state, step_size=eps, num_steps=n_steps, inverse_mass=inverse_mass,
+                        generator=generator)
+        stats["leapfrog"] += n_steps
+        if warm:
+            averaging.update(harmonic_mean_acceptance(step.accept_prob, step.divergent))
+            length.update(chees_gradient(state.position, step, jitter, trajectory, inverse_mass))
+            stats["warmup_divergences"] += int(step.divergent.sum())
+            window.append(step.state.position)
+            if it + 1 in windows:
+                inverse_mass = _pooled_variance(torch.stack(window))
+                window = []
+                averaging.restart(averaging.step_size)
+        else:
+            draws[:, it - warmup_steps] = step.state.position
+            stats["accept"] += float(step.accept_prob.mean())
+            stats["divergences"] += int(step.divergent.sum())
+        state = step.state
+        if it % 20 == 0:
+            bar.set_postfix(eps=f"{eps:.3g}", steps=n_steps, accept=f"{float(step.accept_prob.mean()):.2f}")
+    bar.close()
+    seconds = time.perf_counter() - t0
+    samples = target.constrain(draws)
+    diagnostics: dict[str, Any] = chain_summary(samples, num_superchains=num_superchains)
+    gradients = stats["leapfrog"] * num_chains
+    diagnostics.update(
+        sampler="chees", num_chains=num_chains, num_samples=num_samples, warmup_steps=warmup_steps,
+        acceptance_rate=stats["accept"] / num_samples, step_size=averaging.final,
+        trajectory_length=min(max(math.exp(length.log_bar), averaging.final), max_leapfrog_steps * averaging.final),
+        inverse_mass=inverse_mass.tolist(),
+        divergences=stats["divergences"], warmup_divergences=stats["warmup_divergences"],
+        leapfrog_steps=stats["leapfrog"], batched_calls=target.evaluations, gradient_evaluations=gradients,
+        gradients_per_sample=gradients / (num_chains * (num_samples + warmup_steps)),
+        seconds_per_gradient=seconds / max(gradients, 1), ess_per_second=diagnostics["ess_min"] / seconds,
+    )
+    return InferenceResult(samples, diagnostics, seconds)
+
+
+def _start(target: UnconstrainedTarget, num_chains: int, radius: float, initial: Tensor | None,
+           generator: torch.Generator) -> Tensor:
+    """``[C, d]`` unconstrained starting points."""
+    if initial is None:
+        return (2 * torch.rand(num_chains, target.dim, dtype=target.dtype, generator=generator) - 1) * radius
+    theta = as_tensor("initial_positions", initial, dtype=target.dtype, ndim=2)
+    if theta.shape != (num_chains, target.dim):
+        raise ValueError(f"initial_positions: got shape {tuple(theta.shape)}, expected ({num_chains}, {target.dim})")
+    return target.unconstrain(theta)
+
+
+def _pooled_variance(positions: Tensor) -> Tensor:
+    """``[d]`` variance of ``positions [T, C, d]`` over iterations and chains, shrunk as Stan does."""
+    flat = positions.reshape(-1, positions.shape[-1])
+    n = flat.shape[0]
+    var = flat.var(0, correction=1) if n > 1 else torch.ones(flat.shape[-1], dtype=flat.dtype)
+    return (n / (n + 5.0)) * var + 1e-3 * (5.0 / (n + 5.0))
+
+
+__all__ = ["TARGET_ACCEPT", "chees_gradient", "sample_chees"]
