@@ -481,6 +481,18 @@ class GridPosterior:
     def std(self) -> Tensor:
         return (self.probs @ (self.points - self.mean).pow(2)).sqrt()
 
+    @property
+    def log_evidence(self) -> float:
+        """``log int prior(theta) L(theta) d theta`` by the same trapezoid rule as :attr:`probs`."""
+        ends = []
+        for axis in self.axes:
+            w = torch.zeros(len(axis), dtype=torch.float64)
+            w[[0, -1]] = math.log(0.5)
+            ends.append(w)
+        log_trapezoid = sum(torch.meshgrid(*ends, indexing="ij")).reshape(-1)
+        log_cell = sum(math.log(float(a[1] - a[0])) for a in self.axes)
+        return float(torch.logsumexp(self.log_density + log_trapezoid, 0)) + log_cell
+
     def grid(self) -> Tensor:
         """Masses shaped like the grid ``[n_1, ..., n_d]``."""
         return self.probs.reshape([len(a) for a in self.axes])

@@ -1,7 +1,7 @@
 """The KD-BIRL pipeline: environment and reward family in, ``Posterior`` out.
 
     training set (agents optimal for K prior draws)  ->  CKDELikelihood
-        ->  NUTS | HMC | SVI | exact grid  ->  Posterior
+        ->  NUTS | HMC | SVI | exact grid | ChEES-HMC | tempered SMC  ->  Posterior
 
 The likelihood needs no planning once fitted; the only MDP solves are the
 ``K`` batched ones that build the training set.
@@ -42,6 +42,7 @@ from kdbirl.likelihood import CKDELikelihood
 from kdbirl.methods import Method, MethodSettings, Problem
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import RewardFamily
+from kdbirl.samplers import sample_chees, sample_smc
 
 Bandwidth = Union[pydantic.PositiveFloat, Literal["silverman", "scott"]]
 
@@ -52,6 +53,19 @@ FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 """Per reward family: the training-set size and ``h'`` used where none is given
 (see the module docstring for why the nonparametric family differs)."""
+
+
+INFERENCE_DEFAULTS: dict[str, dict[str, Any]] = {
+    "nuts": {"num_samples": 1000, "warmup_steps": 500, "num_chains": 1, "target_accept_prob": 0.8},
+    "hmc": {"num_samples": 1000, "warmup_steps": 500, "num_chains": 1, "target_accept_prob": 0.8},
+    "chees": {"num_samples": 200, "warmup_steps": 200, "num_chains": 64, "target_accept_prob": 0.651},
+    "svi": {"num_samples": 1000},
+    "smc": {"num_samples": 1000},
+    "grid": {},
+}
+"""Per inference route: the sampler settings used where none is given. Samples
+and warm-up are per chain; for SMC ``num_samples`` is the number of particles.
+ChEES runs many short chains in one batch (``docs/bench_inference.md``)."""
 
 
 def family_default(family: RewardFamily, key: str) -> Any:
@@ -65,7 +79,9 @@ class KDBIRLSettings(MethodSettings):
     ``None`` means the reward family's default (:data:`FAMILY_DEFAULTS`).
     """
 
-    inference: Literal["nuts", "hmc", "svi", "grid"] = "nuts"
+    inference: Literal["nuts", "hmc", "svi", "grid", "chees", "smc"] = "nuts"
+    """``chees`` (ChEES-HMC, many chains as one batch) and ``smc`` (adaptive
+    tempered SMC, with the log evidence) are :mod:`kdbirl.samplers`."""
     state_bandwidth: Bandwidth = 0.03
     """``h`` (variance convention), or a rule of thumb."""
     reward_bandwidth: Bandwidth | None = None
@@ -76,13 +92,22 @@ class KDBIRLSettings(MethodSettings):
     encoding: Literal["coords_move", "onehot"] = "coords_move"
     prior: Literal["uniform", "gaussian"] = "uniform"
     prior_scale: pydantic.PositiveFloat = 1.0
-    num_samples: pydantic.PositiveInt = 1000
-    warmup_steps: pydantic.NonNegativeInt = 500
-    num_chains: pydantic.PositiveInt = 1
-    """MCMC chains, run one after another (chain ``c`` seeded ``seed + c``)."""
-    target_accept_prob: float = pydantic.Field(0.8, gt=0.0, lt=1.0)
+    num_samples: pydantic.PositiveInt | None = None
+    """Draws per chain (SVI: draws; SMC: particles); ``None``: the route's default (:data:`INFERENCE_DEFAULTS`)."""
+    warmup_steps: pydantic.NonNegativeInt | None = None
+    """Warm-up iterations per chain; ``None``: the route's default."""
+    num_chains: pydantic.PositiveInt | None = None
+    """MCMC chains; NUTS/HMC run them one after another (chain ``c`` seeded
+    ``seed + c``), ChEES as one batch (at least 2). ``None``: 1 for NUTS/HMC, 64 for ChEES."""
+    target_accept_prob: float | None = pydantic.Field(None, gt=0.0, lt=1.0)
+    """NUTS/HMC: mean acceptance (0.8); ChEES: harmonic mean over chains (0.651)."""
+    smc_target_ess: float = pydantic.Field(0.5, gt=0.0, lt=1.0)
+    """SMC: the ESS fraction kept at each temperature step."""
+    smc_kernel: Literal["hmc", "rwm"] = "hmc"
+    smc_mcmc_steps: pydantic.PositiveInt = 5
+    """SMC: moves per temperature."""
     full_mass: bool = True
-    """Dense mass matrix in NUTS/HMC warm-up. The linear posterior is a thin
+    """Dense mass matrix in NUTS/HMC/ChEES warm-up. The linear posterior is a thin
     wedge along the reward direction (the cosine distance ignores scale); over
     12 sampler seeds per Figure 1 problem, dense mass gave median ESS 96 and
     95 (beta = [1, 1], [-1, 1]) against 61 and 99 for a diagonal one, and 1
@@ -103,6 +128,17 @@ class KDBIRLSettings(MethodSettings):
     svi_particles: pydantic.PositiveInt = 8
     grid_resolution: int = pydantic.Field(101, ge=2)
     memory_budget_mb: pydantic.PositiveInt = 512
+
+    @pydantic.model_validator(mode="after")
+    def _chees_needs_two_chains(self) -> KDBIRLSettings:
+        if self.inference == "chees" and self.num_chains is not None and self.num_chains < 2:
+            raise ValueError(f"num_chains: got {self.num_chains}, expected at least 2 for inference 'chees'")
+        return self
+
+    def sampler(self, key: str) -> Any:
+        """``key`` as set, or the inference route's default (:data:`INFERENCE_DEFAULTS`)."""
+        value = getattr(self, key)
+        return value if value is not None else INFERENCE_DEFAULTS[self.inference][key]
 
 
 class KDBIRL:
@@ -191,18 +227,31 @@ class KDBIRL:
                                   prior=s.prior, prior_scale=s.prior_scale)
             diagnostics = {"grid_resolution": s.grid_resolution, "grid_points": int(grid.points.shape[0])}
             return grid.points, grid.probs, 1, diagnostics, {"grid_log_density": grid.log_density}
-        model = make_model(log_likelihood, prior_distribution(self.family, s.prior, s.prior_scale))
+        prior = prior_distribution(self.family, s.prior, s.prior_scale)
+        if s.inference == "chees":
+            res = sample_chees(log_likelihood, prior, num_chains=s.sampler("num_chains"),
+                               num_samples=s.sampler("num_samples"), warmup_steps=s.sampler("warmup_steps"),
+                               target_accept=s.sampler("target_accept_prob"), dense_mass=s.full_mass, seed=seed,
+                               show_progress=show_progress)
+            return res.samples.reshape(-1, d), None, res.samples.shape[0], res.diagnostics, {}
+        if s.inference == "smc":
+            res = sample_smc(log_likelihood, prior, num_particles=s.sampler("num_samples"),
+                             target_ess=s.smc_target_ess, kernel=s.smc_kernel, num_mcmc_steps=s.smc_mcmc_steps,
+                             seed=seed, show_progress=show_progress)
+            return res.samples.reshape(-1, d), None, 1, res.diagnostics, {}
+        model = make_model(log_likelihood, prior)
         if s.inference == "svi":
             res = run_svi(model, guide=s.svi_guide, num_steps=s.svi_steps, lr=s.svi_lr,
-                          num_particles=s.svi_particles, num_samples=s.num_samples, seed=seed,
+                          num_particles=s.svi_particles, num_samples=s.sampler("num_samples"), seed=seed,
                           show_progress=show_progress)
             return res.samples.reshape(-1, d), None, 1, res.diagnostics, {}
-        res = run_mcmc(model, kernel=s.inference, num_samples=s.num_samples, warmup_steps=s.warmup_steps,
-                       num_chains=s.num_chains, target_accept_prob=s.target_accept_prob, full_mass=s.full_mass,
+        res = run_mcmc(model, kernel=s.inference, num_samples=s.sampler("num_samples"),
+                       warmup_steps=s.sampler("warmup_steps"), num_chains=s.sampler("num_chains"),
+                       target_accept_prob=s.sampler("target_accept_prob"), full_mass=s.full_mass,
                        init_strategy=s.init_strategy, step_size=s.hmc_step_size, num_steps=s.hmc_num_steps,
                        max_tree_depth=s.max_tree_depth, jit_compile=s.jit_compile, seed=seed,
                        show_progress=show_progress)
-        return res.samples.reshape(-1, d), None, s.num_chains, res.diagnostics, {}
+        return res.samples.reshape(-1, d), None, res.samples.shape[0], res.diagnostics, {}
 
 
 class KDBIRLMethod(Method):

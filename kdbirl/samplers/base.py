@@ -136,37 +136,57 @@ class UnconstrainedTarget:
     def evaluate(self, u: Tensor, *, grad: bool = False) -> Evaluation:
         """Log prior (in ``u``) and log-likelihood at ``u [B, d]``, with gradients if asked.
 
-        One call of the log-likelihood for the whole batch.
+        One call of the log-likelihood for the whole batch (and one backward pass).
         """
         finite = torch.isfinite(u).all(-1)
-        u = torch.where(finite[:, None], u, torch.zeros_like(u)).detach().requires_grad_(grad)
-        with torch.enable_grad() if grad else torch.no_grad():
-            theta = self.constrain(u)
-            log_prior = self._log_prior(u, theta)
-            log_lik = self.log_likelihood_fn(theta)
-            self.evaluations += 1
-            if log_lik.shape != finite.shape:
-                raise ValueError(f"log_density: returned shape {tuple(log_lik.shape)} for a batch of "
-                                 f"{tuple(theta.shape)}, expected {tuple(finite.shape)}")
-            log_lik = log_lik.to(self.dtype)
-            g_prior = g_lik = None
-            if grad:
-                g_prior, = torch.autograd.grad(log_prior.sum(), u, retain_graph=True)
-                g_lik, = torch.autograd.grad(log_lik.sum(), u, allow_unused=True)
-                g_lik = torch.zeros_like(u) if g_lik is None else g_lik
-        ok = finite & torch.isfinite(log_lik.detach()) & torch.isfinite(log_prior.detach())
-        minus_inf = torch.full_like(log_lik.detach(), -math.inf)
-        if grad:
-            ok = ok & torch.isfinite(g_lik).all(-1) & torch.isfinite(g_prior).all(-1)
-            g_prior = torch.where(ok[:, None], g_prior, torch.zeros_like(g_prior))
-            g_lik = torch.where(ok[:, None], g_lik, torch.zeros_like(g_lik))
-        return Evaluation(torch.where(ok, log_prior.detach(), minus_inf), torch.where(ok, log_lik.detach(), minus_inf),
-                          g_prior, g_lik)
-
-    def _log_prior(self, u: Tensor, theta: Tensor) -> Tensor:
+        u = torch.where(finite[:, None], u, torch.zeros_like(u)).detach()
         if self.box is not None:
-            return (torch.nn.functional.logsigmoid(u) + torch.nn.functional.logsigmoid(-u)).sum(-1)
-        return self.prior.log_prob(theta) + self.transform.log_abs_det_jacobian(u, theta)
+            log_prior, g_prior, log_lik, g_lik = self._evaluate_box(u, grad)
+        else:
+            log_prior, g_prior, log_lik, g_lik = self._evaluate_general(u, grad)
+        self.evaluations += 1
+        ok = finite & torch.isfinite(log_lik) & torch.isfinite(log_prior)
+        if grad:
+            ok &= torch.isfinite(g_lik).all(-1) & torch.isfinite(g_prior).all(-1)
+            g_prior = torch.where(ok[:, None], g_prior, 0.0)
+            g_lik = torch.where(ok[:, None], g_lik, 0.0)
+        return Evaluation(torch.where(ok, log_prior, -math.inf), torch.where(ok, log_lik, -math.inf), g_prior, g_lik)
+
+    def _call(self, theta: Tensor, grad: bool) -> tuple[Tensor, Tensor | None]:
+        """``log L [B]`` and its gradient with respect to ``theta [B, d]``."""
+        with torch.enable_grad() if grad else torch.no_grad():
+            theta = theta.detach().requires_grad_(grad)
+            log_lik = self.log_likelihood_fn(theta)
+            if log_lik.shape != theta.shape[:1]:
+                raise ValueError(f"log_density: returned shape {tuple(log_lik.shape)} for a batch of "
+                                 f"{tuple(theta.shape)}, expected {tuple(theta.shape[:1])}")
+            if not grad:
+                return log_lik.to(self.dtype), None
+            g, = torch.autograd.grad(log_lik.sum(), theta, allow_unused=True)
+        return log_lik.detach().to(self.dtype), torch.zeros_like(theta) if g is None else g.to(self.dtype)
+
+    def _evaluate_box(self, u: Tensor, grad: bool):
+        # the transform's derivatives in closed form: one backward pass, through the likelihood only
+        low, width = self.box
+        s = torch.sigmoid(u)
+        log_lik, g_theta = self._call(torch.addcmul(low, width, s), grad)
+        log_prior = (torch.nn.functional.logsigmoid(u) + torch.nn.functional.logsigmoid(-u)).sum(-1)
+        if not grad:
+            return log_prior, None, log_lik, None
+        return log_prior, 1 - 2 * s, log_lik, g_theta * width * s * (1 - s)
+
+    def _evaluate_general(self, u: Tensor, grad: bool):
+        with torch.enable_grad() if grad else torch.no_grad():
+            u = u.requires_grad_(grad)
+            theta = self.transform(u)
+            log_prior = self.prior.log_prob(theta) + self.transform.log_abs_det_jacobian(u, theta)
+            log_lik, g_theta = self._call(theta, grad)
+            if not grad:
+                return log_prior, None, log_lik, None
+            g_prior, = torch.autograd.grad(log_prior.sum(), u, retain_graph=True)
+            # chain rule through the transform (a vector-Jacobian product, so any bijection works)
+            g_lik, = torch.autograd.grad(theta, u, grad_outputs=g_theta.nan_to_num(0.0))
+        return log_prior.detach(), g_prior, log_lik, g_lik
 
     def check_start(self, u: Tensor, name: str = "log_density") -> Evaluation:
         """Evaluate at the starting points; a NaN or ``+inf`` there is the caller's error.

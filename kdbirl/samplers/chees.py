@@ -23,9 +23,9 @@ Warm-up (then frozen):
   to ``+-0.35`` in ``log T``, and ``T`` is used clipped to ``[eps, max_leapfrog_steps eps]``;
   the value frozen for sampling is a moving average of ``log T``
   (BlackJAX's scheme);
-- the diagonal mass: the variance of the positions pooled over chains and
-  iterations of the windows ending at 25%, 50% and 75% of warm-up (the dual
-  averaging restarts after each change).
+- the mass matrix: the covariance (dense, the default, or its diagonal) of
+  the positions pooled over chains and iterations of the windows ending at
+  25%, 50% and 75% of warm-up (the dual averaging restarts after each change).
 
 A non-finite energy (e.g. a trajectory leaving the likelihood's domain) is a
 divergence with acceptance 0.
@@ -46,7 +46,7 @@ from kdbirl._validate import as_tensor, check_float, check_int, check_seed
 from kdbirl.inference import InferenceResult
 from kdbirl.samplers.base import LogDensity, UnconstrainedTarget, halton
 from kdbirl.samplers.summary import chain_summary
-from kdbirl.samplers.hmc import ChainState, DualAveraging, Transition, harmonic_mean_acceptance, hmc_step
+from kdbirl.samplers.hmc import ChainState, DualAveraging, Metric, Transition, harmonic_mean_acceptance, hmc_step
 
 TARGET_ACCEPT = 0.651
 LOG_UPDATE_CLIP = 0.35
@@ -77,14 +77,14 @@ class _TrajectoryLength:
         self.log_bar = (1 - w) * self.log_bar + w * self.log_length
 
 
-def chees_gradient(start: Tensor, step: Transition, jitter: float, length: float, inverse_mass: Tensor) -> float:
+def chees_gradient(start: Tensor, step: Transition, jitter: float, length: float, metric: Metric) -> float:
     """The ChEES gradient estimate with respect to ``log T`` (see the module docstring).
 
     Args:
         start: ``[C, d]`` positions before the trajectories.
         step: the transition (proposals, end velocities, acceptance, divergences).
         jitter, length: ``u_t`` and ``T`` of this iteration.
-        inverse_mass: ``[d]`` the diagonal ``M^{-1}`` the trajectories used.
+        metric: the mass matrix the trajectories used.
     """
     ok = ~step.divergent
     w = torch.where(ok, step.accept_prob, torch.zeros_like(step.accept_prob))
@@ -93,11 +93,11 @@ def chees_gradient(start: Tensor, step: Transition, jitter: float, length: float
     proposal = torch.where(ok[:, None], step.proposal, torch.zeros_like(step.proposal))
     proposal_c = proposal - (w[:, None] * proposal).sum(0) / w.sum()
     start_c = start - start.mean(0)
-    # in the metric of the mass matrix (whitened by M^{1/2}): the norms weigh every coordinate alike, and the
-    # whitened <x', v'> is the plain <x', p'> (position and momentum are conjugate)
-    scale = inverse_mass.rsqrt()
-    change = (proposal_c * scale).square().sum(-1) - (start_c * scale).square().sum(-1)
-    per_chain = jitter * length * change * (proposal_c * step.velocity / inverse_mass).sum(-1)
+    # in the metric of the mass matrix (whitened): the norms weigh every direction alike, and the whitened
+    # <x', v'> is the plain <x', p'> (position and momentum are conjugate)
+    change = metric.whiten(proposal_c).square().sum(-1) - metric.whiten(start_c).square().sum(-1)
+    momentum = torch.where(ok[:, None], step.momentum, torch.zeros_like(step.momentum))
+    per_chain = jitter * length * change * (proposal_c * momentum).sum(-1)
     return float((w * per_chain.nan_to_num(0.0)).sum() / w.sum())
 
 
@@ -110,10 +110,12 @@ def sample_chees(
     warmup_steps: int = 250,
     target_accept: float = TARGET_ACCEPT,
     initial_step_size: float = 0.1,
+    initial_trajectory_length: float | None = None,
     learning_rate: float = 0.05,
     max_leapfrog_steps: int = 1000,
     init_radius: float = 2.0,
     initial_positions: Tensor | None = None,
+    dense_mass: bool = True,
     num_superchains: int = 4,
     seed: int = 0,
     show_progress: bool = True,
@@ -128,11 +130,13 @@ def sample_chees(
         warmup_steps: adaptation iterations (step size, trajectory length, mass), then frozen.
         target_accept: the harmonic-mean acceptance the step size is tuned to, in ``(0, 1)``.
         initial_step_size: where dual averaging starts.
+        initial_trajectory_length: where Adam on ``log T`` starts (``None``: ``initial_step_size``, one step).
         learning_rate: Adam's rate on ``log T``.
         max_leapfrog_steps: ``T`` is clipped to at most this many steps.
         init_radius: chains start uniformly in ``(-r, r)^d`` in unconstrained
             space (Pyro's default start for ``r = 2``), unless
         initial_positions: ``[C, d]`` constrained starting points are given.
+        dense_mass: a dense mass matrix (the pooled covariance) instead of its diagonal.
         num_superchains: groups of consecutive chains for nested R-hat (must divide ``C``).
         seed: seeds the start, momenta, Metropolis tests (same seed, same samples).
         show_progress: a tqdm bar over iterations.
@@ -169,9 +173,11 @@ def sample_chees(
         return ev.log_target(), ev.grad_log_target()
 
     state = ChainState(start, *grad_log_density(start))
-    inverse_mass = torch.ones(target.dim, dtype=target.dtype)
+    metric = Metric.identity(target.dim, target.dtype)
     averaging = DualAveraging(initial_step_size, target_accept)
-    length = _TrajectoryLength(math.log(initial_step_size), learning_rate)
+    t_init = initial_step_size if initial_trajectory_length is None else initial_trajectory_length
+    check_float("initial_trajectory_length", t_init, low=0.0, low_open=True)
+    length = _TrajectoryLength(math.log(t_init), learning_rate)
     windows = {max(1, int(f * warmup_steps)) for f in MASS_WINDOWS} if warmup_steps >= 20 else set()
     window: list[Tensor] = []
     draws = torch.empty(num_chains, num_samples, target.dim, dtype=target.dtype)
@@ -186,16 +192,16 @@ def sample_chees(
         trajectory = min(max(math.exp(length.log_length if warm else length.log_bar), eps), max_leapfrog_steps * eps)
         jitter = halton(it + 1)
         n_steps = min(max(1, math.ceil(jitter * trajectory / eps)), max_leapfrog_steps)
-        step = hmc_step(grad_log_density, state, step_size=eps, num_steps=n_steps, inverse_mass=inverse_mass,
+        step = hmc_step(grad_log_density, state, step_size=eps, num_steps=n_steps, metric=metric,
                         generator=generator)
         stats["leapfrog"] += n_steps
         if warm:
             averaging.update(harmonic_mean_acceptance(step.accept_prob, step.divergent))
-            length.update(chees_gradient(state.position, step, jitter, trajectory, inverse_mass))
+            length.update(chees_gradient(state.position, step, jitter, trajectory, metric))
             stats["warmup_divergences"] += int(step.divergent.sum())
             window.append(step.state.position)
             if it + 1 in windows:
-                inverse_mass = _pooled_variance(torch.stack(window))
+                metric = Metric(_pooled_covariance(torch.stack(window), dense_mass))
                 window = []
                 averaging.restart(averaging.step_size)
         else:
@@ -214,7 +220,7 @@ def sample_chees(
         sampler="chees", num_chains=num_chains, num_samples=num_samples, warmup_steps=warmup_steps,
         acceptance_rate=stats["accept"] / num_samples, step_size=averaging.final,
         trajectory_length=min(max(math.exp(length.log_bar), averaging.final), max_leapfrog_steps * averaging.final),
-        inverse_mass=inverse_mass.tolist(),
+        inverse_mass=metric.inverse_mass.tolist(), dense_mass=dense_mass,
         divergences=stats["divergences"], warmup_divergences=stats["warmup_divergences"],
         leapfrog_steps=stats["leapfrog"], batched_calls=target.evaluations, gradient_evaluations=gradients,
         gradients_per_sample=gradients / (num_chains * (num_samples + warmup_steps)),
@@ -234,12 +240,14 @@ def _start(target: UnconstrainedTarget, num_chains: int, radius: float, initial:
     return target.unconstrain(theta)
 
 
-def _pooled_variance(positions: Tensor) -> Tensor:
-    """``[d]`` variance of ``positions [T, C, d]`` over iterations and chains, shrunk as Stan does."""
+def _pooled_covariance(positions: Tensor, dense: bool) -> Tensor:
+    """Covariance ``[d, d]`` (or its diagonal ``[d]``) of ``positions [T, C, d]`` over iterations and
+    chains, shrunk toward ``1e-3 I`` as Stan does."""
     flat = positions.reshape(-1, positions.shape[-1])
-    n = flat.shape[0]
-    var = flat.var(0, correction=1) if n > 1 else torch.ones(flat.shape[-1], dtype=flat.dtype)
-    return (n / (n + 5.0)) * var + 1e-3 * (5.0 / (n + 5.0))
+    n, d = flat.shape
+    cov = torch.cov(flat.T).reshape(d, d) if n > 1 else torch.eye(d, dtype=flat.dtype)
+    shrunk = (n / (n + 5.0)) * cov + 1e-3 * (5.0 / (n + 5.0)) * torch.eye(d, dtype=flat.dtype)
+    return shrunk if dense else torch.diagonal(shrunk).clone()
 
 
 __all__ = ["TARGET_ACCEPT", "chees_gradient", "sample_chees"]

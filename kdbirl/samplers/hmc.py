@@ -25,6 +25,54 @@ MAX_ENERGY_ERROR = 1000.0
 
 
 @dataclass(frozen=True)
+class Metric:
+    """The kinetic energy's metric: ``M^{-1}`` diagonal ``[d]`` or dense ``[d, d]``.
+
+    Momenta are ``p ~ N(0, M)``, velocities ``M^{-1} p``, kinetic energy
+    ``p^T M^{-1} p / 2``. :meth:`whiten` maps positions to the space where
+    the metric is the identity (``L^{-1} x`` with ``M^{-1} = L L^T``).
+    """
+
+    inverse_mass: Tensor
+    """``[d]`` (diagonal) or ``[d, d]`` (dense, symmetric positive definite)."""
+
+    def __post_init__(self) -> None:
+        if self.inverse_mass.ndim == 2:
+            chol = torch.linalg.cholesky(self.inverse_mass)
+            object.__setattr__(self, "_chol_inv", torch.linalg.solve_triangular(
+                chol, torch.eye(chol.shape[0], dtype=chol.dtype), upper=False))
+
+    @classmethod
+    def identity(cls, dim: int, dtype: torch.dtype) -> Metric:
+        return cls(torch.ones(dim, dtype=dtype))
+
+    @property
+    def dense(self) -> bool:
+        return self.inverse_mass.ndim == 2
+
+    def momentum(self, shape: torch.Size, generator: torch.Generator) -> Tensor:
+        """``[C, d]`` draws from ``N(0, M)``."""
+        z = torch.randn(shape, dtype=self.inverse_mass.dtype, generator=generator)
+        return z @ self._chol_inv if self.dense else z / self.inverse_mass.sqrt()
+
+    def velocity(self, p: Tensor) -> Tensor:
+        """``M^{-1} p`` for ``p [C, d]``."""
+        return p @ self.inverse_mass if self.dense else p * self.inverse_mass
+
+    def kinetic(self, p: Tensor) -> Tensor:
+        """``[C]`` kinetic energies."""
+        return 0.5 * (self.velocity(p) * p).sum(-1)
+
+    def whiten(self, x: Tensor) -> Tensor:
+        """``L^{-1} x`` for ``x [C, d]``."""
+        return x @ self._chol_inv.T if self.dense else x * self.inverse_mass.rsqrt()
+
+    def variances(self) -> Tensor:
+        """``[d]`` the diagonal of ``M^{-1}``."""
+        return torch.diagonal(self.inverse_mass) if self.dense else self.inverse_mass
+
+
+@dataclass(frozen=True)
 class ChainState:
     """Positions of C chains with their log density and its gradient."""
 
@@ -56,6 +104,8 @@ class Transition:
     """``[C, d]`` the end points of the trajectories (accepted or not)."""
     velocity: Tensor
     """``[C, d]`` ``M^{-1} p`` at the end points (what the ChEES gradient needs)."""
+    momentum: Tensor
+    """``[C, d]`` ``p`` at the end points."""
     accept_prob: Tensor
     """``[C]`` Metropolis acceptance probabilities, 0 for divergent chains."""
     divergent: Tensor
@@ -65,39 +115,34 @@ class Transition:
 
 
 def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: float, num_steps: int,
-             inverse_mass: Tensor, generator: torch.Generator) -> Transition:
+             metric: Metric, generator: torch.Generator) -> Transition:
     """Leapfrog trajectories of ``num_steps`` steps for all chains, then one Metropolis test each.
-
-    Momenta ``p ~ N(0, M)`` with the diagonal mass ``M = diag(1 / inverse_mass)``;
-    kinetic energy ``p^T M^{-1} p / 2``.
 
     Args:
         grad_log_density: see :data:`GradLogDensity`.
         state: the current chains.
         step_size: the leapfrog step, shared by all chains.
         num_steps: leapfrog steps (>= 1), shared by all chains.
-        inverse_mass: ``[d]`` diagonal of ``M^{-1}`` (a variance scale per coordinate).
+        metric: the mass matrix (:class:`Metric`).
         generator: draws momenta and the Metropolis uniforms.
     """
-    C, d = state.position.shape
-    dtype = state.position.dtype
-    momentum = torch.randn(C, d, dtype=dtype, generator=generator) / inverse_mass.sqrt()
-    kinetic0 = 0.5 * (momentum.square() * inverse_mass).sum(-1)
+    momentum = metric.momentum(state.position.shape, generator)
+    kinetic0 = metric.kinetic(momentum)
     position, grad = state.position, state.grad
     p = momentum + 0.5 * step_size * grad
     for i in range(num_steps):
-        position = position + step_size * inverse_mass * p
+        position = position + step_size * metric.velocity(p)
         log_density, grad = grad_log_density(position)
         p = p + (step_size if i < num_steps - 1 else 0.5 * step_size) * grad
-    kinetic1 = 0.5 * (p.square() * inverse_mass).sum(-1)
+    kinetic1 = metric.kinetic(p)
     energy_error = (-log_density + kinetic1) - (-state.log_density + kinetic0)
     divergent = ~torch.isfinite(energy_error) | (energy_error > MAX_ENERGY_ERROR)
     accept_prob = torch.where(divergent, torch.zeros_like(energy_error), torch.exp(-energy_error.clamp_min(0.0)))
-    u = torch.rand(C, dtype=dtype, generator=generator)
+    u = torch.rand(energy_error.shape, dtype=energy_error.dtype, generator=generator)
     accepted = u < accept_prob
     proposed = ChainState(position, log_density, grad)
-    velocity = torch.where(divergent[:, None], torch.zeros_like(p), inverse_mass * p)
-    return Transition(proposed.select(accepted, state), position, velocity, accept_prob, divergent, num_steps)
+    velocity = torch.where(divergent[:, None], torch.zeros_like(p), metric.velocity(p))
+    return Transition(proposed.select(accepted, state), position, velocity, p, accept_prob, divergent, num_steps)
 
 
 def harmonic_mean_acceptance(accept_prob: Tensor, divergent: Tensor) -> float:
@@ -149,5 +194,5 @@ class DualAveraging:
         return math.exp(self.log_bar)
 
 
-__all__ = ["ChainState", "DualAveraging", "GradLogDensity", "MAX_ENERGY_ERROR", "Transition",
+__all__ = ["ChainState", "DualAveraging", "GradLogDensity", "MAX_ENERGY_ERROR", "Metric", "Transition",
            "harmonic_mean_acceptance", "hmc_step"]

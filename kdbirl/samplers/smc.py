@@ -13,8 +13,8 @@ stage:
 3. systematic resampling;
 4. ``num_mcmc_steps`` MCMC moves invariant for ``pi_beta``, tuned from the
    population: HMC (:func:`~kdbirl.samplers.hmc.hmc_step`, one batched
-   gradient call per leapfrog step, diagonal mass from the weighted particle
-   variance, step size moved toward ``0.65`` acceptance after every step) or
+   gradient call per leapfrog step, dense mass from the weighted particle
+   covariance, step size moved toward ``0.65`` acceptance after every step) or
    a random walk with the weighted population covariance scaled by
    ``2.38 / sqrt(d)`` and tuned toward ``0.3`` acceptance.
 
@@ -35,7 +35,7 @@ from tqdm.auto import tqdm
 from kdbirl._validate import check_float, check_int, check_seed
 from kdbirl.inference import InferenceResult
 from kdbirl.samplers.base import Evaluation, LogDensity, UnconstrainedTarget
-from kdbirl.samplers.hmc import ChainState, hmc_step
+from kdbirl.samplers.hmc import ChainState, Metric, hmc_step
 
 KERNELS = ("hmc", "rwm")
 HMC_TARGET_ACCEPT, RWM_TARGET_ACCEPT = 0.65, 0.3
@@ -185,7 +185,7 @@ def _move(target: UnconstrainedTarget, u: Tensor, ev: Evaluation, beta: float, k
     """``num_mcmc_steps`` moves invariant for ``pi_beta``; returns ``(u, ev, tuned scale, mean acceptance)``."""
     accepts = []
     if kernel == "hmc":
-        inverse_mass = torch.diagonal(cov).clamp_min(1e-10)
+        metric = Metric(cov + 1e-10 * torch.eye(cov.shape[0], dtype=cov.dtype))
 
         def grad_log_density(x: Tensor) -> tuple[Tensor, Tensor]:
             e = target.evaluate(x, grad=True)
@@ -194,7 +194,7 @@ def _move(target: UnconstrainedTarget, u: Tensor, ev: Evaluation, beta: float, k
         state = ChainState(u, ev.log_target(beta), ev.grad_log_target(beta))
         for _ in range(num_mcmc_steps):
             step = hmc_step(grad_log_density, state, step_size=scale, num_steps=num_leapfrog_steps,
-                            inverse_mass=inverse_mass, generator=generator)
+                            metric=metric, generator=generator)
             state = step.state
             rate = float(step.accept_prob.mean())
             accepts.append(rate)
