@@ -6,8 +6,9 @@ One Pyro model, ``p(theta) * exp(log L_CKDE(theta))``, drives every route:
   evaluated without Pyro's tracing for models built by :func:`make_model`
   (:func:`direct_potential`); chains run one after another (a 2-core
   machine gains nothing from Pyro's worker processes, and sequential chains
-  keep seeding exact), with split R-hat, effective sample size,
-  divergences, acceptance rate and gradient counts;
+  keep seeding exact), with the shared diagnostics of
+  :mod:`kdbirl.diagnostics` (rank-normalised R-hat, bulk and tail ESS,
+  seconds per effective sample, divergences, acceptance) and gradient counts;
 - SVI (:func:`run_svi`) with ``AutoNormal``, ``AutoMultivariateNormal`` or an
   inverse-autoregressive-flow guide, ``ClippedAdam``, the ELBO trace and a
   convergence stop;
@@ -16,18 +17,18 @@ One Pyro model, ``p(theta) * exp(log L_CKDE(theta))``, drives every route:
 
 Pyro's global state is handled: every run works in its own parameter-store
 scope (so runs never see each other's parameters and the caller's store is
-restored), seeds are set per run (chain ``c`` of MCMC uses ``seed + c``), the
-torch thread count is set for the run and restored, and JIT is off unless
-asked for (see :func:`run_mcmc` for why).
+restored), seeds are set per run (chain ``c`` of MCMC uses ``seed + c``), and
+JIT is off unless asked for (see :func:`run_mcmc` for why). Torch's thread
+count is never touched here: the entry points set it once per process
+(:mod:`kdbirl.threads`).
 """
 from __future__ import annotations
 
 import math
 import time
 import warnings
-from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator, Literal
+from typing import Any, Callable, Literal
 
 import pyro
 import pyro.distributions as dist
@@ -37,7 +38,6 @@ from pyro.infer import HMC, MCMC, NUTS, SVI, Trace_ELBO
 from pyro.infer.autoguide import AutoIAFNormal, AutoMultivariateNormal, AutoNormal
 from pyro.infer.autoguide.initialization import init_to_median, init_to_sample, init_to_uniform
 from pyro.infer.mcmc.util import initialize_model
-from pyro.ops.stats import effective_sample_size, split_gelman_rubin
 from pyro.optim import ClippedAdam
 from torch import Tensor
 from torch.distributions import Independent, Uniform
@@ -45,6 +45,7 @@ from torch.distributions.transforms import Transform
 from tqdm.auto import tqdm
 
 from kdbirl._validate import check_float, check_int, check_seed
+from kdbirl.diagnostics import chain_diagnostics
 from kdbirl.rewards import RewardFamily
 
 Prior = Literal["uniform", "gaussian"]
@@ -170,16 +171,6 @@ class _CountedPotential:
         return self.fn(params)
 
 
-def _chain_diagnostics(chains: Tensor) -> dict[str, Any]:
-    """Split R-hat and ESS per coordinate of ``chains [C, N, d]``."""
-    ess = effective_sample_size(chains, chain_dim=0, sample_dim=1)
-    out: dict[str, Any] = {"ess": ess.tolist(), "ess_min": float(ess.min())}
-    if chains.shape[1] >= 4:
-        rhat = split_gelman_rubin(chains, chain_dim=0, sample_dim=1)
-        out.update(r_hat=rhat.tolist(), r_hat_max=float(rhat.max()))
-    return out
-
-
 @dataclass
 class InferenceResult:
     """Samples and diagnostics of one inference run."""
@@ -238,7 +229,6 @@ def run_mcmc(
     max_tree_depth: int = 10,
     potential: Literal["auto", "direct", "pyro"] = "auto",
     jit_compile: bool = False,
-    num_threads: int | None = None,
     seed: int = 0,
     show_progress: bool = True,
 ) -> InferenceResult:
@@ -273,18 +263,15 @@ def run_mcmc(
             needed later. It works with ``pyro.factor`` on torch 2.13 (which
             deprecates ``torch.jit.trace`` with a warning) and is no faster
             than the direct potential at the paper's size.
-        num_threads: torch threads while sampling, restored afterwards (``None``, the
-            default, leaves them alone: see :mod:`kdbirl.threads` for why the
-            entry points set one thread per process instead);
-            one-reward gradients are far too small for intra-op threads.
-            ``None`` leaves the setting alone.
         seed: chain ``c`` uses ``seed + c``.
 
     Returns:
         :class:`InferenceResult` with ``samples [C, N, d]`` (constrained) and
-        diagnostics: split R-hat and ESS per coordinate, ``ess_min``,
-        divergences, acceptance rate, adapted step sizes, gradient
-        evaluations, seconds per gradient and effective samples per second.
+        diagnostics: :func:`kdbirl.diagnostics.chain_diagnostics` (``r_hat``,
+        ``ess_bulk``, ``ess_tail`` per coordinate and their extremes,
+        ``seconds_per_ess``, ``num_chains``, ``num_samples``, ``divergences``,
+        ``accept_prob``), adapted step sizes, gradient evaluations and
+        seconds per gradient.
     """
     num_samples = check_int("num_samples", num_samples, minimum=1)
     warmup_steps = check_int("warmup_steps", warmup_steps, minimum=0)
@@ -302,30 +289,26 @@ def run_mcmc(
     direct = potential != "pyro" and not jit_compile and isinstance(model, FactorModel)
     chains = []
     t0 = time.perf_counter()
-    with _torch_threads(num_threads):
-        for c in range(num_chains):
-            pyro.set_rng_seed(seed + c)
-            with pyro.get_param_store().scope():
-                chains.append(_run_chain(
-                    model, kernel, direct=direct, init_strategy=init_strategy, jit_compile=jit_compile,
-                    num_samples=num_samples, warmup_steps=warmup_steps, show_progress=show_progress,
-                    target_accept_prob=target_accept_prob, full_mass=full_mass, max_tree_depth=max_tree_depth,
-                    step_size=step_size, num_steps=num_steps))
+    for c in range(num_chains):
+        pyro.set_rng_seed(seed + c)
+        with pyro.get_param_store().scope():
+            chains.append(_run_chain(
+                model, kernel, direct=direct, init_strategy=init_strategy, jit_compile=jit_compile,
+                num_samples=num_samples, warmup_steps=warmup_steps, show_progress=show_progress,
+                target_accept_prob=target_accept_prob, full_mass=full_mass, max_tree_depth=max_tree_depth,
+                step_size=step_size, num_steps=num_steps))
     seconds = time.perf_counter() - t0
     _warn_stuck(chains)
     samples = torch.stack([c["samples"] for c in chains])
     gradients = sum(c["gradients"] for c in chains)
-    diagnostics = _chain_diagnostics(samples)
+    diagnostics = chain_diagnostics(samples, seconds=seconds, divergences=sum(c["divergences"] for c in chains),
+                                    accept_prob=sum(c["accept"] for c in chains) / num_chains)
     diagnostics.update(
-        kernel=kernel, num_chains=num_chains, num_samples=num_samples, warmup_steps=warmup_steps,
+        kernel=kernel, warmup_steps=warmup_steps,
         potential="direct" if direct else "pyro", jit_compile=jit_compile, full_mass=full_mass,
-        divergences=sum(c["divergences"] for c in chains),
-        acceptance_rate=sum(c["accept"] for c in chains) / num_chains,
         step_size=[c["step_size"] for c in chains], gradient_evaluations=gradients,
         gradients_per_sample=gradients / (num_chains * (num_samples + warmup_steps)),
         seconds_per_gradient=seconds / max(gradients, 1),
-        ess_per_second=diagnostics["ess_min"] / seconds,
-        seconds_per_effective_sample=seconds / max(diagnostics["ess_min"], 1e-12),
     )
     return InferenceResult(samples, diagnostics, seconds)
 
@@ -351,19 +334,6 @@ def _warn_stuck(chains: list[dict[str, Any]]) -> None:
 def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
     if value not in choices:
         raise ValueError(f"{name}: got {value!r}, expected one of {choices}")
-
-
-@contextmanager
-def _torch_threads(n: int | None) -> Iterator[None]:
-    if n is None:
-        yield
-        return
-    previous = torch.get_num_threads()
-    torch.set_num_threads(check_int("num_threads", n, minimum=1))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
 
 
 GUIDES = ("normal", "mvn", "flow")
@@ -399,7 +369,6 @@ def run_svi(
     convergence_tol: float = 1e-3,
     flow_transforms: int = 2,
     flow_hidden: int = 32,
-    num_threads: int | None = None,
     seed: int = 0,
     show_progress: bool = True,
 ) -> InferenceResult:
@@ -437,7 +406,7 @@ def run_svi(
     # a FactorModel has no plates; saying so skips Pyro's guess (and its log line)
     nesting = {"max_plate_nesting": 0} if isinstance(model, FactorModel) else {}
     t0 = time.perf_counter()
-    with _torch_threads(num_threads), pyro.get_param_store().scope():
+    with pyro.get_param_store().scope():
         pyro.set_rng_seed(seed)
         g = _make_guide(model, guide, flow_transforms, flow_hidden)
         svi = SVI(model, g, ClippedAdam({"lr": lr, "clip_norm": clip_norm, "lrd": lr_final_fraction ** (1.0 / num_steps)}),

@@ -10,6 +10,7 @@ a user's own method, plug in without ``kdbirl`` importing them by name).
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any, ClassVar
@@ -44,9 +45,42 @@ class Problem:
 
 
 class MethodSettings(pydantic.BaseModel):
-    """Base of every method's settings: strict, unknown keys rejected."""
+    """Base of every method's settings: strict, unknown keys rejected.
+
+    Every method names the same things the same way: ``num_chains``,
+    ``num_samples`` (draws per chain after warm-up), ``warmup_steps``,
+    ``prior_scale``. A subclass lists its former names in ``renamed``
+    (old -> new); they are accepted, with a DeprecationWarning, for one release.
+    """
 
     model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
+    renamed: ClassVar[dict[str, str]] = {}
+    """Deprecated setting names of this method and what they are called now."""
+
+    @pydantic.model_validator(mode="before")
+    @classmethod
+    def _accept_old_names(cls, data: Any) -> Any:
+        return rename_deprecated(data, cls.renamed, cls.__name__)
+
+
+def rename_deprecated(data: Any, renamed: dict[str, str], owner: str) -> Any:
+    """Settings ``data`` with deprecated keys moved to their new names, warning once per key.
+
+    Raises:
+        ValueError: an old name and its new name are both given.
+    """
+    if not isinstance(data, dict) or not renamed:
+        return data
+    out = dict(data)
+    for old, new in renamed.items():
+        if old not in out:
+            continue
+        if new in out:
+            raise ValueError(f"{old}: given together with its new name {new!r}, expected only {new!r}")
+        warnings.warn(f"{owner}: setting {old!r} is deprecated and will be removed in the next release; "
+                      f"use {new!r}", DeprecationWarning, stacklevel=2)
+        out[new] = out.pop(old)
+    return out
 
 
 class Method:

@@ -42,7 +42,7 @@ def seconds_per_1000(problem: Problem, steps: int, repeats: int, threads: int, r
     for repeat in range(repeats):
         net = AVRIL(data.obs_dim, problem.model.n_actions, steps=steps, batch_size=64, released=released)
         start = time.perf_counter()
-        net.fit(*data.astuple(), seed=repeat, show_progress=False, num_threads=threads)
+        net.fit(*data.astuple(), seed=repeat, show_progress=False)
         times.append((time.perf_counter() - start) * 1000 / steps)
     return times
 
@@ -63,12 +63,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=2000, help="updates per timed fit")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads while training")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads for the whole run, set at start")
     parser.add_argument("--compare", action="store_true", help="also run the 5000-step paper/released comparison")
     parser.add_argument("--seeds", type=int, default=3, help="training seeds for --compare")
     args = parser.parse_args()
     if args.threads == 1:
         use_single_thread()  # see kdbirl.threads
+    else:  # an entry point may choose its thread count once, at start (nothing here uses batched LU)
+        torch.set_num_threads(args.threads)
 
     problem, reward = goal_problem(seed=0)
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, threads {args.threads}")

@@ -95,10 +95,11 @@ def bench_grid(repeats: int) -> bool:
 
 def nuts_row(label: str, result) -> tuple[str, float]:
     d = result.diagnostics
-    return (f"  {label:<34} {result.seconds:6.1f} s  ESS min {d['ess_min']:6.1f}  ESS/s {d['ess_per_second']:5.1f}  "
+    ess_per_second = d["ess_bulk_min"] / result.seconds
+    return (f"  {label:<34} {result.seconds:6.1f} s  ESS min {d['ess_bulk_min']:6.1f}  ESS/s {ess_per_second:5.1f}  "
             f"grads/draw {d['gradients_per_sample']:5.1f}  ms/grad {1e3 * d['seconds_per_gradient']:.3f}  "
-            f"div {d['divergences']:4d}  accept {d['acceptance_rate']:.2f}  R-hat {d['r_hat_max']:.3f}",
-            d["ess_per_second"])
+            f"div {d['divergences']:4d}  accept {d['accept_prob']:.2f}  R-hat {d['r_hat_max']:.3f}",
+            ess_per_second)
 
 
 def bench_nuts(seeds: int) -> bool:
@@ -125,7 +126,7 @@ def bench_nuts(seeds: int) -> bool:
     model = make_model(log_likelihood, prior_distribution(kd.family))
     for seed in range(min(seeds, 2)):
         row, _ = nuts_row(f"beta={list(BETAS[0])} seed {seed}", run_mcmc(
-            model, potential="pyro", full_mass=False, num_threads=None, num_samples=1000, warmup_steps=500,
+            model, potential="pyro", full_mass=False, num_samples=1000, warmup_steps=500,
             seed=seed, show_progress=False))
         print(row, flush=True)
     return median >= ESS_PER_S_TARGET

@@ -114,29 +114,29 @@ def test_nuts_moments_match_the_conjugate_normal_posterior():
     res = run_mcmc(conjugate_model(), num_samples=1000, warmup_steps=300, seed=0, show_progress=False)
     assert res.samples.shape == (1, 1000, 2) and res.diagnostics["potential"] == "direct"
     assert res.diagnostics["divergences"] == 0
-    assert_moments_match(res.samples, res.diagnostics["ess"], mean, var)
+    assert_moments_match(res.samples, res.diagnostics["ess_bulk"], mean, var)
 
 
 def test_nuts_on_the_box_prior_matches_the_exact_grid_posterior():
     model, family = box_model()
     grid = grid_posterior(gaussian_log_likelihood, family, resolution=401)
     res = run_mcmc(model, num_samples=1000, warmup_steps=300, full_mass=True, seed=1, show_progress=False)
-    assert_moments_match(res.samples, res.diagnostics["ess"], grid.mean, grid.std.square())
+    assert_moments_match(res.samples, res.diagnostics["ess_bulk"], grid.mean, grid.std.square())
 
 
 def test_hmc_moments_match_the_conjugate_normal_posterior():
     mean, var = conjugate_posterior()
     res = run_mcmc(conjugate_model(), kernel="hmc", num_samples=800, warmup_steps=300, step_size=0.1, num_steps=10,
                    seed=0, show_progress=False)
-    assert res.diagnostics["kernel"] == "hmc" and res.diagnostics["acceptance_rate"] > 0.6
-    assert_moments_match(res.samples, res.diagnostics["ess"], mean, var)
+    assert res.diagnostics["kernel"] == "hmc" and res.diagnostics["accept_prob"] > 0.6
+    assert_moments_match(res.samples, res.diagnostics["ess_bulk"], mean, var)
 
 
 def test_pyro_potential_gives_the_same_posterior_as_the_direct_one():
     mean, var = conjugate_posterior()
     res = run_mcmc(conjugate_model(), potential="pyro", num_samples=600, warmup_steps=200, seed=2, show_progress=False)
     assert res.diagnostics["potential"] == "pyro"
-    assert_moments_match(res.samples, res.diagnostics["ess"], mean, var)
+    assert_moments_match(res.samples, res.diagnostics["ess_bulk"], mean, var)
 
 
 @pytest.mark.parametrize("run, kwargs", [
@@ -160,7 +160,7 @@ def test_chains_run_one_after_another_each_seeded_seed_plus_chain():
 def test_mcmc_leaves_the_users_param_store_and_thread_count_alone():
     pyro.param("user_weight", torch.tensor(3.0))
     threads = torch.get_num_threads()
-    run_mcmc(conjugate_model(), num_samples=20, warmup_steps=20, num_threads=1, seed=0, show_progress=False)
+    run_mcmc(conjugate_model(), num_samples=20, warmup_steps=20, seed=0, show_progress=False)
     assert list(pyro.get_param_store().keys()) == ["user_weight"]
     assert pyro.param("user_weight").item() == 3.0 and torch.get_num_threads() == threads
 
@@ -177,7 +177,7 @@ def test_jit_compile_runs_on_pyros_potential_and_gives_a_close_answer():
     mean, var = conjugate_posterior()
     res = run_mcmc(conjugate_model(), jit_compile=True, num_samples=600, warmup_steps=200, seed=0, show_progress=False)
     assert res.diagnostics["potential"] == "pyro" and res.diagnostics["jit_compile"] is True
-    assert_moments_match(res.samples, res.diagnostics["ess"], mean, var)
+    assert_moments_match(res.samples, res.diagnostics["ess_bulk"], mean, var)
 
 
 def test_direct_potential_needs_a_factor_model_and_no_jit():

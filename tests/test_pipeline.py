@@ -8,6 +8,8 @@ the same grid, with the family's defaults (see ``kdbirl.pipeline``).
 """
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -77,8 +79,9 @@ def test_figure1_nuts_mean_matches_truth_and_grid(figure1, beta):
     assert nuts.param_samples.shape == (1000, 2) and nuts.method == "kdbirl-nuts"
     assert cosine(nuts.mean_params, truth) >= 0.95
     assert cosine(nuts.mean_params, grid.mean_params) >= 0.98
-    # a chain stuck near the zero reward would show as ESS nan or tens at most
-    assert nuts.diagnostics["r_hat_max"] < 1.1 and nuts.diagnostics["ess_min"] > 30
+    # a chain stuck near the zero reward would show as ESS nan or tens at most; R-hat needs two chains
+    assert nuts.diagnostics["num_chains"] == 1 and math.isnan(nuts.diagnostics["r_hat_max"])
+    assert nuts.diagnostics["ess_bulk_min"] > 30 and nuts.diagnostics["ess_tail_min"] > 30
 
 
 @pytest.mark.parametrize("beta", [(-1.0, 1.0), (1.0, 1.0)])

@@ -15,7 +15,8 @@ read off the reward (the misuse METHODS.md section 6 warns about).
 from __future__ import annotations
 
 import time
-from typing import Literal
+import warnings
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import pydantic
@@ -63,7 +64,14 @@ def state_reward_moments(net: AVRIL, state_observations: Tensor) -> tuple[Tensor
 
 
 class AVRILSettings(MethodSettings):
-    """Settings of :class:`AVRILMethod`; defaults as in :class:`~baselines.avril.model.AVRIL`."""
+    """Settings of :class:`AVRILMethod`; defaults as in :class:`~baselines.avril.model.AVRIL`.
+
+    Former names, accepted with a DeprecationWarning for one release:
+    ``n_samples`` (now ``num_samples``); ``num_threads`` is ignored (the
+    entry points set torch's threads once per process, :mod:`kdbirl.threads`).
+    """
+
+    renamed: ClassVar[dict[str, str]] = {"n_samples": "num_samples"}
 
     encoding: StateEncoding = "onehot"
     """State observations fed to both networks (:func:`encode_states`)."""
@@ -83,10 +91,17 @@ class AVRILSettings(MethodSettings):
     """Adam updates."""
     released: bool = False
     """Reproduce the released code: no gamma in the TD term, ``lam = beta = 1``."""
-    n_samples: int = pydantic.Field(1000, ge=1)
+    num_samples: int = pydantic.Field(1000, ge=1)
     """Reward samples drawn from the Gaussian posterior."""
-    num_threads: int | None = pydantic.Field(None, ge=1)
-    """Torch threads while training (see :meth:`AVRIL.fit`); ``None`` leaves torch's setting alone."""
+
+    @pydantic.model_validator(mode="before")
+    @classmethod
+    def _drop_num_threads(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "num_threads" in data:
+            warnings.warn(f"{cls.__name__}: setting 'num_threads' is deprecated and ignored; torch's threads are "
+                          "set once per process by the entry point (kdbirl.threads)", DeprecationWarning, stacklevel=2)
+            data = {k: v for k, v in data.items() if k != "num_threads"}
+        return data
 
 
 class AVRILMethod(Method):
@@ -116,7 +131,7 @@ class AVRILMethod(Method):
 
         Returns:
             A Posterior with ``mean_override``/``std_override`` ``[S]`` the
-            encoder's Gaussian, ``reward_samples`` ``[n_samples, S]`` drawn from
+            encoder's Gaussian, ``reward_samples`` ``[num_samples, S]`` drawn from
             it, ``extras`` ``{"gaussian", "policy" [S] (greedy in Q),
             "q_values" [S, A]}``, final full-data loss terms and a loss curve
             in ``diagnostics``, and ``timings`` ``{"fit", "sample"}``.
@@ -130,14 +145,14 @@ class AVRILMethod(Method):
         net = self.build(problem)
 
         start = time.perf_counter()
-        net.fit(*data.astuple(), seed=fit_seed, show_progress=show_progress, num_threads=self.settings.num_threads)
+        net.fit(*data.astuple(), seed=fit_seed, show_progress=show_progress)
         fit_seconds = time.perf_counter() - start
         self.network = net
 
         start = time.perf_counter()
         mean, std = state_reward_moments(net, state_obs)
         generator = torch.Generator().manual_seed(sample_seed)
-        noise = torch.randn(self.settings.n_samples, model.n_states, dtype=torch.float64, generator=generator)
+        noise = torch.randn(self.settings.num_samples, model.n_states, dtype=torch.float64, generator=generator)
         samples = mean + std * noise
         q_values = net.q_values(state_obs).to(torch.float64)
         sample_seconds = time.perf_counter() - start

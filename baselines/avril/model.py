@@ -201,7 +201,6 @@ class AVRIL(nn.Module):
         *,
         seed: int = 0,
         show_progress: bool = True,
-        num_threads: int | None = None,
     ) -> AVRIL:
         """Train both networks from scratch on quadruples ``(s, a, s', a')``.
 
@@ -217,10 +216,6 @@ class AVRIL(nn.Module):
                 :func:`~baselines.avril.data.quadruples_from_trajectories`).
             seed: non-negative integer.
             show_progress: show a tqdm bar.
-            num_threads: torch intra-op threads while training (restored
-                afterwards); the networks are so small that one thread is
-                fastest, and more only contend on a shared machine. ``None``
-                leaves the setting alone.
 
         Returns:
             ``self``, trained; :attr:`history` holds the per-update losses.
@@ -232,14 +227,9 @@ class AVRIL(nn.Module):
         seed = check_seed("seed", seed)
         data = Quadruples(observations, actions, next_observations, next_actions)
         data.validate_for(self.obs_dim, self.n_actions)
-        previous_threads = torch.get_num_threads()
-        if num_threads is not None:
-            torch.set_num_threads(check_int("num_threads", num_threads, minimum=1))
-        try:
-            self._train(data, seed, show_progress)
-        finally:
-            if torch.get_num_threads() != previous_threads:  # see kdbirl.threads: restoring >= 2 is unsafe
-                torch.set_num_threads(previous_threads)
+        # torch's thread count is the caller's (the networks are so small that one
+        # thread is fastest; the entry points set it, see kdbirl.threads)
+        self._train(data, seed, show_progress)
         return self
 
     def _train(self, data: Quadruples, seed: int, show_progress: bool) -> None:

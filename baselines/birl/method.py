@@ -1,7 +1,8 @@
 """BIRL (PolicyWalk) as a method of the shared harness, registered as ``birl``."""
 from __future__ import annotations
 
-from typing import ClassVar, Literal
+import warnings
+from typing import Any, ClassVar, Literal
 
 import pydantic
 
@@ -11,18 +12,45 @@ from kdbirl.posterior import Posterior
 
 
 class BIRLSettings(MethodSettings):
-    """PolicyWalk's settings (see :class:`~baselines.birl.policywalk.PolicyWalk`)."""
+    """PolicyWalk's settings (see :class:`~baselines.birl.policywalk.PolicyWalk`).
+
+    Former names, accepted with a DeprecationWarning for one release:
+    ``chains`` (now ``num_chains``), ``prior_std`` (``prior_scale``),
+    ``burn_in`` (``warmup_steps``) and ``steps``, the chain length with the
+    burn-in included (now ``num_samples = steps - warmup_steps``).
+    """
+
+    renamed: ClassVar[dict[str, str]] = {"chains": "num_chains", "prior_std": "prior_scale",
+                                         "burn_in": "warmup_steps"}
 
     alpha: float = pydantic.Field(1.0, gt=0, description="Boltzmann confidence of the likelihood")
     step_size: float = pydantic.Field(0.05, gt=0, description="lattice step delta of a move")
-    steps: int = pydantic.Field(20_000, ge=1, description="Metropolis steps per chain, burn-in included")
-    burn_in: int = pydantic.Field(2_000, ge=0, description="first steps discarded")
-    thin: int = pydantic.Field(1, ge=1, description="keep every thin-th step after burn-in")
+    num_samples: int = pydantic.Field(18_000, ge=1, description="Metropolis steps per chain after warm-up")
+    warmup_steps: int = pydantic.Field(2_000, ge=0, description="first steps of a chain, discarded")
+    thin: int = pydantic.Field(1, ge=1, description="keep every thin-th step after warm-up")
     prior: Literal["uniform", "gaussian"] = "uniform"
-    prior_std: float = pydantic.Field(1.0, gt=0, description="std of the Gaussian prior")
-    mode: Literal["tracked", "naive"] = "tracked"
-    chains: int = pydantic.Field(1, ge=1, description="independent chains")
+    prior_scale: float = pydantic.Field(1.0, gt=0, description="std of the Gaussian prior")
+    mode: Literal["auto", "tracked", "naive"] = "auto"
+    num_chains: int = pydantic.Field(1, ge=1, description="independent chains")
     init: Literal["centre", "prior"] = "centre"
+
+    @pydantic.model_validator(mode="before")
+    @classmethod
+    def _old_chain_length(cls, data: Any) -> Any:
+        """``steps`` counted the burn-in; ``num_samples`` does not."""
+        if not isinstance(data, dict) or "steps" not in data:
+            return data
+        out = dict(data)
+        if "num_samples" in out:
+            raise ValueError("steps: given together with its new form 'num_samples', expected only 'num_samples'")
+        steps = out.pop("steps")
+        warmup = out.get("warmup_steps", out.get("burn_in", cls.model_fields["warmup_steps"].default))
+        warnings.warn(f"{cls.__name__}: setting 'steps' is deprecated and will be removed in the next release; "
+                      "use 'num_samples' (steps after warm-up) and 'warmup_steps'", DeprecationWarning, stacklevel=2)
+        if isinstance(steps, int) and isinstance(warmup, int) and not steps > warmup:
+            raise ValueError(f"steps: got {steps}, expected more than the {warmup} warm-up steps")
+        out["num_samples"] = steps - warmup if isinstance(steps, int) and isinstance(warmup, int) else steps
+        return out
 
 
 class BIRLMethod(Method):
@@ -35,8 +63,8 @@ class BIRLMethod(Method):
         """Run PolicyWalk on ``problem.expert``; timings ``{"fit", "sample"}``."""
         s = self.settings
         walk = PolicyWalk(
-            problem.model, problem.family, alpha=s.alpha, step_size=s.step_size, steps=s.steps,
-            burn_in=s.burn_in, thin=s.thin, prior=s.prior, prior_std=s.prior_std, mode=s.mode,
-            n_chains=s.chains, init=s.init,
+            problem.model, problem.family, alpha=s.alpha, step_size=s.step_size,
+            steps=s.num_samples + s.warmup_steps, burn_in=s.warmup_steps, thin=s.thin, prior=s.prior,
+            prior_std=s.prior_scale, mode=s.mode, n_chains=s.num_chains, init=s.init,
         )
         return walk.run(problem.expert, seed=seed, show_progress=show_progress)

@@ -22,7 +22,12 @@ seed (the random draws do not depend on the mode):
   ``(I - gamma P_pi)^{-1}`` for per-state rewards, cached solves for feature
   rewards);
 - ``naive``: value iteration from scratch at every step, as most public
-  versions do; kept for the speed comparison.
+  versions do;
+- ``auto`` (the default) picks the cheaper one (:func:`auto_mode`): tracking
+  for rewards linear in a few features at every grid size, and for one
+  reward per state up to :data:`AUTO_MAX_TRACKED_STATES` states, where the
+  ``O(S^2)`` rank-one updates of ``M_pi`` start to cost more than a cold
+  value iteration (``scripts/bench_birl.py``); naive for other families.
 
 Random numbers: chain ``c`` has its own generator, seeded from the run's seed;
 it draws (in this order) the start point for ``init="prior"``, then blocks
@@ -40,24 +45,43 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from baselines.birl.diagnostics import chain_diagnostics
 from baselines.birl.likelihood import ExpertCounts
 from baselines.birl.tracking import (
     TrackerCache, make_tracker, reward_jacobian, track_optimal_q,
 )
-from kdbirl.planning import policy_iteration
 from kdbirl._validate import check_float, check_int, check_seed
 from kdbirl.demos import Demonstrations
+from kdbirl.diagnostics import chain_diagnostics
 from kdbirl.envs.mdp import TabularMDP
-from kdbirl.planning import value_iteration
+from kdbirl.planning import policy_iteration, value_iteration
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import RewardFamily
 
 Prior = Literal["uniform", "gaussian"]
-Mode = Literal["tracked", "naive"]
+Mode = Literal["auto", "tracked", "naive"]
 Init = Literal["centre", "prior"]
 
 _BLOCK = 256  # steps per batch of random draws and per progress-bar update
+
+
+AUTO_MAX_TRACKED_STATES = 512
+"""Largest ``S`` at which ``auto`` tracks one reward per state. Measured on 2
+loaded cores, 1 thread (``scripts/bench_birl.py``, Boltzmann expert, 2000
+steps): tracked against naive steps per second 5266 vs 123 at ``S = 64``,
+1385 vs 107 at 256, 29 vs 50 at 1024 (each rank-one update of the ``S x S``
+``M_pi`` touches 8 MB there). Feature rewards tracked 28x faster than naive
+at ``S = 1024``."""
+
+
+def auto_mode(model: TabularMDP, family: RewardFamily) -> Literal["tracked", "naive"]:
+    """The cheaper way to get ``Q*`` for ``family`` on ``model`` (see the module docstring)."""
+    try:
+        jacobian = reward_jacobian(family)
+    except ValueError:  # not linear in its parameters: only the naive mode applies
+        return "naive"
+    if jacobian is None and model.n_states > AUTO_MAX_TRACKED_STATES:
+        return "naive"
+    return "tracked"
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
@@ -158,8 +182,9 @@ class PolicyWalk:
         prior: ``"uniform"`` on the family's box, or ``"gaussian"``
             ``N(0, prior_std^2 I)`` over the parameters (no box).
         prior_std: standard deviation of the Gaussian prior, > 0.
-        mode: ``"tracked"`` (policy tracking) or ``"naive"`` (cold value
-            iteration every step).
+        mode: ``"auto"`` (the cheaper of the two, :func:`auto_mode`),
+            ``"tracked"`` (policy tracking) or ``"naive"`` (cold value
+            iteration every step); all give the same chain.
         n_chains: independent chains, >= 1; R-hat is reported from 2.
         init: ``"centre"`` starts every chain at the lattice origin (the box
             centre, or 0 for the Gaussian prior); ``"prior"`` at the lattice
@@ -180,7 +205,7 @@ class PolicyWalk:
         thin: int = 1,
         prior: Prior = "uniform",
         prior_std: float = 1.0,
-        mode: Mode = "tracked",
+        mode: Mode = "auto",
         n_chains: int = 1,
         init: Init = "centre",
         tol: float = 1e-10,
@@ -197,7 +222,8 @@ class PolicyWalk:
         self.thin = check_int("thin", thin, minimum=1)
         self.prior = _check_choice("prior", prior, ("uniform", "gaussian"))
         self.prior_std = check_float("prior_std", prior_std, low=0.0, low_open=True)
-        self.mode = _check_choice("mode", mode, ("tracked", "naive"))
+        self.requested_mode = _check_choice("mode", mode, ("auto", "tracked", "naive"))
+        self.mode = auto_mode(model, family) if mode == "auto" else mode
         self.n_chains = check_int("n_chains", n_chains, minimum=1)
         self.init = _check_choice("init", init, ("centre", "prior"))
         self.tol = check_float("tol", tol, low=0.0, low_open=True)
@@ -247,15 +273,18 @@ class PolicyWalk:
             ``C * N`` draws in chain-major order (``N = kept_per_chain``),
             ``extras["log_density"] [C * N]`` and timings
             ``{"fit": setup seconds, "sample": sampling seconds}``. Its
-            diagnostics: the settings; ``acceptance_rate`` (accepted moves
-            over all steps, out-of-box proposals counted as rejections) and
-            per chain; ``out_of_box_rejections``; ``replans`` (proposals for
+            diagnostics: the settings (``mode`` is the one used,
+            ``mode_requested`` the one asked for); ``accept_prob`` (accepted
+            moves over all steps, out-of-box proposals counted as
+            rejections) and ``accept_prob_per_chain``; ``out_of_box_rejections``; ``replans`` (proposals for
             which the tracked policy was no longer greedy) and per chain;
             ``policy_switches`` (state-action changes those made);
-            ``mdp_solves`` (``O(S^3)`` factorisations in the tracked mode,
-            value iterations in the naive one); ``steps_per_second``;
-            ``ess``/``ess_min`` per parameter and, from two chains,
-            ``rhat``/``rhat_max`` (split R-hat).
+            ``mdp_solves`` (full policy evaluations in the tracked mode,
+            value iterations in the naive one); ``steps_per_second``; and
+            :func:`kdbirl.diagnostics.chain_diagnostics` of the kept draws
+            (``r_hat`` from two chains, ``ess_bulk``, ``ess_tail``,
+            ``seconds_per_ess``, ``num_chains``, ``num_samples`` (kept per
+            chain), ``accept_prob``; ``divergences`` is ``None``).
 
         Raises:
             ValueError: ``expert`` is not a demonstration set, is empty, or
@@ -347,11 +376,10 @@ class PolicyWalk:
         by_chain = params.reshape(self.n_chains, -1, self.family.dim)
         sample_seconds = sum(c.seconds for c in chains)
         diagnostics: dict = {
-            "mode": self.mode, "prior": self.prior, "init": self.init, "alpha": self.alpha,
+            "mode": self.mode, "mode_requested": self.requested_mode, "prior": self.prior, "init": self.init, "alpha": self.alpha,
             "step_size": self.step_size, "steps": self.steps, "burn_in": self.burn_in, "thin": self.thin,
             "kept_per_chain": self.kept_per_chain,
-            "acceptance_rate": sum(c.accepted for c in chains) / (self.steps * self.n_chains),
-            "acceptance_rate_per_chain": [c.accepted / self.steps for c in chains],
+            "accept_prob_per_chain": [c.accepted / self.steps for c in chains],
             "out_of_box_rejections": sum(c.out_of_box for c in chains),
             "replans": sum(c.replans for c in chains),
             "replans_per_chain": [c.replans for c in chains],
@@ -359,7 +387,9 @@ class PolicyWalk:
             "mdp_solves": sum(c.solves for c in chains),
             "steps_per_second": self.steps * self.n_chains / max(sample_seconds, 1e-12),
         }
-        diagnostics.update(chain_diagnostics(by_chain))
+        diagnostics.update(chain_diagnostics(
+            by_chain, seconds=sample_seconds, divergences=None,
+            accept_prob=sum(c.accepted for c in chains) / (self.steps * self.n_chains)))
         timings = {"fit": count_seconds + sum(c.setup_seconds for c in chains), "sample": sample_seconds}
         log_density = torch.from_numpy(np.concatenate([c.log_density for c in chains]))
         return Posterior(

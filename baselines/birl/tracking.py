@@ -17,11 +17,19 @@ warm-started from ``pi``, re-plans (:func:`track_optimal_q`). Two trackers:
 - :class:`StateRewardTracker` (one reward per state, ``F = I``): keeps
   ``M_pi = (I - gamma P_pi)^{-1}``; a move's direction is a column of it, and
   when ``k`` states change action ``P_pi`` changes in ``k`` rows, so ``M_pi``
-  changes by a rank-``k`` term (Woodbury): ``O(S^2 k)`` instead of ``O(S^3)``.
+  changes by ``k`` rank-one terms (Sherman-Morrison, one state at a time):
+  ``O(S^2 k)``. ``M_pi`` itself is the values of the ``S`` unit rewards,
+  by :func:`kdbirl.planning.policy_evaluation`; ``O(S^2)`` memory, so the
+  ``auto`` mode of the sampler keeps this tracker to grids where that fits.
 - :class:`FeatureRewardTracker` (``d << S`` features): keeps only
-  ``B_pi F [S*A, d]``; a new policy costs one ``d``-column solve. Its policy
-  changes are collective (a move of a weight turns many states at once), and
-  the few policies a chain visits are cached (:class:`TrackerCache`).
+  ``B_pi F [S*A, d]``; a new policy costs one policy evaluation of the
+  ``d`` feature columns, ``O(S d)`` per sweep. Its policy changes are
+  collective (a move of a weight turns many states at once), and the few
+  policies a chain visits are cached (:class:`TrackerCache`).
+
+No dense system is factorised (no LU, no inverse): every solve is the
+iterative, thread-count-independent policy evaluation, to ``1e-12`` relative
+to the reward scale, far below the greediness tolerance.
 
 :func:`kdbirl.planning.policy_iteration` is the general batched planner (torch) the sampler
 uses for its first policy; it belongs in :mod:`kdbirl.planning`.
@@ -35,7 +43,7 @@ import torch
 from torch import Tensor
 
 from kdbirl.envs.mdp import TabularMDP
-from kdbirl.planning import PlanningError
+from kdbirl.planning import PlanningError, policy_evaluation
 from kdbirl.rewards import FeatureReward, NonparametricReward, RewardFamily
 
 
@@ -61,10 +69,8 @@ def reward_jacobian(family: RewardFamily) -> Tensor | None:
     return F
 
 
-def _add_product(base: np.ndarray, left: np.ndarray, right: np.ndarray, scale: float) -> np.ndarray:
-    """``base + scale * left @ right`` as a new array, by torch's ``addmm``: NumPy's BLAS
-    call is several times slower for the thin ``[n, 1] @ [1, m]`` products of a rank-one update."""
-    return torch.addmm(torch.from_numpy(base), torch.from_numpy(left), torch.from_numpy(right), alpha=scale).numpy()
+_EVALUATION_TOL = 1e-12
+"""Absolute error of the trackers' policy evaluations, per unit of the reward basis."""
 
 
 class PolicyTracker:
@@ -79,10 +85,11 @@ class PolicyTracker:
         n_states, n_actions: ``S`` and ``A``.
         policy: ``[S]`` int64 the policy ``pi``.
         policy_index: ``[S]`` int64 positions of ``(s, pi(s))`` in ``[S * A]``.
-        solves: ``O(S^3)`` factorisations done to reach this tracker.
+        solves: full policy evaluations done to reach this tracker.
     """
 
     def __init__(self, model: TabularMDP, policy: np.ndarray) -> None:
+        self._model = model
         index, prob = model.successors()
         self._index = index.numpy().astype(np.int64)  # [S, A, k]
         self._prob = prob.to(torch.float64).numpy()  # [S, A, k]
@@ -97,13 +104,11 @@ class PolicyTracker:
         """Set ``policy`` and everything derived from it by a fresh solve."""
         raise NotImplementedError
 
-    def _system(self, policy: np.ndarray) -> Tensor:
-        """``I - gamma P_pi``, ``[S, S]``."""
-        S = self.n_states
-        rows = np.arange(S)
-        P_pi = np.zeros((S, S))
-        np.add.at(P_pi, (rows[:, None], self._index[rows, policy]), self._prob[rows, policy])
-        return torch.from_numpy(np.eye(S) - self._gamma * P_pi)
+    def _evaluate(self, policy: np.ndarray, basis: Tensor) -> np.ndarray:
+        """``M_pi basis^T``: values ``[S, m]`` of the ``m`` rewards ``basis [m, S]`` under ``policy``."""
+        scale = max(float(basis.abs().max()), 1e-300)
+        V = policy_evaluation(self._model, torch.from_numpy(policy), basis, tol=_EVALUATION_TOL * scale)
+        return np.ascontiguousarray(V.T.numpy())
 
     def _expected(self, Y: np.ndarray) -> np.ndarray:
         """``P Y``: ``E[Y(s') | s, a]`` for ``Y [S]`` or ``[S, m]``, as ``[S * A]`` or ``[S * A, m]``."""
@@ -157,16 +162,20 @@ class PolicyTracker:
         raise NotImplementedError
 
 
+MAX_LOW_RANK = 32
+"""Most states a :class:`StateRewardTracker` switches by rank-one updates before a fresh evaluation."""
+
+
 class StateRewardTracker(PolicyTracker):
     """Tracker for one free reward per state (``theta = R``, ``d = S``).
 
     Keeps ``M_pi`` transposed (a column of ``M_pi`` is a contiguous row): the
     direction ``e_k + gamma P M_pi[:, k]`` of a move is formed on demand in
-    ``O(S A)``, and a policy switch updates ``M_pi`` by Woodbury.
+    ``O(S A)``, and a policy switch updates ``M_pi`` by Sherman-Morrison.
     """
 
     def __init__(self, model: TabularMDP, policy: np.ndarray, *, refresh_every: int = 128) -> None:
-        """Build the tracker of ``policy`` with one full solve.
+        """Build the tracker of ``policy`` with one policy evaluation of the ``S`` unit rewards.
 
         Args:
             model: the tabular model.
@@ -179,7 +188,8 @@ class StateRewardTracker(PolicyTracker):
 
     def _rebuild(self, policy: np.ndarray) -> None:
         self._set_policy(policy)
-        self._inverse_t = torch.linalg.inv(self._system(policy)).T.contiguous().numpy()
+        # row k of M_pi^T is column k of M_pi: the values of the unit reward at state k
+        self._inverse_t = np.ascontiguousarray(self._evaluate(policy, torch.eye(self.n_states, dtype=torch.float64)).T)
         self._updates = 0
 
     def q_values(self, theta: np.ndarray) -> np.ndarray:
@@ -196,27 +206,27 @@ class StateRewardTracker(PolicyTracker):
         return direction
 
     def switched(self, states: np.ndarray, actions: np.ndarray) -> PolicyTracker:
-        """As :meth:`PolicyTracker.switched`, by one Woodbury update, ``O(S^2 k)``.
+        """As :meth:`PolicyTracker.switched`, by ``k`` Sherman-Morrison updates, ``O(S^2 k)``.
 
-        Changes in more than half the states, or ``refresh_every`` updates
-        since the last full solve, make a fresh solve instead.
+        More than :data:`MAX_LOW_RANK` changed states, or ``refresh_every``
+        updates since the last full evaluation, make a fresh evaluation instead.
         """
-        if 2 * len(states) > self.n_states or self._updates >= self._refresh_every:
+        if len(states) > MAX_LOW_RANK or self._updates >= self._refresh_every:
             return super().switched(states, actions)
         new = self._copy()
         policy = self.policy.copy()
-        policy[states] = actions
+        g = self._gamma
+        Mt = torch.from_numpy(self._inverse_t.copy())  # torch's addr: NumPy's outer-update is several times slower
+        for s, a in zip(np.asarray(states).tolist(), np.asarray(actions).tolist()):
+            # P_pi gains e_s u^T, u = P[s, a] - P[s, pi(s)]; with w = u^T M_pi,
+            # M' = M + gamma M e_s w^T / (1 - gamma w_s)  (transposed: Mt' = Mt + c w Mt[s])
+            idx = np.concatenate([self._index[s, a], self._index[s, policy[s]]])
+            u = torch.from_numpy(np.concatenate([self._prob[s, a], -self._prob[s, policy[s]]]))
+            w = Mt[:, torch.from_numpy(idx)] @ u  # [S], M_pi[j, :] = Mt[:, j]
+            Mt.addr_(w, Mt[s].clone(), alpha=g / (1.0 - g * float(w[s])))
+            policy[s] = a
         new._set_policy(policy)
-        g, Mt = self._gamma, self._inverse_t
-        old = self.policy[states]
-        idx_new, p_new = self._index[states, actions], self._prob[states, actions]  # [k, k_succ]
-        idx_old, p_old = self._index[states, old], self._prob[states, old]
-        # P_pi' = P_pi + E U^T, U's columns P[s, a_new] - P[s, a_old]; W = U^T M_pi
-        W = np.einsum("kj,skj->ks", p_new, Mt[:, idx_new]) - np.einsum("kj,skj->ks", p_old, Mt[:, idx_old])
-        capacitance = np.eye(len(states)) - g * W[:, states]
-        CW = W / capacitance[0, 0] if len(states) == 1 else np.linalg.solve(capacitance, W)
-        # M_pi' = M_pi + g (M_pi E) CW, transposed
-        new._inverse_t = _add_product(Mt, CW.T, Mt[states], g)
+        new._inverse_t = Mt.numpy()
         new._updates = self._updates + 1
         return new
 
@@ -228,12 +238,12 @@ class StateRewardTracker(PolicyTracker):
 class FeatureRewardTracker(PolicyTracker):
     """Tracker for rewards linear in ``d`` features, ``R = F theta``.
 
-    Keeps only ``(B_pi F)^T [d, S * A]``; a new policy is one solve of
-    ``(I - gamma P_pi) X = F`` for ``X [S, d]``.
+    Keeps only ``(B_pi F)^T [d, S * A]``; a new policy is one policy
+    evaluation of the ``d`` feature columns, ``X = M_pi F [S, d]``.
     """
 
     def __init__(self, model: TabularMDP, features: Tensor, policy: np.ndarray) -> None:
-        """Build the tracker of ``policy`` with one solve.
+        """Build the tracker of ``policy`` with one policy evaluation.
 
         Args:
             model: the tabular model.
@@ -246,7 +256,7 @@ class FeatureRewardTracker(PolicyTracker):
 
     def _rebuild(self, policy: np.ndarray) -> None:
         self._set_policy(policy)
-        X = torch.linalg.solve(self._system(policy), self._F).numpy()  # M_pi F
+        X = self._evaluate(policy, self._F.T)  # M_pi F
         # (B_pi F)[(s, a)] = F[s] + gamma E[(M_pi F)(s') | s, a]
         self._q_basis = np.ascontiguousarray((self._F_rows + self._gamma * self._expected(X)).T)
 
@@ -320,7 +330,7 @@ def track_optimal_q(
         ``(tracker, q_values, switches, solves)``: the tracker of a policy
         greedy for its own values (``tracker`` itself when ``pi`` already
         was), its ``Q^pi(theta) = Q*(theta)`` up to ``tol / (1 - gamma)``, the
-        number of state-action switches made and of fresh ``O(S^3)`` solves.
+        number of state-action switches made and of full policy evaluations.
 
     Raises:
         PlanningError: still improving after ``max_iter`` rounds.

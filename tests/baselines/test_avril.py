@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from baselines.avril import (
-    AVRIL, AVRILMethod, Quadruples, avril_loss_terms, encode_states, quadruples_from_demonstrations,
+    AVRIL, AVRILMethod, AVRILSettings, Quadruples, avril_loss_terms, encode_states, quadruples_from_demonstrations,
     quadruples_from_trajectories,
 )
 from kdbirl.demos import expert_demonstrations
@@ -320,3 +320,13 @@ def test_offline_training_on_cartpole_imitates_scripted_expert():
     net = AVRIL(4, 2, lr=1e-3, steps=1000).fit(*train.astuple(), seed=0, show_progress=False)
     agreement = (net.policy(torch.cat(held_obs)) == torch.cat(held_act)).double().mean().item()
     assert agreement >= 0.9
+
+
+def test_old_setting_names_are_accepted_with_a_deprecation_warning():
+    with pytest.warns(DeprecationWarning, match="'n_samples' is deprecated"):
+        old = AVRILSettings(n_samples=7)
+    assert old.num_samples == 7
+    with pytest.warns(DeprecationWarning, match="'num_threads' is deprecated and ignored"):
+        assert AVRILSettings(num_threads=2) == AVRILSettings()
+    with pytest.raises(ValueError, match="n_samples: given together with its new name"):
+        AVRILSettings(n_samples=7, num_samples=8)

@@ -3,7 +3,6 @@ import pytest
 import torch
 
 from baselines.birl import BIRLMethod, ExpertCounts, PolicyWalk, boltzmann_log_likelihood, make_tracker
-from baselines.birl.diagnostics import effective_sample_size
 from baselines.birl.tracking import track_optimal_q
 from kdbirl.planning import policy_iteration
 from kdbirl.demos import Demonstrations, expert_demonstrations
@@ -129,7 +128,7 @@ def test_tracked_and_naive_modes_give_the_identical_chain(family_name):
     assert tracked.diagnostics["replans"] > 0  # the check exercises re-planning
     assert torch.equal(tracked.param_samples, naive.param_samples)
     assert (tracked.extras["log_density"] - naive.extras["log_density"]).abs().max() < 1e-8
-    assert tracked.diagnostics["acceptance_rate"] == naive.diagnostics["acceptance_rate"]
+    assert tracked.diagnostics["accept_prob"] == naive.diagnostics["accept_prob"]
 
 
 def test_posterior_mean_matches_exact_lattice_posterior_on_2x2_grid():
@@ -140,7 +139,7 @@ def test_posterior_mean_matches_exact_lattice_posterior_on_2x2_grid():
     walk = PolicyWalk(model, family, alpha=2.0, step_size=0.5, steps=20_000, burn_in=1_000, n_chains=4, init="prior")
     posterior = walk.run(expert, seed=0, show_progress=False)
     assert (posterior.mean_reward - exact).abs().max() < 0.05
-    assert posterior.diagnostics["rhat_max"] < 1.01
+    assert posterior.diagnostics["r_hat_max"] < 1.01
     assert set(posterior.param_samples.unique().tolist()) <= {-1.0, -0.5, 0.0, 0.5, 1.0}
 
 
@@ -177,7 +176,7 @@ def test_burn_in_thinning_and_chain_layout():
     posterior = walk.run(expert, seed=0, show_progress=False)
     assert walk.kept_per_chain == 24  # steps 10, 14, ..., 102
     assert posterior.param_samples.shape == (72, 4)
-    assert posterior.num_chains == 3 and len(posterior.diagnostics["rhat"]) == 4
+    assert posterior.num_chains == 3 and len(posterior.diagnostics["r_hat"]) == 4
     assert posterior.diagnostics["thin"] == 4 and posterior.diagnostics["burn_in"] == 10
 
 
@@ -191,30 +190,45 @@ def test_prior_start_lies_on_the_lattice_inside_the_box():
     assert len({tuple(row) for row in first.tolist()}) > 1
 
 
-def test_effective_sample_size_agrees_with_pyro():
-    from pyro.ops.stats import effective_sample_size as pyro_ess
-
-    gen = torch.Generator().manual_seed(0)
-    noise = torch.randn(3, 201, 2, dtype=torch.float64, generator=gen)
-    x = noise.clone()
-    for t in range(1, 201):
-        x[:, t] = 0.7 * x[:, t - 1] + noise[:, t]
-    torch.testing.assert_close(effective_sample_size(x), pyro_ess(x, chain_dim=0, sample_dim=1))
-
-
 # --- the method --------------------------------------------------------------------------------
 
 def test_birl_method_is_registered_and_returns_a_posterior():
     model = gridworld_model(3)
     problem = Problem(model, LinearReward(model), _goal_expert(model), horizon=3)
-    method = get_method("birl")({"steps": 400, "burn_in": 100, "chains": 2})
+    method = get_method("birl")({"num_samples": 300, "warmup_steps": 100, "num_chains": 2})
     assert isinstance(method, BIRLMethod)
     posterior = method.fit(problem, seed=0, show_progress=False)
     assert posterior.method == "birl"
     assert posterior.reward_samples.shape == (600, 9)
     assert set(posterior.timings) == {"fit", "sample"}
-    assert 0.0 < posterior.diagnostics["acceptance_rate"] <= 1.0
-    assert "rhat_max" in posterior.diagnostics and "ess_min" in posterior.diagnostics
+    d = posterior.diagnostics
+    assert 0.0 < d["accept_prob"] <= 1.0 and d["divergences"] is None and d["mode"] == "tracked"
+    assert (d["num_chains"], d["num_samples"], len(d["r_hat"]), len(d["ess_bulk"])) == (2, 300, 2, 2)
+    assert d["seconds_per_ess"] > 0
+
+
+def test_old_setting_names_still_work_with_a_deprecation_warning():
+    model = gridworld_model(3)
+    problem = Problem(model, LinearReward(model), _goal_expert(model), horizon=3)
+    new = get_method("birl")({"num_samples": 300, "warmup_steps": 100, "num_chains": 2, "prior_scale": 2.0})
+    with pytest.warns(DeprecationWarning, match="'steps' is deprecated"):
+        old = get_method("birl")({"steps": 400, "burn_in": 100, "chains": 2, "prior_std": 2.0})
+    assert old.settings == new.settings
+    a, b = (m.fit(problem, seed=3, show_progress=False) for m in (old, new))
+    assert torch.equal(a.param_samples, b.param_samples)
+    with pytest.raises(ValueError, match="chains: given together with its new name 'num_chains'"):
+        get_method("birl")({"chains": 2, "num_chains": 2})
+    with pytest.raises(ValueError, match="steps: got 100, expected more than the 100 warm-up steps"):
+        get_method("birl")({"steps": 100, "burn_in": 100})
+
+
+def test_auto_mode_tracks_feature_rewards_and_small_state_rewards():
+    from baselines.birl.policywalk import AUTO_MAX_TRACKED_STATES, auto_mode
+
+    small, large = gridworld_model(4), gridworld_model(int(AUTO_MAX_TRACKED_STATES ** 0.5) + 1)
+    assert auto_mode(small, NonparametricReward(16)) == "tracked"
+    assert auto_mode(large, NonparametricReward(large.n_states)) == "naive"
+    assert auto_mode(large, LinearReward(large)) == "tracked"
 
 
 # --- bad input ---------------------------------------------------------------------------------
@@ -262,6 +276,7 @@ def test_tracked_mode_rejects_a_reward_not_linear_in_its_parameters():
 
     family = SquaredReward(4, 4, 0.0, 1.0)
     with pytest.raises(ValueError, match="family.*naive"):
-        PolicyWalk(gridworld_model(2), family, step_size=0.25)
+        PolicyWalk(gridworld_model(2), family, step_size=0.25, mode="tracked")
     walk = PolicyWalk(gridworld_model(2), family, step_size=0.25, steps=20, burn_in=0, mode="naive")
     assert walk.run(_goal_expert(gridworld_model(2)), show_progress=False).param_samples.shape == (20, 4)
+    assert PolicyWalk(gridworld_model(2), family, step_size=0.25).mode == "naive"  # what auto picks
