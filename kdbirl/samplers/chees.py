@@ -43,9 +43,9 @@ from torch.distributions import Distribution
 from tqdm.auto import tqdm
 
 from kdbirl._validate import as_tensor, check_float, check_int, check_seed
+from kdbirl.diagnostics import chain_diagnostics
 from kdbirl.inference import InferenceResult
 from kdbirl.samplers.base import LogDensity, UnconstrainedTarget, halton
-from kdbirl.samplers.summary import chain_summary
 from kdbirl.samplers.hmc import ChainState, DualAveraging, Metric, Transition, harmonic_mean_acceptance, hmc_step
 
 TARGET_ACCEPT = 0.651
@@ -110,7 +110,7 @@ def sample_chees(
     warmup_steps: int = 250,
     target_accept: float = TARGET_ACCEPT,
     initial_step_size: float = 0.1,
-    initial_trajectory_length: float | None = None,
+    initial_trajectory_length: float = 1.0,
     learning_rate: float = 0.05,
     max_leapfrog_steps: int = 1000,
     init_radius: float = 2.0,
@@ -130,7 +130,10 @@ def sample_chees(
         warmup_steps: adaptation iterations (step size, trajectory length, mass), then frozen.
         target_accept: the harmonic-mean acceptance the step size is tuned to, in ``(0, 1)``.
         initial_step_size: where dual averaging starts.
-        initial_trajectory_length: where Adam on ``log T`` starts (``None``: ``initial_step_size``, one step).
+        initial_trajectory_length: where Adam on ``log T`` starts. The reference
+            implementations start at one step, which takes thousands of
+            warm-up iterations to grow; 1 is the scale of a unit-variance
+            posterior in the whitened space the mass matrix gives.
         learning_rate: Adam's rate on ``log T``.
         max_leapfrog_steps: ``T`` is clipped to at most this many steps.
         init_radius: chains start uniformly in ``(-r, r)^d`` in unconstrained
@@ -143,9 +146,12 @@ def sample_chees(
 
     Returns:
         :class:`~kdbirl.inference.InferenceResult` with ``samples [C, num_samples, d]``
-        (constrained) and diagnostics: split R-hat, bulk and tail ESS per
-        coordinate, nested R-hat, acceptance, the frozen step size and
-        trajectory length, divergences, gradient evaluations.
+        (constrained) and diagnostics: :func:`kdbirl.diagnostics.chain_diagnostics`
+        (rank-normalised split R-hat, bulk and tail ESS per coordinate, nested
+        R-hat over ``num_superchains`` groups, divergences and acceptance after
+        warm-up), the frozen step size and trajectory length, warm-up
+        divergences, leapfrog steps, batched calls and gradient evaluations
+        (per chain, comparable with NUTS's).
 
     Raises:
         ValueError: naming the argument, for fewer than 2 chains, a
@@ -175,9 +181,8 @@ def sample_chees(
     state = ChainState(start, *grad_log_density(start))
     metric = Metric.identity(target.dim, target.dtype)
     averaging = DualAveraging(initial_step_size, target_accept)
-    t_init = initial_step_size if initial_trajectory_length is None else initial_trajectory_length
-    check_float("initial_trajectory_length", t_init, low=0.0, low_open=True)
-    length = _TrajectoryLength(math.log(t_init), learning_rate)
+    check_float("initial_trajectory_length", initial_trajectory_length, low=0.0, low_open=True)
+    length = _TrajectoryLength(math.log(initial_trajectory_length), learning_rate)
     windows = {max(1, int(f * warmup_steps)) for f in MASS_WINDOWS} if warmup_steps >= 20 else set()
     window: list[Tensor] = []
     draws = torch.empty(num_chains, num_samples, target.dim, dtype=target.dtype)
@@ -214,17 +219,19 @@ def sample_chees(
     bar.close()
     seconds = time.perf_counter() - t0
     samples = target.constrain(draws)
-    diagnostics: dict[str, Any] = chain_summary(samples, num_superchains=num_superchains)
+    superchains = torch.arange(num_chains) // (num_chains // num_superchains)
+    diagnostics: dict[str, Any] = chain_diagnostics(
+        samples, seconds=seconds, divergences=stats["divergences"], accept_prob=stats["accept"] / num_samples,
+        superchains=superchains)
     gradients = stats["leapfrog"] * num_chains
     diagnostics.update(
-        sampler="chees", num_chains=num_chains, num_samples=num_samples, warmup_steps=warmup_steps,
-        acceptance_rate=stats["accept"] / num_samples, step_size=averaging.final,
+        sampler="chees", warmup_steps=warmup_steps, target_accept=target_accept, step_size=averaging.final,
         trajectory_length=min(max(math.exp(length.log_bar), averaging.final), max_leapfrog_steps * averaging.final),
         inverse_mass=metric.inverse_mass.tolist(), dense_mass=dense_mass,
         divergences=stats["divergences"], warmup_divergences=stats["warmup_divergences"],
         leapfrog_steps=stats["leapfrog"], batched_calls=target.evaluations, gradient_evaluations=gradients,
         gradients_per_sample=gradients / (num_chains * (num_samples + warmup_steps)),
-        seconds_per_gradient=seconds / max(gradients, 1), ess_per_second=diagnostics["ess_min"] / seconds,
+        seconds_per_gradient=seconds / max(gradients, 1),
     )
     return InferenceResult(samples, diagnostics, seconds)
 

@@ -122,7 +122,9 @@ def sample_smc(
         :class:`~kdbirl.inference.InferenceResult` with ``samples [1, N, d]``
         (equally weighted, constrained) and diagnostics ``log_evidence``,
         ``temperatures`` (the ladder, from 0 to 1), ``ess_fractions``,
-        ``acceptance`` (per stage), ``num_stages``, gradient evaluations.
+        ``acceptance`` (per stage) and ``accept_prob`` (their mean), ``num_stages``,
+        ``ess_final`` (the importance-sampling ESS of the last reweighting, in
+        particles), gradient evaluations.
 
     Raises:
         ValueError: naming the argument, for fewer than 2 particles, a
@@ -173,7 +175,8 @@ def sample_smc(
     diagnostics: dict[str, Any] = dict(
         sampler="smc", kernel=kernel, num_particles=n, target_ess=target_ess, log_evidence=log_z,
         temperatures=ladder, num_stages=len(ladder) - 1, ess_fractions=ess_log, acceptance=accept_log,
-        acceptance_rate=sum(accept_log) / len(accept_log), num_mcmc_steps=num_mcmc_steps,
+        accept_prob=sum(accept_log) / len(accept_log), num_mcmc_steps=num_mcmc_steps,
+        ess_final=ess_log[-1] * n,
         batched_calls=target.evaluations, gradient_evaluations=gradients,
         likelihood_evaluations=n * target.evaluations,
     )
