@@ -1,6 +1,6 @@
 """Benchmark of KD-BIRL's posterior inference at the paper's size (Figure 1).
 
-    .venv/bin/python scripts/bench_inference.py [--seeds 3] [--repeats 10]
+    .venv/bin/python scripts/bench_inference.py [--seeds 3] [--repeats 10] [--only population]
 
 Problem: 4x4 Gridworld, gamma 0.9, horizon 8, optimal agents, n = 30 expert
 pairs, m = 1000 training pairs from K = 100 rewards, h = h' = 0.03, cosine
@@ -12,6 +12,18 @@ Targets:
       training set is reported too);
   (2) NUTS, 1 chain, 1000 draws after 500 warm-up, at least 20 effective
       samples per second (ESS: the minimum over the two coordinates).
+
+  (3) issue 11, population samplers against Pyro NUTS in the same run:
+      ChEES-HMC >= 500 effective samples per second on Figure 1 and >= 20x
+      NUTS; on the nonparametric 4x4 goal reward (d = 16) ChEES and SMC
+      >= 10x NUTS with the posterior mean's argmax at the target; SMC's
+      log Z within 0.1 nats of the exact grid's log evidence on Figure 1
+      and its wall time for 1000 particles under 2 s.
+
+ESS is the bulk ESS of the worst coordinate (kdbirl.diagnostics) over the
+whole run's wall time, warm-up included. SMC has no chains: its ESS is the
+importance-sampling ESS of its last reweighting (before the final
+resample-and-move), a conservative count of its independent draws.
 
 Times of (1) are the minimum over repeats (with the median), the usual filter
 for scheduler noise on a shared machine. NUTS runs are whole runs, one per
@@ -32,16 +44,18 @@ from pyro.infer.mcmc.util import initialize_model
 from pyro.ops.integrator import potential_grad
 
 from kdbirl.demos import encode_pairs, expert_demonstrations
-from kdbirl.envs import gridworld_model
+from kdbirl.envs import gridworld_model, state_index
 from kdbirl.inference import direct_potential, grid_posterior, make_model, prior_distribution, run_mcmc
 from kdbirl.pipeline import KDBIRL, KDBIRLSettings
-from kdbirl.rewards import LinearReward
+from kdbirl.rewards import LinearReward, NonparametricReward
+from kdbirl.samplers import sample_chees, sample_smc
 from kdbirl.threads import use_single_thread
 
 # ---------------------------------------------------------------- seeding and the problem
 EXPERT_SEED, TRAINING_SEED = 100, 0
 BETAS = ((-1.0, 1.0), (1.0, 1.0))
 GRID_TARGET_S, ESS_PER_S_TARGET = 1.0, 20.0
+CHEES_ESS_PER_S, CHEES_VS_NUTS, GOAL_VS_NUTS, LOG_Z_TOL, SMC_SECONDS = 500.0, 20.0, 10.0, 0.1, 2.0
 
 
 def figure1(beta: tuple[float, float]):
@@ -104,10 +118,10 @@ def nuts_row(label: str, result) -> tuple[str, float]:
 
 def bench_nuts(seeds: int) -> bool:
     s = KDBIRLSettings()
-    settings = dict(num_samples=1000, warmup_steps=500, target_accept_prob=s.target_accept_prob,
+    settings = dict(num_samples=1000, warmup_steps=500, target_accept_prob=s.sampler("target_accept_prob"),
                     full_mass=s.full_mass, init_strategy=s.init_strategy, max_tree_depth=s.max_tree_depth)
     print(f"NUTS, 1 chain, 1000 draws after 500 warm-up, pipeline defaults "
-          f"(full_mass={s.full_mass}, target_accept_prob={s.target_accept_prob}, direct potential, 1 thread):")
+          f"(full_mass={s.full_mass}, target_accept_prob={s.sampler('target_accept_prob')}, direct potential, 1 thread):")
     rates = []
     for beta in BETAS:
         kd, _, log_likelihood = figure1(beta)
@@ -163,17 +177,132 @@ def profile(repeats: int) -> None:
         print(f"  {name:<50} {ms:.3f}")
 
 
+# ---------------------------------------------------------------- (3) population samplers
+
+
+def population_row(label: str, result, ess: float) -> str:
+    d = result.diagnostics
+    extra = (f"R-hat {d['r_hat_max']:.3f}  nested {d['r_hat_nested_max']:.3f}  eps {d['step_size']:.3g}  "
+             f"T {d['trajectory_length']:.2f}  div {d['divergences']}" if "r_hat_nested_max" in d else
+             f"stages {d['num_stages']}  log Z {d['log_evidence']:.3f}" if "log_evidence" in d else
+             f"R-hat {d['r_hat_max']:.3f}  div {d['divergences']}")
+    return (f"  {label:<30} {result.seconds:6.2f} s  ESS {ess:7.1f}  ESS/s {ess / result.seconds:7.1f}  "
+            f"grads {d.get('gradient_evaluations', 0):8d}  accept {d['accept_prob']:.2f}  {extra}")
+
+
+def run_three(log_likelihood, prior, seed: int, nuts_settings: dict, chees_settings: dict, smc_settings: dict):
+    """``{name: (result, ess)}`` for NUTS, ChEES and SMC on one problem, one seed, back to back."""
+    model = make_model(log_likelihood, prior)
+    nuts = run_mcmc(model, seed=seed, show_progress=False, **nuts_settings)
+    chees = sample_chees(log_likelihood, prior, seed=seed, show_progress=False, **chees_settings)
+    smc = sample_smc(log_likelihood, prior, seed=seed, show_progress=False, **smc_settings)
+    return {"NUTS": (nuts, nuts.diagnostics["ess_bulk_min"]), "ChEES": (chees, chees.diagnostics["ess_bulk_min"]),
+            "SMC": (smc, smc.diagnostics["ess_final"])}
+
+
+def sampler_defaults(inference: str) -> dict:
+    s = KDBIRLSettings(inference=inference)
+    common = dict(num_samples=s.sampler("num_samples"))
+    if inference == "nuts":
+        return dict(common, warmup_steps=s.sampler("warmup_steps"), target_accept_prob=s.sampler("target_accept_prob"),
+                    full_mass=s.full_mass, init_strategy=s.init_strategy, max_tree_depth=s.max_tree_depth)
+    if inference == "chees":
+        return dict(common, warmup_steps=s.sampler("warmup_steps"), num_chains=s.sampler("num_chains"),
+                    target_accept=s.sampler("target_accept_prob"), dense_mass=s.full_mass)
+    return dict(num_particles=common["num_samples"], target_ess=s.smc_target_ess, kernel=s.smc_kernel,
+                num_mcmc_steps=s.smc_mcmc_steps)
+
+
+def summarize(rows: list[dict]) -> dict[str, float]:
+    """Median ESS/s per sampler over ``rows``."""
+    return {name: statistics.median(r[name][1] / r[name][0].seconds for r in rows) for name in rows[0]}
+
+
+def bench_population(seeds: int) -> dict[str, bool]:
+    nuts_s, chees_s, smc_s = sampler_defaults("nuts"), sampler_defaults("chees"), sampler_defaults("smc")
+    print(f"population samplers, pipeline defaults: NUTS {nuts_s}\n  ChEES {chees_s}\n  SMC {smc_s}")
+    rows, log_z_errors, smc_seconds = [], [], []
+    for beta in BETAS:
+        kd, _, log_likelihood = figure1(beta)
+        prior = prior_distribution(kd.family)
+        exact = grid_posterior(log_likelihood, kd.family, resolution=401).log_evidence
+        print(f"Figure 1, beta={list(beta)}: exact log evidence (401 x 401 grid) {exact:.4f}")
+        for seed in range(seeds):
+            row = run_three(log_likelihood, prior, seed, nuts_s, chees_s, smc_s)
+            for name, (res, ess) in row.items():
+                print(population_row(f"{name} seed {seed}", res, ess), flush=True)
+            log_z_errors.append(abs(row["SMC"][0].diagnostics["log_evidence"] - exact))
+            smc_seconds.append(row["SMC"][0].seconds)
+            rows.append(row)
+    fig1 = summarize(rows)
+    ok = {"chees_ess_per_s": fig1["ChEES"] >= CHEES_ESS_PER_S,
+          "chees_vs_nuts": fig1["ChEES"] >= CHEES_VS_NUTS * fig1["NUTS"],
+          "smc_log_z": max(log_z_errors) <= LOG_Z_TOL, "smc_seconds": max(smc_seconds) < SMC_SECONDS}
+    print(f"Figure 1 median ESS/s over {len(rows)} runs: " + ", ".join(f"{k} {v:.1f}" for k, v in fig1.items()))
+    print(f"  ChEES {fig1['ChEES']:.1f} ESS/s (target >= {CHEES_ESS_PER_S:.0f}) {verdict(ok['chees_ess_per_s'])}; "
+          f"ChEES / NUTS {fig1['ChEES'] / fig1['NUTS']:.1f}x (target >= {CHEES_VS_NUTS:.0f}x) "
+          f"{verdict(ok['chees_vs_nuts'])}; SMC / NUTS {fig1['SMC'] / fig1['NUTS']:.1f}x")
+    print(f"  SMC |log Z - exact| max {max(log_z_errors):.3f} (target <= {LOG_Z_TOL}) {verdict(ok['smc_log_z'])}; "
+          f"SMC wall time max {max(smc_seconds):.2f} s for 1000 particles (target < {SMC_SECONDS:.0f} s) "
+          f"{verdict(ok['smc_seconds'])}")
+    ok.update(bench_goal(seeds, nuts_s, chees_s, smc_s))
+    return ok
+
+
+def goal_problem(seed: int):
+    """The nonparametric 4x4 goal reward (Figure 3): ``(family, log_likelihood, target state)``."""
+    model = gridworld_model(4, gamma=0.9)
+    family = NonparametricReward(model.n_states)
+    target = state_index(3, 3, 4)
+    reward = torch.zeros(model.n_states, dtype=torch.float64)
+    reward[target] = 1.0
+    expert = expert_demonstrations(model, reward, 30, horizon=8, seed=seed)
+    kd = KDBIRL(model, family, horizon=8)
+    lik = kd.fit_likelihood(seed=seed, show_progress=False)
+    lik.set_expert(encode_pairs(model, expert.states, expert.actions))
+    return family, (lambda theta: lik(None, theta)), target
+
+
+def bench_goal(seeds: int, nuts_s: dict, chees_s: dict, smc_s: dict) -> dict[str, bool]:
+    print("nonparametric 4x4 goal reward (d = 16, K = 1000, m = 10000, h' = 0.4), seed s draws the data and the sampler:")
+    rows, right = [], {"NUTS": 0, "ChEES": 0, "SMC": 0}
+    for seed in range(seeds):
+        family, log_likelihood, target = goal_problem(seed)
+        row = run_three(log_likelihood, prior_distribution(family), seed, nuts_s, chees_s, smc_s)
+        for name, (res, ess) in row.items():
+            mean = family.rewards(res.samples.reshape(-1, family.dim)).mean(0)
+            hit = int(mean.argmax()) == target
+            right[name] += hit
+            print(population_row(f"{name} seed {seed}", res, ess) + f"  argmax at target: {hit}", flush=True)
+        rows.append(row)
+    goal = summarize(rows)
+    ok = {"goal_chees": goal["ChEES"] >= GOAL_VS_NUTS * goal["NUTS"] and right["ChEES"] == seeds,
+          "goal_smc": goal["SMC"] >= GOAL_VS_NUTS * goal["NUTS"] and right["SMC"] == seeds}
+    print(f"goal reward median ESS/s: " + ", ".join(f"{k} {v:.1f}" for k, v in goal.items())
+          + f"; argmax right: {right}")
+    print(f"  ChEES / NUTS {goal['ChEES'] / goal['NUTS']:.1f}x, SMC / NUTS {goal['SMC'] / goal['NUTS']:.1f}x "
+          f"(target >= {GOAL_VS_NUTS:.0f}x, argmax right every seed): ChEES {verdict(ok['goal_chees'])}, "
+          f"SMC {verdict(ok['goal_smc'])}")
+    return ok
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=3, help="NUTS runs per beta")
+    parser.add_argument("--seeds", type=int, default=3, help="sampler runs per problem")
     parser.add_argument("--repeats", type=int, default=10, help="repeats of each timed call")
+    parser.add_argument("--only", choices=("all", "population"), default="all",
+                        help="'population': only the NUTS / ChEES / SMC comparison of issue 11")
     args = parser.parse_args()
-    print(f"torch {torch.__version__}, {platform.machine()}, {torch.get_num_threads()} torch threads "
-          f"(NUTS runs use 1), Figure 1 problem (n=30, K=100, m=1000, h=h'=0.03, cosine)")
-    ok_grid = bench_grid(args.repeats)
-    profile(args.repeats)
-    ok_nuts = bench_nuts(args.seeds)
-    print(f"targets: grid {verdict(ok_grid)}, NUTS ESS/s {verdict(ok_nuts)}")
+    use_single_thread()
+    print(f"torch {torch.__version__}, {platform.machine()}, {torch.get_num_threads()} torch thread, "
+          f"Figure 1 problem (n=30, K=100, m=1000, h=h'=0.03, cosine)")
+    if args.only == "all":
+        ok_grid = bench_grid(args.repeats)
+        profile(args.repeats)
+        ok_nuts = bench_nuts(args.seeds)
+        print(f"targets: grid {verdict(ok_grid)}, NUTS ESS/s {verdict(ok_nuts)}")
+    ok = bench_population(args.seeds)
+    print("issue 11 targets: " + ", ".join(f"{k} {verdict(v)}" for k, v in ok.items()))
 
 
 if __name__ == "__main__":

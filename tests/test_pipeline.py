@@ -16,6 +16,7 @@ import torch
 from kdbirl.demos import expert_demonstrations
 from kdbirl.envs import gridworld_model, state_index
 from kdbirl.methods import Problem, get_method
+from kdbirl.metrics import wasserstein1
 from kdbirl.pipeline import KDBIRL, KDBIRLMethod, KDBIRLSettings
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import LinearReward, NonparametricReward
@@ -52,12 +53,12 @@ def figure1():
     return build
 
 
-def refit(figure1, beta, **settings) -> Posterior:
-    """Another inference on the cached Figure 1 likelihood."""
+def refit(figure1, beta, *, seed: int = TRAINING_SEED, **settings) -> Posterior:
+    """Another inference on the cached Figure 1 likelihood (``seed`` seeds the sampler)."""
     model, family, _, expert, likelihood, _ = figure1(beta)
     kd = KDBIRL(model, family, horizon=HORIZON, **settings)
     kd.likelihood = likelihood
-    return kd.fit(expert, seed=TRAINING_SEED, show_progress=False)
+    return kd.fit(expert, seed=seed, show_progress=False)
 
 
 # ------------------------------------------------------------------ Figure 1
@@ -91,6 +92,31 @@ def test_figure1_svi_full_rank_mean_is_within_0_1_of_the_grid_mean(figure1, beta
     assert float((svi.mean_params - grid.mean_params).norm()) <= 0.1
     assert cosine(svi.mean_params, grid.mean_params) >= 0.95
     assert len(svi.diagnostics["elbo"]) == svi.diagnostics["steps"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("inference", ["chees", "smc"])
+def test_figure1_population_samplers_match_the_exact_grid_marginals(figure1, inference):
+    """W1 of each coordinate's marginal to the 101 x 101 grid posterior at most 0.03 (issue 11)."""
+    _, _, truth, _, _, grid = figure1((-1.0, 1.0))
+    for seed in (0, 1):
+        posterior = refit(figure1, (-1.0, 1.0), inference=inference, seed=seed)
+        assert posterior.method == f"kdbirl-{inference}"
+        for j in range(2):
+            w1 = wasserstein1(posterior.param_samples[:, j], grid.param_samples[:, j], None, grid.weights)
+            assert w1 <= 0.03, (inference, seed, j, w1)
+        assert cosine(posterior.mean_params, truth) >= 0.95
+
+
+def test_chees_posterior_keeps_its_chains_and_smc_its_evidence(figure1):
+    chees = refit(figure1, (1.0, 1.0), inference="chees", num_chains=16, num_samples=30, warmup_steps=40)
+    assert chees.num_chains == 16 and chees.param_samples.shape == (16 * 30, 2)
+    assert chees.chains().shape == (16, 30, 2) and len(chees.diagnostics["r_hat"]) == 2
+    assert chees.diagnostics["gradient_evaluations"] == 16 * chees.diagnostics["leapfrog_steps"]
+    smc = refit(figure1, (1.0, 1.0), inference="smc", num_samples=300)
+    d = smc.diagnostics
+    assert smc.num_chains == 1 and smc.param_samples.shape == (300, 2)
+    assert d["temperatures"][0] == 0.0 and d["temperatures"][-1] == 1.0 and math.isfinite(d["log_evidence"])
 
 
 def test_hmc_runs_through_the_pipeline_and_stays_in_the_prior_box(figure1):
@@ -143,6 +169,8 @@ def small_problem() -> tuple:
     ("grid", {"grid_resolution": 21}),
     ("nuts", {"num_samples": 30, "warmup_steps": 30}),
     ("svi", {"svi_steps": 50, "num_samples": 30}),
+    ("chees", {"num_chains": 8, "num_samples": 20, "warmup_steps": 20}),
+    ("smc", {"num_samples": 100}),
 ])
 def test_same_seed_same_posterior_and_different_seeds_differ(inference, extra):
     model, family, expert = small_problem()
@@ -168,6 +196,9 @@ def test_same_seed_same_posterior_and_different_seeds_differ(inference, extra):
     ({"svi_guide": "laplace"}, "svi_guide"),
     ({"grid_resolution": 1}, "grid_resolution"),
     ({"num_sampels": 10}, "num_sampels"),
+    ({"inference": "chees", "num_chains": 1}, "num_chains"),
+    ({"smc_target_ess": 1.0}, "smc_target_ess"),
+    ({"smc_kernel": "nuts"}, "smc_kernel"),
 ])
 def test_invalid_settings_raise_value_error_naming_the_field(settings, field):
     model, family, _ = small_problem()
