@@ -257,6 +257,9 @@ def posterior_evd(
         w = torch.full((N,), 1.0 / N, dtype=torch.float64) if weights is None else _probabilities("weights", weights, N)
         keep, w_keep = _evd_subsample(w, max_samples)
         rows = samples[keep]
+    # identical samples (an MCMC chain's rejections) are solved once, with their weights summed
+    rows, inverse = torch.unique(rows, dim=0, return_inverse=True)
+    w_keep = torch.zeros(rows.shape[0], dtype=torch.float64).index_add_(0, inverse, w_keep)
     r_true = _state_reward("true_reward", true_reward, model)
     # policy iteration (deterministic models) starts every sample from the greedy policy of
     # the samples' mean: a concentrated posterior's samples mostly share it
