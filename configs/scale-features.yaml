@@ -1,0 +1,23 @@
+# The crossover study (issue "KD-BIRL at scale"): a feature reward with D = 4 Gaussian bumps on a
+# 2 x 2 lattice over the grid (width 0.25 of the side), l = 8 .. 64, 3 seeds, all three methods.
+# KD-BIRL sizes its training set by the rule in kdbirl.pipeline.training_set_size (demos.training_*
+# left at auto: K = 158, m = 2 S / f with f = 0.064) and samples by tempered SMC with random-walk moves
+# (the batched likelihood makes a population cheap; NUTS's trees saturate on the scale-free cosine
+# posterior). BIRL runs cold value iteration per step (mode naive: its policy tracking is slower on
+# feature rewards from l = 16 on, docs/scale.md) with alpha = 10 (the optimal experts' choices are
+# nearly deterministic at this reward scale). l = 128 is not in the sweep: the dense [S, A, S] model
+# would take 10.7 GB. Measured time: docs/scale.md.
+name: scale-features
+seeds: [0, 1, 2]
+env: {size: 8, slip: 0.0, gamma: 0.9}
+reward:
+  family: features
+  features: {kind: rbf, count: 4, width: 0.25}
+  true: [1.0, -1.0, 0.5, -0.5]
+demos: {expert_pairs: 30, agent: optimal}
+sweep: {key: env.size, values: [8, 16, 32, 64]}
+methods:
+  kdbirl: {inference: smc, smc_kernel: rwm, num_samples: 1000}
+  birl: {alpha: 10.0, step_size: 0.1, steps: 2000, burn_in: 500, mode: naive}
+  avril: {steps: 5000}
+show_progress: false

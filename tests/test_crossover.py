@@ -1,0 +1,52 @@
+"""The crossover study's computed statement, table and figure from results.json data."""
+import pytest
+
+from kdbirl.crossover import crossover_points, crossover_statement, write_crossover
+
+
+def _results(times: dict[str, list[float]], nevd: dict[str, list[float]], sizes=(4, 8, 16)):
+    runs = []
+    for i, size in enumerate(sizes):
+        for seed in (0, 1):
+            methods = {}
+            for key in times:
+                t = times[key][i]
+                methods[key] = {"runtime_s": {"data": 0.1 * t, "fit": 0.0, "sample": 0.8 * t, "total": 0.9 * t,
+                                              "metrics": 0.1 * t},
+                                "metrics": {"nevd": nevd[key][i] + 0.01 * seed}}
+            runs.append({"seed": seed, "sweep": {"key": "env.size", "value": size}, "methods": methods})
+    return {"config": {"name": "toy", "sweep": {"key": "env.size", "values": list(sizes)}}, "runs": runs}
+
+
+def test_points_average_seeds_and_total_includes_metrics():
+    pts = crossover_points(_results({"kdbirl": [2.0, 2.0, 2.0], "birl": [1.0, 4.0, 16.0]},
+                                    {"kdbirl": [0.0, 0.0, 0.0], "birl": [0.0, 0.0, 0.0]}))
+    p = next(p for p in pts if p.method == "birl" and p.n_states == 64)
+    assert p.seeds == 2 and p.seconds["total"] == pytest.approx(4.0) and p.seconds["sample"] == pytest.approx(3.2)
+    assert p.nevd == pytest.approx(0.005) and p.nevd_std == pytest.approx(0.00707, abs=1e-4)
+
+
+def test_statement_names_the_first_size_from_which_kdbirl_wins():
+    pts = crossover_points(_results({"kdbirl": [2.0, 2.0, 2.0], "birl": [1.0, 4.0, 16.0]},
+                                    {"kdbirl": [0.0, 0.02, 0.0], "birl": [0.0, 0.0, 0.0]}))
+    text = crossover_statement(pts)
+    assert text.startswith("From S = 64 on, KD-BIRL is cheaper")
+    assert "at S = 16 it is slower (2.0 s vs 1.0 s)" in text and "S = 256: 0.12" in text
+
+
+def test_statement_says_where_kdbirl_is_cheaper_but_less_accurate():
+    pts = crossover_points(_results({"kdbirl": [1.0, 1.0, 1.0], "birl": [2.0, 4.0, 8.0]},
+                                    {"kdbirl": [0.0, 0.0, 0.3], "birl": [0.0, 0.0, 0.1]}))
+    text = crossover_statement(pts)
+    assert text.startswith("KD-BIRL is not cheaper than BIRL at equal accuracy at the largest measured size (S = 256)")
+    assert "less accurate (nEVD 0.305 vs 0.105)" in text
+
+
+def test_write_crossover_writes_figure_and_table(tmp_path):
+    res = _results({"kdbirl": [2.0, 2.0, 2.0], "birl": [1.0, 4.0, 16.0], "avril": [3.0, 3.0, 3.0]},
+                   {"kdbirl": [0.0, 0.0, 0.0], "birl": [0.0, 0.0, 0.0], "avril": [0.5, 0.5, 0.5]})
+    md = write_crossover(res, tmp_path).read_text()
+    assert (tmp_path / "figures" / "crossover_toy.png").stat().st_size > 10_000
+    assert "| 256 | `birl` | 1.60 | 0.00 | 12.80 | 1.60 | 16.00 | 0.005 ± 0.007 | 2 |" in md
+    with pytest.raises(ValueError, match="env.size"):
+        crossover_points({"config": {"sweep": None}, "runs": []})
