@@ -478,17 +478,14 @@ def policy_iteration(
         pi = torch.as_tensor(initial_policy).long().reshape(-1, model.n_states).expand(R.shape).clone()
         if (pi < 0).any() or (pi >= model.n_actions).any():
             raise ValueError(f"initial_policy: actions must lie in [0, {model.n_actions})")
-    # rewards whose policy is stable leave the batch: a posterior's samples mostly converge in
-    # a step or two from a shared warm start, and only the last few need the later evaluations
-    K, S = R.shape
-    V, Q = torch.empty(K, S, dtype=torch.float64), torch.empty(K, S, model.n_actions, dtype=torch.float64)
-    active, V_active = torch.arange(K), None
+    V, Q = torch.empty(R.shape, dtype=torch.float64), torch.empty(*R.shape, model.n_actions, dtype=torch.float64)
+    active, V_active = torch.arange(R.shape[0]), None
     for it in range(1, max_iter + 1):
         R_a, pi_a = R[active], pi[active]
         V_a = policy_evaluation(model, pi_a, R_a, tol=_PI_EVALUATION_TOL, initial_values=V_active)
         Q_a = q_from_values(model, R_a, V_a)
         stable = Q_a.gather(-1, pi_a[..., None]).squeeze(-1) >= Q_a.amax(-1) - tol
-        done = stable.all(-1)
+        done = stable.all(-1)  # stable rewards leave the batch (most samples, from a shared warm start)
         V[active[done]], Q[active[done]] = V_a[done], Q_a[done]
         if bool(done.all()):
             break

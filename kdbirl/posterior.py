@@ -154,7 +154,9 @@ class Posterior:
         for start in range(0, self.n_states, step):
             yield slice(start, min(start + step, self.n_states))
 
-    def _w(self) -> Tensor:
+    @property
+    def sample_weights(self) -> Tensor:
+        """``[N]`` the samples' weights (``1 / N`` each without ``weights``)."""
         N = self.n_samples
         return self.weights if self.weights is not None else torch.full((N,), 1.0 / N, dtype=torch.float64)
 
@@ -166,15 +168,15 @@ class Posterior:
         if self.mean_override is not None:
             return self.mean_override
         if self.is_lazy:
-            return self.reward_basis @ (self._w() @ self.param_samples)  # type: ignore[operator]
-        return self._w() @ self._rewards
+            return self.reward_basis @ (self.sample_weights @ self.param_samples)  # type: ignore[operator]
+        return self.sample_weights @ self._rewards
 
     @property
     def std_reward(self) -> Tensor:
         """``[S]`` posterior standard deviation of the reward per state."""
         if self.std_override is not None:
             return self.std_override
-        w = self._w()
+        w = self.sample_weights
         if self.is_lazy:  # Var[phi_s . theta] = phi_s^T Cov[theta] phi_s
             dev = self.param_samples - w @ self.param_samples  # type: ignore[operator]
             cov = (dev * w[:, None]).T @ dev
@@ -185,7 +187,7 @@ class Posterior:
     @property
     def mean_params(self) -> Tensor | None:
         """``[d]`` posterior mean parameters, where there are parameters."""
-        return None if self.param_samples is None else self._w() @ self.param_samples
+        return None if self.param_samples is None else self.sample_weights @ self.param_samples
 
     def credible_interval(self, level: float = 0.9) -> tuple[Tensor, Tensor]:
         """Central credible interval per state, ``([S], [S])``.

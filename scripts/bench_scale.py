@@ -4,14 +4,14 @@ Feature reward (``rbf``, D = 4 bumps of width 0.25, ``w* = [1, -1, 0.5, -0.5]``)
 n = 30 expert pairs, single-threaded, fixed seeds. Printed:
 
 1. KD-BIRL inference against S at FIXED m and n (K = 158, m = 2000): the
-   median time of one likelihood value-and-gradient and of a short NUTS run
-   (200 draws after 200 warm-up); target: within 2x from the smallest to the
-   largest l.
+   median time of one likelihood value-and-gradient and the study's sampler
+   (tempered SMC, 1000 particles, random-walk moves); target: within 2x from
+   the smallest to the largest l.
 2. Training-set time against S * K (K = 158, m = 2000); target: the time per
    state and reward does not grow with l.
-3. One harness run at ``--crossover-size`` (default 64) of KD-BIRL (the sizing
-   rule's K and m, NUTS as in ``configs/scale-features.yaml``) and BIRL
-   (PolicyWalk as in that config), each in a fresh subprocess: wall time
+3. One harness run at ``--crossover-size`` (default 64) of KD-BIRL and BIRL
+   with the settings of ``configs/scale-features.yaml`` (KD-BIRL: the sizing
+   rule's K and m), each in a fresh subprocess: wall time
    split (training data, fit, inference, metrics), nEVD, and the peak resident
    memory of the process; targets: metrics <= 10 % of the run, KD-BIRL total
    <= 0.1 x BIRL's at equal or better nEVD.
@@ -36,6 +36,7 @@ import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import torch  # noqa: E402
 
@@ -43,6 +44,8 @@ from kdbirl.threads import use_single_thread  # noqa: E402
 
 TRUE_W = [1.0, -1.0, 0.5, -0.5]
 FEATURES = {"kind": "rbf", "count": 4, "width": 0.25}
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "scale-features.yaml"
+"""The crossover run's settings (part 3) come from the study's config."""
 DENSE_LIMIT_BYTES = 2 * 2**30
 """Largest dense [S, A, S] float64 model this script builds."""
 
@@ -51,7 +54,6 @@ def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[8, 16, 32, 64], help="grid sides l")
     p.add_argument("--crossover-size", type=int, default=64, help="l of the KD-BIRL vs BIRL run (0: skip)")
-    p.add_argument("--birl-steps", type=int, default=5000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--run-one", nargs=2, metavar=("METHOD", "SIZE"), help=argparse.SUPPRESS)
     return p.parse_args()
@@ -77,7 +79,7 @@ def inference_and_training(sizes: list[int], seed: int) -> None:
     from kdbirl.pipeline import KDBIRL
 
     print("1-2. KD-BIRL at fixed K = 158, m = 2000, n = 30")
-    print(f"{'l':>4} {'S':>6} {'grad ms':>8} {'NUTS s':>7} {'grads':>6} {'train s':>8} {'train ns/(S K)':>15}")
+    print(f"{'l':>4} {'S':>6} {'grad ms':>8} {'SMC s':>7} {'stages':>6} {'train s':>8} {'train ns/(S K)':>15}")
     rows = []
     for size in sizes:
         if not _fits(size):
@@ -88,7 +90,7 @@ def inference_and_training(sizes: list[int], seed: int) -> None:
         training_set(model, family, 158, 2000, horizon=2 * size, seed=seed, show_progress=False)
         train_s = time.perf_counter() - t0
         kd = KDBIRL(model, family, training_rewards=158, training_pairs=2000, horizon=2 * size,
-                    num_samples=200, warmup_steps=200, max_tree_depth=8)
+                    inference="smc", smc_kernel="rwm", num_samples=1000)
         lik = kd.fit_likelihood(seed=seed, show_progress=False)
         lik.set_expert(encode_pairs(model, expert.states, expert.actions, "coords_move"))
         theta = torch.tensor([0.5, -0.5, 0.2, -0.1], dtype=torch.float64, requires_grad=True)
@@ -99,30 +101,29 @@ def inference_and_training(sizes: list[int], seed: int) -> None:
             times.append(time.perf_counter() - t)
         kd.likelihood = lik
         post = kd.fit(expert, seed=seed, show_progress=False)
-        grads = post.diagnostics.get("gradients_per_draw", float("nan"))
+        stages = post.diagnostics.get("num_stages", float("nan"))
         rows.append((size, statistics.median(times), post.timings["sample"], train_s / (size * size * 158)))
-        print(f"{size:>4} {size * size:>6} {1e3 * rows[-1][1]:>8.3f} {rows[-1][2]:>7.2f} {grads:>6.1f} "
+        print(f"{size:>4} {size * size:>6} {1e3 * rows[-1][1]:>8.3f} {rows[-1][2]:>7.2f} {stages:>6} "
               f"{train_s:>8.2f} {1e9 * rows[-1][3]:>15.1f}", flush=True)
     if len(rows) >= 2:
         g = [r[1] for r in rows]
         n = [r[2] for r in rows]
         tr = [r[3] for r in rows]
-        print(f"   gradient time max/min {max(g) / min(g):.2f} (target <= 2); NUTS time max/min "
-              f"{max(n) / min(n):.2f} (NUTS also varies with the posterior's shape)")
+        print(f"   gradient time max/min {max(g) / min(g):.2f}; SMC inference time max/min {max(n) / min(n):.2f} "
+              "(target <= 2; SMC's tempering steps vary with the posterior's shape)")
         print(f"   training time per state and reward, largest l / smallest l: {tr[-1] / tr[0]:.2f} "
               "(target <= 1: no faster than S * K)")
 
 
-def run_one(method: str, size: int, seed: int, birl_steps: int) -> dict:
-    """One harness run of one method (in this process); its figures as a dict."""
+def run_one(method: str, size: int, seed: int) -> dict:
+    """One harness run of one method of ``configs/scale-features.yaml`` at grid side ``size``."""
     from kdbirl import harness
-    from kdbirl.config import parse_config
+    from kdbirl.config import load_config, parse_config
 
-    settings = {"kdbirl": {"inference": "nuts", "num_samples": 500, "warmup_steps": 500, "max_tree_depth": 8},
-                "birl": {"steps": birl_steps, "burn_in": birl_steps // 5, "step_size": 0.1}}[method]
-    cfg = parse_config({"name": "bench", "seeds": [seed], "env": {"size": size},
-                        "reward": {"family": "features", "features": FEATURES, "true": TRUE_W},
-                        "demos": {"expert_pairs": 30}, "methods": {method: settings}, "show_progress": False})
+    data = load_config(CONFIG).model_dump()
+    data.update(seeds=[seed], sweep=None, show_progress=False, methods={method: data["methods"][method]})
+    data["env"]["size"] = size
+    cfg = parse_config(data)
     t0 = time.perf_counter()
     rec = harness.run_one(cfg, seed, show_progress=False)["methods"][method]
     wall = time.perf_counter() - t0
@@ -131,15 +132,15 @@ def run_one(method: str, size: int, seed: int, birl_steps: int) -> dict:
             "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def crossover(size: int, seed: int, birl_steps: int) -> None:
+def crossover(size: int, seed: int) -> None:
     print(f"3. one harness run at l = {size} (S = {size * size}), seed {seed}, each method in its own process")
     if not _fits(size):
         print(f"   skipped: the dense transition tensor would take {size**4 * 40 / 2**30:.1f} GiB")
         return
     out = {}
     for method in ("kdbirl", "birl"):
-        proc = subprocess.run([sys.executable, __file__, "--run-one", method, str(size), "--seed", str(seed),
-                               "--birl-steps", str(birl_steps)], capture_output=True, text=True, check=True)
+        proc = subprocess.run([sys.executable, __file__, "--run-one", method, str(size), "--seed", str(seed)],
+                              capture_output=True, text=True, check=True)
         out[method] = json.loads(proc.stdout.strip().splitlines()[-1])
     print(f"{'method':>7} {'data s':>7} {'fit s':>6} {'infer s':>8} {'metrics s':>9} {'total s':>8} {'metrics %':>9} "
           f"{'nEVD':>6} {'peak MB':>8}")
@@ -159,12 +160,12 @@ def main() -> None:
     args = parse_args()
     use_single_thread()
     if args.run_one:
-        print(json.dumps(run_one(args.run_one[0], int(args.run_one[1]), args.seed, args.birl_steps)))
+        print(json.dumps(run_one(args.run_one[0], int(args.run_one[1]), args.seed)))
         return
     print(f"torch {torch.__version__}, 1 thread; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     inference_and_training(args.sizes, args.seed)
     if args.crossover_size:
-        crossover(args.crossover_size, args.seed, args.birl_steps)
+        crossover(args.crossover_size, args.seed)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,165 @@
+"""Calibration and cost: interval coverage, SBC ranks, Wasserstein-1, seconds per effective sample."""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from kdbirl.metrics._common import _probabilities
+from kdbirl.posterior import Posterior
+from kdbirl.validate import as_tensor, check_float, check_int
+
+def coverage(true_reward: Tensor, lower: Tensor, upper: Tensor) -> float:
+    """Share of states whose true reward lies in ``[lower, upper]`` (inclusive).
+
+    Args:
+        true_reward, lower, upper: ``[S]`` each.
+    """
+    r = as_tensor("true_reward", true_reward, dtype=torch.float64, ndim=1)
+    lo = as_tensor("lower", lower, dtype=torch.float64, ndim=1)
+    hi = as_tensor("upper", upper, dtype=torch.float64, ndim=1)
+    if lo.shape != r.shape or hi.shape != r.shape:
+        raise ValueError(
+            f"lower, upper: got shapes {tuple(lo.shape)}, {tuple(hi.shape)}, expected {tuple(r.shape)} like true_reward"
+        )
+    return float(((lo <= r) & (r <= hi)).to(torch.float64).mean())
+
+
+def posterior_coverage(posterior: Posterior, true_reward: Tensor, level: float = 0.9) -> float:
+    """Share of states whose true reward lies in the posterior's central ``level`` interval."""
+    level = check_float("level", level, low=0.0, high=1.0, low_open=True, high_open=True)
+    lo, hi = posterior.credible_interval(level)
+    return coverage(true_reward, lo, hi)
+
+
+def sbc_ranks(true_value: Tensor, samples: Tensor) -> Tensor:
+    """Simulation-based calibration ranks: how many posterior samples fall below the truth.
+
+    With the truth drawn from the prior and ``L`` posterior samples given the
+    data it generated, a calibrated posterior gives ranks uniform on
+    ``{0, ..., L}``. Ties count as not below (``samples < truth``), so a
+    posterior with atoms (a grid) biases ranks down.
+
+    Args:
+        true_value: ``[*B]`` true values (a scalar, ``[d]``, or ``[M, d]`` for
+            ``M`` replicates).
+        samples: ``[L, *B]`` posterior samples of each.
+
+    Returns:
+        ``[*B]`` long ranks in ``{0, ..., L}``.
+    """
+    truth = as_tensor("true_value", true_value, dtype=torch.float64)
+    draws = as_tensor("samples", samples, dtype=torch.float64)
+    if draws.ndim != truth.ndim + 1 or draws.shape[1:] != truth.shape or draws.shape[0] == 0:
+        raise ValueError(f"samples: got shape {tuple(draws.shape)}, expected [L >= 1, {', '.join(map(str, truth.shape))}]")
+    return (draws < truth).sum(0)
+
+
+def sbc_histogram(ranks: Tensor, num_samples: int, bins: int | None = None) -> Tensor:
+    """Counts of SBC ranks in ``bins`` equal bins of ``{0, ..., num_samples}``.
+
+    Rank ``k`` falls in bin ``floor(k * bins / (num_samples + 1))``; with
+    ``bins`` dividing ``num_samples + 1`` every bin covers the same number of
+    ranks, so a calibrated posterior gives flat expected counts.
+
+    Args:
+        ranks: ranks of any shape (flattened), from :func:`sbc_ranks`.
+        num_samples: ``L``, the posterior samples per rank.
+        bins: number of bins; ``L + 1`` (one per rank) when omitted.
+
+    Returns:
+        ``[bins]`` long counts.
+    """
+    L = check_int("num_samples", num_samples, minimum=1)
+    bins = L + 1 if bins is None else check_int("bins", bins, minimum=1)
+    k = torch.as_tensor(ranks).reshape(-1).long()
+    if ((k < 0) | (k > L)).any():
+        raise ValueError(f"ranks: expected integers in [0, {L}]")
+    return torch.bincount(k * bins // (L + 1), minlength=bins)
+
+
+def _wasserstein1_1d(x: Tensor, y: Tensor, wx: Tensor, wy: Tensor) -> Tensor:
+    """Exact ``int |F_x - F_y|`` of two weighted 1-D empirical distributions."""
+    values, order = torch.sort(torch.cat([x, y]))
+    mass_x = torch.cat([wx, torch.zeros_like(wy)])[order]
+    mass_y = torch.cat([torch.zeros_like(wx), wy])[order]
+    cdf_gap = (torch.cumsum(mass_x, 0) - torch.cumsum(mass_y, 0))[:-1]
+    return (cdf_gap.abs() * torch.diff(values)).sum()
+
+
+def wasserstein1(
+    samples_a: Tensor,
+    samples_b: Tensor,
+    weights_a: Tensor | None = None,
+    weights_b: Tensor | None = None,
+) -> float:
+    """Wasserstein-1 distance between two (weighted) sample sets.
+
+    For 1-D samples this is exact: the integral of ``|F_a - F_b|`` between the
+    weighted empirical CDFs. For ``d``-dimensional samples it is the MARGINAL
+    version, the mean over coordinates of the exact 1-D distance between the
+    marginals. It ignores dependence between coordinates and is not the joint
+    optimal-transport distance: each marginal distance is at most the joint
+    (Euclidean) W1, so the mean is a lower bound on it. No exact joint version
+    is offered (it needs a transport solver the project does not depend on).
+
+    Args:
+        samples_a: ``[N]`` or ``[N, d]``.
+        samples_b: ``[M]`` or ``[M, d]`` (same ``d``).
+        weights_a, weights_b: ``[N]`` / ``[M]`` non-negative weights
+            (normalised here), or ``None`` for equal weights.
+
+    Returns:
+        The distance (same units as the samples).
+    """
+    a = as_tensor("samples_a", samples_a, dtype=torch.float64)
+    b = as_tensor("samples_b", samples_b, dtype=torch.float64)
+    a = a[:, None] if a.ndim == 1 else a
+    b = b[:, None] if b.ndim == 1 else b
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or a.shape[0] == 0 or b.shape[0] == 0:
+        raise ValueError(
+            f"samples_b: got shapes {tuple(a.shape)} and {tuple(b.shape)}, expected [N >= 1, d] and [M >= 1, d]"
+        )
+    N, M = a.shape[0], b.shape[0]
+    wa = torch.full((N,), 1.0 / N, dtype=torch.float64) if weights_a is None else _probabilities("weights_a", weights_a, N)
+    wb = torch.full((M,), 1.0 / M, dtype=torch.float64) if weights_b is None else _probabilities("weights_b", weights_b, M)
+    per_coordinate = [_wasserstein1_1d(a[:, j], b[:, j], wa, wb) for j in range(a.shape[1])]
+    return float(torch.stack(per_coordinate).mean())
+
+
+def posterior_wasserstein1(a: Posterior, b: Posterior) -> float:
+    """:func:`wasserstein1` between two posteriors' reward samples, mean over states.
+
+    Zero-weight samples are dropped (they change no CDF) and the states are
+    taken a block at a time, so a lazy posterior's ``[N, S]`` rewards are
+    never formed whole.
+    """
+    if a.n_states != b.n_states:
+        raise ValueError(f"b: has {b.n_states} states, expected {a.n_states} like a")
+    wa, wb = a.sample_weights, b.sample_weights
+    ka, kb = torch.nonzero(wa > 0).squeeze(-1), torch.nonzero(wb > 0).squeeze(-1)
+    total = 0.0
+    for states in a.state_blocks(ka.shape[0] + kb.shape[0]):
+        width = states.stop - states.start
+        total += width * wasserstein1(a.reward_columns(states, ka), b.reward_columns(states, kb), wa[ka], wb[kb])
+    return total / a.n_states
+
+
+def seconds_per_effective_sample(seconds: float, ess: float | Tensor) -> float:
+    """Wall time per effective sample, ``seconds / ESS``.
+
+    Args:
+        seconds: sampling wall time (non-negative).
+        ess: effective sample size, a number or a tensor of per-parameter
+            ESS (the minimum, the worst-mixing parameter, is used).
+
+    Returns:
+        Seconds per effective sample; ``inf`` when the ESS is zero, negative or NaN.
+    """
+    seconds = check_float("seconds", seconds, low=0.0)
+    e = torch.as_tensor(ess, dtype=torch.float64).reshape(-1)
+    if e.numel() == 0:
+        raise ValueError("ess: got an empty tensor, expected at least one effective sample size")
+    worst = float(e.min()) if not torch.isnan(e).any() else math.nan
+    return seconds / worst if worst > 0 else math.inf

@@ -1,0 +1,275 @@
+"""Policy metrics: EVD, posterior EVD, normalised EVD, 0-1 action loss.
+
+Optimal policies come from policy iteration on deterministic models (warm-started
+from the posterior mean for a posterior's samples) and value iteration otherwise;
+returns from :func:`kdbirl.planning.policy_evaluation` (no dense solve).
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from kdbirl.envs.mdp import TabularMDP
+from kdbirl.metrics._common import _as_output, _probabilities, _state_reward
+from kdbirl.planning import (
+    deterministic_greedy,
+    greedy_policy,
+    optimal_action_mask,
+    policy_evaluation,
+    policy_iteration,
+    policy_q_values,
+    value_iteration,
+)
+from kdbirl.posterior import Posterior
+from kdbirl.rewards import check_reward
+from kdbirl.validate import check_float, check_int
+
+_PI_TOL = 1e-10
+"""Policy iteration's switching tolerance here (the greedy policy is optimal to ``1e-9``)."""
+
+
+def _optimal_q(model: TabularMDP, rewards: Tensor, initial_policy: Tensor | None = None) -> Tensor:
+    """``[K, S, A]`` optimal action values of rewards ``[K, S]``.
+
+    On a deterministic model, policy iteration (each evaluation a doubling of
+    the policy's successor map, ``O(S log T)`` per reward; a few improvements
+    from a warm start) is much cheaper than the ~220 value-iteration sweeps at
+    ``gamma = 0.9``; otherwise value iteration. Both give ``Q*`` to about
+    ``1e-9``, well inside the tie tolerance.
+    """
+    if model.successors()[0].shape[-1] == 1:
+        return policy_iteration(model, rewards, initial_policy=initial_policy, tol=_PI_TOL).q_values
+    return value_iteration(model, rewards).q_values
+
+
+def _optimal_policy(model: TabularMDP, rewards: Tensor, tie_tol: float,
+                    initial_policy: Tensor | None = None) -> Tensor:
+    """``[K, S, A]`` uniform-over-ties greedy policies of rewards ``[K, S]``."""
+    return greedy_policy(_optimal_q(model, rewards, initial_policy), tol=tie_tol)
+
+
+def _deterministic_equivalent(model: TabularMDP, policies: Tensor) -> Tensor | None:
+    """``[K, S]`` deterministic policies with the same ``P_pi`` as ``policies [K, S, A]``, or ``None``.
+
+    On a deterministic model a policy that mixes only actions leading to the
+    same next state (Gridworld's ``stay`` and a move into a wall tie in every
+    edge state) moves like the deterministic policy taking any one of them,
+    which :func:`policy_evaluation` solves by doubling instead of sweeps.
+    """
+    index = model.successors()[0]
+    if index.shape[-1] != 1:
+        return None
+    nxt = index[..., 0]  # [S, A]
+    used = policies > 0
+    big = torch.iinfo(torch.long).max
+    lo = torch.where(used, nxt, big).amin(-1)
+    hi = torch.where(used, nxt, -1).amax(-1)
+    if not bool((lo == hi).all()):
+        return None
+    return used.to(torch.int8).argmax(-1)
+
+
+def _returns(model: TabularMDP, policies: Tensor, reward: Tensor) -> Tensor:
+    """``[K]`` exact returns ``rho0^T V^pi_R`` of policies ``[K, S, A]`` under one reward ``[S]``."""
+    det = _deterministic_equivalent(model, policies)
+    return policy_evaluation(model, policies if det is None else det, reward) @ model.start_distribution
+
+
+def _optimal_return(model: TabularMDP, true_reward: Tensor, tie_tol: float) -> Tensor:
+    """Scalar exact optimal return ``rho0^T V^{pi*}_{R*}``."""
+    return _returns(model, _optimal_policy(model, true_reward[None], tie_tol), true_reward)[0]
+
+
+def evd(
+    model: TabularMDP,
+    true_reward: Tensor,
+    estimated_reward: Tensor,
+    *,
+    tie_tol: float = 1e-8,
+) -> float | Tensor:
+    """Expected value difference (BIRL's Theorem 3).
+
+    ``EVD = rho0^T V^{pi*}_{R*} - rho0^T V^{pi_hat}_{R*} >= 0``, with ``pi*``
+    optimal for the true reward and ``pi_hat`` optimal for the estimate, both
+    evaluated exactly under the true reward. ``pi_hat`` breaks near-ties of its
+    ``Q`` (within ``tie_tol``) uniformly, so the EVD is the expectation over
+    the optimal agent's random tie-breaking: a constant estimate gives the
+    uniform-random policy. Negative rounding (``pi_hat`` as good as ``pi*``)
+    is clamped to 0.
+
+    Args:
+        model: the tabular model (``rho0`` is its start distribution).
+        true_reward: ``[S]`` the true reward ``R*``.
+        estimated_reward: ``[S]`` one estimate or ``[K, S]`` a batch.
+        tie_tol: actions within this of the best ``Q`` count as tied.
+
+    Returns:
+        A float for an ``[S]`` estimate, a ``[K]`` float64 tensor for a batch.
+    """
+    r_true = _state_reward("true_reward", true_reward, model)
+    r_hat = check_reward("estimated_reward", estimated_reward, model.n_states)
+    single = r_hat.ndim == 1
+    r_hat = r_hat.reshape(-1, model.n_states)
+    best = _optimal_return(model, r_true, tie_tol)
+    achieved = _returns(model, _optimal_policy(model, r_hat, tie_tol), r_true)
+    return _as_output((best - achieved).clamp_min(0.0), single)
+
+
+def _systematic_subsample(weights: Tensor, max_samples: int) -> tuple[Tensor, Tensor]:
+    """Deterministic systematic resampling: ``(indices [M], weights [M])``.
+
+    Takes the samples at the weight-CDF midpoints ``(i + 1/2) / max_samples``
+    and merges repeats, so unweighted samples are thinned evenly across the
+    (chain-major) array and weighted ones keep their mass.
+    """
+    cdf = torch.cumsum(weights, 0)
+    u = (torch.arange(max_samples, dtype=torch.float64) + 0.5) / max_samples * cdf[-1]
+    picked = torch.searchsorted(cdf, u).clamp(max=weights.shape[0] - 1)
+    indices, counts = torch.unique(picked, return_counts=True)
+    return indices, counts.to(torch.float64) / max_samples
+
+
+def _evd_subsample(weights: Tensor, max_samples: int) -> tuple[Tensor, Tensor]:
+    """``(indices [M], weights [M])`` of the samples posterior EVD averages over."""
+    keep = torch.nonzero(weights > 0).squeeze(-1)
+    if keep.shape[0] > max_samples:
+        return _systematic_subsample(weights, max_samples)
+    return keep, weights[keep]
+
+
+def posterior_evd(
+    model: TabularMDP,
+    true_reward: Tensor,
+    reward_samples: Tensor | Posterior,
+    weights: Tensor | None = None,
+    *,
+    max_samples: int = 1000,
+    tie_tol: float = 1e-8,
+) -> float:
+    """Posterior average of the per-sample EVD, ``E_post[EVD(R*, R)]``.
+
+    All samples are solved in one batched value iteration. When there are
+    more than ``max_samples`` samples with positive weight, the average is
+    taken over a deterministic systematic subsample (the samples at the
+    weight-CDF midpoints ``(i + 1/2) / max_samples``, repeats merged), which
+    thins unweighted chains evenly and keeps the mass of weighted (grid)
+    posteriors; the same input always gives the same number.
+
+    Args:
+        model: the tabular model.
+        true_reward: ``[S]`` the true reward.
+        reward_samples: ``[N, S]`` posterior reward samples, or a
+            :class:`Posterior` (its weights are used; of a lazy one only the
+            subsample's rewards are formed).
+        weights: ``[N]`` non-negative sample weights (normalised here), or
+            ``None`` for equal weights; not with a :class:`Posterior`.
+        max_samples: the most samples solved.
+        tie_tol: see :func:`evd`.
+
+    Returns:
+        The weighted mean EVD (a float >= 0).
+    """
+    max_samples = check_int("max_samples", max_samples, minimum=1)
+    if isinstance(reward_samples, Posterior):
+        if weights is not None:
+            raise ValueError("weights: got weights and a Posterior, expected the Posterior's own")
+        post = reward_samples
+        if post.n_states != model.n_states:
+            raise ValueError(f"reward_samples: has {post.n_states} states, expected the model's {model.n_states}")
+        keep, w_keep = _evd_subsample(post.sample_weights, max_samples)
+        rows = post.rewards_at(keep)
+    else:
+        samples = check_reward("reward_samples", reward_samples, model.n_states)
+        if samples.ndim != 2 or samples.shape[0] == 0:
+            raise ValueError(f"reward_samples: got shape {tuple(samples.shape)}, expected [N >= 1, {model.n_states}]")
+        N = samples.shape[0]
+        w = torch.full((N,), 1.0 / N, dtype=torch.float64) if weights is None else _probabilities("weights", weights, N)
+        keep, w_keep = _evd_subsample(w, max_samples)
+        rows = samples[keep]
+    # identical samples (an MCMC chain's rejections) are solved once, with their weights summed
+    rows, inverse = torch.unique(rows, dim=0, return_inverse=True)
+    w_keep = torch.zeros(rows.shape[0], dtype=torch.float64).index_add_(0, inverse, w_keep)
+    r_true = _state_reward("true_reward", true_reward, model)
+    # policy iteration (deterministic models) starts every sample from the greedy policy of
+    # the samples' mean: a concentrated posterior's samples mostly share it
+    mean_reward = (w_keep / w_keep.sum()) @ rows
+    start = deterministic_greedy(_optimal_q(model, mean_reward[None]), tol=tie_tol)
+    best = _optimal_return(model, r_true, tie_tol)
+    achieved = _returns(model, _optimal_policy(model, rows, tie_tol, initial_policy=start), r_true)
+    per_sample = (best - achieved).clamp_min(0.0)
+    return float(w_keep @ per_sample / w_keep.sum())
+
+
+def normalized_evd(
+    model: TabularMDP,
+    true_reward: Tensor,
+    estimated_reward: Tensor,
+    *,
+    tie_tol: float = 1e-8,
+    gap_tol: float = 1e-12,
+) -> float | Tensor:
+    """EVD divided by the optimal return's lead over the uniform-random policy.
+
+    ``nEVD = EVD / (rho0^T V^{pi*}_{R*} - rho0^T V^{unif}_{R*})``: 0 for an
+    optimal ``pi_hat``, 1 for one exactly as good as acting at random (a
+    constant estimate, whose ties make ``pi_hat`` uniform, scores 1), and above
+    1 for a ``pi_hat`` worse than random (it is not capped).
+
+    When the gap is at most ``gap_tol * max(1, |optimal return|)`` (a constant
+    true reward, or a model where no policy beats random) every policy is
+    optimal, and the nEVD is defined as 0.0.
+
+    Args:
+        model, true_reward, estimated_reward, tie_tol: as for :func:`evd`.
+        gap_tol: relative size below which the gap counts as zero.
+
+    Returns:
+        A float for an ``[S]`` estimate, a ``[K]`` tensor for ``[K, S]``.
+    """
+    r_true = _state_reward("true_reward", true_reward, model)
+    gap_tol = check_float("gap_tol", gap_tol, low=0.0)
+    values = evd(model, r_true, estimated_reward, tie_tol=tie_tol)
+    single = isinstance(values, float)
+    values = torch.as_tensor(values, dtype=torch.float64).reshape(-1)
+    best = _optimal_return(model, r_true, tie_tol)
+    uniform = torch.full((1, model.n_states, model.n_actions), 1.0 / model.n_actions, dtype=torch.float64)
+    gap = float(best - _returns(model, uniform, r_true)[0])
+    if gap <= gap_tol * max(1.0, abs(float(best))):
+        return _as_output(torch.zeros_like(values), single)
+    return _as_output(values / gap, single)
+
+
+def action_loss(
+    model: TabularMDP,
+    true_reward: Tensor,
+    estimated_reward: Tensor,
+    *,
+    tol: float = 1e-8,
+) -> float | Tensor:
+    """0-1 action loss: share of states where ``pi_hat`` acts suboptimally for ``R*``.
+
+    ``pi_hat`` is the deterministic greedy policy of the estimate (the first
+    action, in the model's action order, within ``tol`` of its best ``Q``;
+    :func:`kdbirl.planning.deterministic_greedy`), so the loss is a count, not
+    an expectation over tie-breaking. The optimal set of ``R*`` holds the
+    actions within ``tol`` of the best exact ``Q*`` (``Q`` of the optimal
+    policy by exact evaluation, so value-iteration error does not blur the
+    set). States are weighted equally, whatever ``rho0`` is.
+
+    Args:
+        model, true_reward, estimated_reward: as for :func:`evd`.
+        tol: tie tolerance for both the greedy choice and the optimal set.
+
+    Returns:
+        A float in [0, 1] for an ``[S]`` estimate, a ``[K]`` tensor for ``[K, S]``.
+    """
+    r_true = _state_reward("true_reward", true_reward, model)
+    r_hat = check_reward("estimated_reward", estimated_reward, model.n_states)
+    single = r_hat.ndim == 1
+    r_hat = r_hat.reshape(-1, model.n_states)
+    q_true = policy_q_values(model, _optimal_policy(model, r_true[None], tol), r_true)[0]
+    optimal = optimal_action_mask(q_true, tol=tol)  # [S, A]
+    chosen = deterministic_greedy(_optimal_q(model, r_hat), tol=tol)  # [K, S]
+    states = torch.arange(model.n_states)
+    wrong = ~optimal[states, chosen]
+    return _as_output(wrong.to(torch.float64).mean(-1), single)
