@@ -25,6 +25,7 @@ import torch
 from torch import Tensor
 
 from kdbirl._validate import as_tensor, check_float, check_int
+from kdbirl.diagnostics import seconds_per_ess
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.planning import (
     deterministic_greedy,
@@ -520,23 +521,8 @@ def wasserstein1(
 # --------------------------------------------------------------------------- cost
 
 
-def seconds_per_effective_sample(seconds: float, ess: float | Tensor) -> float:
-    """Wall time per effective sample, ``seconds / ESS``.
-
-    Args:
-        seconds: sampling wall time (non-negative).
-        ess: effective sample size, a number or a tensor of per-parameter
-            ESS (the minimum, the worst-mixing parameter, is used).
-
-    Returns:
-        Seconds per effective sample; ``inf`` when the ESS is zero, negative or NaN.
-    """
-    seconds = check_float("seconds", seconds, low=0.0)
-    e = torch.as_tensor(ess, dtype=torch.float64).reshape(-1)
-    if e.numel() == 0:
-        raise ValueError("ess: got an empty tensor, expected at least one effective sample size")
-    worst = float(e.min()) if not torch.isnan(e).any() else math.nan
-    return seconds / worst if worst > 0 else math.inf
+seconds_per_effective_sample = seconds_per_ess
+"""Wall time per effective sample: :func:`kdbirl.diagnostics.seconds_per_ess` (its one home)."""
 
 
 # --------------------------------------------------------------------------- the standard set

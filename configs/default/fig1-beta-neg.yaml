@@ -8,4 +8,4 @@ methods:
   kdbirl: {inference: nuts, state_bandwidth: 0.03, reward_bandwidth: 0.03, num_samples: 1000, warmup_steps: 500}
   kdbirl@grid: {inference: grid, grid_resolution: 101}
   avril: {}
-  birl: {alpha: 1.0, step_size: 0.05, steps: 20000, burn_in: 2000}
+  birl: {alpha: 1.0, step_size: 0.05, num_samples: 18000, warmup_steps: 2000}

@@ -8,4 +8,4 @@ sweep: {key: env.size, values: [4, 6, 8]}
 methods:
   kdbirl: {inference: nuts, num_samples: 500, warmup_steps: 300}
   avril: {}
-  birl: {alpha: 1.0, step_size: 0.05, steps: 5000, burn_in: 1000}
+  birl: {alpha: 1.0, step_size: 0.05, num_samples: 4000, warmup_steps: 1000}
