@@ -276,6 +276,10 @@ _ROUNDING = 64 * torch.finfo(torch.float64).eps
 """A sweep that changes ``V`` by less than this times ``max |V|`` has reached rounding."""
 
 
+_CHECK_EVERY = 4
+"""Sweeps between two evaluations of the stopping bound (each costs a reduction and a sync)."""
+
+
 def _evaluate_columns(gamma: float, index: Tensor, weight: Tensor, R: Tensor, V: Tensor, tol: float,
                       max_iter: int) -> Tensor:
     """Sweeps ``V <- R + gamma P_pi V`` until the error bound is below ``tol``.
@@ -288,17 +292,16 @@ def _evaluate_columns(gamma: float, index: Tensor, weight: Tensor, R: Tensor, V:
     w, S = index.shape
     flat = index.reshape(-1)
     bound = float("inf")
-    for _ in range(max_iter):
-        # one gather of whole rows (the k columns of a state are contiguous), then one
-        # fused multiply-add per successor slot: several times faster than a sum over a
-        # short trailing axis
-        nxt = V.index_select(0, flat).view(w, S, -1)
-        acc = torch.mul(nxt[0], weight[0])
-        for j in range(1, w):
-            acc.addcmul_(nxt[j], weight[j])
-        V_new = torch.add(R, acc, alpha=gamma)
-        delta = V_new - V
-        V = V_new
+    sweeps = 0
+    while sweeps < max_iter:
+        # one gather of whole rows (the k columns of a state are contiguous); the
+        # successor slots are the leading axis, so the sum runs over contiguous blocks
+        V_prev = V
+        for _ in range(min(_CHECK_EVERY, max_iter - sweeps)):
+            V_prev = V
+            V = torch.add(R, V.index_select(0, flat).view(w, S, -1).mul_(weight).sum(0), alpha=gamma)
+            sweeps += 1
+        delta = V - V_prev
         # MacQueen's bounds: V^pi - V lies in gamma / (1 - gamma) [min delta, max delta] per
         # column, so its midpoint is within half the span (never more than the sup-norm bound)
         low, high = delta.amin(0), delta.amax(0)

@@ -5,10 +5,11 @@ demonstrations, same start) for the nonparametric reward (one free reward per
 state, prior [0, 1]^S) and the linear reward (prior [-1, 1]^2). The naive
 chain is shorter; the tracked chain's first steps must equal it, which the
 script checks. Single-threaded, so the numbers do not depend on what else
-runs on the machine's other cores.
+runs on the machine's other cores. The last column is the mode ``auto`` (the
+default) picks for that family and size.
 
     python scripts/bench_birl.py                       # l = 4, 8, 16
-    python scripts/bench_birl.py --sizes 4 8 --tracked-steps 20000
+    python scripts/bench_birl.py --sizes 8 16 32 64 --tracked-steps 2000 --naive-steps 200 200 100 50
 """
 from __future__ import annotations
 
@@ -24,9 +25,11 @@ import time  # noqa: E402
 import torch  # noqa: E402
 
 from baselines.birl import PolicyWalk  # noqa: E402
+from baselines.birl.policywalk import auto_mode  # noqa: E402
 from kdbirl.demos import expert_demonstrations  # noqa: E402
 from kdbirl.envs import gridworld_model  # noqa: E402
 from kdbirl.rewards import LinearReward, NonparametricReward  # noqa: E402
+from kdbirl.threads import use_single_thread  # noqa: E402
 
 
 def parse_args() -> argparse.Namespace:
@@ -51,7 +54,7 @@ def run(model, family, expert, mode: str, steps: int, args: argparse.Namespace):
 
 def main() -> None:
     args = parse_args()
-    torch.set_num_threads(1)
+    use_single_thread()
     rows = []
     for i, size in enumerate(args.sizes):
         model = gridworld_model(size)
@@ -70,22 +73,23 @@ def main() -> None:
                 "l": size, "S": S, "reward": family.name,
                 "tracked": args.tracked_steps / t_tracked, "naive": naive_steps / t_naive,
                 "replans": d["replans"], "steps": args.tracked_steps, "switches": d["policy_switches"],
-                "solves": d["mdp_solves"], "accept": d["acceptance_rate"], "naive_steps": naive_steps,
-                "same": same,
+                "solves": d["mdp_solves"], "accept": d["accept_prob"], "naive_steps": naive_steps,
+                "same": same, "auto": auto_mode(model, family),
             })
             r = rows[-1]
             print(f"l={size:2d} {family.name:13s} tracked {r['tracked']:9.0f} steps/s  naive {r['naive']:7.1f} "
                   f"steps/s  speed-up {r['tracked'] / r['naive']:6.1f}x  re-plans {r['replans']}/{r['steps']}  "
-                  f"switches {r['switches']}  solves {r['solves']}  identical chains {same}", flush=True)
+                  f"switches {r['switches']}  evaluations {r['solves']}  identical chains {same}  auto: {r['auto']}",
+                  flush=True)
 
     header = ("| l | S | reward | tracked steps/s | naive steps/s | speed-up | re-plans / steps (tracked) "
-              "| state switches | O(S^3) solves | acceptance | naive steps | identical chain |")
-    lines = [header, "|" + "---|" * 12]
+              "| state switches | policy evaluations | acceptance | naive steps | identical chain | auto picks |")
+    lines = [header, "|" + "---|" * 13]
     for r in rows:
         lines.append(
             f"| {r['l']} | {r['S']} | {r['reward']} | {r['tracked']:.0f} | {r['naive']:.1f} | "
             f"{r['tracked'] / r['naive']:.0f}x | {r['replans']} / {r['steps']} | {r['switches']} | {r['solves']} | "
-            f"{r['accept']:.2f} | {r['naive_steps']} | {'yes' if r['same'] else 'NO'} |"
+            f"{r['accept']:.2f} | {r['naive_steps']} | {'yes' if r['same'] else 'NO'} | {r['auto']} |"
         )
     print(f"\n{platform.machine()}, Python {platform.python_version()}, torch {torch.__version__}, 1 thread, "
           f"seed {args.seed}, n = {args.pairs} Boltzmann pairs (alpha {args.alpha}), step {args.step_size}, "

@@ -1,7 +1,16 @@
-"""Benchmark: batched value iteration against a loop of single solves, and
-training-set generation. Prints its figures; targets from issue 2.
+"""Benchmark: batched value iteration against a loop of single solves,
+policy evaluation (iterative, on the successor structure) against the batched
+dense solve it replaced, and training-set generation. Prints its figures;
+targets from issues 2 and 16.
 
     .venv/bin/python scripts/bench_planning.py
+    .venv/bin/python scripts/bench_planning.py --only-evaluation --eval-sizes 8 16 32 64 128
+
+The dense reference runs on one thread (where batched LU is still correct) in
+the same process, so the ratios compare like with like. Sizes past l = 32 have
+no dense reference (``[K, S, S]`` would not fit); l = 128 uses the Gridworld's
+successor lists directly, because ``gridworld_model`` stores dense
+``[S, A, S]`` transitions (10.7 GB at S = 16384).
 """
 from __future__ import annotations
 
@@ -12,7 +21,10 @@ import torch
 
 from kdbirl.demos import training_set
 from kdbirl.envs import gridworld_model
-from kdbirl.planning import value_iteration
+from kdbirl.envs.gridworld import ACTION_MOVES
+from kdbirl.planning import (
+    boltzmann_policy, greedy_policy, policy_evaluation, policy_transitions, value_iteration,
+)
 from kdbirl.rewards import LinearReward
 from kdbirl.threads import use_single_thread
 
@@ -26,16 +38,78 @@ def _time(fn, repeat: int = 1) -> float:
     return best
 
 
+class SuccessorGrid:
+    """The Gridworld's successor lists without its dense ``[S, A, S]`` tensor: all that
+    :func:`policy_evaluation` reads (``successors``, ``gamma``, ``n_states``, ``n_actions``)."""
+
+    def __init__(self, size: int, slip: float, gamma: float = 0.9) -> None:
+        xs, ys = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+        coords = torch.stack([xs.reshape(-1), ys.reshape(-1)], -1)
+        target = (coords[:, None] + torch.tensor(ACTION_MOVES)[None]).clamp(0, size - 1)
+        target = target[..., 0] * size + target[..., 1]  # [S, A]
+        S, A = target.shape
+        self.n_states, self.n_actions, self.gamma = S, A, gamma
+        if slip == 0.0:
+            self._succ = (target[..., None], torch.ones(S, A, 1, dtype=torch.float64))
+        else:  # any action's target, with the slip spread over all actions (duplicates add up)
+            prob = torch.full((S, A, A), slip / A, dtype=torch.float64) + (1 - slip) * torch.eye(A, dtype=torch.float64)
+            self._succ = (target[:, None, :].expand(S, A, A).contiguous(), prob)
+
+    def successors(self):
+        return self._succ
+
+
+def bench_policy_evaluation(sizes: list[int], K: int) -> None:
+    """Greedy (near-deterministic) and Boltzmann policies of random rewards, iterative vs dense."""
+    print(f"\npolicy evaluation, K = {K} rewards and policies, tol 1e-10 "
+          "(dense: batched torch.linalg.solve on one thread, the code this replaced)")
+    print(f"{'case':<34}{'iterative s':>12}{'dense s':>10}{'ratio':>8}{'max |diff|':>12}")
+    g = torch.Generator().manual_seed(0)
+    for size in sizes:
+        for slip in (0.0, 0.1):
+            S = size * size
+            R = torch.randn(K, S, generator=g, dtype=torch.float64)
+            if size <= 64:
+                model = gridworld_model(size, slip=slip)
+                q = value_iteration(model, R).q_values
+                policies = {"greedy": greedy_policy(q), "boltzmann": boltzmann_policy(q, 1.0)}
+            else:
+                model = SuccessorGrid(size, slip)
+                q = torch.randn(K, S, 5, generator=g, dtype=torch.float64)
+                policies = {"deterministic": q.argmax(-1), "boltzmann": boltzmann_policy(q, 1.0)}
+            for name, pi in policies.items():
+                policy_evaluation(model, pi[:1], R[:1])  # warm-up (caches the successor union)
+                t = _time(lambda: policy_evaluation(model, pi, R))
+                V = policy_evaluation(model, pi, R)
+                dense, diff = float("nan"), float("nan")
+                if size <= 32:
+                    P = policy_transitions(model, pi)
+                    eye = torch.eye(S, dtype=torch.float64)
+                    dense = _time(lambda: torch.linalg.solve(eye - model.gamma * P, R.unsqueeze(-1)))
+                    diff = float((torch.linalg.solve(eye - model.gamma * P, R.unsqueeze(-1)).squeeze(-1) - V)
+                                 .abs().max())
+                ratio = dense / t
+                print(f"{f'l={size} (S={S}) slip={slip} {name}':<34}{t:>12.3f}{dense:>10.3f}{ratio:>7.1f}x"
+                      f"{diff:>12.1e}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--rewards", type=int, default=1000)
     parser.add_argument("--loop-sample", type=int, default=100,
                         help="single solves actually timed at l=32; the loop time is scaled to --rewards")
+    parser.add_argument("--eval-rewards", type=int, default=100, help="rewards (and policies) per evaluation")
+    parser.add_argument("--eval-sizes", type=int, nargs="+", default=[8, 16, 32])
+    parser.add_argument("--only-evaluation", action="store_true", help="skip value iteration and training sets")
     args = parser.parse_args()
     use_single_thread()  # see kdbirl.threads; both sides of the comparison run on one thread
     torch.manual_seed(0)
     K = args.rewards
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
+    bench_policy_evaluation(args.eval_sizes, args.eval_rewards)
+    if args.only_evaluation:
+        return
+    print()
     print(f"{'case (K = %d rewards)' % K:<42}{'seconds':>10}{'target':>22}{'status':>8}")
     for size, slip in ((8, 0.0), (8, 0.1), (32, 0.0), (32, 0.1)):
         model = gridworld_model(size, slip=slip)
