@@ -1,11 +1,11 @@
 """Calibration and cost: interval coverage, SBC ranks, Wasserstein-1, seconds per effective sample."""
 from __future__ import annotations
 
-import math
 
 import torch
 from torch import Tensor
 
+from kdbirl.diagnostics import seconds_per_ess
 from kdbirl.metrics._common import _probabilities
 from kdbirl.posterior import Posterior
 from kdbirl.validate import as_tensor, check_float, check_int
@@ -146,20 +146,5 @@ def posterior_wasserstein1(a: Posterior, b: Posterior) -> float:
     return total / a.n_states
 
 
-def seconds_per_effective_sample(seconds: float, ess: float | Tensor) -> float:
-    """Wall time per effective sample, ``seconds / ESS``.
-
-    Args:
-        seconds: sampling wall time (non-negative).
-        ess: effective sample size, a number or a tensor of per-parameter
-            ESS (the minimum, the worst-mixing parameter, is used).
-
-    Returns:
-        Seconds per effective sample; ``inf`` when the ESS is zero, negative or NaN.
-    """
-    seconds = check_float("seconds", seconds, low=0.0)
-    e = torch.as_tensor(ess, dtype=torch.float64).reshape(-1)
-    if e.numel() == 0:
-        raise ValueError("ess: got an empty tensor, expected at least one effective sample size")
-    worst = float(e.min()) if not torch.isnan(e).any() else math.nan
-    return seconds / worst if worst > 0 else math.inf
+seconds_per_effective_sample = seconds_per_ess
+"""Wall time per effective sample: :func:`kdbirl.diagnostics.seconds_per_ess` (its one home)."""
