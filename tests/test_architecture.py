@@ -28,7 +28,6 @@ MAX_LINES = 500
 SIZE_ALLOW = {
     "kdbirl/inference.py",  # being restructured on another branch (inference methods)
     "kdbirl/metrics.py",  # being restructured on another branch (metrics)
-    "kdbirl/report.py",  # split into kdbirl/report/ on branch house (issue 15)
 }
 
 

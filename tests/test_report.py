@@ -9,6 +9,7 @@ give ``2 ± 1.41``.
 from __future__ import annotations
 
 import copy
+import math
 import re
 from pathlib import Path
 
@@ -272,18 +273,220 @@ def test_duplicate_experiment_names_get_distinct_figures(tmp_path):
 # ---------------------------------------------------------------- helpers
 
 def test_grid_map_puts_state_x_times_size_plus_y_at_column_x_row_y():
-    from kdbirl.report import _grid_of
+    from kdbirl.envs.gridworld_plots import grid_array
 
-    grid = _grid_of(list(range(9)), _coords(3))
+    grid = grid_array(list(range(9)), _coords(3))
     assert grid[2, 0] == 2  # (x, y) = (0, 2): s = 0 * 3 + 2
     assert grid[0, 2] == 6  # (x, y) = (2, 0): s = 2 * 3 + 0
 
 
 def test_kdbirl_result_shown_prefers_mcmc_then_plain_key():
-    from kdbirl.report import _kdbirl_key
+    from kdbirl.report.reward_maps import kdbirl_key as _kdbirl_key
 
     svi, nuts, grid = {"method": "kdbirl-svi"}, {"method": "kdbirl-nuts"}, {"method": "kdbirl-grid", "grid": {}}
     assert _kdbirl_key({"kdbirl@grid": grid, "kdbirl": svi, "kdbirl@nuts": nuts}) == "kdbirl@nuts"
     assert _kdbirl_key({"kdbirl@grid": grid, "kdbirl": svi}) == "kdbirl"
     assert _kdbirl_key({"kdbirl@grid": grid, "avril": {"method": "avril"}}) == "kdbirl@grid"
     assert _kdbirl_key({"avril": {"method": "avril"}}) is None
+
+
+# ---------------------------------------------------------------- sections and the registry
+
+from kdbirl.report import (  # noqa: E402
+    Experiment,
+    ExperimentSection,
+    StudySection,
+    experiment_sections,
+    median_iqr,
+    register_section,
+    unregister_section,
+)
+
+
+class _CalibrationSection(StudySection):
+    name = "test-calibration"
+    key = "calibration"
+
+    def check(self, exp):
+        for k, v in self.study(exp)["methods"].items():
+            if not 0 <= v["p_value"] <= 1:
+                raise ValueError(f"calibration.methods[{k!r}].p_value: got {v['p_value']}, expected [0, 1]")
+
+    def render(self, exp, ctx):
+        rows = [f"| `{k}` | {v['p_value']:.3g} |" for k, v in self.study(exp)["methods"].items()]
+        return ["### Calibration", "", "| method | p |", "|---|---|", *rows, ""]
+
+
+@pytest.fixture
+def calibration_section():
+    register_section(_CalibrationSection)
+    yield
+    unregister_section("test-calibration")
+
+
+def test_registered_section_renders_only_results_that_hold_its_key(tmp_path, calibration_section):
+    assert [s.name for s in experiment_sections()][-3:] == ["comparison", "test-calibration", "tables"]
+    with_study = nonparametric_results()
+    with_study["calibration"] = {"methods": {"kdbirl": {"p_value": 0.25}}}
+    without = copy.deepcopy(nonparametric_results())
+    without["config"]["name"] = "plain"
+    section = _CalibrationSection()
+    assert section.applies(Experiment(with_study, "np")) and not section.applies(Experiment(without, "plain"))
+    text = write_report([with_study, without], tmp_path, sections=("header", "test-calibration", "tables")).read_text()
+    assert "| `kdbirl` | 0.25 |" in _section(text, "np")
+    assert "### Calibration" not in _section(text, "plain")
+    assert _section(text, "np").index("### Calibration") < _section(text, "np").index("### Metrics")
+
+
+def test_a_section_rejecting_its_results_stops_the_report_before_writing(tmp_path, calibration_section):
+    res = nonparametric_results()
+    res["calibration"] = {"methods": {"kdbirl": {"p_value": 1.5}}}
+    with pytest.raises(ValueError, match=r"calibration.methods\['kdbirl'\].p_value: got 1.5"):
+        write_report([res], tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unknown_section_name_raises(tmp_path):
+    with pytest.raises(ValueError, match=r"sections: got unknown name\(s\) \['nope'\]"):
+        write_report([nonparametric_results()], tmp_path, sections=("header", "nope"))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_register_section_rejects_what_is_not_a_named_section():
+    with pytest.raises(ValueError, match="section"):
+        register_section(object)
+
+    class Nameless(ExperimentSection):
+        def applies(self, exp):
+            return True
+
+    with pytest.raises(ValueError, match="non-empty name"):
+        register_section(Nameless)
+
+
+# ---------------------------------------------------------------- files, fresh and atomic
+
+def _pngs(out: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted((out / "figures").glob("*.png"))}
+
+
+def test_reused_folder_keeps_no_stale_figures_and_names_follow_content(tmp_path):
+    write_report([nonparametric_results()], tmp_path, sections=("header", "fig3"))
+    assert set(_pngs(tmp_path)) == {"fig3_np.png"}
+    renamed = nonparametric_results()
+    renamed["config"]["name"] = "goal"
+    report = write_report([renamed], tmp_path, sections=("header", "fig3"))
+    assert set(_pngs(tmp_path)) == {"fig3_goal.png"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["figures", "report.md"]  # no staging folders left
+    assert "figures/fig3_np.png" not in report.read_text()
+
+
+def test_crash_while_drawing_leaves_the_previous_report_intact(tmp_path, monkeypatch):
+    from kdbirl.report import comparison
+
+    write_report([nonparametric_results()], tmp_path, sections=("header", "fig3"))
+    before_text, before_pngs = (tmp_path / "report.md").read_text(), _pngs(tmp_path)
+
+    def crash(exp):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(comparison, "comparison_bars", crash)
+    renamed = nonparametric_results()
+    renamed["config"]["name"] = "goal"
+    with pytest.raises(RuntimeError, match="disk full"):
+        write_report([renamed], tmp_path, sections=("header", "comparison"))
+    assert (tmp_path / "report.md").read_text() == before_text
+    assert _pngs(tmp_path) == before_pngs
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["figures", "report.md"]
+
+
+# ---------------------------------------------------------------- the method comparison
+
+def test_every_experiment_gets_the_method_comparison_figures(report):
+    names = {p.name for p in (report.parent / "figures").glob("*.png")}
+    for exp in ("lin", "np", "sweep"):
+        assert {f"compare_{exp}.png", f"bars_{exp}.png"} <= names
+    lin = _section(report.read_text(), "lin")
+    assert "![Method comparison: posterior mean and std" in lin and "(figures/compare_lin.png)" in lin
+
+
+def test_comparison_maps_put_all_methods_on_one_colour_scale_per_row():
+    from kdbirl.report.comparison import comparison_maps
+
+    res = linear_results()
+    run = res["runs"][0]
+    run["methods"]["avril"]["posterior_mean_reward"] = [-2.0 + 0.5 * s for s in range(9)]
+    run["methods"]["avril"]["posterior_std_reward"] = [0.3] * 9
+    fig = comparison_maps(Experiment(res, "lin"))
+    axes = [ax for ax in fig.axes if ax.images]
+    by_title = {ax.get_title(): ax.images[0].norm for ax in axes}
+    methods = ("kdbirl@grid", "kdbirl", "avril")
+    mean_norms = [by_title[f"{k}\nposterior mean"] for k in methods]
+    std_norms = [by_title[f"{k}\nposterior std"] for k in methods]
+    assert {(n.vmin, n.vmax) for n in mean_norms} == {(-2.0, 2.0)}  # avril's -2 .. 2 spans the others' 0 .. 0.8
+    assert {(n.vmin, n.vmax) for n in std_norms} == {(0.0, 0.3)}
+
+
+def test_maps_fall_back_to_the_state_index_without_grid_coordinates():
+    from kdbirl.envs.gridworld_plots import GridPlotter
+    from kdbirl.envs.plotting import IndexPlotter, register_state_plotter, state_plotter, unregister_state_plotter
+    from kdbirl.report.comparison import comparison_maps
+    from kdbirl.report.figures import plt
+
+    res = nonparametric_results()
+    assert isinstance(state_plotter(res["runs"][0]), GridPlotter)
+    for run in res["runs"]:
+        del run["state_coords"]
+    assert isinstance(state_plotter(res["runs"][0]), IndexPlotter)
+    fig = comparison_maps(Experiment(res, "np"))
+    strips = [ax.images[0].get_array().shape for ax in fig.axes if ax.images]
+    assert strips and set(strips) == {(1, 9)}  # one row of 9 states per map
+    plt.close(fig)
+    seen = []
+
+    def declines(run):
+        seen.append(run["seed"])
+
+    register_state_plotter(declines)  # asked first
+    try:
+        assert isinstance(state_plotter(res["runs"][0]), IndexPlotter) and seen == [0]
+    finally:
+        unregister_state_plotter(declines)
+
+
+# ---------------------------------------------------------------- spreads never cross impossible values
+
+def test_median_iqr_whiskers_stay_inside_the_data():
+    s = median_iqr([0.0, 0.0, 0.0, 10.0, None, float("nan")])
+    assert (s.median, s.q1, s.q3, s.points) == (0.0, 0.0, 2.5, (0.0, 0.0, 0.0, 10.0))
+    assert math.isnan(median_iqr([None]).median)
+
+
+def _lower_whiskers(ax) -> list[float]:
+    from matplotlib.container import ErrorbarContainer
+
+    lows = []
+    for c in ax.containers:
+        if isinstance(c, ErrorbarContainer):
+            for segments in (lc.get_segments() for lc in c.lines[2]):
+                lows += [float(min(seg[:, 1])) for seg in segments]
+    return lows
+
+
+def test_drawn_lower_whiskers_never_go_below_the_smallest_seed():
+    from kdbirl.report.comparison import comparison_bars
+    from kdbirl.report.figures import plt
+    from kdbirl.report.scaling import scaling_figure
+
+    res = sweep_results()
+    for run in res["runs"]:  # EVD 0 for seed 0 and 9 for seed 1: mean - std would be -1.9
+        for rec in run["methods"].values():
+            rec["metrics"]["evd"] = 0.0 if run["seed"] == 0 else 9.0
+    exp = Experiment(res, "sweep")
+    for fig in (scaling_figure(exp), comparison_bars(exp)):
+        evd_ax = next(ax for ax in fig.axes if "EVD" in (ax.get_ylabel() + ax.get_title())
+                      and "nEVD" not in (ax.get_ylabel() + ax.get_title()))
+        lows = _lower_whiskers(evd_ax)
+        assert lows and min(lows) >= 0.0
+        assert min(lows) == pytest.approx(2.25)  # the first quartile of {0, 9}
+        plt.close(fig)
