@@ -1,7 +1,6 @@
 """Calibration and cost: interval coverage, SBC ranks, Wasserstein-1, seconds per effective sample."""
 from __future__ import annotations
 
-
 import torch
 from torch import Tensor
 
