@@ -3,9 +3,9 @@
 # KD-BIRL sizes its training set by the rule in kdbirl.pipeline.training_set_size (demos.training_*
 # left at auto: K = 158, m = 2 S / f with f = 0.064) and samples by tempered SMC with random-walk moves
 # (the batched likelihood makes a population cheap; NUTS's trees saturate on the scale-free cosine
-# posterior). BIRL runs cold value iteration per step (mode naive: its policy tracking is slower on
-# feature rewards from l = 16 on, docs/scale.md) with alpha = 10 (the optimal experts' choices are
-# nearly deterministic at this reward scale). l = 128 is not in the sweep: the dense [S, A, S] model
+# posterior). BIRL picks tracked or cold planning per size (mode auto) with alpha = 10 (the optimal
+# experts' choices are nearly deterministic at this reward scale: alpha = 1 gave nEVD 0.35 against
+# 0.09 at l = 16); AVRIL gets 2000 updates (its nEVD stays above 0.5 here either way). l = 128 is not in the sweep: the dense [S, A, S] model
 # would take 10.7 GB. Measured time: docs/scale.md.
 name: scale-features
 seeds: [0, 1, 2]
@@ -18,6 +18,6 @@ demos: {expert_pairs: 30, agent: optimal}
 sweep: {key: env.size, values: [8, 16, 32, 64]}
 methods:
   kdbirl: {inference: smc, smc_kernel: rwm, num_samples: 1000}
-  birl: {alpha: 10.0, step_size: 0.1, steps: 2000, burn_in: 500, mode: naive}
-  avril: {steps: 5000}
+  birl: {alpha: 10.0, step_size: 0.1, num_samples: 1500, warmup_steps: 500, mode: auto}
+  avril: {steps: 2000}
 show_progress: false

@@ -10,6 +10,6 @@ demos: {expert_pairs: 30, agent: optimal}
 sweep: {key: env.size, values: [4, 6, 8]}
 methods:
   kdbirl: {inference: nuts, num_samples: 500, warmup_steps: 500}
-  birl: {alpha: 1.0, step_size: 0.05, steps: 20000, burn_in: 2000}
-  avril: {steps: 5000}
+  birl: {alpha: 1.0, step_size: 0.05, num_samples: 18000, warmup_steps: 2000}
+  avril: {steps: 2000}
 show_progress: false

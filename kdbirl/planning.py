@@ -5,7 +5,8 @@ Nothing here forms or factorises a dense ``S x S`` system: value iteration
 and policy evaluation work on the model's successor structure, ``O(S A)``
 per sweep, with stated error bounds, so they scale to large grids and are
 correct under any torch thread count (batched dense LU is not, see
-:mod:`kdbirl.threads`).
+:mod:`kdbirl.threads`). Size: the four solvers share one backup operator and one
+successor structure, and read best side by side.
 
 Convention: state rewards ``R [K, S]`` received in the state the agent acts
 in, ``Q(s, a) = R(s) + gamma * sum_s' P(s' | s, a) V(s')``. Everything is
@@ -484,17 +485,16 @@ def policy_iteration(
     V, Q = torch.empty(R.shape, dtype=torch.float64), torch.empty(*R.shape, model.n_actions, dtype=torch.float64)
     active, V_active = torch.arange(R.shape[0]), None
     for it in range(1, max_iter + 1):
-        R_a, pi_a = R[active], pi[active]
+        R_a, pi_a = R[active], pi[active]  # stable rewards leave the batch (most samples, from a shared start)
         V_a = policy_evaluation(model, pi_a, R_a, tol=_PI_EVALUATION_TOL, initial_values=V_active)
         Q_a = q_from_values(model, R_a, V_a)
         stable = Q_a.gather(-1, pi_a[..., None]).squeeze(-1) >= Q_a.amax(-1) - tol
-        done = stable.all(-1)  # stable rewards leave the batch (most samples, from a shared warm start)
+        done = stable.all(-1)
         V[active[done]], Q[active[done]] = V_a[done], Q_a[done]
         if bool(done.all()):
             break
-        todo = ~done
-        pi[active[todo]] = torch.where(stable[todo], pi_a[todo], Q_a[todo].argmax(-1))
-        active, V_active = active[todo], V_a[todo]
+        pi[active[~done]] = torch.where(stable[~done], pi_a[~done], Q_a[~done].argmax(-1))
+        active, V_active = active[~done], V_a[~done]
     else:
         raise PlanningError(f"policy iteration did not stabilise in max_iter={max_iter} evaluations")
     if single:

@@ -1,7 +1,7 @@
 """The crossover study's computed statement, table and figure from results.json data."""
 import pytest
 
-from kdbirl.crossover import crossover_points, crossover_statement, write_crossover
+from kdbirl.report.crossover import Crossover, crossover_figure, crossover_points, crossover_statement, crossover_table
 
 
 def _results(times: dict[str, list[float]], nevd: dict[str, list[float]], sizes=(4, 8, 16)):
@@ -42,11 +42,12 @@ def test_statement_says_where_kdbirl_is_cheaper_but_less_accurate():
     assert "less accurate (nEVD 0.305 vs 0.105)" in text
 
 
-def test_write_crossover_writes_figure_and_table(tmp_path):
+def test_table_figure_and_section_applicability():
     res = _results({"kdbirl": [2.0, 2.0, 2.0], "birl": [1.0, 4.0, 16.0], "avril": [3.0, 3.0, 3.0]},
                    {"kdbirl": [0.0, 0.0, 0.0], "birl": [0.0, 0.0, 0.0], "avril": [0.5, 0.5, 0.5]})
-    md = write_crossover(res, tmp_path).read_text()
-    assert (tmp_path / "figures" / "crossover_toy.png").stat().st_size > 10_000
-    assert "| 256 | `birl` | 1.60 | 0.00 | 12.80 | 1.60 | 16.00 | 0.005 ± 0.007 | 2 |" in md
+    pts = crossover_points(res)
+    assert "| 256 | `birl` | 1.60 | 0.00 | 12.80 | 1.60 | 16.00 | 0.005 ± 0.007 | 2 |" in crossover_table(pts)
+    fig = crossover_figure(pts)
+    assert len(fig.axes) == 3 and fig.axes[0].get_xscale() == "log" and fig.axes[0].get_yscale() == "log"
     with pytest.raises(ValueError, match="env.size"):
         crossover_points({"config": {"sweep": None}, "runs": []})

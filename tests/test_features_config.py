@@ -93,7 +93,7 @@ def test_every_method_runs_on_the_rbf_family(tmp_path):
         "reward": {"family": "features", "features": RBF, "true": [1.0, -0.5, 0.5, -1.0]},
         "demos": {"expert_pairs": 30, "training_pairs": 400, "training_rewards": 40},
         "methods": {"kdbirl": {"num_samples": 100, "warmup_steps": 100}, "avril": {"steps": 100},
-                    "birl": {"steps": 400, "burn_in": 100}},
+                    "birl": {"num_samples": 300, "warmup_steps": 100}},
         "show_progress": False,
     })
     run = harness.run_one(cfg, 0, show_progress=False)

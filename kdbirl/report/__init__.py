@@ -15,6 +15,7 @@ fig1          10     Figure 1: true reward, occupancy, KD-BIRL's maps (linear re
 fig2          20     Figure 2: the posterior on the parameter grid (a method result with ``grid``)
 fig3          30     Figure 3: every method's maps, KD-BIRL scaled (nonparametric family)
 scaling       40     time, EVD, nEVD against the swept value (a sweep of more than one value)
+crossover     45     KD-BIRL vs BIRL time split and nEVD against S (an ``env.size`` sweep with both)
 comparison    50     every method's posterior maps on shared scales; metric and time bars (always)
 (studies)     70     a study's own results (its key in the results: :mod:`kdbirl.report.studies`)
 tables        90     metrics and timings, mean ± sample std over seeds, per sweep value (always)
@@ -24,7 +25,7 @@ Modules: :mod:`~kdbirl.report.results` (checks and the experiment view),
 :mod:`~kdbirl.report.numbers`, :mod:`~kdbirl.report.figures`,
 :mod:`~kdbirl.report.registry`, and one module per kind of section
 (:mod:`~kdbirl.report.summary`, :mod:`~kdbirl.report.reward_maps`,
-:mod:`~kdbirl.report.grid_posterior`, :mod:`~kdbirl.report.scaling`,
+:mod:`~kdbirl.report.grid_posterior`, :mod:`~kdbirl.report.scaling`, :mod:`~kdbirl.report.crossover`,
 :mod:`~kdbirl.report.comparison`, :mod:`~kdbirl.report.tables`,
 :mod:`~kdbirl.report.studies`). Per-state maps are drawn by the environment's plotter
 (:mod:`kdbirl.envs.plotting`). Figures show the first seed (and first sweep value);
@@ -62,7 +63,9 @@ from pathlib import Path
 from typing import Any
 
 from kdbirl.io import atomic_write_text
-from kdbirl.report import comparison, grid_posterior, reward_maps, scaling, summary, tables  # noqa: F401 (register)
+from kdbirl.report import (  # noqa: F401 (register)
+    comparison, crossover, grid_posterior, reward_maps, scaling, summary, tables,
+)
 from kdbirl.report.numbers import Spread, mean_pm_std, median_iqr
 from kdbirl.report.registry import (
     ENTRY_POINT_GROUP,

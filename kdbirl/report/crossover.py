@@ -7,23 +7,21 @@ harness's ``runtime_s``) and accuracy (nEVD) are averaged over seeds;
 :func:`crossover_statement` then says from which ``S`` on KD-BIRL's total
 wall time is below BIRL's at equal or better accuracy, and where it is not.
 
-This module is its own home until the report becomes a package with
-sections; :func:`write_crossover` is what a report section calls.
+The report section :class:`Crossover` (order 45, after the scaling figure)
+renders them for every experiment that sweeps ``env.size`` over two or more
+values with both KD-BIRL and BIRL.
 """
 from __future__ import annotations
 
-import io as _bytes_io
 import statistics
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
-import matplotlib
+import matplotlib.pyplot as plt
 
-matplotlib.use("Agg")  # files only, never a window; must precede the pyplot import
-import matplotlib.pyplot as plt  # noqa: E402
-
-from kdbirl.io import atomic_write_bytes, atomic_write_text  # noqa: E402
+from kdbirl.report.registry import ExperimentSection, ReportContext, register_section
+from kdbirl.report.results import Experiment
+from kdbirl.report.tables import md_table
 
 PHASES = ("data", "fit", "sample", "metrics")
 """The wall-time split, in the harness's ``runtime_s`` names (``sample`` is inference)."""
@@ -118,17 +116,14 @@ def crossover_statement(points: list[CrossoverPoint], kdbirl: str = "kdbirl", bi
 def crossover_table(points: list[CrossoverPoint]) -> str:
     """Markdown: one row per (S, method) with the mean time split and nEVD."""
     head = ["S", "method", *(f"{PHASE_NAMES[p]} (s)" for p in PHASES), "total (s)", "nEVD", "seeds"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for p in points:
-        cells = [str(p.n_states), f"`{p.method}`", *(f"{p.seconds[k]:.2f}" for k in PHASES),
-                 f"{p.seconds['total']:.2f}", f"{p.nevd:.3f} ± {p.nevd_std:.3f}", str(p.seeds)]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    rows = [[str(p.n_states), f"`{p.method}`", *(f"{p.seconds[k]:.2f}" for k in PHASES),
+             f"{p.seconds['total']:.2f}", f"{p.nevd:.3f} ± {p.nevd_std:.3f}", str(p.seeds)] for p in points]
+    return md_table(head, rows)
 
 
-def crossover_figure(points: list[CrossoverPoint], path: str | Path, title: str = "") -> None:
-    """Three panels on log-log axes against S: total wall time (labelled with the mean nEVD
-    reached), each method's time split, and nEVD (linear axis). Written atomically (PNG)."""
+def crossover_figure(points: list[CrossoverPoint], title: str = "") -> plt.Figure:
+    """Three panels against S (log axes): total wall time labelled with the mean nEVD
+    reached, each method's time split, and nEVD (linear axis)."""
     methods = sorted({p.method for p in points})
     fig, axes = plt.subplots(1, 3, figsize=(16, 4.8))
     styles = {"data": ":", "fit": "-.", "sample": "-", "metrics": "--"}
@@ -157,21 +152,26 @@ def crossover_figure(points: list[CrossoverPoint], path: str | Path, title: str 
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    buf = _bytes_io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    return fig
 
 
-def write_crossover(results: dict[str, Any], out_dir: str | Path) -> Path:
-    """``out_dir/crossover.md`` (statement, table, figure link) and ``out_dir/figures/crossover_<name>.png``."""
-    out = Path(out_dir)
-    name = results["config"]["name"]
-    points = crossover_points(results)
-    figure = out / "figures" / f"crossover_{name}.png"
-    crossover_figure(points, figure, title=f"{name}: wall time and accuracy against the number of states")
-    text = (f"# Crossover: {name}\n\n{crossover_statement(points)}\n\n"
-            f"![crossover](figures/{figure.name})\n\n{crossover_table(points)}\n")
-    target = out / "crossover.md"
-    atomic_write_text(target, text)
-    return target
+CAPTION = ("Crossover: wall time per run against the number of states (log axes; labels: mean nEVD), "
+           "its split into training data, fit, inference and metrics, and the nEVD reached")
+
+
+@register_section
+class Crossover(ExperimentSection):
+    """KD-BIRL against BIRL as the grid grows: figure, computed statement, table."""
+
+    name = "crossover"
+    order = 45
+
+    def applies(self, exp: Experiment) -> bool:
+        return (exp.sweep is not None and exp.sweep.get("key") == "env.size" and len(exp.groups) > 1
+                and {"kdbirl", "birl"} <= set(exp.methods))
+
+    def render(self, exp: Experiment, ctx: ReportContext) -> list[str]:
+        points = crossover_points(exp.results)
+        image = ctx.image(crossover_figure(points), f"crossover_{exp.slug}.png", CAPTION)
+        return ["### Crossover with BIRL", "", crossover_statement(points), "", image, "", f"*{CAPTION}.*", "",
+                crossover_table(points), ""]
