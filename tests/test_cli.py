@@ -100,7 +100,7 @@ def test_tiny_end_to_end_run_of_every_method(tiny_config, tmp_path):
             for key in ("evd", "evd_posterior", "nevd", "action_loss", "pearson", "epic", "coverage_90"):
                 assert isinstance(m[key], float)
             assert m["evd"] >= 0 and 0 <= m["action_loss"] <= 1 and 0 <= m["coverage_90"] <= 1
-            assert set(rec["runtime_s"]) == {"data", "fit", "sample", "total"}
+            assert set(rec["runtime_s"]) == {"data", "fit", "sample", "total", "metrics"}
             assert len(rec["posterior_mean_reward"]) == 9 and len(rec["posterior_std_reward"]) == 9
         assert "grid" in run["methods"]["kdbirl@grid"]
         assert "w1_reference" in run["methods"]["kdbirl"]["metrics"]
