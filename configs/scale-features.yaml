@@ -16,6 +16,7 @@ reward:
   true: [1.0, -1.0, 0.5, -0.5]
 demos: {expert_pairs: 30, agent: optimal}
 sweep: {key: env.size, values: [8, 16, 32, 64]}
+metrics: {posterior_evd_samples: 100}   # each posterior-EVD sample is one MDP solve
 methods:
   kdbirl: {inference: smc, smc_kernel: rwm, num_samples: 1000}
   birl: {alpha: 10.0, step_size: 0.1, num_samples: 1500, warmup_steps: 500, mode: auto}

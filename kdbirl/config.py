@@ -117,6 +117,12 @@ class DemosConfig(_Strict):
     """KD-BIRL's ``K``; ``auto``: its sizing rule (the paper's 1000 and 100 on its own problems)."""
 
 
+class MetricsConfig(_Strict):
+    posterior_evd_samples: PositiveInt = 1000
+    """Posterior samples the posterior EVD averages over (a deterministic systematic
+    subsample; each is one MDP solve, so at large S this sets the metrics' cost)."""
+
+
 class SweepConfig(_Strict):
     key: Literal["env.size", "demos.expert_pairs", "demos.training_pairs", "env.slip"]
     values: list[float | int] = Field(min_length=1)
@@ -129,6 +135,7 @@ class ExperimentConfig(_Strict):
     reward: RewardConfig
     demos: DemosConfig = DemosConfig()
     methods: dict[str, dict[str, Any]] = Field(min_length=1)
+    metrics: MetricsConfig = MetricsConfig()
     sweep: SweepConfig | None = None
     show_progress: bool = True
 

@@ -136,7 +136,7 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
         ref = reference if reference is not None and post is not reference else None
         t2 = time.perf_counter()
         m = metrics.summarize(model, reward, post, true_params=true_params if family.basis is not None else None,
-                              reference=ref)
+                              reference=ref, max_samples=cfg.metrics.posterior_evd_samples)
         metrics_s = time.perf_counter() - t2
         t = post.timings
         rec: dict[str, Any] = {
