@@ -75,7 +75,7 @@ def _fits(size: int) -> bool:
 
 
 def inference_and_training(sizes: list[int], seed: int) -> None:
-    from kdbirl.demos import encode_pairs, training_set
+    from kdbirl.demos import encode_pairs
     from kdbirl.pipeline import KDBIRL
 
     print("1-2. KD-BIRL at fixed K = 158, m = 2000, n = 30")
@@ -86,12 +86,11 @@ def inference_and_training(sizes: list[int], seed: int) -> None:
             print(f"{size:>4} skipped: the dense transition tensor would take {size**4 * 40 / 2**30:.1f} GiB")
             continue
         model, family, expert = _problem(size, seed)
-        t0 = time.perf_counter()
-        training_set(model, family, 158, 2000, horizon=2 * size, seed=seed, show_progress=False)
-        train_s = time.perf_counter() - t0
         kd = KDBIRL(model, family, training_rewards=158, training_pairs=2000, horizon=2 * size,
                     inference="smc", smc_kernel="rwm", num_samples=1000)
-        lik = kd.fit_likelihood(seed=seed, show_progress=False)
+        t0 = time.perf_counter()
+        lik = kd.fit_likelihood(seed=seed, show_progress=False)  # the training set, then the CKDE
+        train_s = time.perf_counter() - t0
         lik.set_expert(encode_pairs(model, expert.states, expert.actions, "coords_move"))
         theta = torch.tensor([0.5, -0.5, 0.2, -0.1], dtype=torch.float64, requires_grad=True)
         times = []
