@@ -31,7 +31,8 @@ def test_statement_names_the_first_size_from_which_kdbirl_wins():
                                     {"kdbirl": [0.0, 0.02, 0.0], "birl": [0.0, 0.0, 0.0]}))
     text = crossover_statement(pts)
     assert text.startswith("From S = 64 on, KD-BIRL is cheaper")
-    assert "at S = 16 it is slower (2.0 s vs 1.0 s)" in text and "S = 256: 0.12" in text
+    assert "Where it is not: at S = 16 it is slower (2.0 s vs 1.0 s)." in text and "S = 256: 0.12" in text
+    assert "also" not in text
 
 
 def test_statement_says_where_kdbirl_is_cheaper_but_less_accurate():
@@ -39,7 +40,7 @@ def test_statement_says_where_kdbirl_is_cheaper_but_less_accurate():
                                     {"kdbirl": [0.0, 0.0, 0.3], "birl": [0.0, 0.0, 0.1]}))
     text = crossover_statement(pts)
     assert text.startswith("KD-BIRL is not cheaper than BIRL at equal accuracy at the largest measured size (S = 256)")
-    assert "less accurate (nEVD 0.305 vs 0.105)" in text
+    assert "It also is at S = 16, 64." in text and "less accurate (nEVD 0.305 vs 0.105)" in text
 
 
 def test_table_figure_and_section_applicability():

@@ -107,8 +107,10 @@ def crossover_statement(points: list[CrossoverPoint], kdbirl: str = "kdbirl", bi
         text = f"KD-BIRL is cheaper than BIRL at equal or better accuracy at every measured size (from S = {first})."
     else:
         text = f"From S = {first} on, KD-BIRL is cheaper than BIRL at equal or better accuracy."
+    earlier = [S for i, S in enumerate(sizes) if wins[i] and (first is None or S < first)]
+    also = f" It also is at S = {', '.join(map(str, earlier))}." if earlier else ""
     fails = "; ".join(f"at S = {S} it is {why}" for S, why in reasons.items())
-    tail = f" It is not where measured otherwise: {fails}." if fails else ""
+    tail = also + (f" Where it is not: {fails}." if fails else "")
     return (f"{text}{tail} KD-BIRL / BIRL total wall time: {ratios} (equal accuracy: KD-BIRL's mean nEVD at most "
             f"BIRL's + {ACCURACY_SLACK}).")
 
