@@ -97,14 +97,13 @@ def epic_distance(
     S, A = model.n_states, model.n_actions
     if weighting not in ("uniform", "transitions"):
         raise ValueError(f"weighting: got {weighting!r}, expected 'uniform' or 'transitions'")
-    R_a = _transition_reward("reward_a", reward_a, model)
-    R_b = _transition_reward("reward_b", reward_b, model)
-    scale_a, scale_b = float(R_a.abs().max()), float(R_b.abs().max())
-    if R_a.stride(-1) == 0 and R_b.stride(-1) == 0:
+    state_rewards = [as_tensor(n, r, dtype=torch.float64) for n, r in (("reward_a", reward_a), ("reward_b", reward_b))]
+    if all(r.shape == (S,) for r in state_rewards):
         # two state rewards: C(R)(s, a, s') = gamma (R(s') - mean R) depends on s' alone, so the
         # correlation over triples is the one over next states under their marginal weight
         # (O(S * A) instead of an [S, A, S] tensor: 10 GB at l = 128)
-        r_a, r_b = R_a[:, 0, 0], R_b[:, 0, 0]
+        r_a, r_b = state_rewards
+        scale_a, scale_b = float(r_a.abs().max()), float(r_b.abs().max())
         C_a, C_b = model.gamma * (r_a - r_a.mean()), model.gamma * (r_b - r_b.mean())
         if weighting == "uniform":
             w = torch.full((S,), 1.0 / S, dtype=torch.float64)
@@ -113,6 +112,9 @@ def epic_distance(
             w = torch.zeros(S, dtype=torch.float64).index_add_(0, index.reshape(-1), prob.reshape(-1).double())
             w = w / (S * A)
     else:
+        R_a = _transition_reward("reward_a", reward_a, model)
+        R_b = _transition_reward("reward_b", reward_b, model)
+        scale_a, scale_b = float(R_a.abs().max()), float(R_b.abs().max())
         w = (torch.full((S * A * S,), 1.0 / (S * A * S), dtype=torch.float64) if weighting == "uniform"
              else model.transitions.to(torch.float64).reshape(-1) / (S * A))
         C_a, C_b = canonicalize(model, R_a).reshape(-1), canonicalize(model, R_b).reshape(-1)

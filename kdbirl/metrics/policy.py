@@ -31,13 +31,15 @@ _PI_TOL = 1e-10
 def _optimal_q(model: TabularMDP, rewards: Tensor, initial_policy: Tensor | None = None) -> Tensor:
     """``[K, S, A]`` optimal action values of rewards ``[K, S]``.
 
-    On a deterministic model, policy iteration (each evaluation a doubling of
-    the policy's successor map, ``O(S log T)`` per reward; a few improvements
-    from a warm start) is much cheaper than the ~220 value-iteration sweeps at
-    ``gamma = 0.9``; otherwise value iteration. Both give ``Q*`` to about
+    With a warm start on a deterministic model, policy iteration (each
+    evaluation a doubling of the policy's successor map, ``O(S log T)`` per
+    reward; a posterior's samples need a few improvements from their mean's
+    policy) is much cheaper than the ~220 value-iteration sweeps at
+    ``gamma = 0.9``; cold, it needs about one improvement per step of the
+    longest optimal path, so value iteration is used. Both give ``Q*`` to about
     ``1e-9``, well inside the tie tolerance.
     """
-    if model.successors()[0].shape[-1] == 1:
+    if initial_policy is not None and model.successors()[0].shape[-1] == 1:
         return policy_iteration(model, rewards, initial_policy=initial_policy, tol=_PI_TOL).q_values
     return value_iteration(model, rewards).q_values
 
@@ -76,8 +78,14 @@ def _returns(model: TabularMDP, policies: Tensor, reward: Tensor) -> Tensor:
 
 
 def _optimal_return(model: TabularMDP, true_reward: Tensor, tie_tol: float) -> Tensor:
-    """Scalar exact optimal return ``rho0^T V^{pi*}_{R*}``."""
-    return _returns(model, _optimal_policy(model, true_reward[None], tie_tol), true_reward)[0]
+    """Scalar exact optimal return ``rho0^T V^{pi*}_{R*}`` (the last one is cached on the model:
+    the standard metric set asks for it four times)."""
+    cached = getattr(model, "_optimal_return_cache", None)
+    if cached is not None and cached[1] == tie_tol and torch.equal(cached[0], true_reward):
+        return cached[2]
+    value = _returns(model, _optimal_policy(model, true_reward[None], tie_tol), true_reward)[0]
+    object.__setattr__(model, "_optimal_return_cache", (true_reward.clone(), tie_tol, value))
+    return value
 
 
 def evd(
