@@ -78,8 +78,9 @@ def bar_panel(ax: plt.Axes, methods: Sequence[str], per_method_values: Sequence[
         if not s.points:
             continue
         ax.bar(i, s.median, width=0.6, color=color, alpha=0.55)
-        ax.errorbar([i], [s.median], yerr=[[s.median - s.q1], [s.q3 - s.median]], color="black", capsize=4,
-                    lw=1, ls="none")
+        if s.q3 > s.q1:  # a zero-length whisker would read as one more seed
+            ax.errorbar([i], [s.median], yerr=[[s.median - s.q1], [s.q3 - s.median]], color="black", capsize=4,
+                        lw=1, ls="none")
         offsets = np.linspace(-0.18, 0.18, len(s.points)) if len(s.points) > 1 else np.zeros(1)
         ax.scatter(i + offsets, s.points, s=14, color="black", zorder=3, linewidths=0)
     ax.set_xticks(range(len(methods)), list(methods), rotation=20, ha="right", fontsize=8)
