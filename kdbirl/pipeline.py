@@ -76,7 +76,8 @@ def family_default(family: RewardFamily, key: str) -> Any:
 class KDBIRLSettings(MethodSettings):
     """KD-BIRL's settings; defaults are the paper's where it has one.
 
-    ``None`` means the reward family's default (:data:`FAMILY_DEFAULTS`).
+    ``None`` means the reward family's default (:data:`FAMILY_DEFAULTS`) or, for the sampler
+    settings, the inference route's (:data:`INFERENCE_DEFAULTS`, see :meth:`sampler`).
     """
 
     inference: Literal["nuts", "hmc", "svi", "grid", "chees", "smc"] = "nuts"
@@ -103,8 +104,9 @@ class KDBIRLSettings(MethodSettings):
     """NUTS/HMC: mean acceptance (0.8); ChEES: harmonic mean over chains (0.651)."""
     smc_target_ess: float = pydantic.Field(0.5, gt=0.0, lt=1.0)
     """SMC: the ESS fraction kept at each temperature step."""
-    smc_kernel: Literal["hmc", "rwm"] = "hmc"
-    smc_mcmc_steps: pydantic.PositiveInt = 5
+    smc_kernel: Literal["hmc", "rwm"] = "rwm"
+    """SMC's moves: random walk with the population covariance (no gradients) or HMC."""
+    smc_mcmc_steps: pydantic.PositiveInt = 10
     """SMC: moves per temperature."""
     full_mass: bool = True
     """Dense mass matrix in NUTS/HMC/ChEES warm-up. The linear posterior is a thin

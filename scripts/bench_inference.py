@@ -18,7 +18,8 @@ Targets:
       NUTS; on the nonparametric 4x4 goal reward (d = 16) ChEES and SMC
       >= 10x NUTS with the posterior mean's argmax at the target; SMC's
       log Z within 0.1 nats of the exact grid's log evidence on Figure 1
-      and its wall time for 1000 particles under 2 s.
+      and its wall time for 1000 particles under 2 s. SMC runs with the
+      pipeline's moves (random walk) and, for comparison, with HMC moves.
 
 ESS is the bulk ESS of the worst coordinate (kdbirl.diagnostics) over the
 whole run's wall time, warm-up included. SMC has no chains: its ESS is the
@@ -196,8 +197,10 @@ def run_three(log_likelihood, prior, seed: int, nuts_settings: dict, chees_setti
     nuts = run_mcmc(model, seed=seed, show_progress=False, **nuts_settings)
     chees = sample_chees(log_likelihood, prior, seed=seed, show_progress=False, **chees_settings)
     smc = sample_smc(log_likelihood, prior, seed=seed, show_progress=False, **smc_settings)
+    hmc_moves = dict(smc_settings, kernel="hmc", num_mcmc_steps=5)
+    smc_hmc = sample_smc(log_likelihood, prior, seed=seed, show_progress=False, **hmc_moves)
     return {"NUTS": (nuts, nuts.diagnostics["ess_bulk_min"]), "ChEES": (chees, chees.diagnostics["ess_bulk_min"]),
-            "SMC": (smc, smc.diagnostics["ess_final"])}
+            "SMC": (smc, smc.diagnostics["ess_final"]), "SMC, HMC moves": (smc_hmc, smc_hmc.diagnostics["ess_final"])}
 
 
 def sampler_defaults(inference: str) -> dict:
@@ -265,7 +268,7 @@ def goal_problem(seed: int):
 
 def bench_goal(seeds: int, nuts_s: dict, chees_s: dict, smc_s: dict) -> dict[str, bool]:
     print("nonparametric 4x4 goal reward (d = 16, K = 1000, m = 10000, h' = 0.4), seed s draws the data and the sampler:")
-    rows, right = [], {"NUTS": 0, "ChEES": 0, "SMC": 0}
+    rows, right = [], {"NUTS": 0, "ChEES": 0, "SMC": 0, "SMC, HMC moves": 0}
     for seed in range(seeds):
         family, log_likelihood, target = goal_problem(seed)
         row = run_three(log_likelihood, prior_distribution(family), seed, nuts_s, chees_s, smc_s)

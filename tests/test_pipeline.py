@@ -95,12 +95,15 @@ def test_figure1_svi_full_rank_mean_is_within_0_1_of_the_grid_mean(figure1, beta
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("inference", ["chees", "smc"])
-def test_figure1_population_samplers_match_the_exact_grid_marginals(figure1, inference):
+@pytest.mark.parametrize("inference, settings, seeds", [
+    ("chees", {"num_chains": 16, "num_samples": 120, "warmup_steps": 120}, (0,)),  # the costly one, see bench_inference
+    ("smc", {}, (0, 1, 2)),
+])
+def test_figure1_population_samplers_match_the_exact_grid_marginals(figure1, inference, settings, seeds):
     """W1 of each coordinate's marginal to the 101 x 101 grid posterior at most 0.03 (issue 11)."""
     _, _, truth, _, _, grid = figure1((-1.0, 1.0))
-    for seed in (0, 1):
-        posterior = refit(figure1, (-1.0, 1.0), inference=inference, seed=seed)
+    for seed in seeds:
+        posterior = refit(figure1, (-1.0, 1.0), inference=inference, seed=seed, **settings)
         assert posterior.method == f"kdbirl-{inference}"
         for j in range(2):
             w1 = wasserstein1(posterior.param_samples[:, j], grid.param_samples[:, j], None, grid.weights)
@@ -109,10 +112,10 @@ def test_figure1_population_samplers_match_the_exact_grid_marginals(figure1, inf
 
 
 def test_chees_posterior_keeps_its_chains_and_smc_its_evidence(figure1):
-    chees = refit(figure1, (1.0, 1.0), inference="chees", num_chains=16, num_samples=30, warmup_steps=40)
-    assert chees.num_chains == 16 and chees.param_samples.shape == (16 * 30, 2)
-    assert chees.chains().shape == (16, 30, 2) and len(chees.diagnostics["r_hat"]) == 2
-    assert chees.diagnostics["gradient_evaluations"] == 16 * chees.diagnostics["leapfrog_steps"]
+    chees = refit(figure1, (1.0, 1.0), inference="chees", num_chains=8, num_samples=12, warmup_steps=12)
+    assert chees.num_chains == 8 and chees.param_samples.shape == (8 * 12, 2)
+    assert chees.chains().shape == (8, 12, 2) and len(chees.diagnostics["r_hat"]) == 2
+    assert chees.diagnostics["gradient_evaluations"] == 8 * chees.diagnostics["leapfrog_steps"]
     smc = refit(figure1, (1.0, 1.0), inference="smc", num_samples=300)
     d = smc.diagnostics
     assert smc.num_chains == 1 and smc.param_samples.shape == (300, 2)

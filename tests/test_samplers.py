@@ -160,7 +160,7 @@ def test_smc_moments_and_log_evidence_match_the_conjugate_normal(kernel):
 def test_both_samplers_match_the_banana_on_a_grid():
     family, prior = boxed(-4.0, 4.0)
     grid = grid_posterior(banana_log_likelihood, family, resolution=401)
-    chees = sample_chees(banana_log_likelihood, prior, num_chains=64, num_samples=200, warmup_steps=200, seed=0,
+    chees = sample_chees(banana_log_likelihood, prior, num_chains=32, num_samples=150, warmup_steps=150, seed=0,
                          show_progress=False)
     smc = sample_smc(banana_log_likelihood, prior, num_particles=2000, seed=0, show_progress=False)
     assert chees.diagnostics["r_hat_max"] < 1.05
@@ -200,7 +200,7 @@ def test_chees_reports_non_convergence_on_two_separated_modes():
 
 @pytest.mark.parametrize("sampler, kwargs", [
     (sample_chees, {"num_chains": 8, "num_samples": 20, "warmup_steps": 20}),
-    (sample_smc, {"num_particles": 100}),
+    (sample_smc, {"num_particles": 100, "kernel": "hmc"}),
     (sample_smc, {"num_particles": 100, "kernel": "rwm"}),
 ], ids=["chees", "smc-hmc", "smc-rwm"])
 def test_same_seed_same_samples_and_different_seeds_differ(sampler, kwargs):

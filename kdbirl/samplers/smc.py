@@ -96,8 +96,8 @@ def sample_smc(
     *,
     num_particles: int = 1000,
     target_ess: float = 0.5,
-    kernel: Literal["hmc", "rwm"] = "hmc",
-    num_mcmc_steps: int = 5,
+    kernel: Literal["hmc", "rwm"] = "rwm",
+    num_mcmc_steps: int = 10,
     num_leapfrog_steps: int = 8,
     max_stages: int = 500,
     seed: int = 0,
@@ -110,7 +110,10 @@ def sample_smc(
         prior: torch distribution over ``[d]`` that can be sampled.
         num_particles: ``N >= 2``.
         target_ess: ESS fraction kept at each temperature step, in ``(0, 1)``.
-        kernel: ``hmc`` or ``rwm`` (random walk), see the module docstring.
+        kernel: ``rwm`` (random walk) or ``hmc``, see the module docstring. The
+            random walk needs no gradients: on the paper's problems (d = 2 and
+            16) it matched HMC's accuracy at a fifth of the time
+            (``docs/bench_inference.md``).
         num_mcmc_steps: moves per temperature.
         num_leapfrog_steps: per HMC move.
         max_stages: temperatures at most, a guard against a likelihood that
