@@ -9,4 +9,4 @@ sweep: {key: env.size, values: [4, 8, 16]}
 methods:
   kdbirl: {inference: smc}
   kdbirl@smc-hmc: {inference: smc, smc_kernel: hmc, smc_mcmc_steps: 5}
-  birl: {alpha: 1.0, step_size: 0.05, steps: 20000, burn_in: 2000}
+  birl: {alpha: 1.0, step_size: 0.05, num_samples: 18000, warmup_steps: 2000}
