@@ -42,7 +42,7 @@ from torch import Tensor
 from torch.distributions import Distribution
 from tqdm.auto import tqdm
 
-from kdbirl._validate import as_tensor, check_float, check_int, check_seed
+from kdbirl.validate import as_tensor, check_float, check_int, check_seed
 from kdbirl.diagnostics import chain_diagnostics
 from kdbirl.inference import InferenceResult
 from kdbirl.samplers.base import LogDensity, UnconstrainedTarget, halton

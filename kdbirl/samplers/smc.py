@@ -32,7 +32,7 @@ from torch import Tensor
 from torch.distributions import Distribution
 from tqdm.auto import tqdm
 
-from kdbirl._validate import check_float, check_int, check_seed
+from kdbirl.validate import check_float, check_int, check_seed
 from kdbirl.inference import InferenceResult
 from kdbirl.samplers.base import Evaluation, LogDensity, UnconstrainedTarget
 from kdbirl.samplers.hmc import ChainState, Metric, hmc_step
