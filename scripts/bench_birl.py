@@ -41,6 +41,8 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--pairs", type=int, default=30, help="expert pairs n (the paper's 30)")
     p.add_argument("--alpha", type=float, default=1.0, help="Boltzmann confidence of expert and likelihood")
     p.add_argument("--step-size", type=float, default=0.05)
+    p.add_argument("--families", nargs="+", choices=("nonparametric", "linear"),
+                   default=["nonparametric", "linear"], help="reward families to run")
     p.add_argument("--seed", type=int, default=0)
     return p.parse_args()
 
@@ -64,7 +66,8 @@ def main() -> None:
         expert = expert_demonstrations(model, goal, args.pairs, horizon=size, agent="boltzmann",
                                        alpha=args.alpha, seed=args.seed)
         naive_steps = args.naive_steps[min(i, len(args.naive_steps) - 1)]
-        for family in (NonparametricReward(S), LinearReward(model)):
+        families = {"nonparametric": NonparametricReward(S), "linear": LinearReward(model)}
+        for family in (families[name] for name in args.families):
             tracked, t_tracked = run(model, family, expert, "tracked", args.tracked_steps, args)
             naive, t_naive = run(model, family, expert, "naive", naive_steps, args)
             same = torch.equal(tracked.param_samples[:naive_steps], naive.param_samples)
