@@ -49,13 +49,13 @@ from baselines.birl.likelihood import ExpertCounts
 from baselines.birl.tracking import (
     TrackerCache, make_tracker, reward_jacobian, track_optimal_q,
 )
-from kdbirl.validate import check_float, check_int, check_seed
 from kdbirl.demos import Demonstrations
 from kdbirl.diagnostics import chain_diagnostics
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.planning import policy_iteration, value_iteration
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import RewardFamily
+from kdbirl.validate import check_float, check_int, check_seed
 
 Prior = Literal["uniform", "gaussian"]
 Mode = Literal["auto", "tracked", "naive"]
