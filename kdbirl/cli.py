@@ -38,10 +38,12 @@ def main(argv: list[str] | None = None) -> int:
     from kdbirl.config import load_config
 
     if args.command == "run":
-        from kdbirl.harness import run_experiment
+        from kdbirl.harness import check_inputs, run_experiment
 
         try:  # validate everything before writing anything
             cfgs = [load_config(path) for path in args.configs]
+            for cfg in cfgs:
+                check_inputs(cfg)
         except ValueError as exc:
             return _fail(str(exc))
         for cfg in cfgs:

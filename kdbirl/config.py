@@ -16,6 +16,7 @@ import pydantic
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt, model_validator
 
+from kdbirl.envs.registry import get_env
 from kdbirl.methods import MethodSettings, get_method
 
 
@@ -23,12 +24,31 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class EnvConfig(_Strict):
-    size: int = Field(4, ge=2)
-    slip: float = Field(0.0, ge=0.0, le=1.0)
-    gamma: float = Field(0.9, gt=0.0, lt=1.0)
-    horizon: PositiveInt | None = None
-    """Trajectory length of every agent; ``None``: ``2 * size``."""
+class EnvConfig(BaseModel):
+    """``name`` (a registered environment, default ``gridworld``) and that
+    environment's own settings, validated by its ``Settings`` model
+    (:mod:`kdbirl.envs.registry`) and stored with their defaults filled in, so
+    ``cfg.env.size`` reads as before on Gridworld."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+    name: str = "gridworld"
+
+    @model_validator(mode="before")
+    @classmethod
+    def _by_environment(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        data = dict(data)
+        name = data.pop("name", "gridworld")
+        try:
+            settings = get_env(str(name)).Settings(**data)
+        except pydantic.ValidationError as exc:
+            raise ValueError(str(ConfigError.from_pydantic(exc, prefix="env"))) from None
+        return {"name": name, **settings.model_dump()}
+
+    def settings(self) -> dict[str, Any]:
+        """The environment's settings (everything but ``name``)."""
+        return dict(self.__pydantic_extra__ or {})
 
 
 class PriorConfig(_Strict):
@@ -37,16 +57,20 @@ class PriorConfig(_Strict):
 
 
 class RewardConfig(_Strict):
-    family: Literal["linear", "nonparametric"] = "linear"
-    true: list[float] | None = None
-    """Linear: ``beta``; nonparametric: one value per state (``s = x * size + y``)."""
+    family: Literal["linear", "nonparametric", "features"] = "linear"
+    """``features``: ``R(s) = w . phi(s)`` over the environment's default feature set."""
+    true: list[float] | Literal["sample"] | None = None
+    """Linear: ``beta``; nonparametric: one value per state (``s = x * size + y``);
+    features: ``w``; ``sample``: drawn from the prior with the run's seed.
+    Omitted (with no ``target``) only when the expert is not simulated
+    (``demos.file`` or ``demos.expert``): there is then no true reward."""
     target: tuple[int, int] | None = None
     """Nonparametric only: reward 1 at cell ``(x, y)``, 0 elsewhere."""
     prior: PriorConfig | None = None
 
     @model_validator(mode="after")
     def _one_truth(self) -> RewardConfig:
-        if (self.true is None) == (self.target is None):
+        if self.true is not None and self.target is not None:
             raise ValueError(f"reward.true: got {self.true}, expected exactly one of 'true' and 'target'")
         if self.target is not None and self.family != "nonparametric":
             raise ValueError(f"reward.target: got {list(self.target)}, expected 'true' for the linear family")
@@ -59,6 +83,19 @@ class DemosConfig(_Strict):
     alpha: float = Field(1.0, gt=0.0)
     training_pairs: PositiveInt = 1000
     training_rewards: PositiveInt = 100
+    file: str | None = None
+    """Logged expert demonstrations (``.npz`` or ``.csv``, :mod:`kdbirl.demos_io`) instead of simulated ones."""
+    expert: str | None = None
+    """A behaviour policy the environment ships (``clinicians`` on ICU-Sepsis) as the expert;
+    ``None``: the ``agent`` for the true reward."""
+
+    @model_validator(mode="after")
+    def _one_source(self) -> DemosConfig:
+        if self.file is not None and self.expert is not None:
+            raise ValueError(f"demos.expert: got {self.expert!r}, expected no 'expert' with 'file'")
+        if self.file is not None and not Path(self.file).is_file():
+            raise ValueError(f"demos.file: got {self.file!r}, expected an existing .npz or .csv file")
+        return self
 
 
 class SweepConfig(_Strict):
@@ -82,6 +119,12 @@ class ExperimentConfig(_Strict):
             raise ValueError(f"seeds: got {self.seeds}, expected non-negative integers")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds: got {self.seeds}, expected distinct values")
+        simulated = self.demos.file is None and self.demos.expert is None
+        if simulated and self.reward.true is None and self.reward.target is None:
+            raise ValueError("reward.true: got None, expected exactly one of 'true' and 'target' "
+                             "(or demonstrations from demos.file or demos.expert)")
+        if self.env.name != "gridworld" or self.reward.true == "sample":  # other environments check their rewards when built (harness.check_config)
+            return self
         sizes = [self.env.size]
         if self.sweep is not None and self.sweep.key == "env.size":
             sizes = [int(v) for v in self.sweep.values]
@@ -179,6 +222,10 @@ def load_config(path: str | Path) -> ExperimentConfig:
         data = yaml.load(path.read_text(), Loader=_KeyLoader)  # a SafeLoader: see _KeyLoader
     except yaml.YAMLError as exc:
         raise ConfigError("config", str(path), f"valid YAML ({str(exc).splitlines()[0]})") from None
+    demos = data.get("demos") if isinstance(data, dict) else None
+    if isinstance(demos, dict) and isinstance(demos.get("file"), str) and not Path(demos["file"]).is_absolute():
+        # a relative demonstrations file is relative to the config file
+        data = {**data, "demos": {**demos, "file": str(path.parent / demos["file"])}}
     return parse_config(data)
 
 

@@ -351,3 +351,10 @@ def encode_pairs(model: TabularMDP, states: Tensor, actions: Tensor, encoding: E
 def state_occupancy(pairs: Demonstrations, n_states: int) -> Tensor:
     """``[S]`` share of the pairs in each state (the paper's demonstration density)."""
     return torch.bincount(pairs.states, minlength=n_states).to(torch.float64) / max(len(pairs), 1)
+
+
+def load_demonstrations(path: str | Path, **kwargs):
+    """Logged demonstrations from a ``.npz`` or ``.csv`` file: see :func:`kdbirl.demos_io.load_demonstrations`."""
+    from kdbirl.demos_io import load_demonstrations as load  # demos_io builds on this module's types
+
+    return load(path, **kwargs)

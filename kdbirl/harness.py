@@ -14,6 +14,7 @@ import hashlib
 import json
 import platform
 import time
+from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -23,11 +24,12 @@ from tqdm.auto import tqdm
 
 from kdbirl import io, metrics
 from kdbirl.config import ExperimentConfig
-from kdbirl.demos import expert_demonstrations
-from kdbirl.envs import gridworld_model
+from kdbirl.envs.mdp import TabularMDP
+from kdbirl.envs.registry import Environment, make_env
 from kdbirl.methods import Problem, get_method
 from kdbirl.posterior import Posterior
-from kdbirl.rewards import make_reward_family
+from kdbirl.demos import Demonstrations, agent_policy
+from kdbirl.rewards import RewardFamily, make_reward_family
 
 RESULTS_FORMAT_VERSION = 1
 
@@ -46,15 +48,105 @@ def config_hash(cfg: ExperimentConfig) -> str:
     return hashlib.sha256(json.dumps(cfg.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()[:16]
 
 
-def true_reward(cfg: ExperimentConfig, model, family) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """``(reward [S], true parameters [d] or None)`` of a config."""
+def true_reward(cfg: ExperimentConfig, model, family, *, seed: int = 0,
+                environment: Environment | None = None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """``(reward [S], true parameters [d] or None)`` of a config; ``(None, None)``
+    when there is no true reward (the expert is logged or a shipped policy).
+
+    ``reward.true: sample`` draws the parameters from the family's prior with
+    a generator seeded by ``seed`` (the run's), so every method of a run sees
+    one truth and every seed its own.
+    """
     r = cfg.reward
     if r.target is not None:
+        cell = (environment or make_env(cfg.env.name, cfg.env.settings())).cell_index(tuple(r.target))
         reward = torch.zeros(model.n_states, dtype=torch.float64)
-        reward[r.target[0] * cfg.env.size + r.target[1]] = 1.0
+        reward[cell] = 1.0
         return reward, reward.clone()
-    theta = torch.tensor(r.true, dtype=torch.float64)
+    if r.true is None:
+        return None, None
+    if r.true == "sample":
+        theta = family.sample_prior(1, generator=torch.Generator().manual_seed(seed))[0]
+    else:
+        theta = torch.tensor(r.true, dtype=torch.float64)
+        if theta.shape != (family.dim,):
+            raise ValueError(f"reward.true: got {theta.numel()} values, expected {family.dim} "
+                             f"(the {family.name} family's parameters on {cfg.env.name})")
     return family.rewards(theta), theta
+
+
+@dataclass(frozen=True)
+class RunInputs:
+    """What one seed of a config runs on: the environment, its model and reward
+    family, the truth (if any) and the expert's demonstrations."""
+
+    environment: Environment
+    model: TabularMDP
+    family: RewardFamily
+    reward: torch.Tensor | None
+    """``[S]`` true reward, or ``None`` (logged or shipped expert)."""
+    true_params: torch.Tensor | None
+    horizon: int
+    expert: Demonstrations
+    """The pairs every method sees."""
+    heldout: Demonstrations | None
+    """Pairs of the same expert no method sees (behaviour evaluation), or ``None``."""
+    expert_s: float
+
+
+def _logged_expert(cfg: ExperimentConfig, environment: Environment) -> tuple[Demonstrations, Demonstrations | None]:
+    """The file's demonstrations; without a true reward the last fifth of its
+    episodes (at least one, when there are two or more) is held out."""
+    from kdbirl.demos_io import load_demonstrations
+
+    model = environment.model()
+    logged = load_demonstrations(cfg.demos.file, n_states=model.n_states, n_actions=model.n_actions)
+    pairs = logged.to_demonstrations(model.n_states, model.n_actions)
+    pairs.validate_for(model.n_states, model.n_actions)
+    episodes = pairs.trajectory_ids.unique_consecutive()
+    if cfg.reward.true is not None or cfg.reward.target is not None or episodes.numel() < 2:
+        return pairs, None
+    n_out = max(1, episodes.numel() // 5)
+    out = torch.isin(pairs.trajectory_ids, episodes[-n_out:])
+    return pairs.subset(~out), pairs.subset(out)
+
+
+def run_inputs(cfg: ExperimentConfig, seed: int) -> RunInputs:
+    """Build the environment, family, truth and expert data of one seed.
+
+    The expert is, in this order: the file ``demos.file``; the environment's
+    shipped policy ``demos.expert`` (held-out pairs from an independent
+    stream); the ``demos.agent`` for the true reward.
+    """
+    environment = make_env(cfg.env.name, cfg.env.settings())
+    model = environment.model()
+    prior = cfg.reward.prior
+    family = make_reward_family(cfg.reward.family, model, prior.low if prior else None, prior.high if prior else None)
+    reward, true_params = true_reward(cfg, model, family, seed=seed, environment=environment)
+    d = cfg.demos
+    t0 = time.perf_counter()
+    heldout = None
+    if d.file is not None:
+        expert, heldout = _logged_expert(cfg, environment)
+    elif d.expert is not None:
+        policy = environment.behaviour_policy(d.expert)
+        expert = environment.expert_demonstrations(policy, d.expert_pairs, seed=seed)
+        if reward is None:
+            heldout = environment.expert_demonstrations(policy, d.expert_pairs, seed=seed + 1_000_003)
+    else:
+        policy = agent_policy(model, reward, d.agent, d.alpha)
+        expert = environment.expert_demonstrations(policy, d.expert_pairs, seed=seed)
+    return RunInputs(environment, model, family, reward, true_params, environment.horizon, expert, heldout,
+                     time.perf_counter() - t0)
+
+
+def check_inputs(cfg: ExperimentConfig) -> None:
+    """Build every variant's inputs once (seed of the first run) so that bad
+    input - a reward of the wrong length, a demonstrations file with a bad row -
+    fails with one ``ValueError`` before anything runs or is written."""
+    variants = [cfg] if cfg.sweep is None else [cfg.with_sweep_value(v) for v in cfg.sweep.values]
+    for c in variants:
+        run_inputs(c, cfg.seeds[0])
 
 
 def _scalars(d: dict[str, Any]) -> dict[str, Any]:
@@ -68,20 +160,9 @@ def _scalars(d: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> dict[str, Any]:
-    """One seed of one config: expert data, every method, every metric."""
-    env = cfg.env
-    model = gridworld_model(env.size, slip=env.slip, gamma=env.gamma)
-    prior = cfg.reward.prior
-    family = make_reward_family(cfg.reward.family, model, prior.low if prior else None, prior.high if prior else None)
-    reward, true_params = true_reward(cfg, model, family)
-    horizon = env.horizon or 2 * env.size
-    t0 = time.perf_counter()
-    expert = expert_demonstrations(model, reward, cfg.demos.expert_pairs, horizon=horizon, agent=cfg.demos.agent,
-                                   alpha=cfg.demos.alpha, seed=seed)
-    expert_s = time.perf_counter() - t0
-    problem = Problem(model, family, expert, horizon, cfg.demos.agent, cfg.demos.alpha,
-                      cfg.demos.training_pairs, cfg.demos.training_rewards)
+def fit_methods(cfg: ExperimentConfig, problem: Problem, seed: int, *,
+                show_progress: bool = True) -> tuple[dict[str, Posterior], dict[str, float]]:
+    """Every method of ``cfg`` on ``problem``: ``(posteriors, wall seconds)`` per methods key."""
     posteriors: dict[str, Posterior] = {}
     totals: dict[str, float] = {}
     for key, settings in cfg.method_settings().items():
@@ -89,6 +170,21 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
         t1 = time.perf_counter()
         posteriors[key] = method.fit(problem, seed=seed, show_progress=show_progress)
         totals[key] = time.perf_counter() - t1
+    return posteriors, totals
+
+
+def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> dict[str, Any]:
+    """One seed of one config: expert data, every method, every metric."""
+    inputs = run_inputs(cfg, seed)
+    model, family, reward, true_params = inputs.model, inputs.family, inputs.reward, inputs.true_params
+    horizon, expert, expert_s = inputs.horizon, inputs.expert, inputs.expert_s
+    problem = Problem(model, family, expert, horizon, cfg.demos.agent, cfg.demos.alpha,
+                      cfg.demos.training_pairs, cfg.demos.training_rewards)
+    posteriors, totals = fit_methods(cfg, problem, seed, show_progress=show_progress)
+    if reward is None:  # no true reward: the behaviour evaluation
+        from kdbirl.behaviour import behaviour_entry
+
+        return behaviour_entry(cfg, seed, inputs, posteriors, totals)
     reference = next((p for p in posteriors.values() if p.weights is not None), None)
     entry: dict[str, Any] = {
         "seed": seed,
@@ -101,7 +197,8 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
     }
     for key, post in posteriors.items():
         ref = reference if reference is not None and post is not reference else None
-        m = metrics.summarize(model, reward, post, true_params=true_params if cfg.reward.family == "linear" else None,
+        parametric = cfg.reward.family in ("linear", "features") and cfg.reward.target is None
+        m = metrics.summarize(model, reward, post, true_params=true_params if parametric else None,
                               reference=ref)
         t = post.timings
         rec: dict[str, Any] = {
@@ -170,7 +267,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
         "config": cfg.model_dump(mode="json"),
         "config_hash": digest,
         "versions": _versions(),
-        "env": {"state_coords": first["state_coords"], "size": cfg.env.size},
+        "env": {"name": cfg.env.name, "state_coords": first["state_coords"], "size": getattr(cfg.env, "size", None)},
         "runs": entries,
     }
     target = out / "results.json"

@@ -76,7 +76,9 @@ def q_from_values(model: TabularMDP, rewards: Tensor, values: Tensor) -> Tensor:
     """One Bellman backup: ``Q [K, S, A]`` from ``R [K, S]`` and ``V [K, S]``."""
     S, A = model.n_states, model.n_actions
     nxt = _backup_operator(model)(values.T.contiguous()).reshape(S, A, -1).permute(2, 0, 1)
-    return rewards[:, :, None] + model.gamma * nxt
+    q = rewards[:, :, None] + model.gamma * nxt
+    bias = model.action_bias(q.dtype)
+    return q if bias is None else q + bias
 
 
 _CACHE_BYTES = 4 * 2**20
@@ -87,10 +89,13 @@ def _sweeps(model: TabularMDP, Rt: Tensor, Vt: Tensor, tol: float, max_iter: int
     S, A = model.n_states, model.n_actions
     op = _backup_operator(model)
     Rt, Vt = Rt.contiguous(), Vt.contiguous()
+    bias = model.action_bias(Rt.dtype)
+    bias = None if bias is None else bias[:, :, None]  # masked actions never attain the max
     residual = float("inf")
     for it in range(1, max_iter + 1):
         # rewards are state-only, so max_a Q = R + gamma * max_a E[V(s') | s, a]
-        V_new = torch.add(Rt, op(Vt).view(S, A, -1).amax(1), alpha=model.gamma)
+        backed = op(Vt).view(S, A, -1)
+        V_new = torch.add(Rt, (backed if bias is None else backed + bias).amax(1), alpha=model.gamma)
         residual = float((V_new - Vt).abs().max())
         Vt = V_new
         if residual < tol:

@@ -29,6 +29,10 @@ class TabularMDP:
     """``[S, d_phi]`` float64, default reward features (``(x, y)`` on Gridworld)."""
     action_moves: Tensor | None = None
     """``[A, p]`` float64, displacement of each action, where it has one (Gridworld)."""
+    action_mask: Tensor | None = None
+    """``[S, A]`` bool, the actions planning and agents may choose in each state
+    (``None``: all). Planners give the others ``Q = -inf``, so greedy and
+    Boltzmann agents never take them; their transitions stay defined."""
     _successors: tuple[Tensor, Tensor] | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -48,6 +52,19 @@ class TabularMDP:
                 raise ValueError(f"{name}: got leading size {t.shape[0]}, expected S = {S}")
         if abs(float(self.start_distribution.sum()) - 1.0) > 1e-8:
             raise ValueError("start_distribution: must sum to one")
+        if self.action_mask is not None:
+            m = self.action_mask
+            if m.shape != P.shape[:2] or m.dtype != torch.bool:
+                raise ValueError(f"action_mask: got shape {tuple(m.shape)} dtype {m.dtype}, expected bool {tuple(P.shape[:2])}")
+            if not m.any(-1).all():
+                row = int((~m.any(-1)).nonzero()[0, 0])
+                raise ValueError(f"action_mask: got no allowed action in state {row}, expected at least one per state")
+
+    def action_bias(self, dtype: torch.dtype = torch.float64) -> Tensor | None:
+        """``[S, A]`` 0 where an action is allowed and ``-inf`` where masked (``None`` without a mask)."""
+        if self.action_mask is None:
+            return None
+        return torch.zeros(self.action_mask.shape, dtype=dtype).masked_fill_(~self.action_mask, float("-inf"))
 
     @property
     def n_states(self) -> int:

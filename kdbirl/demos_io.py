@@ -1,0 +1,333 @@
+"""Logged demonstrations from files: ``.npz``, ``.csv`` and (optional) Minari.
+
+File formats (one row per time step; the rows of an episode are consecutive
+and in time order):
+
+``.npz`` (read with ``numpy.load(..., allow_pickle=False)``; nothing is unpickled):
+
+- ``actions``: ``[n]`` integers, the action taken at each step (required);
+- ``states``: ``[n]`` integer state ids of a tabular model, **or**
+  ``observations``: ``[n]`` or ``[n, p]`` floats (continuous observations);
+- ``episode_ids``: ``[n]`` integers (optional; default: one episode);
+- ``next_states`` / ``next_observations``: like ``states`` / ``observations``,
+  the state after each step (optional; otherwise the next row's, and an
+  episode's last row has no successor).
+
+``.csv``: a header line, then one row per step. Columns: ``action``; either
+``state`` or ``obs`` (1-D) or ``obs_0 .. obs_{p-1}``; optionally ``episode_id``.
+
+Every problem raises one ``ValueError`` naming the field, the value, the
+first bad row and what was expected: an empty file, wrong shapes or lengths,
+NaN or infinite values, non-integer ids, actions outside the action space,
+states outside the model.
+
+Where an episode's last row has no recorded successor, the pair keeps its own
+state as ``next_state`` and ``next_action = -1``; the methods use only
+``(s, a)`` and, for AVRIL, the within-episode quadruples (``next_action >= 0``),
+so that placeholder is never read.
+"""
+from __future__ import annotations
+
+import csv
+import zipfile
+from dataclasses import dataclass
+from io import BytesIO
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from kdbirl.demos import Demonstrations
+from kdbirl.io import atomic_write_bytes
+
+_NPZ_KEYS = ("actions", "states", "observations", "episode_ids", "next_states", "next_observations")
+
+
+@dataclass(frozen=True)
+class LoggedDemonstrations:
+    """Demonstrations read from a file: discrete states or continuous observations."""
+
+    actions: Tensor
+    """``[n]`` long actions."""
+    episode_ids: Tensor
+    """``[n]`` long episode of each row (rows of an episode are consecutive)."""
+    states: Tensor | None = None
+    """``[n]`` long state ids (tabular data), or ``None``."""
+    observations: Tensor | None = None
+    """``[n, p]`` float64 observations (continuous data), or ``None``."""
+    next_states: Tensor | None = None
+    """``[n]`` long recorded successor states, or ``None`` (the next row's)."""
+    next_observations: Tensor | None = None
+    """``[n, p]`` float64 recorded successor observations, or ``None``."""
+    source: str = ""
+
+    def __len__(self) -> int:
+        return self.actions.shape[0]
+
+    def check_for(self, n_states: int | None = None, n_actions: int | None = None,
+                  obs_dim: int | None = None) -> None:
+        """Raise ``ValueError`` naming the first row outside the model or action space."""
+        if n_actions is not None:
+            _check_range("actions", self.actions, n_actions, self.source, "an action in")
+        if n_states is not None:
+            for name in ("states", "next_states"):
+                t = getattr(self, name)
+                if t is not None:
+                    _check_range(name, t, n_states, self.source, "a state of the model in")
+        if obs_dim is not None:
+            for name in ("observations", "next_observations"):
+                t = getattr(self, name)
+                if t is not None and t.shape[1] != obs_dim:
+                    raise ValueError(f"{name}: got {t.shape[1]} columns in {self.source}, expected {obs_dim} "
+                                     "(the environment's observation size)")
+
+    def to_demonstrations(self, n_states: int, n_actions: int, states: Tensor | None = None,
+                          next_states: Tensor | None = None) -> Demonstrations:
+        """The ``(s, a, s', a')`` pairs on a tabular model of ``n_states`` states.
+
+        Args:
+            states, next_states: ``[n]`` state ids of the rows when the file holds
+                observations (an environment's discretisation of them).
+        """
+        s = self.states if states is None else states
+        if s is None:
+            raise ValueError(f"states: got observations only in {self.source}, expected state ids "
+                             "or an environment that discretises observations")
+        self.check_for(n_states, n_actions)
+        _check_range("states", s, n_states, self.source, "a state of the model in")
+        same_next = torch.zeros(len(self), dtype=torch.bool)
+        same_next[:-1] = self.episode_ids[1:] == self.episode_ids[:-1]
+        recorded = self.next_states if next_states is None else next_states
+        nxt = torch.where(same_next, s.roll(-1), s) if recorded is None else recorded
+        next_actions = torch.where(same_next, self.actions.roll(-1), torch.full_like(self.actions, -1))
+        return Demonstrations(s, self.actions, nxt, next_actions, self.episode_ids)
+
+
+def _check_range(name: str, t: Tensor, n: int, source: str, what: str) -> None:
+    bad = (t < 0) | (t >= n)
+    if bad.any():
+        row = int(bad.nonzero()[0, 0])
+        raise ValueError(f"{name}: got {int(t[row])} at row {row} of {source}, expected {what} [0, {n})")
+
+
+def _first_bad_row(bad: np.ndarray) -> int:
+    return int(np.flatnonzero(bad.reshape(bad.shape[0], -1).any(1))[0])
+
+
+def _as_ids(name: str, a: np.ndarray, n: int, source: str) -> Tensor:
+    """Integer ids ``[n]``: numeric, finite, whole, non-negative."""
+    if a.ndim != 1 or a.shape[0] != n:
+        raise ValueError(f"{name}: got shape {a.shape} in {source}, expected ({n},) (one value per row)")
+    if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
+        raise ValueError(f"{name}: got dtype {a.dtype} in {source}, expected integers")
+    if np.issubdtype(a.dtype, np.floating):
+        bad = ~np.isfinite(a)
+        if bad.any():
+            row = _first_bad_row(bad)
+            raise ValueError(f"{name}: got {a[row]} at row {row} of {source}, expected a finite integer")
+        bad = a != np.round(a)
+        if bad.any():
+            row = _first_bad_row(bad)
+            raise ValueError(f"{name}: got {a[row]} at row {row} of {source}, expected an integer")
+    bad = a < 0
+    if bad.any():
+        row = _first_bad_row(bad)
+        raise ValueError(f"{name}: got {a[row]} at row {row} of {source}, expected a non-negative integer")
+    return torch.as_tensor(a.astype(np.int64))
+
+
+def _as_obs(name: str, a: np.ndarray, n: int, source: str) -> Tensor:
+    """Observations ``[n, p]`` float64, finite."""
+    if a.ndim == 1:
+        a = a[:, None]
+    if a.ndim != 2 or a.shape[0] != n or a.shape[1] < 1:
+        raise ValueError(f"{name}: got shape {a.shape} in {source}, expected ({n},) or ({n}, p)")
+    if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
+        raise ValueError(f"{name}: got dtype {a.dtype} in {source}, expected real numbers")
+    a = a.astype(np.float64)
+    bad = ~np.isfinite(a)
+    if bad.any():
+        row = _first_bad_row(bad)
+        raise ValueError(f"{name}: got {a[row].tolist()} at row {row} of {source}, expected finite values")
+    return torch.as_tensor(a)
+
+
+def from_arrays(arrays: dict[str, np.ndarray], source: str = "arrays") -> LoggedDemonstrations:
+    """Validate named arrays (the ``.npz`` layout in the module docstring)."""
+    unknown = sorted(set(arrays) - set(_NPZ_KEYS))
+    if unknown:
+        raise ValueError(f"{unknown[0]}: got an unknown array in {source}, expected only {list(_NPZ_KEYS)}")
+    if "actions" not in arrays:
+        raise ValueError(f"actions: got no 'actions' array in {source}, expected one (one action per row)")
+    actions = np.asarray(arrays["actions"])
+    if actions.ndim != 1:
+        raise ValueError(f"actions: got shape {actions.shape} in {source}, expected (n,)")
+    n = actions.shape[0]
+    if n == 0:
+        raise ValueError(f"actions: got 0 rows in {source}, expected at least one demonstration")
+    has_s, has_o = "states" in arrays, "observations" in arrays
+    if has_s == has_o:
+        raise ValueError(f"states: got {'both' if has_s else 'neither'} of 'states' and 'observations' in "
+                         f"{source}, expected exactly one")
+    out: dict[str, Tensor | None] = {"actions": _as_ids("actions", actions, n, source)}
+    for key in ("states", "next_states", "episode_ids"):
+        out[key] = _as_ids(key, np.asarray(arrays[key]), n, source) if key in arrays else None
+    for key in ("observations", "next_observations"):
+        out[key] = _as_obs(key, np.asarray(arrays[key]), n, source) if key in arrays else None
+    if ("next_states" in arrays and not has_s) or ("next_observations" in arrays and not has_o):
+        raise ValueError(f"next_states: got successors of the other kind in {source}, expected "
+                         "next_states with states and next_observations with observations")
+    if out["observations"] is not None and out["next_observations"] is not None and \
+            out["observations"].shape != out["next_observations"].shape:
+        raise ValueError(f"next_observations: got shape {tuple(out['next_observations'].shape)} in {source}, "
+                         f"expected {tuple(out['observations'].shape)} (as observations)")
+    ep = out["episode_ids"]
+    if ep is None:
+        ep = torch.zeros(n, dtype=torch.long)
+    else:  # rows of an episode must be consecutive: an id seen again after another one is an error
+        starts = torch.ones(n, dtype=torch.bool)
+        starts[1:] = ep[1:] != ep[:-1]
+        first_ids = ep[starts]
+        if first_ids.unique().numel() != first_ids.numel():
+            seen: set[int] = set()
+            for row in starts.nonzero().flatten().tolist():
+                if int(ep[row]) in seen:
+                    raise ValueError(f"episode_ids: got {int(ep[row])} again at row {row} of {source}, "
+                                     "expected the rows of each episode to be consecutive")
+                seen.add(int(ep[row]))
+    out["episode_ids"] = ep
+    return LoggedDemonstrations(source=source, **out)  # type: ignore[arg-type]
+
+
+def _read_npz(path: Path) -> LoggedDemonstrations:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except ValueError as exc:  # object arrays need pickle, which is refused
+        raise ValueError(f"demos.file: got {str(path)!r} with arrays that need pickle ({exc}), "
+                         "expected plain numeric arrays") from None
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        raise ValueError(f"demos.file: got {str(path)!r}, expected a readable .npz file ({exc})") from None
+    if not arrays:
+        raise ValueError(f"demos.file: got {str(path)!r} with no arrays, expected at least 'actions'")
+    return from_arrays(arrays, source=str(path))
+
+
+def _read_csv(path: Path) -> LoggedDemonstrations:
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    rows = [r for r in rows if any(c.strip() for c in r)]
+    if not rows:
+        raise ValueError(f"demos.file: got an empty file {str(path)!r}, expected a header and rows")
+    header = [c.strip() for c in rows[0]]
+    body = rows[1:]
+    if not body:
+        raise ValueError(f"actions: got 0 rows in {path}, expected at least one demonstration")
+    for i, r in enumerate(body):
+        if len(r) != len(header):
+            raise ValueError(f"row: got {len(r)} values at row {i} of {path}, expected {len(header)} (the header's)")
+    obs_cols = sorted((c for c in header if c.startswith("obs_")), key=lambda c: int(c[4:]) if c[4:].isdigit() else -1)
+    if any(not c[4:].isdigit() for c in obs_cols) or [int(c[4:]) for c in obs_cols] != list(range(len(obs_cols))):
+        raise ValueError(f"header: got columns {obs_cols} in {path}, expected obs_0 .. obs_(p-1)")
+    known = {"action", "state", "obs", "episode_id", *obs_cols}
+    unknown = [c for c in header if c not in known]
+    if unknown:
+        raise ValueError(f"header: got column {unknown[0]!r} in {path}, expected action, state or obs / obs_0.., "
+                         "episode_id")
+
+    def column(name: str) -> np.ndarray:
+        j = header.index(name)
+        values = []
+        for i, r in enumerate(body):
+            try:
+                values.append(float(r[j]))
+            except ValueError:
+                raise ValueError(f"{name}: got {r[j]!r} at row {i} of {path}, expected a number") from None
+        return np.asarray(values, dtype=np.float64)
+
+    arrays: dict[str, np.ndarray] = {}
+    if "action" in header:
+        arrays["actions"] = column("action")
+    if "state" in header:
+        arrays["states"] = column("state")
+    if "episode_id" in header:
+        arrays["episode_ids"] = column("episode_id")
+    if "obs" in header or obs_cols:
+        cols = ["obs"] if "obs" in header else obs_cols
+        arrays["observations"] = np.stack([column(c) for c in cols], axis=1)
+    return from_arrays(arrays, source=str(path))
+
+
+def load_demonstrations(path: str | Path, *, n_states: int | None = None, n_actions: int | None = None,
+                        obs_dim: int | None = None) -> LoggedDemonstrations:
+    """Read logged demonstrations from ``.npz`` or ``.csv`` (formats in the module docstring).
+
+    Args:
+        n_states, n_actions, obs_dim: when given, states, actions and
+            observation widths are checked against them.
+
+    Raises:
+        ValueError: naming the field, the value, the first bad row and what was expected.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"demos.file: got {str(path)!r}, expected an existing .npz or .csv file")
+    if path.stat().st_size == 0:
+        raise ValueError(f"demos.file: got an empty file {str(path)!r}, expected demonstrations")
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        logged = _read_npz(path)
+    elif suffix == ".csv":
+        logged = _read_csv(path)
+    else:
+        raise ValueError(f"demos.file: got {str(path)!r}, expected a .npz or .csv file")
+    logged.check_for(n_states, n_actions, obs_dim)
+    return logged
+
+
+def save_demonstrations(path: str | Path, demos: LoggedDemonstrations | Demonstrations) -> None:
+    """Write demonstrations as ``.npz`` in the documented layout (atomically)."""
+    if isinstance(demos, Demonstrations):
+        arrays = {"states": demos.states.numpy(), "actions": demos.actions.numpy(),
+                  "episode_ids": demos.trajectory_ids.numpy(), "next_states": demos.next_states.numpy()}
+    else:
+        arrays = {k: getattr(demos, k).numpy() for k in _NPZ_KEYS if getattr(demos, k) is not None}
+    buf = BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(Path(path), buf.getvalue())
+
+
+def load_minari(dataset_id: str, *, n_actions: int | None = None) -> LoggedDemonstrations:
+    """Read a locally stored Minari dataset (``minari.load_dataset``, no download).
+
+    Observations and actions of every episode become rows; an episode's final
+    observation is its last row's ``next_observations``. Needs ``kdbirl[minari]``.
+    """
+    try:
+        import minari
+    except ImportError:
+        raise ValueError("demos.minari: the Minari reader needs the optional extra: install kdbirl[minari]") from None
+    try:
+        dataset = minari.load_dataset(dataset_id, download=False)
+    except Exception as exc:  # minari raises its own error types for a missing local dataset
+        raise ValueError(f"demos.minari: got {dataset_id!r}, expected a locally stored Minari dataset ({exc})") from None
+    obs, nxt, acts, eps = [], [], [], []
+    for episode in dataset.iterate_episodes():
+        o = np.asarray(episode.observations, dtype=np.float64)
+        a = np.asarray(episode.actions)
+        if o.ndim == 1:
+            o = o[:, None]
+        obs.append(o[:-1])
+        nxt.append(o[1:])
+        acts.append(a)
+        eps.append(np.full(a.shape[0], episode.id, dtype=np.int64))
+    if not acts:
+        raise ValueError(f"demos.minari: got {dataset_id!r} with no episodes, expected at least one")
+    if any(a.ndim != 1 for a in acts):
+        raise ValueError(f"actions: got shape {acts[0].shape} in {dataset_id}, expected discrete actions (n,)")
+    logged = from_arrays({"observations": np.concatenate(obs), "next_observations": np.concatenate(nxt),
+                          "actions": np.concatenate(acts), "episode_ids": np.concatenate(eps)},
+                         source=f"minari:{dataset_id}")
+    logged.check_for(n_actions=n_actions)
+    return logged
