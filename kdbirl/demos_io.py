@@ -201,6 +201,8 @@ def from_arrays(arrays: dict[str, np.ndarray], source: str = "arrays") -> Logged
 
 
 def _read_npz(path: Path) -> LoggedDemonstrations:
+    if not zipfile.is_zipfile(path):  # np.load would take any other file for a pickle (and refuse it)
+        raise ValueError(f"demos.file: got {str(path)!r}, expected a readable .npz file (a zip archive of arrays)")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}

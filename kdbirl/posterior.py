@@ -114,6 +114,16 @@ class Posterior:
         w = self._w()
         return _weighted_quantile(self.reward_samples, w, lo), _weighted_quantile(self.reward_samples, w, hi)
 
+    def param_interval(self, level: float = 0.9) -> tuple[Tensor, Tensor] | None:
+        """Central credible interval per parameter, ``([d], [d])``; ``None`` without parameters."""
+        if not 0.0 < level < 1.0:
+            raise ValueError(f"level: got {level}, expected a number in (0, 1)")
+        if self.param_samples is None:
+            return None
+        w = self._w()
+        return (_weighted_quantile(self.param_samples, w, (1 - level) / 2),
+                _weighted_quantile(self.param_samples, w, (1 + level) / 2))
+
     def chains(self, params: bool = True) -> Tensor:
         """Samples as ``[C, N / C, d]`` (parameters, else rewards)."""
         x = self.param_samples if params and self.param_samples is not None else self.reward_samples

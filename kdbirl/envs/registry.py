@@ -96,6 +96,11 @@ class Environment:
         """A named behaviour policy ``[S, A]`` the environment ships (e.g. ICU-Sepsis' clinicians)."""
         raise ValueError(f"demos.agent: got {name!r}, expected 'optimal' or 'boltzmann' on environment {self.name!r}")
 
+    def task_return(self, policy: Tensor) -> float | None:
+        """The return of ``policy [S, A]`` under the environment's own task reward, where it
+        has one (ICU-Sepsis: the survival probability); ``None`` otherwise."""
+        return None
+
     def keep_pair(self, states: Tensor) -> Tensor:
         """``[n]`` bool: which expert pairs count as demonstrations (all, by default;
         environments with absorbing terminal states drop the pairs taken there)."""
