@@ -1,0 +1,32 @@
+# ICU-Sepsis with the clinicians as the expert: demonstrations are sampled from the
+# package's clinicians' policy (estimated from MIMIC-III), so there is no true reward.
+# Reported (kdbirl.behaviour): the posterior over w per feature with 90 % intervals,
+# held-out action log-likelihood and agreement of the greedy and Boltzmann policies of
+# the posterior mean, and the survival probability of planning on it, against the
+# clinicians' policy and a uniform one.
+# Inadmissible actions: the package's default semantics ("mean"): the clinicians'
+# policy itself puts 15.6 % of its mass on actions the package lists as inadmissible.
+# Needs the extra: pip install -e '.[sepsis]'.
+name: sepsis-clinicians
+seeds: [0, 1, 2]
+env:
+  name: sepsis
+  gamma: 0.9
+  horizon: 20
+  inadmissible: mean
+  features: [sofa, pc1, pc2, pc3]
+reward:
+  family: features
+demos:
+  expert: clinicians
+  expert_pairs: 100
+  agent: boltzmann
+  alpha: 5.0
+  training_pairs: 5000
+  training_rewards: 50
+methods:
+  kdbirl: {inference: nuts, reward_metric: euclidean, state_bandwidth: 0.25, reward_bandwidth: 0.1,
+           num_samples: 500, warmup_steps: 300}
+  birl: {alpha: 5.0, steps: 2000, burn_in: 500, step_size: 0.1}
+  avril: {encoding: coords, steps: 2000}
+show_progress: false
