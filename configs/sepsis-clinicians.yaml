@@ -25,8 +25,8 @@ demos:
   training_pairs: 5000
   training_rewards: 50
 methods:
-  kdbirl: {inference: nuts, reward_metric: euclidean, state_bandwidth: 0.25, reward_bandwidth: 0.1,
-           num_samples: 500, warmup_steps: 300}
-  birl: {alpha: 5.0, steps: 2000, burn_in: 500, step_size: 0.1}
+  kdbirl: {inference: nuts, reward_metric: euclidean, state_bandwidth: 0.25, reward_bandwidth: 20,
+           num_samples: 300, warmup_steps: 200}
+  birl: {alpha: 5.0, steps: 300, burn_in: 100, step_size: 0.1}
   avril: {encoding: coords, steps: 2000}
 show_progress: false

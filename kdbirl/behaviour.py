@@ -10,9 +10,9 @@ Per method, from its posterior:
   of the posterior-mean reward:
   ``heldout_loglik_*`` = mean ``log pi(a | s)`` (the greedy policy mixed with
   1 % of the uniform one, so that it has a finite log-likelihood), and
-  ``agreement_*`` = mean probability the policy gives the logged action
-  (for the greedy policy: the share of pairs whose action is a greedy one,
-  ties shared);
+  ``agreement_boltzmann`` = mean probability the policy gives the logged
+  action, ``agreement_greedy`` = share of pairs whose action is one of the
+  greedy (within ``1e-8`` of the best) actions;
 - ``task_return``: the return, under the environment's own task reward
   (ICU-Sepsis: the survival probability), of the greedy policy of the
   posterior mean, where the environment has such a reward.
@@ -30,7 +30,7 @@ from torch import Tensor
 from kdbirl.config import ExperimentConfig
 from kdbirl.demos import Demonstrations
 from kdbirl.envs.mdp import TabularMDP
-from kdbirl.planning import boltzmann_policy, greedy_policy, value_iteration
+from kdbirl.planning import boltzmann_policy, greedy_policy, optimal_action_mask, value_iteration
 from kdbirl.posterior import Posterior
 
 GREEDY_SMOOTHING = 0.01
@@ -61,7 +61,7 @@ def behaviour_metrics(model: TabularMDP, reward: Tensor, heldout: Demonstrations
     g, b = policy_fit(smoothed, heldout), policy_fit(boltz, heldout)
     return {
         "heldout_loglik_greedy": g["loglik"],
-        "agreement_greedy": policy_fit(greedy, heldout)["agreement"],
+        "agreement_greedy": float(optimal_action_mask(q)[heldout.states, heldout.actions].double().mean()),
         "heldout_loglik_boltzmann": b["loglik"],
         "agreement_boltzmann": b["agreement"],
         "task_return": None if environment is None else environment.task_return(greedy),

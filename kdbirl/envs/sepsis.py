@@ -31,7 +31,7 @@ standardised to zero mean and unit variance over the 713 patient states:
 
 ``R(s) = w . phi(s)`` with the features family's prior box ``[-1, 1]^d``.
 KD-BIRL's ``coords_move`` encoding sees the same features as state
-coordinates and ``(fluid, vaso) / 4`` as the action's coordinates.
+coordinates and the levels ``(fluid, vaso)`` in 0..4 as the action's coordinates.
 
 The clinicians' policy ``expert_policy [716, 25]`` is the ``clinicians``
 behaviour policy (``demos.expert: clinicians``); its rows for the terminal
@@ -192,7 +192,7 @@ class Sepsis(Environment):
         P = P / P.sum(-1, keepdim=True)  # the shipped rows sum to one to 2e-15
         phi = sepsis_features(self.settings.features, d)
         levels = torch.arange(ACTION_LEVELS, dtype=torch.float64)
-        moves = torch.stack(torch.meshgrid(levels, levels, indexing="ij"), -1).reshape(-1, 2) / (ACTION_LEVELS - 1)
+        moves = torch.stack(torch.meshgrid(levels, levels, indexing="ij"), -1).reshape(-1, 2)
         mask = d.admissible.clone() if self.settings.inadmissible == "restrict" else None
         return TabularMDP(transitions=P, gamma=self.settings.gamma, start_distribution=d.start.clone(),
                           state_coords=phi.clone(), features=phi, action_moves=moves, action_mask=mask)
