@@ -23,12 +23,12 @@ import torch
 from tqdm.auto import tqdm
 
 from kdbirl import io, metrics
-from kdbirl.config import ExperimentConfig
+from kdbirl.config import ConfigError, ExperimentConfig
+from kdbirl.demos import Demonstrations, agent_policy
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.envs.registry import Environment, make_env
 from kdbirl.methods import Problem, get_method
 from kdbirl.posterior import Posterior
-from kdbirl.demos import Demonstrations, agent_policy
 from kdbirl.rewards import RewardFamily, make_reward_family
 
 RESULTS_FORMAT_VERSION = 1
@@ -48,7 +48,18 @@ def config_hash(cfg: ExperimentConfig) -> str:
     return hashlib.sha256(json.dumps(cfg.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()[:16]
 
 
-def true_reward(cfg: ExperimentConfig, model, family, *, seed: int = 0,
+def reward_family(cfg: ExperimentConfig, model) -> RewardFamily:
+    """The config's reward family on ``model`` (its prior box unless the family's default).
+
+    Raises:
+        ValueError: a setting the feature kind or the prior box rejects, naming its key.
+    """
+    prior = cfg.reward.prior
+    return make_reward_family(cfg.reward.family, model, prior.low if prior else None,
+                              prior.high if prior else None, features=cfg.reward.feature_spec())
+
+
+def true_reward(cfg: ExperimentConfig, model, family: RewardFamily, *, seed: int = 0,
                 environment: Environment | None = None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """``(reward [S], true parameters [d] or None)`` of a config; ``(None, None)``
     when there is no true reward (the expert is logged or a shipped policy).
@@ -56,6 +67,11 @@ def true_reward(cfg: ExperimentConfig, model, family, *, seed: int = 0,
     ``reward.true: sample`` draws the parameters from the family's prior with
     a generator seeded by ``seed`` (the run's), so every method of a run sees
     one truth and every seed its own.
+
+    Raises:
+        ConfigError: ``reward.true`` does not have one value per parameter of
+            the family (checked here for families whose size only the
+            environment knows).
     """
     r = cfg.reward
     if r.target is not None:
@@ -68,10 +84,10 @@ def true_reward(cfg: ExperimentConfig, model, family, *, seed: int = 0,
     if r.true == "sample":
         theta = family.sample_prior(1, generator=torch.Generator().manual_seed(seed))[0]
     else:
+        if len(r.true) != family.dim:
+            raise ConfigError("reward.true", len(r.true), f"{family.dim} values (one per parameter of the "
+                              f"{family.name} family on {cfg.env.name})")
         theta = torch.tensor(r.true, dtype=torch.float64)
-        if theta.shape != (family.dim,):
-            raise ValueError(f"reward.true: got {theta.numel()} values, expected {family.dim} "
-                             f"(the {family.name} family's parameters on {cfg.env.name})")
     return family.rewards(theta), theta
 
 
@@ -120,8 +136,7 @@ def run_inputs(cfg: ExperimentConfig, seed: int) -> RunInputs:
     """
     environment = make_env(cfg.env.name, cfg.env.settings())
     model = environment.model()
-    prior = cfg.reward.prior
-    family = make_reward_family(cfg.reward.family, model, prior.low if prior else None, prior.high if prior else None)
+    family = reward_family(cfg, model)
     reward, true_params = true_reward(cfg, model, family, seed=seed, environment=environment)
     d = cfg.demos
     t0 = time.perf_counter()
@@ -147,6 +162,10 @@ def check_inputs(cfg: ExperimentConfig) -> None:
     variants = [cfg] if cfg.sweep is None else [cfg.with_sweep_value(v) for v in cfg.sweep.values]
     for c in variants:
         run_inputs(c, cfg.seeds[0])
+
+
+check_reward_config = check_inputs
+"""The name the CLI and tests used before environments had inputs of their own."""
 
 
 def _scalars(d: dict[str, Any]) -> dict[str, Any]:
@@ -179,7 +198,7 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
     model, family, reward, true_params = inputs.model, inputs.family, inputs.reward, inputs.true_params
     horizon, expert, expert_s = inputs.horizon, inputs.expert, inputs.expert_s
     problem = Problem(model, family, expert, horizon, cfg.demos.agent, cfg.demos.alpha,
-                      cfg.demos.training_pairs, cfg.demos.training_rewards)
+                      *(None if v == "auto" else v for v in (cfg.demos.training_pairs, cfg.demos.training_rewards)))
     posteriors, totals = fit_methods(cfg, problem, seed, show_progress=show_progress)
     if reward is None:  # no true reward: the behaviour evaluation
         from kdbirl.behaviour import behaviour_entry
@@ -197,15 +216,16 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
     }
     for key, post in posteriors.items():
         ref = reference if reference is not None and post is not reference else None
-        parametric = cfg.reward.family in ("linear", "features") and cfg.reward.target is None
-        m = metrics.summarize(model, reward, post, true_params=true_params if parametric else None,
+        t2 = time.perf_counter()
+        m = metrics.summarize(model, reward, post, true_params=true_params if family.basis is not None else None,
                               reference=ref)
+        metrics_s = time.perf_counter() - t2
         t = post.timings
         rec: dict[str, Any] = {
             "method": post.method,
             "metrics": m,
             "runtime_s": {"data": t.get("data", 0.0), "fit": t.get("fit", 0.0), "sample": t.get("sample", 0.0),
-                          "total": totals[key]},
+                          "total": totals[key], "metrics": metrics_s},
             "posterior_mean_reward": post.mean_reward.tolist(),
             "posterior_std_reward": post.std_reward.tolist(),
             "diagnostics": _scalars(post.diagnostics),
@@ -246,6 +266,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
     runs_dir = out / "runs"
     entries = []
     plan = _plan(cfg)
+    check_inputs(cfg)
     for rid, c, value, seed in tqdm(plan, desc=f"{cfg.name}", unit="run", disable=not progress):
         path = runs_dir / f"{rid}.json"
         if path.is_file():

@@ -1,14 +1,16 @@
 """The KD-BIRL pipeline: environment and reward family in, ``Posterior`` out.
 
     training set (agents optimal for K prior draws)  ->  CKDELikelihood
-        ->  NUTS | HMC | SVI | exact grid  ->  Posterior
+        ->  NUTS | HMC | SVI | exact grid | ChEES-HMC | tempered SMC  ->  Posterior
 
 The likelihood needs no planning once fitted; the only MDP solves are the
 ``K`` batched ones that build the training set.
 
-Family defaults. Settings left at ``None`` (and ``KDBIRL``'s ``training_rewards``
-and ``training_pairs``) take the reward family's default from
-:data:`FAMILY_DEFAULTS`:
+Family defaults. Settings left at ``None`` take the reward family's default
+from :data:`FAMILY_DEFAULTS`; ``KDBIRL``'s ``training_rewards`` and
+``training_pairs`` left at ``None`` come from the sizing rule
+:func:`training_set_size`, whose floors are these defaults (so the paper's
+4 x 4 and 8 x 8 problems get the paper's K and m, and larger grids more pairs):
 
 - ``linear`` (and ``features``): the paper's ``K = 100`` rewards, ``m = 1000``
   pairs, ``h' = 0.03``.
@@ -29,7 +31,9 @@ and ``training_pairs``) take the reward family's default from
 """
 from __future__ import annotations
 
+import math
 import time
+from dataclasses import dataclass
 from typing import Any, Literal, Union
 
 import pydantic
@@ -38,10 +42,11 @@ import torch
 from kdbirl.demos import Agent, Demonstrations, encode_pairs, training_set
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.inference import grid_posterior, make_model, prior_distribution, run_mcmc, run_svi
-from kdbirl.likelihood import CKDELikelihood
+from kdbirl.likelihood import CKDELikelihood, cosine_distance, euclidean_distance
 from kdbirl.methods import Method, MethodSettings, Problem
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import RewardFamily
+from kdbirl.samplers import sample_chees, sample_smc
 
 Bandwidth = Union[pydantic.PositiveFloat, Literal["silverman", "scott"]]
 
@@ -54,9 +59,93 @@ FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
 (see the module docstring for why the nonparametric family differs)."""
 
 
+INFERENCE_DEFAULTS: dict[str, dict[str, Any]] = {
+    "nuts": {"num_samples": 1000, "warmup_steps": 500, "num_chains": 1, "target_accept_prob": 0.8},
+    "hmc": {"num_samples": 1000, "warmup_steps": 500, "num_chains": 1, "target_accept_prob": 0.8},
+    "chees": {"num_samples": 200, "warmup_steps": 200, "num_chains": 64, "target_accept_prob": 0.651},
+    "svi": {"num_samples": 1000},
+    "smc": {"num_samples": 1000},
+    "grid": {},
+}
+"""Per inference route: the sampler settings used where none is given. Samples
+and warm-up are per chain; for SMC ``num_samples`` is the number of particles.
+ChEES runs many short chains in one batch (``docs/bench_inference.md``)."""
+
+
 def family_default(family: RewardFamily, key: str) -> Any:
     """The default of ``key`` for ``family`` (a family not listed gets the linear one)."""
     return FAMILY_DEFAULTS.get(family.name, FAMILY_DEFAULTS["linear"])[key]
+
+
+NEIGHBOUR_REWARDS = 10
+"""Training rewards that should fall inside one reward kernel (the sizing rule's K)."""
+MATCHES_PER_STATE = 2.0
+"""Training pairs from neighbouring rewards that should land on each state (the rule's m)."""
+_SHARE_DRAWS = 4096
+
+
+@dataclass(frozen=True)
+class TrainingSetSize:
+    """KD-BIRL's training-set size and why (:func:`training_set_size`)."""
+
+    training_rewards: int
+    """``K``."""
+    training_pairs: int
+    """``m``."""
+    kernel_share: float
+    """``f``: mean reward-kernel weight between two prior draws (the share of the
+    training rewards that inform any one reward)."""
+    kernel_cells: float
+    """States one state kernel spans (1 when ``sqrt(h)`` is below the grid spacing)."""
+
+
+def reward_kernel_share(family: RewardFamily, reward_bandwidth: float, metric: str) -> float:
+    """``f = E[exp(-d_r(theta, theta')^2 / (2 h'))]`` for independent prior draws.
+
+    A Monte Carlo mean over 4096 pairs drawn with a fixed seed (deterministic).
+    """
+    gen = torch.Generator().manual_seed(0)
+    a, b = family.sample_prior(_SHARE_DRAWS, gen), family.sample_prior(_SHARE_DRAWS, gen)
+    dist = cosine_distance if metric == "cosine" else euclidean_distance
+    d = dist(a[:, None, :], b[:, None, :]).reshape(-1)
+    return float(torch.exp(-d.pow(2) / (2.0 * reward_bandwidth)).mean())
+
+
+def training_set_size(family: RewardFamily, model: TabularMDP, *, reward_bandwidth: float, state_bandwidth: float,
+                      metric: str, agent: Agent = "optimal") -> TrainingSetSize:
+    """The sizing rule for K and m that keeps the CKDE informed as the grid grows.
+
+    The likelihood scores an expert pair ``(s, a)`` under a reward ``R`` by the
+    training pairs at ``(s, a)`` (within the state kernel) from the training
+    rewards near ``R`` (within the reward kernel). With ``f`` the share of
+    training rewards inside one reward kernel (:func:`reward_kernel_share`,
+    a function of the family's dimension ``d``, its box, the metric and
+    ``h'``) and ``c`` the states one state kernel spans
+    (``max(1, (2 sqrt(h))^2)`` on unit-spaced 2-D coordinates):
+
+    - ``K = max(K_family, ceil(NEIGHBOUR_REWARDS / f))``: enough rewards that
+      about ten inform any one reward;
+    - ``m = max(m_family, ceil(MATCHES_PER_STATE * S * A_eff / (f * c)))``:
+      enough pairs that each state (and, for Boltzmann agents, each of its
+      ``A_eff = A`` actions; 1 for optimal agents, whose action a state and a
+      nearby reward fix) receives about two pairs from those rewards.
+
+    ``K_family, m_family`` are the family's floors (:data:`FAMILY_DEFAULTS`,
+    the paper's 100 and 1000 for feature families), so on the paper's 4 x 4 and
+    8 x 8 linear problems the rule gives the paper's values. The nonparametric
+    family is not sized by the rule: its S-dimensional reward kernel has no
+    neighbours at any affordable K (``f`` is about 1e-6 on 8 x 8), so it keeps
+    its floors. ``docs/scale.md`` has the measurements behind the constants.
+    """
+    K0, m0 = family_default(family, "training_rewards"), family_default(family, "training_pairs")
+    cells = max(1.0, 4.0 * state_bandwidth)
+    if family.name == "nonparametric":
+        return TrainingSetSize(K0, m0, math.nan, cells)
+    f = reward_kernel_share(family, reward_bandwidth, metric)
+    actions = model.n_actions if agent == "boltzmann" else 1
+    K = max(K0, math.ceil(NEIGHBOUR_REWARDS / f))
+    m = max(m0, math.ceil(MATCHES_PER_STATE * model.n_states * actions / (f * cells)))
+    return TrainingSetSize(K, m, f, cells)
 
 
 class KDBIRLSettings(MethodSettings):
@@ -65,7 +154,9 @@ class KDBIRLSettings(MethodSettings):
     ``None`` means the reward family's default (:data:`FAMILY_DEFAULTS`).
     """
 
-    inference: Literal["nuts", "hmc", "svi", "grid"] = "nuts"
+    inference: Literal["nuts", "hmc", "svi", "grid", "chees", "smc"] = "nuts"
+    """``chees`` (ChEES-HMC, many chains as one batch) and ``smc`` (adaptive
+    tempered SMC, with the log evidence) are :mod:`kdbirl.samplers`."""
     state_bandwidth: Bandwidth = 0.03
     """``h`` (variance convention), or a rule of thumb."""
     reward_bandwidth: Bandwidth | None = None
@@ -76,13 +167,22 @@ class KDBIRLSettings(MethodSettings):
     encoding: Literal["coords_move", "onehot"] = "coords_move"
     prior: Literal["uniform", "gaussian"] = "uniform"
     prior_scale: pydantic.PositiveFloat = 1.0
-    num_samples: pydantic.PositiveInt = 1000
-    warmup_steps: pydantic.NonNegativeInt = 500
-    num_chains: pydantic.PositiveInt = 1
-    """MCMC chains, run one after another (chain ``c`` seeded ``seed + c``)."""
-    target_accept_prob: float = pydantic.Field(0.8, gt=0.0, lt=1.0)
+    num_samples: pydantic.PositiveInt | None = None
+    """Draws per chain (SVI: draws; SMC: particles); ``None``: the route's default (:data:`INFERENCE_DEFAULTS`)."""
+    warmup_steps: pydantic.NonNegativeInt | None = None
+    """Warm-up iterations per chain; ``None``: the route's default."""
+    num_chains: pydantic.PositiveInt | None = None
+    """MCMC chains; NUTS/HMC run them one after another (chain ``c`` seeded
+    ``seed + c``), ChEES as one batch (at least 2). ``None``: 1 for NUTS/HMC, 64 for ChEES."""
+    target_accept_prob: float | None = pydantic.Field(None, gt=0.0, lt=1.0)
+    """NUTS/HMC: mean acceptance (0.8); ChEES: harmonic mean over chains (0.651)."""
+    smc_target_ess: float = pydantic.Field(0.5, gt=0.0, lt=1.0)
+    """SMC: the ESS fraction kept at each temperature step."""
+    smc_kernel: Literal["hmc", "rwm"] = "hmc"
+    smc_mcmc_steps: pydantic.PositiveInt = 5
+    """SMC: moves per temperature."""
     full_mass: bool = True
-    """Dense mass matrix in NUTS/HMC warm-up. The linear posterior is a thin
+    """Dense mass matrix in NUTS/HMC/ChEES warm-up. The linear posterior is a thin
     wedge along the reward direction (the cosine distance ignores scale); over
     12 sampler seeds per Figure 1 problem, dense mass gave median ESS 96 and
     95 (beta = [1, 1], [-1, 1]) against 61 and 99 for a diagonal one, and 1
@@ -104,6 +204,17 @@ class KDBIRLSettings(MethodSettings):
     grid_resolution: int = pydantic.Field(101, ge=2)
     memory_budget_mb: pydantic.PositiveInt = 512
 
+    @pydantic.model_validator(mode="after")
+    def _chees_needs_two_chains(self) -> KDBIRLSettings:
+        if self.inference == "chees" and self.num_chains is not None and self.num_chains < 2:
+            raise ValueError(f"num_chains: got {self.num_chains}, expected at least 2 for inference 'chees'")
+        return self
+
+    def sampler(self, key: str) -> Any:
+        """``key`` as set, or the inference route's default (:data:`INFERENCE_DEFAULTS`)."""
+        value = getattr(self, key)
+        return value if value is not None else INFERENCE_DEFAULTS[self.inference][key]
+
 
 class KDBIRL:
     """KD-BIRL on a tabular model.
@@ -112,9 +223,11 @@ class KDBIRL:
         model: the environment's tabular model.
         family: the reward family (its box is the prior).
         training_rewards: ``K`` rewards drawn from the prior for the training
-            set; ``None``: the family's default (100 linear, 1000 nonparametric).
-        training_pairs: ``m`` training pairs in all; ``None``: the family's
-            default (1000 linear, 10000 nonparametric).
+            set; ``None``: the sizing rule (:func:`training_set_size`; the
+            paper's 100 on its linear problems, 1000 nonparametric).
+        training_pairs: ``m`` training pairs in all; ``None``: the sizing rule
+            (the paper's 1000 on its linear problems up to 8 x 8, 10000
+            nonparametric, about ``2 S / f`` beyond).
         horizon: trajectory length of the training agents.
         agent, alpha: the training agents (``optimal`` by default).
         settings: a :class:`KDBIRLSettings`, or
@@ -131,11 +244,36 @@ class KDBIRL:
         if settings is not None and kwargs:
             raise ValueError(f"settings: got a KDBIRLSettings and the fields {sorted(kwargs)}, expected one or the other")
         self.model, self.family = model, family
-        self.training_rewards = family_default(family, "training_rewards") if training_rewards is None else training_rewards
-        self.training_pairs = family_default(family, "training_pairs") if training_pairs is None else training_pairs
         self.horizon, self.agent, self.alpha = horizon, agent, alpha
         self.settings = settings if settings is not None else KDBIRLSettings(**kwargs)
+        self.sizing: TrainingSetSize | None = None
+        if training_rewards is None or training_pairs is None:
+            self.sizing = self._sizing_rule()
+        self.training_rewards = self.sizing.training_rewards if training_rewards is None else training_rewards
+        self.training_pairs = self.sizing.training_pairs if training_pairs is None else training_pairs
         self.likelihood: CKDELikelihood | None = None
+        self._check_start()
+
+    def _sizing_rule(self) -> TrainingSetSize:
+        """:func:`training_set_size` for these settings (a rule-of-thumb ``h'`` or ``h``
+        counts as the family's default ``h'`` and the paper's ``h = 0.03``: they are
+        only known once the training set exists)."""
+        s = self.settings
+        h_r = s.reward_bandwidth if isinstance(s.reward_bandwidth, float) else family_default(self.family,
+                                                                                            "reward_bandwidth")
+        h_s = s.state_bandwidth if isinstance(s.state_bandwidth, float) else 0.03
+        return training_set_size(self.family, self.model, reward_bandwidth=h_r, state_bandwidth=h_s,
+                                 metric=s.reward_metric or self.family.reward_metric, agent=self.agent)
+
+    def _check_start(self) -> None:
+        """Reject a sampler start where the reward distance is undefined (the box's centre
+        is the zero vector for the usual symmetric box under the cosine)."""
+        s = self.settings
+        if s.inference in ("nuts", "hmc") and s.init_strategy == "median":
+            centre = (self.family.low + self.family.high) / 2
+            if not bool(self.family.distance_defined(centre[None], s.reward_metric or self.family.reward_metric)[0]):
+                raise ValueError(f"init_strategy: got 'median', expected 'uniform' or 'sample' for this prior box: "
+                                 f"its median {centre.tolist()} is where the reward distance is undefined")
 
     @property
     def reward_bandwidth(self) -> float | str:
@@ -169,8 +307,14 @@ class KDBIRL:
         lik.set_expert(encode_pairs(self.model, expert.states, expert.actions, s.encoding))
         t_fit = time.perf_counter() - t0 - t_data
 
+        metric = s.reward_metric or self.family.reward_metric
+
         def log_likelihood(theta: torch.Tensor) -> torch.Tensor:
-            return lik(None, theta)
+            # no mass where the reward distance is undefined (the zero vector under the
+            # cosine): the clamped cosine there scores every training reward alike
+            ll = lik(None, theta)
+            defined = self.family.distance_defined(theta.detach(), metric)
+            return ll if bool(defined.all()) else torch.where(defined, ll, torch.full_like(ll, -math.inf))
 
         t1 = time.perf_counter()
         theta, weights, num_chains, diagnostics, extras = self._infer(log_likelihood, seed, show_progress)
@@ -178,10 +322,16 @@ class KDBIRL:
         diagnostics.update(training_rewards=self.training_rewards, training_pairs=self.training_pairs,
                            state_bandwidth=lik.state_bandwidth, reward_bandwidth=lik.reward_bandwidth)
         return Posterior(
-            method=f"kdbirl-{s.inference}", reward_samples=self.family.rewards(theta.to(torch.float64)),
-            param_samples=theta, weights=weights, num_chains=num_chains, diagnostics=diagnostics,
+            method=f"kdbirl-{s.inference}", param_samples=theta, **self._reward_samples(theta), weights=weights, num_chains=num_chains, diagnostics=diagnostics,
             timings={"data": t_data, "fit": t_fit, "sample": t_sample}, extras=extras,
         )
+
+    def _reward_samples(self, theta: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The posterior's rewards: a basis for families linear in theta (kept lazy), else samples."""
+        basis = self.family.basis
+        if basis is not None:
+            return {"reward_basis": basis}
+        return {"reward_samples": self.family.rewards(theta.to(torch.float64))}
 
     def _infer(self, log_likelihood, seed: int, show_progress: bool):
         """``(theta [N, d], weights [N] or None, num_chains, diagnostics, extras)``."""
@@ -191,18 +341,31 @@ class KDBIRL:
                                   prior=s.prior, prior_scale=s.prior_scale)
             diagnostics = {"grid_resolution": s.grid_resolution, "grid_points": int(grid.points.shape[0])}
             return grid.points, grid.probs, 1, diagnostics, {"grid_log_density": grid.log_density}
-        model = make_model(log_likelihood, prior_distribution(self.family, s.prior, s.prior_scale))
+        prior = prior_distribution(self.family, s.prior, s.prior_scale)
+        if s.inference == "chees":
+            res = sample_chees(log_likelihood, prior, num_chains=s.sampler("num_chains"),
+                               num_samples=s.sampler("num_samples"), warmup_steps=s.sampler("warmup_steps"),
+                               target_accept=s.sampler("target_accept_prob"), dense_mass=s.full_mass, seed=seed,
+                               show_progress=show_progress)
+            return res.samples.reshape(-1, d), None, res.samples.shape[0], res.diagnostics, {}
+        if s.inference == "smc":
+            res = sample_smc(log_likelihood, prior, num_particles=s.sampler("num_samples"),
+                             target_ess=s.smc_target_ess, kernel=s.smc_kernel, num_mcmc_steps=s.smc_mcmc_steps,
+                             seed=seed, show_progress=show_progress)
+            return res.samples.reshape(-1, d), None, 1, res.diagnostics, {}
+        model = make_model(log_likelihood, prior)
         if s.inference == "svi":
             res = run_svi(model, guide=s.svi_guide, num_steps=s.svi_steps, lr=s.svi_lr,
-                          num_particles=s.svi_particles, num_samples=s.num_samples, seed=seed,
+                          num_particles=s.svi_particles, num_samples=s.sampler("num_samples"), seed=seed,
                           show_progress=show_progress)
             return res.samples.reshape(-1, d), None, 1, res.diagnostics, {}
-        res = run_mcmc(model, kernel=s.inference, num_samples=s.num_samples, warmup_steps=s.warmup_steps,
-                       num_chains=s.num_chains, target_accept_prob=s.target_accept_prob, full_mass=s.full_mass,
+        res = run_mcmc(model, kernel=s.inference, num_samples=s.sampler("num_samples"),
+                       warmup_steps=s.sampler("warmup_steps"), num_chains=s.sampler("num_chains"),
+                       target_accept_prob=s.sampler("target_accept_prob"), full_mass=s.full_mass,
                        init_strategy=s.init_strategy, step_size=s.hmc_step_size, num_steps=s.hmc_num_steps,
                        max_tree_depth=s.max_tree_depth, jit_compile=s.jit_compile, seed=seed,
                        show_progress=show_progress)
-        return res.samples.reshape(-1, d), None, s.num_chains, res.diagnostics, {}
+        return res.samples.reshape(-1, d), None, res.samples.shape[0], res.diagnostics, {}
 
 
 class KDBIRLMethod(Method):

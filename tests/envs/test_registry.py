@@ -91,7 +91,7 @@ def test_true_sample_is_seeded_per_run_and_differs_across_seeds():
 def test_wrong_length_true_on_another_env_fails_before_running():
     register_env("chain", Chain)
     cfg = parse_config({**BASE, "env": {"name": "chain"}, "reward": {"family": "features", "true": [1.0, 2.0, 3.0]}})
-    with pytest.raises(ValueError, match=r"reward.true: got 3 values, expected 2"):
+    with pytest.raises(ValueError, match=r"reward.true: got 3, expected 2 values"):
         harness.check_inputs(cfg)
     with pytest.raises(ValueError, match=r"reward.target: got \[1, 1\], expected no target"):
         harness.check_inputs(parse_config({**BASE, "env": {"name": "chain"},
