@@ -83,7 +83,7 @@ def behaviour_entry(cfg: ExperimentConfig, seed: int, inputs, posteriors: dict[s
     reference["uniform"] = {**policy_fit(unif, heldout), "task_return": env.task_return(unif)}
     entry: dict[str, Any] = {
         "seed": seed,
-        "state_coords": model.state_coords.tolist(),
+        "state_coords": None,
         "true_reward": None,
         "true_params": None,
         "feature_names": env.feature_names(),

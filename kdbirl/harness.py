@@ -207,7 +207,8 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
     reference = next((p for p in posteriors.values() if p.weights is not None), None)
     entry: dict[str, Any] = {
         "seed": seed,
-        "state_coords": model.state_coords.long().tolist(),
+        # grid cells for the report's maps; other environments' coordinates are not cells
+        "state_coords": model.state_coords.long().tolist() if inputs.environment.name == "gridworld" else None,
         "true_reward": reward.tolist(),
         "true_params": None if true_params is None else true_params.tolist(),
         "expert_pairs": torch.stack([expert.states, expert.actions], 1).tolist(),

@@ -2,8 +2,9 @@
 main report draws): metric and time-split tables, and the posterior over the
 feature weights ``w`` as intervals per feature.
 
-Kept here until the report gets a section registry; ``scripts/env_report.py``
-writes them for any ``results.json``.
+:class:`FeatureWeights` is a report section (entry point in the
+``kdbirl.report_sections`` group); runs without a true reward, which the main
+report does not take, get their tables from ``scripts/env_report.py``.
 """
 from __future__ import annotations
 
@@ -15,6 +16,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+from kdbirl.report.registry import ExperimentSection  # noqa: E402
 
 SYNTHETIC_METRICS = ("nevd", "evd", "cosine", "action_loss", "coverage_90")
 BEHAVIOUR_METRICS = ("heldout_loglik_greedy", "agreement_greedy", "heldout_loglik_boltzmann",
@@ -64,7 +67,18 @@ def time_table(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def feature_posterior_figure(results: dict[str, Any], path: str | Path, names: list[str] | None = None) -> Path | None:
+def feature_posterior_figure(results: dict[str, Any], path: str | Path) -> Path | None:
+    """:func:`feature_posterior_plot` written to ``path``; ``None`` when no method has parameters."""
+    fig = feature_posterior_plot(results)
+    if fig is None:
+        return None
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def feature_posterior_plot(results: dict[str, Any], names: list[str] | None = None) -> plt.Figure | None:
     """Posterior mean and central 90 % interval of each feature weight, per method and run
     (the truth as a cross where there is one). ``None`` when no method has parameters."""
     runs = results["runs"]
@@ -95,10 +109,7 @@ def feature_posterior_figure(results: dict[str, Any], path: str | Path, names: l
     ax.set_title(f"{results['config']['name']}: posterior over the feature weights (one marker per seed)")
     ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return fig
 
 
 def env_report(results: dict[str, Any], out_dir: str | Path) -> Path:
@@ -117,3 +128,23 @@ def env_report(results: dict[str, Any], out_dir: str | Path) -> Path:
     path = out / f"{name}.md"
     atomic_write_text(path, "\n".join(text))
     return path
+
+
+
+class FeatureWeights(ExperimentSection):
+    """Posterior over the feature weights per method and seed, for environments other than Gridworld."""
+
+    name = "feature_weights"
+    order = 60
+
+    def applies(self, exp) -> bool:
+        env = exp.config.get("env", {}).get("name", "gridworld")
+        return env != "gridworld" and any(rec.get("posterior_mean_params") is not None
+                                          for rec in exp.first_run["methods"].values())
+
+    def render(self, exp, ctx) -> list[str]:
+        caption = "posterior mean and central 90 % interval of each feature weight; crosses: the truth"
+        fig = feature_posterior_plot(exp.results)
+        line = ctx.image(fig, f"feature_weights_{exp.slug}.png", caption)
+        plt.close(fig)
+        return ["### Posterior over the feature weights", "", line, "", f"*{caption}.*", ""]

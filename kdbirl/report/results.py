@@ -70,6 +70,9 @@ def _validate_run(run: dict[str, Any], where: str, *, sweeps: bool) -> None:
     require(run, where, _REQUIRED["run"])
     if sweeps and "sweep" not in run:
         raise ValueError(f"{where}.sweep: missing, expected it in every run of a sweeping config")
+    if run["true_reward"] is None:
+        raise ValueError(f"{where}.true_reward: got None (a run without a true reward, kdbirl.behaviour), "
+                         "expected a true reward; write its tables with scripts/env_report.py")
     n_states = len(run["true_reward"])
     coords = run.get("state_coords")
     if coords is not None:  # optional: a non-grid environment has none
