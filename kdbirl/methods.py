@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from importlib.metadata import entry_points
 from typing import Any, ClassVar
 
 import pydantic
 from torch import Tensor
 
+from kdbirl._plugins import PluginRegistry, settings_of
 from kdbirl.demos import Agent, Demonstrations
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.posterior import Posterior
@@ -90,44 +90,30 @@ class Method:
     Settings: ClassVar[type[MethodSettings]] = MethodSettings
 
     def __init__(self, settings: MethodSettings | dict[str, Any] | None = None) -> None:
-        if settings is None:
-            settings = {}
-        if isinstance(settings, dict):
-            settings = self.Settings(**settings)
-        if not isinstance(settings, self.Settings):
-            raise ValueError(f"settings: got {type(settings).__name__}, expected {self.Settings.__name__}")
-        self.settings = settings
+        self.settings = settings_of(self.Settings, settings)
 
     def fit(self, problem: Problem, *, seed: int = 0, show_progress: bool = True) -> Posterior:
         """Infer a posterior over rewards from ``problem.expert``."""
         raise NotImplementedError
 
 
-_REGISTRY: dict[str, type[Method]] = {}
+_REGISTRY: PluginRegistry[type[Method]] = PluginRegistry(
+    "kdbirl.methods", lambda name, known: f"methods.{name}: unknown method, expected one of {known}")
 
 
 def register_method(name: str, cls: type[Method]) -> None:
     """Make ``cls`` available to the harness and configs as ``name``."""
-    _REGISTRY[name] = cls
-
-
-def _entry_points() -> dict:
-    return {ep.name: ep for ep in entry_points(group="kdbirl.methods")}
+    _REGISTRY.register(name, cls)
 
 
 def available_methods() -> list[str]:
     """Names of the registered methods (entry points are listed, not imported)."""
-    return sorted(set(_REGISTRY) | set(_entry_points()))
+    return _REGISTRY.available()
 
 
 def get_method(name: str) -> type[Method]:
     """The method class registered as ``name`` (an entry point is imported on first use)."""
-    if name not in _REGISTRY:
-        eps = _entry_points()
-        if name not in eps:
-            raise ValueError(f"methods.{name}: unknown method, expected one of {available_methods()}")
-        _REGISTRY[name] = eps[name].load()
-    return _REGISTRY[name]
+    return _REGISTRY.get(name)
 
 
 def reward_tensor_summary(reward: Tensor) -> list[float]:

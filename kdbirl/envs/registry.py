@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 from functools import cached_property
-from importlib.metadata import entry_points
 from typing import Any, ClassVar
 
 import pydantic
@@ -32,6 +31,7 @@ import torch
 from pydantic import Field, PositiveInt
 from torch import Tensor
 
+from kdbirl._plugins import PluginRegistry, settings_of
 from kdbirl.envs.gridworld import gridworld_model, state_index
 from kdbirl.envs.mdp import TabularMDP
 
@@ -54,13 +54,7 @@ class Environment:
     Settings: ClassVar[type[EnvSettings]] = EnvSettings
 
     def __init__(self, settings: EnvSettings | dict[str, Any] | None = None) -> None:
-        if settings is None:
-            settings = {}
-        if isinstance(settings, dict):
-            settings = self.Settings(**settings)
-        if not isinstance(settings, self.Settings):
-            raise ValueError(f"settings: got {type(settings).__name__}, expected {self.Settings.__name__}")
-        self.settings = settings
+        self.settings = settings_of(self.Settings, settings)
 
     def build_model(self) -> TabularMDP:
         """The tabular model (built once; see :meth:`model`)."""
@@ -161,31 +155,24 @@ class Gridworld(Environment):
         return state_index(cell[0], cell[1], size)
 
 
-_REGISTRY: dict[str, type[Environment]] = {"gridworld": Gridworld}
+_REGISTRY: PluginRegistry[type[Environment]] = PluginRegistry(
+    "kdbirl.envs", lambda name, known: f"env.name: got {name!r}, expected one of {known}")
+_REGISTRY.register("gridworld", Gridworld)
 
 
 def register_env(name: str, cls: type[Environment]) -> None:
     """Make ``cls`` available to the harness and configs as ``env: {name: NAME}``."""
-    _REGISTRY[name] = cls
-
-
-def _entry_points() -> dict:
-    return {ep.name: ep for ep in entry_points(group="kdbirl.envs")}
+    _REGISTRY.register(name, cls)
 
 
 def available_envs() -> list[str]:
     """Names of the registered environments (entry points are listed, not imported)."""
-    return sorted(set(_REGISTRY) | set(_entry_points()))
+    return _REGISTRY.available()
 
 
 def get_env(name: str) -> type[Environment]:
     """The environment class registered as ``name`` (an entry point is imported on first use)."""
-    if name not in _REGISTRY:
-        eps = _entry_points()
-        if name not in eps:
-            raise ValueError(f"env.name: got {name!r}, expected one of {available_envs()}")
-        _REGISTRY[name] = eps[name].load()
-    return _REGISTRY[name]
+    return _REGISTRY.get(name)
 
 
 def make_env(name: str, settings: dict[str, Any] | None = None) -> Environment:
