@@ -213,6 +213,7 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
         "true_params": None if true_params is None else true_params.tolist(),
         "expert_pairs": torch.stack([expert.states, expert.actions], 1).tolist(),
         "expert_data_s": expert_s,
+        "feature_names": inputs.environment.feature_names() if family.basis is not None else None,
         "methods": {},
     }
     for key, post in posteriors.items():
@@ -233,6 +234,9 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
         }
         if post.mean_params is not None:
             rec["posterior_mean_params"] = post.mean_params.tolist()
+            if family.basis is not None:  # a few parameters: their central 90 % intervals
+                lo, hi = post.param_interval(0.9)
+                rec["posterior_interval_params"] = [lo.tolist(), hi.tolist()]
         if "policy" in post.extras:
             rec["policy"] = post.extras["policy"].long().tolist()
         if post.weights is not None and post.param_samples is not None and post.param_samples.shape[1] == 2:

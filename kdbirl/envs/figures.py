@@ -86,7 +86,9 @@ def feature_posterior_plot(results: dict[str, Any], names: list[str] | None = No
     if not keys:
         return None
     d = len(runs[0]["methods"][keys[0]]["posterior_mean_params"])
-    names = names or runs[0].get("feature_names") or [f"w{i}" for i in range(d)]
+    names = names or runs[0].get("feature_names") or []
+    if len(names) != d:  # features named only where the family's parameters are the feature weights
+        names = [f"w{i}" for i in range(d)]
     fig, ax = plt.subplots(figsize=(1.6 + 1.4 * d, 3.6))
     width = 0.8 / (len(keys) * len(runs))
     for i, key in enumerate(keys):
