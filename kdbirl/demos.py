@@ -185,7 +185,8 @@ class TrainingSet:
         )
 
 
-def _generator(seed: int | torch.Generator) -> torch.Generator:
+def as_generator(seed: int | torch.Generator) -> torch.Generator:
+    """``seed`` itself if it is a generator, else a new generator seeded with it."""
     if isinstance(seed, torch.Generator):
         return seed
     return torch.Generator().manual_seed(check_seed("seed", seed))
@@ -220,7 +221,7 @@ def rollout(
     """
     n_trajectories = check_int("n_trajectories", n_trajectories, minimum=1)
     horizon = check_int("horizon", horizon, minimum=1)
-    gen = _generator(seed)
+    gen = as_generator(seed)
     pol = policies[None] if policies.ndim == 2 else policies
     K, S, A = pol.shape
     if (S, A) != (model.n_states, model.n_actions):
@@ -295,7 +296,7 @@ def training_set(
     K = check_int("n_rewards", n_rewards, minimum=1)
     m = check_int("n_pairs", n_pairs, minimum=1)
     horizon = check_int("horizon", horizon, minimum=1)
-    gen = _generator(seed)
+    gen = as_generator(seed)
     params = family.sample_prior(K, generator=gen)
     rewards = family.rewards(params)
     per_reward = math.ceil(m / K)
@@ -314,7 +315,7 @@ def training_set(
         parts.append(Demonstrations(pairs.states, pairs.actions, pairs.next_states,
                                     pairs.next_actions, ids).subset(keep))
         owners.append(pair_owner[keep] + start)
-    pairs = _concat(parts)
+    pairs = concat_demonstrations(parts)
     owner = torch.cat(owners)
     if len(pairs) > m:  # drop the surplus evenly from the end of the rewards' blocks
         excess = len(pairs) - m
@@ -324,7 +325,8 @@ def training_set(
     return TrainingSet(pairs, params, rewards, owner, model)
 
 
-def _concat(parts: list[Demonstrations]) -> Demonstrations:
+def concat_demonstrations(parts: list[Demonstrations]) -> Demonstrations:
+    """The pairs of ``parts`` one after another (trajectory ids kept as they are)."""
     return Demonstrations(*(torch.cat([getattr(p, k) for p in parts]) for k in
                             ("states", "actions", "next_states", "next_actions", "trajectory_ids")))
 

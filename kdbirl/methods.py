@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 import pydantic
 from torch import Tensor
 
-from kdbirl._plugins import PluginRegistry, settings_of
+from kdbirl.plugins import PluginRegistry, settings_of
 from kdbirl.demos import Agent, Demonstrations
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.posterior import Posterior

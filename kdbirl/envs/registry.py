@@ -31,7 +31,7 @@ import torch
 from pydantic import Field, PositiveInt
 from torch import Tensor
 
-from kdbirl._plugins import PluginRegistry, settings_of
+from kdbirl.plugins import PluginRegistry, settings_of
 from kdbirl.envs.gridworld import gridworld_model, state_index
 from kdbirl.envs.mdp import TabularMDP
 
@@ -106,9 +106,9 @@ class Environment:
         Trajectories are drawn ``ceil(n / horizon)`` at a time until ``n_pairs``
         pairs pass :meth:`keep_pair`; the first ``n_pairs`` are kept.
         """
-        from kdbirl.demos import _concat, _generator, rollout  # demos imports the envs package
+        from kdbirl.demos import as_generator, concat_demonstrations, rollout  # demos imports the envs package
 
-        gen = _generator(seed)
+        gen = as_generator(seed)
         parts, have, batch, tries = [], 0, math.ceil(n_pairs / self.horizon), 0
         while have < n_pairs:
             pairs = rollout(self.model(), policy, batch, self.horizon, seed=gen)[0].to_pairs()
@@ -121,7 +121,7 @@ class Environment:
             if tries > 1000:
                 raise ValueError(f"demos.expert_pairs: got {n_pairs}, expected a number the agent reaches "
                                  "(its trajectories hardly leave the terminal states)")
-        return _concat(parts).subset(slice(0, n_pairs))
+        return concat_demonstrations(parts).subset(slice(0, n_pairs))
 
 
 class GridworldSettings(EnvSettings):
