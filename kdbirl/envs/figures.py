@@ -137,7 +137,7 @@ class FeatureWeights(ExperimentSection):
     """Posterior over the feature weights per method and seed, for environments other than Gridworld."""
 
     name = "feature_weights"
-    order = 60
+    order = 35
 
     def applies(self, exp) -> bool:
         env = exp.config.get("env", {}).get("name", "gridworld")
