@@ -25,9 +25,10 @@ from kdbirl import io, metrics
 from kdbirl.config import ExperimentConfig
 from kdbirl.demos import expert_demonstrations
 from kdbirl.envs import gridworld_model
+from kdbirl.envs.mdp import TabularMDP
 from kdbirl.methods import Problem, get_method
 from kdbirl.posterior import Posterior
-from kdbirl.rewards import make_reward_family
+from kdbirl.rewards import RewardFamily, make_reward_family
 
 RESULTS_FORMAT_VERSION = 1
 
@@ -68,20 +69,35 @@ def _scalars(d: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> dict[str, Any]:
-    """One seed of one config: expert data, every method, every metric."""
+def environment(cfg: ExperimentConfig) -> tuple[TabularMDP, RewardFamily]:
+    """The tabular model and the reward family (with its prior box) of a config."""
     env = cfg.env
     model = gridworld_model(env.size, slip=env.slip, gamma=env.gamma)
     prior = cfg.reward.prior
     family = make_reward_family(cfg.reward.family, model, prior.low if prior else None, prior.high if prior else None)
-    reward, true_params = true_reward(cfg, model, family)
-    horizon = env.horizon or 2 * env.size
+    return model, family
+
+
+def make_problem(cfg: ExperimentConfig, model: TabularMDP, family: RewardFamily, reward: torch.Tensor,
+                 seed: int) -> tuple[Problem, float]:
+    """The expert's data for ``reward [S]`` under ``cfg`` (agent, horizon, pairs), as
+    every method sees it; also the seconds it took to generate."""
+    horizon = cfg.env.horizon or 2 * cfg.env.size
     t0 = time.perf_counter()
     expert = expert_demonstrations(model, reward, cfg.demos.expert_pairs, horizon=horizon, agent=cfg.demos.agent,
                                    alpha=cfg.demos.alpha, seed=seed)
     expert_s = time.perf_counter() - t0
     problem = Problem(model, family, expert, horizon, cfg.demos.agent, cfg.demos.alpha,
                       cfg.demos.training_pairs, cfg.demos.training_rewards)
+    return problem, expert_s
+
+
+def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> dict[str, Any]:
+    """One seed of one config: expert data, every method, every metric."""
+    model, family = environment(cfg)
+    reward, true_params = true_reward(cfg, model, family)
+    problem, expert_s = make_problem(cfg, model, family, reward, seed)
+    expert = problem.expert
     posteriors: dict[str, Posterior] = {}
     totals: dict[str, float] = {}
     for key, settings in cfg.method_settings().items():

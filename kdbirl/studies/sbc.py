@@ -1,0 +1,411 @@
+"""Simulation-based calibration of every method (METHODS.md section 10).
+
+For simulation ``i`` of a method: draw the truth ``theta*`` from the config's
+prior box, generate the expert's data exactly as ``kdbirl run`` does
+(:func:`kdbirl.harness.make_problem`: same agent kind, horizon, random starts
+and number of pairs), fit the method, take ``L`` nearly independent posterior
+draws (:func:`posterior_draws`) and record the rank of every test quantity of
+the truth among them (:func:`test_quantities`). A calibrated posterior gives
+ranks uniform on ``{0, ..., L}``; :mod:`kdbirl.studies.rank_tests` tests that.
+
+The unit of work is :func:`simulate` ``(config, method key, simulation index)
+-> record``, a pure function of its arguments (seeds are derived from the
+config's first seed and the index), so an executor can run simulations as
+independent tasks. :func:`run_sbc` runs the plan in this process, writes each
+record atomically to ``DIR/sims/<method key>/sim-<index>.json`` as soon as it
+is done (a rerun reuses the records whose config hash matches, like
+``kdbirl run``), then writes ``DIR/sbc.json`` (format in ``docs/calibration.md``)
+and the figures.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from kdbirl import io
+from kdbirl._validate import check_int
+from kdbirl.config import ExperimentConfig
+from kdbirl.harness import _versions, config_hash, environment, make_problem
+from kdbirl.methods import get_method
+from kdbirl.metrics import sbc_ranks
+from kdbirl.posterior import Posterior
+from kdbirl.rewards import RewardFamily
+from kdbirl.studies.rank_tests import (
+    COVERAGE_LEVELS,
+    chi_square_test,
+    coverage_from_ranks,
+    ecdf_test,
+    mean_resultant_length,
+)
+
+SBC_FORMAT_VERSION = 1
+DEFAULT_DRAWS = 99
+"""``L``: 99 draws give 100 rank values, divisible into 10 or 20 equal bins."""
+_PRIOR_MC = 20000  # prior draws for the prior variance of derived quantities (rewards)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def check_sbc_config(cfg: ExperimentConfig, sims: int, methods: Iterable[str] | None = None) -> list[str]:
+    """Raise one ``ValueError`` naming the field unless ``cfg`` can be simulated.
+
+    SBC draws the truth from the config's prior box, so the box must be
+    bounded, the config must not sweep, and every method's own prior must be
+    that box (a Gaussian method prior would be calibrated against a different
+    prior than the one the truths come from).
+
+    Returns:
+        The method keys to simulate.
+    """
+    check_int("sims", sims, minimum=1)
+    prior = cfg.reward.prior
+    for side in ("low", "high"):
+        value = getattr(prior, side) if prior is not None else None
+        values = [] if value is None else (value if isinstance(value, list) else [value])
+        if any(not math.isfinite(v) for v in values):
+            raise ValueError(f"reward.prior.{side}: got {value}, expected finite bounds (SBC draws truths from the "
+                             "prior, which must be a bounded box)")
+    if cfg.sweep is not None:
+        raise ValueError(f"sweep: got key {cfg.sweep.key!r}, expected no sweep in an SBC config (one problem per file)")
+    settings = cfg.method_settings()
+    keys = list(settings) if methods is None else list(methods)
+    for key in keys:
+        if key not in settings:
+            raise ValueError(f"methods: got {key!r}, expected one of the config's {sorted(settings)}")
+        method_prior = getattr(settings[key], "prior", "uniform")
+        if method_prior != "uniform":
+            raise ValueError(f"methods.{key}.prior: got {method_prior!r}, expected 'uniform' (the prior box the "
+                             "SBC truths are drawn from)")
+    if not keys:
+        raise ValueError("methods: got none, expected at least one method to simulate")
+    return keys
+
+
+# --------------------------------------------------------------------------- draws and quantities
+
+
+@dataclass(frozen=True)
+class PosteriorDraws:
+    """``L`` nearly independent draws of one posterior, for ranks."""
+
+    rewards: Tensor
+    """``[L, S]`` reward draws."""
+    params: Tensor | None
+    """``[L, d]`` parameter draws (methods with parameters), same rows as ``rewards``."""
+    source: str
+    """How they were taken: ``resampled`` (weighted), ``thinned`` (MCMC, by ESS) or ``iid``."""
+    effective_draws: float
+    """Draws the set is worth: the ESS for MCMC, ``L`` otherwise."""
+
+
+def posterior_draws(posterior: Posterior, num_draws: int, generator: torch.Generator) -> PosteriorDraws:
+    """``num_draws`` draws of ``posterior`` that are (nearly) independent.
+
+    - Weighted posteriors (a grid, importance weights) are resampled with
+      replacement in proportion to their weights.
+    - MCMC output (``ess_min`` in its diagnostics) is thinned to about its
+      effective sample size: every ``floor(N / ESS)``-th draw, then ``L`` of
+      those at even spacing; when the chain has fewer than ``L`` effective
+      draws the thinned draws are resampled (``effective_draws`` says so).
+    - Anything else (AVRIL's Gaussian draws) is taken as independent: ``L``
+      of its draws at random.
+    """
+    L = check_int("num_draws", num_draws, minimum=1)
+    N = posterior.reward_samples.shape[0]
+    ess = posterior.diagnostics.get("ess_min")
+    if posterior.weights is not None:
+        idx = torch.multinomial(posterior.weights, L, replacement=True, generator=generator)
+        source, effective = "resampled", float(L)
+    elif ess is not None:
+        ess = float(ess) if ess is not None and math.isfinite(float(ess)) else 1.0
+        stride = max(1, int(N // max(ess, 1.0)))
+        thinned = torch.arange(0, N, stride)
+        if thinned.numel() >= L:
+            idx = thinned[torch.linspace(0, thinned.numel() - 1, L).round().long()]
+        else:
+            idx = thinned[torch.randint(0, thinned.numel(), (L,), generator=generator)]
+        source, effective = "thinned", min(float(ess), float(L))
+    else:
+        if N >= L:
+            idx = torch.randperm(N, generator=generator)[:L]
+        else:
+            idx = torch.randint(0, N, (L,), generator=generator)
+        source, effective = "iid", float(min(N, L))
+    params = None if posterior.param_samples is None else posterior.param_samples[idx]
+    return PosteriorDraws(posterior.reward_samples[idx], params, source, effective)
+
+
+def test_quantities(family: RewardFamily, rewards: Tensor, params: Tensor | None) -> dict[str, Tensor]:
+    """The SBC test quantities of rewards ``[B, S]`` and parameters ``[B, d]``.
+
+    - ``theta[j]``: every parameter (when the method has parameters);
+    - ``direction``: ``atan2(theta_2, theta_1)`` for two-parameter linear /
+      feature rewards (what the cosine reward distance identifies);
+    - ``reward[s]``: the reward at every state;
+    - ``argmax``: the state of largest reward, for the nonparametric (goal) family.
+
+    Returns:
+        ``{name: [B]}`` float64 tensors.
+    """
+    out: dict[str, Tensor] = {}
+    if params is not None:
+        for j in range(params.shape[1]):
+            out[f"theta[{j}]"] = params[:, j]
+        if family.name in ("linear", "features") and params.shape[1] == 2:
+            out["direction"] = torch.atan2(params[:, 1], params[:, 0])
+    for s in range(rewards.shape[1]):
+        out[f"reward[{s}]"] = rewards[:, s]
+    if family.name == "nonparametric":
+        out["argmax"] = rewards.argmax(1).to(torch.float64)
+    return out
+
+
+DISCRETE_QUANTITIES = ("argmax",)
+"""Quantities with atoms: their ties are broken at random and they get no variance-based contraction."""
+
+
+def ranks_with_ties(truth: Tensor, draws: Tensor, generator: torch.Generator) -> Tensor:
+    """Ranks ``[Q]`` of ``truth [Q]`` among ``draws [L, Q]``, ties broken uniformly at random.
+
+    A truth tied with ``t`` draws gets a rank uniform on ``{b, ..., b + t}``
+    with ``b`` the draws strictly below (METHODS.md section 10), so discrete
+    quantities keep uniform ranks under calibration.
+    """
+    below = sbc_ranks(truth, draws)
+    ties = (draws == truth).sum(0)
+    extra = torch.floor(torch.rand(truth.shape, dtype=torch.float64, generator=generator) * (ties + 1)).long()
+    return below + extra
+
+
+# --------------------------------------------------------------------------- one simulation
+
+
+def simulation_seeds(cfg: ExperimentConfig, sim_index: int) -> tuple[int, int, int, int]:
+    """``(truth, data, method, draws)`` seeds of simulation ``sim_index``: independent
+    streams from one ``numpy.random.SeedSequence`` of the config's first seed and the index."""
+    seq = np.random.SeedSequence([cfg.seeds[0], check_int("sim_index", sim_index, minimum=0)])
+    return tuple(int(v) % (2**31 - 1) for v in seq.generate_state(4))  # type: ignore[return-value]
+
+
+def simulate(cfg: ExperimentConfig, method_key: str, sim_index: int, *, num_draws: int = DEFAULT_DRAWS,
+             show_progress: bool = False) -> dict[str, Any]:
+    """One SBC simulation of one method: truth from the prior, data, fit, ranks.
+
+    Args:
+        cfg: an experiment config (its ``reward.true`` is ignored).
+        method_key: a key of ``cfg.methods`` (``name`` or ``name@label``).
+        sim_index: the simulation's index; with the config it fixes every seed.
+        num_draws: ``L``, posterior draws per rank.
+
+    Returns:
+        A JSON-ready record: ``sim``, ``method``, ``true_params``, ``ranks``
+        ``{quantity: rank}``, ``posterior_var`` ``{quantity: variance of the
+        draws}`` (continuous quantities), ``resultant_length`` (direction),
+        ``draws`` (source, effective draws) and ``seconds``.
+    """
+    L = check_int("num_draws", num_draws, minimum=1)
+    truth_seed, data_seed, method_seed, draws_seed = simulation_seeds(cfg, sim_index)
+    model, family = environment(cfg)
+    theta = family.sample_prior(1, generator=torch.Generator().manual_seed(truth_seed))[0]
+    reward = family.rewards(theta)
+    t0 = time.perf_counter()
+    problem, _ = make_problem(cfg, model, family, reward, data_seed)
+    method = get_method(method_key.split("@", 1)[0])(cfg.method_settings()[method_key])
+    posterior = method.fit(problem, seed=method_seed, show_progress=show_progress)
+    seconds = time.perf_counter() - t0
+    gen = torch.Generator().manual_seed(draws_seed)
+    draws = posterior_draws(posterior, L, gen)
+    has_params = draws.params is not None
+    q_true = test_quantities(family, reward[None], theta[None] if has_params else None)
+    q_draws = test_quantities(family, draws.rewards, draws.params)
+    names = list(q_draws)
+    truth_vec = torch.stack([q_true[k][0] for k in names])
+    ranks = ranks_with_ties(truth_vec, torch.stack([q_draws[k] for k in names], 1), gen)
+    record: dict[str, Any] = {
+        "format_version": SBC_FORMAT_VERSION,
+        "sim": sim_index,
+        "method_key": method_key,
+        "method": posterior.method,
+        "true_params": theta.tolist(),
+        "ranks": {k: int(r) for k, r in zip(names, ranks)},
+        "posterior_var": {k: float(v.var()) for k, v in q_draws.items()
+                          if k not in DISCRETE_QUANTITIES and k != "direction"},
+        "draws": {"source": draws.source, "effective": draws.effective_draws, "L": L},
+        "seconds": seconds,
+    }
+    if "direction" in q_draws:
+        record["resultant_length"] = float(mean_resultant_length(q_draws["direction"]))
+    return record
+
+
+# --------------------------------------------------------------------------- many simulations
+
+
+def record_path(out_dir: str | Path, method_key: str, sim_index: int) -> Path:
+    """Where :func:`run_sbc` keeps the record of one simulation."""
+    return Path(out_dir) / "sims" / method_key / f"sim-{sim_index:05d}.json"
+
+
+def plan_sbc(cfg: ExperimentConfig, sims: int, methods: Iterable[str] | None = None,
+             max_sims: dict[str, int] | None = None) -> list[tuple[str, int]]:
+    """``(method key, simulation index)`` of every simulation to run.
+
+    ``max_sims`` caps the count per method key (e.g. fewer for a slow method).
+    """
+    keys = check_sbc_config(cfg, sims, methods)
+    caps = dict(max_sims or {})
+    for key, cap in caps.items():
+        if key not in keys:
+            raise ValueError(f"max_sims: got key {key!r}, expected one of the simulated methods {keys}")
+        check_int(f"max_sims.{key}", cap, minimum=1)
+    return [(key, i) for key in keys for i in range(min(sims, caps.get(key, sims)))]
+
+
+def _load_record(path: Path, digest: str, num_draws: int) -> dict[str, Any] | None:
+    if not path.is_file():
+        return None
+    try:
+        saved = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None  # a torn or foreign file: simulated again
+    if saved.get("config_hash") != digest or saved.get("record", {}).get("draws", {}).get("L") != num_draws:
+        return None
+    return saved["record"]
+
+
+def run_sbc(cfg: ExperimentConfig, out_dir: str | Path, sims: int, *, methods: Iterable[str] | None = None,
+            max_sims: dict[str, int] | None = None, num_draws: int = DEFAULT_DRAWS,
+            show_progress: bool | None = None, figures: bool = True) -> Path:
+    """Run (or resume) the SBC plan of ``cfg`` and write ``out_dir/sbc.json``.
+
+    Returns:
+        The path of ``sbc.json``.
+    """
+    out = Path(out_dir)
+    plan = plan_sbc(cfg, sims, methods, max_sims)
+    L = check_int("num_draws", num_draws, minimum=1)
+    progress = cfg.show_progress if show_progress is None else show_progress
+    digest = config_hash(cfg)
+    records: dict[str, list[dict[str, Any]]] = {}
+    for key, i in tqdm(plan, desc=f"sbc {cfg.name}", unit="sim", disable=not progress):
+        path = record_path(out, key, i)
+        rec = _load_record(path, digest, L)
+        if rec is None:
+            rec = simulate(cfg, key, i, num_draws=L)
+            io.atomic_write_text(path, json.dumps({"config_hash": digest, "record": rec}))
+        records.setdefault(key, []).append(rec)
+    model, family = environment(cfg)
+    prior_var = prior_variances(family)
+    summary = {
+        "format_version": SBC_FORMAT_VERSION,
+        "config": cfg.model_dump(mode="json"),
+        "config_hash": digest,
+        "versions": _versions(),
+        "num_draws": L,
+        "coverage_levels": list(COVERAGE_LEVELS),
+        "methods": {key: summarize_method(recs, L, prior_var) for key, recs in records.items()},
+    }
+    target = out / "sbc.json"
+    io.atomic_write_text(target, json.dumps(summary, indent=1))
+    if figures:
+        from kdbirl.studies.sbc_figures import write_sbc_figures
+
+        write_sbc_figures(summary, out)
+    return target
+
+
+def prior_variances(family: RewardFamily) -> dict[str, float]:
+    """Prior variance of every continuous test quantity (Monte Carlo, fixed seed)."""
+    theta = family.sample_prior(_PRIOR_MC, generator=torch.Generator().manual_seed(0))
+    q = test_quantities(family, family.rewards(theta), theta)
+    return {k: float(v.var()) for k, v in q.items() if k not in DISCRETE_QUANTITIES and k != "direction"}
+
+
+HEADLINE_ORDER = ("direction", "argmax")
+"""The quantity a method's table row shows first, when it has it (else the first parameter, else reward[0])."""
+
+
+def headline_quantity(quantities: Iterable[str]) -> str:
+    names = list(quantities)
+    for q in HEADLINE_ORDER:
+        if q in names:
+            return q
+    return next((q for q in names if q.startswith("theta")), names[0])
+
+
+def summarize_method(records: list[dict[str, Any]], num_draws: int, prior_var: dict[str, float]) -> dict[str, Any]:
+    """The ``sbc.json`` entry of one method: ranks and tests of every quantity.
+
+    Per quantity: ``ranks`` (one per simulation, in simulation order),
+    ``chi_square`` (statistic, dof, p, bin counts), ``ecdf`` (p-value,
+    whether inside the 95 % band, and the band), ``coverage`` at
+    :data:`COVERAGE_LEVELS` and ``contraction`` (``1 - mean posterior variance /
+    prior variance``; for ``direction`` the mean resultant length of the draws).
+    """
+    records = sorted(records, key=lambda r: r["sim"])
+    names = list(records[0]["ranks"])
+    quantities: dict[str, Any] = {}
+    for name in names:
+        ranks = torch.tensor([r["ranks"][name] for r in records])
+        chi = chi_square_test(ranks, num_draws)
+        ecdf = ecdf_test(ranks, num_draws)
+        entry: dict[str, Any] = {
+            "ranks": ranks.tolist(),
+            "chi_square": {"statistic": chi.statistic, "dof": chi.dof, "p": chi.p_value, "counts": list(chi.counts)},
+            "ecdf": {"p": ecdf.p_value, "inside": ecdf.inside, "gamma": ecdf.gamma, "z": list(ecdf.z),
+                     "diff": list(ecdf.ecdf_diff), "lower": list(ecdf.lower), "upper": list(ecdf.upper)},
+            "coverage": coverage_from_ranks(ranks, num_draws),
+        }
+        if name == "direction":
+            entry["contraction"] = float(np.mean([r["resultant_length"] for r in records]))
+            entry["contraction_kind"] = "mean resultant length"
+        elif name in prior_var and all(name in r["posterior_var"] for r in records):
+            post = float(np.mean([r["posterior_var"][name] for r in records]))
+            entry["contraction"] = 1.0 - post / prior_var[name] if prior_var[name] > 0 else float("nan")
+            entry["contraction_kind"] = "1 - posterior variance / prior variance"
+        quantities[name] = entry
+    rewards = [n for n in names if n.startswith("reward[")]
+    return {
+        "method": records[0]["method"],
+        "sims": len(records),
+        "seconds_per_sim": float(np.mean([r["seconds"] for r in records])),
+        "effective_draws_min": float(min(r["draws"]["effective"] for r in records)),
+        "draws_source": records[0]["draws"]["source"],
+        "headline": headline_quantity(names),
+        "reward_chi_square_p_min": min(quantities[n]["chi_square"]["p"] for n in rewards) if rewards else None,
+        "quantities": quantities,
+    }
+
+
+def load_sbc(path: str | Path) -> dict[str, Any]:
+    """Read an ``sbc.json`` (or the folder holding one), checking its format."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "sbc.json"
+    if not path.is_file():
+        raise ValueError(f"sbc: {str(path)!r} does not exist (run `kdbirl sbc` first)")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"sbc: {str(path)!r} is not valid JSON ({exc})") from None
+    if data.get("format_version") != SBC_FORMAT_VERSION:
+        raise ValueError(f"sbc: {str(path)!r} has format_version {data.get('format_version')!r}, "
+                         f"expected {SBC_FORMAT_VERSION}")
+    return data
+
+
+__all__ = [
+    "DEFAULT_DRAWS", "PosteriorDraws", "SBC_FORMAT_VERSION", "check_sbc_config", "load_sbc", "plan_sbc",
+    "posterior_draws", "prior_variances", "ranks_with_ties", "record_path", "run_sbc", "simulate",
+    "simulation_seeds", "summarize_method", "test_quantities",
+]
