@@ -1,4 +1,5 @@
-"""Command line: ``kdbirl run CONFIG --out DIR`` and ``kdbirl report DIR [DIR...]``.
+"""Command line: ``kdbirl run CONFIG --out DIR``, ``kdbirl sbc CONFIG --sims N --out DIR``
+and ``kdbirl report DIR [DIR...]``.
 
 Invalid input (a config that does not validate, a missing results folder)
 exits with code 2 and one line naming the key, the value and what was
@@ -19,6 +20,15 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, required=True,
                      help="output folder (with several configs: one subfolder per config name)")
     run.add_argument("--no-progress", action="store_true", help="turn progress bars off")
+    sbc = sub.add_parser("sbc", help="simulation-based calibration of every method of a config -> DIR/sbc.json")
+    sbc.add_argument("config", type=Path, help="YAML experiment file (its reward.true is ignored)")
+    sbc.add_argument("--sims", type=int, required=True, help="simulations per method")
+    sbc.add_argument("--out", type=Path, required=True, help="output folder (resumable)")
+    sbc.add_argument("--methods", default=None, help="comma-separated method keys (default: all of the config's)")
+    sbc.add_argument("--max-sims", action="append", default=[], metavar="KEY=N",
+                     help="fewer simulations for one method key (repeatable), e.g. avril=60")
+    sbc.add_argument("--draws", type=int, default=None, help="posterior draws per rank L (default 99)")
+    sbc.add_argument("--no-progress", action="store_true", help="turn progress bars off")
     rep = sub.add_parser("report", help="write report.md and figures from result folders")
     rep.add_argument("dirs", nargs="+", type=Path, help="folders holding results.json")
     rep.add_argument("--out", type=Path, default=None, help="report folder (default: the first DIR)")
@@ -49,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
             path = run_experiment(cfg, out, show_progress=False if args.no_progress else None)
             print(f"wrote {path}")
         return 0
+    if args.command == "sbc":
+        return _sbc(args, load_config)
     from kdbirl.harness import load_results
 
     try:
@@ -58,6 +70,38 @@ def main(argv: list[str] | None = None) -> int:
     from kdbirl.report import write_report
 
     path = write_report(results, args.out or args.dirs[0])
+    print(f"wrote {path}")
+    return 0
+
+
+def _parse_caps(items: list[str]) -> dict[str, int]:
+    caps = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        try:
+            caps[key] = int(value) if sep else int("x")
+        except ValueError:
+            raise ValueError(f"--max-sims: got {item!r}, expected KEY=N with N an integer") from None
+    return caps
+
+
+def _sbc(args: argparse.Namespace, load_config) -> int:
+    from kdbirl.studies.sbc import DEFAULT_DRAWS, plan_sbc, run_sbc
+
+    try:  # validate everything before writing anything
+        cfg = load_config(args.config)
+        methods = None if args.methods is None else [m.strip() for m in args.methods.split(",") if m.strip()]
+        caps = _parse_caps(args.max_sims)
+        draws = DEFAULT_DRAWS if args.draws is None else args.draws
+        if draws < 1:
+            raise ValueError(f"--draws: got {draws}, expected an integer >= 1")
+        if args.sims < 1:
+            raise ValueError(f"--sims: got {args.sims}, expected an integer >= 1")
+        plan_sbc(cfg, args.sims, methods, caps)
+    except ValueError as exc:
+        return _fail(str(exc))
+    path = run_sbc(cfg, args.out, args.sims, methods=methods, max_sims=caps, num_draws=draws,
+                   show_progress=False if args.no_progress else None)
     print(f"wrote {path}")
     return 0
 
