@@ -42,6 +42,7 @@ from kdbirl.likelihood import CKDELikelihood
 from kdbirl.methods import Method, MethodSettings, Problem
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import RewardFamily
+from kdbirl.tempering import Tempering, calibrate_tempering
 
 Bandwidth = Union[pydantic.PositiveFloat, Literal["silverman", "scott"]]
 
@@ -103,6 +104,16 @@ class KDBIRLSettings(MethodSettings):
     svi_particles: pydantic.PositiveInt = 8
     grid_resolution: int = pydantic.Field(101, ge=2)
     memory_budget_mb: pydantic.PositiveInt = 512
+    calibration: Literal["tempering", "none"] = "tempering"
+    """``tempering`` (default): the likelihood is raised to a power ``tau``
+    chosen by simulation on the prior so that credible regions have their
+    nominal coverage (:mod:`kdbirl.tempering`; the plain CKDE posterior is far
+    too narrow, ``docs/calibration.md``). ``none``: the paper's plain CKDE
+    posterior (``tau = 1``)."""
+    calibration_sims: int = pydantic.Field(200, ge=10)
+    """Simulated expert data sets behind ``tau``."""
+    calibration_points: int = pydantic.Field(4096, ge=16)
+    """Prior draws on which the simulated tempered posteriors are estimated."""
 
 
 class KDBIRL:
@@ -136,6 +147,8 @@ class KDBIRL:
         self.horizon, self.agent, self.alpha = horizon, agent, alpha
         self.settings = settings if settings is not None else KDBIRLSettings(**kwargs)
         self.likelihood: CKDELikelihood | None = None
+        self.tempering: Tempering | None = None
+        """The calibrated power of the likelihood (``None``: not calibrated, ``tau = 1``)."""
 
     @property
     def reward_bandwidth(self) -> float | str:
@@ -143,8 +156,14 @@ class KDBIRL:
         s = self.settings.reward_bandwidth
         return s if s is not None else family_default(self.family, "reward_bandwidth")
 
-    def fit_likelihood(self, *, seed: int = 0, show_progress: bool = True) -> CKDELikelihood:
-        """Generate the training set and fit the CKDE (no expert data needed)."""
+    def fit_likelihood(self, *, seed: int = 0, show_progress: bool = True,
+                       expert_pairs: int | None = None) -> CKDELikelihood:
+        """Generate the training set and fit the CKDE (no expert data needed).
+
+        With ``calibration: tempering`` and ``expert_pairs`` (``n``) given, also
+        choose the likelihood's power for expert sets of that size
+        (:meth:`calibrate`); :meth:`fit` does it for its expert's ``n``.
+        """
         s = self.settings
         ts = training_set(self.model, self.family, self.training_rewards, self.training_pairs,
                           horizon=self.horizon, agent=self.agent, alpha=self.alpha, seed=seed,
@@ -154,7 +173,35 @@ class KDBIRL:
             reward_metric=s.reward_metric or self.family.reward_metric,
             memory_budget_bytes=s.memory_budget_mb * 2**20,
         )
+        self.tempering = None
+        if expert_pairs is not None:
+            self.calibrate(expert_pairs, seed=seed)
         return self.likelihood
+
+    def calibrate(self, expert_pairs: int, *, seed: int = 0) -> Tempering | None:
+        """Choose (and keep) the likelihood's power for expert sets of ``expert_pairs`` pairs.
+
+        Simulates ``calibration_sims`` expert data sets from the prior on the
+        fitted likelihood (:func:`kdbirl.tempering.calibrate_tempering`); the
+        training set is reused. ``None`` with ``calibration: none``.
+        """
+        s = self.settings
+        if s.calibration == "none":
+            self.tempering = None
+            return None
+        if self.likelihood is None:
+            raise ValueError("likelihood: not fitted yet, call fit_likelihood() first")
+        self.tempering = calibrate_tempering(
+            self.likelihood, self.model, self.family, expert_pairs=expert_pairs, horizon=self.horizon,
+            encoding=s.encoding, agent=self.agent, alpha=self.alpha, prior=s.prior, prior_scale=s.prior_scale,
+            simulations=s.calibration_sims, design_points=s.calibration_points, seed=seed,
+        )
+        return self.tempering
+
+    @property
+    def tau(self) -> float:
+        """The power the likelihood is raised to (1 without calibration)."""
+        return 1.0 if self.tempering is None else self.tempering.tau
 
     def fit(self, expert: Demonstrations, *, seed: int = 0, show_progress: bool = True) -> Posterior:
         """Fit the likelihood (if not yet) and infer the posterior for ``expert``.
@@ -164,19 +211,29 @@ class KDBIRL:
         s = self.settings
         expert.validate_for(self.model.n_states, self.model.n_actions)
         t0 = time.perf_counter()
-        lik = self.likelihood or self.fit_likelihood(seed=seed, show_progress=show_progress)
+        n = len(expert)
+        if self.likelihood is None:
+            self.fit_likelihood(seed=seed, show_progress=show_progress)
+        lik = self.likelihood
         t_data = time.perf_counter() - t0
+        if s.calibration != "none" and (self.tempering is None or self.tempering.expert_pairs != n):
+            self.calibrate(n, seed=seed)
         lik.set_expert(encode_pairs(self.model, expert.states, expert.actions, s.encoding))
         t_fit = time.perf_counter() - t0 - t_data
+        tau = self.tau
 
         def log_likelihood(theta: torch.Tensor) -> torch.Tensor:
-            return lik(None, theta)
+            value = lik(None, theta)
+            return value if tau == 1.0 else tau * value
 
         t1 = time.perf_counter()
         theta, weights, num_chains, diagnostics, extras = self._infer(log_likelihood, seed, show_progress)
         t_sample = time.perf_counter() - t1
         diagnostics.update(training_rewards=self.training_rewards, training_pairs=self.training_pairs,
-                           state_bandwidth=lik.state_bandwidth, reward_bandwidth=lik.reward_bandwidth)
+                           state_bandwidth=lik.state_bandwidth, reward_bandwidth=lik.reward_bandwidth,
+                           calibration=s.calibration, tau=tau)
+        if self.tempering is not None:
+            diagnostics.update({f"tempering_{k}": v for k, v in self.tempering.to_dict().items() if k != "tau"})
         return Posterior(
             method=f"kdbirl-{s.inference}", reward_samples=self.family.rewards(theta.to(torch.float64)),
             param_samples=theta, weights=weights, num_chains=num_chains, diagnostics=diagnostics,

@@ -1,0 +1,257 @@
+"""A tempered CKDE likelihood, ``L(R)^tau``, with ``tau`` calibrated by simulation.
+
+Why (measured in ``docs/calibration.md``): the CKDE likelihood multiplies
+``n`` smoothed densities ``p_hat(x_i | R)``, each estimated from the few
+training pairs whose rewards are near ``R``. Its curvature is far larger than
+the true likelihood's (a pair the nearest training agents never showed costs
+the full state-kernel floor), so the posterior is too narrow: SBC ranks of
+the paper's setting are U-shaped. It is a *general* (pseudo-)likelihood, and
+general Bayesian updating (Bissiri, Holmes and Walker 2016) learns with
+``p(theta) L(theta)^tau``; Syring and Martin (2019, "Calibrating general
+posterior credible regions") choose ``tau`` so that the credible regions have
+their nominal frequentist coverage, found by simulation.
+
+Here the simulation is on the prior, which is exactly what SBC asks for:
+
+1. draw ``J`` truths from the inference prior; for each, generate an expert
+   data set as the expert is modelled (agent kind, horizon, ``n`` pairs from
+   ``ceil(n / horizon)`` trajectories with uniform random starts);
+2. evaluate the fitted CKDE on ``P`` design points drawn from the prior (a
+   scrambled Sobol sequence mapped to the prior) and at each truth;
+3. for each ``tau`` on a log grid, the tempered posterior is the design
+   points weighted by ``exp(tau * log L)`` (self-normalised importance
+   sampling from the prior), and the truth's credible level is
+   ``u_j = P_post(density > density at the truth)`` (its highest-density
+   level); a calibrated posterior gives ``u_j`` uniform on (0, 1);
+4. keep the ``tau`` whose coverage curve ``q -> mean_j 1[u_j <= q]`` is
+   closest to the diagonal (root-mean-square over ``q = 0.05, ..., 0.95``).
+
+The training set is not regenerated, so the cost is ``J`` expert rollouts
+(batched) plus one CKDE evaluation of ``P + J`` rewards on the union of the
+simulated pairs, paid once per likelihood and expert-set size ``n``
+(``KDBIRL.fit_likelihood``); nothing is specific to a family, a prior, an
+inference method or ``n``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from kdbirl._validate import check_int, check_seed
+from kdbirl.demos import Agent, Demonstrations, agent_policy, encode_pairs, rollout
+from kdbirl.envs.mdp import TabularMDP
+from kdbirl.inference import Prior, prior_distribution
+from kdbirl.rewards import RewardFamily
+
+TAU_GRID: tuple[float, ...] = tuple(float(t) for t in torch.logspace(-3, 1, 81, dtype=torch.float64))
+"""Candidate tempering powers: 81 log-spaced values from 1e-3 to 10."""
+CALIBRATION_LEVELS: tuple[float, ...] = tuple(round(0.05 * k, 2) for k in range(1, 20))
+"""Credible levels whose coverage the search matches (0.05, ..., 0.95)."""
+
+
+@dataclass(frozen=True)
+class Tempering:
+    """A calibrated tempering power and what the search measured."""
+
+    tau: float
+    """The likelihood's power (1 = the plain CKDE)."""
+    expert_pairs: int
+    """``n``: the expert-set size it was calibrated for."""
+    simulations: int
+    """``J``: simulated expert data sets."""
+    design_points: int
+    """``P``: prior draws the tempered posteriors were estimated on."""
+    coverage_error: float
+    """RMS gap between empirical and nominal coverage at ``tau``."""
+    coverage_error_plain: float
+    """The same at ``tau = 1`` (the untempered likelihood)."""
+    coverage_90: float
+    """Empirical coverage of the 90 % highest-density region at ``tau``."""
+    coverage_90_plain: float
+    min_design_ess: float
+    """Smallest importance-sampling ESS of the design weights at ``tau`` over the simulations."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Tempering:
+        try:
+            return cls(**{k: data[k] for k in cls.__dataclass_fields__})
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"tempering: got {data!r}, expected the fields of Tempering ({exc})") from None
+
+
+def credible_levels(tau: float, design_loglik: Tensor, truth_loglik: Tensor, design_logprior: Tensor | None = None,
+                    truth_logprior: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Highest-density credible level of each truth under the tempered posterior.
+
+    Args:
+        tau: the likelihood's power.
+        design_loglik: ``[J, P]`` ``log L_j`` at ``P`` prior draws, per data set ``j``.
+        truth_loglik: ``[J]`` ``log L_j`` at data set ``j``'s truth.
+        design_logprior, truth_logprior: ``[P]`` / ``[J]`` log prior densities
+            (only their differences matter; ``None`` for a flat prior).
+
+    Returns:
+        ``(u [J], ess [J])``: the posterior mass of strictly higher density
+        than the truth (plus half the mass of equal density), and the
+        importance-sampling ESS of the design weights.
+    """
+    if design_logprior is None and truth_logprior is None:
+        dens, dens_truth = design_loglik, truth_loglik  # a flat prior: the order does not depend on tau
+    else:
+        dens = tau * design_loglik + (0.0 if design_logprior is None else design_logprior)
+        dens_truth = tau * truth_loglik + (0.0 if truth_logprior is None else truth_logprior)
+    w = torch.exp(tau * (design_loglik - design_loglik.max(1, keepdim=True).values))
+    total = w.sum(1)
+    above = (w * (dens > dens_truth[:, None])).sum(1) / total
+    equal = (w * (dens == dens_truth[:, None])).sum(1) / total
+    ess = total.pow(2) / w.pow(2).sum(1)
+    return above + 0.5 * equal, ess
+
+
+def coverage_curve(levels_u: Tensor, levels: tuple[float, ...] = CALIBRATION_LEVELS) -> Tensor:
+    """``[Q]`` share of truths inside the ``q`` highest-density region, for each ``q``."""
+    q = torch.tensor(levels, dtype=torch.float64)
+    return (levels_u[None, :] <= q[:, None]).double().mean(1)
+
+
+def choose_tau(design_loglik: Tensor, truth_loglik: Tensor, *, design_logprior: Tensor | None = None,
+               truth_logprior: Tensor | None = None, taus: tuple[float, ...] = TAU_GRID,
+               levels: tuple[float, ...] = CALIBRATION_LEVELS) -> tuple[float, Tensor]:
+    """The ``tau`` of ``taus`` whose coverage curve is closest to nominal.
+
+    The error is evaluated on every 4th candidate first, then on all
+    candidates within 4 steps of the best of those (the error is smooth in
+    ``log tau``; this saves three quarters of the work).
+
+    Returns:
+        ``(tau, errors [T])``, the RMS coverage error of every evaluated
+        candidate (``inf`` where skipped); ties go to the candidate nearest 1
+        (least tempering).
+    """
+    q = torch.tensor(levels, dtype=torch.float64)
+    err = torch.full((len(taus),), math.inf, dtype=torch.float64)
+
+    def evaluate(indices: list[int]) -> None:
+        for i in indices:
+            if math.isinf(float(err[i])):
+                u, _ = credible_levels(taus[i], design_loglik, truth_loglik, design_logprior, truth_logprior)
+                err[i] = (coverage_curve(u, levels) - q).pow(2).mean().sqrt()
+
+    coarse = sorted(set(range(0, len(taus), 4)) | {len(taus) - 1})
+    evaluate(coarse)
+    best = int(err.argmin())
+    evaluate(list(range(max(0, best - 4), min(len(taus), best + 5))))
+    near = torch.nonzero(err <= err.min() + 1e-12).reshape(-1)
+    logs = torch.tensor([abs(math.log(taus[i])) for i in near.tolist()])
+    return float(taus[int(near[int(logs.argmin())])]), err
+
+
+def prior_design(family: RewardFamily, n: int, *, prior: Prior = "uniform", prior_scale: float = 1.0,
+                 seed: int = 0) -> Tensor:
+    """``[n, d]`` scrambled-Sobol draws from the inference prior (box or Gaussian)."""
+    engine = torch.quasirandom.SobolEngine(family.dim, scramble=True, seed=check_seed("seed", seed))
+    u = engine.draw(check_int("n", n, minimum=1), dtype=torch.float64).clamp(1e-12, 1 - 1e-12)
+    if prior == "uniform":
+        return family.low + (family.high - family.low) * u
+    normal = torch.distributions.Normal(torch.zeros(()), torch.ones(()))
+    return (family.low + family.high) / 2 + prior_scale * normal.icdf(u)
+
+
+def simulate_experts(model: TabularMDP, rewards: Tensor, n_pairs: int, *, horizon: int, agent: Agent,
+                     alpha: float, generator: torch.Generator) -> tuple[Demonstrations, Tensor]:
+    """``n_pairs`` expert pairs for each of ``rewards [J, S]``, all at once.
+
+    Same protocol as :func:`kdbirl.demos.expert_demonstrations` (the first
+    ``n`` pairs of ``ceil(n / horizon)`` trajectories from the start
+    distribution), batched over rewards.
+
+    Returns:
+        ``(pairs, owner [J * n])``: the pairs grouped by reward, and the reward of each.
+    """
+    n = check_int("n_pairs", n_pairs, minimum=1)
+    n_traj = math.ceil(n / horizon)
+    trajs, _ = rollout(model, agent_policy(model, rewards, agent, alpha), n_traj, horizon, seed=generator)
+    pairs = trajs.to_pairs()
+    J = rewards.shape[0]
+    per = n_traj * horizon
+    keep = (torch.arange(J * per) % per) < n
+    return pairs.subset(keep), torch.arange(J).repeat_interleave(n)
+
+
+@torch.no_grad()
+def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, expert_pairs: int, horizon: int,
+                        encoding: str = "coords_move", agent: Agent = "optimal", alpha: float = 1.0,
+                        prior: Prior = "uniform", prior_scale: float = 1.0, simulations: int = 200,
+                        design_points: int = 4096, seed: int = 0, block: int = 1024) -> Tempering:
+    """Choose the power ``tau`` of a fitted CKDE likelihood by simulation on the prior.
+
+    Args:
+        likelihood: a fitted :class:`~kdbirl.likelihood.CKDELikelihood`
+            (its expert cache is replaced; set the real expert afterwards).
+        model, family: the environment and the reward family.
+        expert_pairs: ``n``, the size of the expert set to calibrate for.
+        horizon, agent, alpha: the expert model (as the training agents').
+        encoding: the likelihood's pair encoding.
+        prior, prior_scale: the inference prior (truths and design points come from it).
+        simulations: ``J`` simulated expert data sets.
+        design_points: ``P`` prior draws for the tempered posteriors.
+        seed: seeds the truths, the rollouts and the design.
+        block: rewards per likelihood evaluation.
+
+    Returns:
+        :class:`Tempering`.
+    """
+    n = check_int("expert_pairs", expert_pairs, minimum=1)
+    J = check_int("simulations", simulations, minimum=10)
+    P = check_int("design_points", design_points, minimum=16)
+    gen = torch.Generator().manual_seed(check_seed("seed", seed))
+    prior_d = prior_distribution(family, prior, prior_scale)
+    if prior == "uniform":
+        truths = family.sample_prior(J, generator=gen)
+    else:
+        truths = (family.low + family.high) / 2 + prior_scale * torch.randn(J, family.dim, dtype=torch.float64,
+                                                                           generator=gen)
+    pairs, owner = simulate_experts(model, family.rewards(truths), n, horizon=horizon, agent=agent, alpha=alpha,
+                                    generator=gen)
+    design = prior_design(family, P, prior=prior, prior_scale=prior_scale, seed=int(torch.randint(0, 2**31 - 1, (1,),
+                                                                                                 generator=gen)))
+    inputs = encode_pairs(model, pairs.states, pairs.actions, encoding)
+    unique, inverse = torch.unique(inputs, dim=0, return_inverse=True)
+    counts = torch.zeros(unique.shape[0], J, dtype=torch.float64).index_put_((inverse, owner),
+                                                                             torch.ones((), dtype=torch.float64), accumulate=True)
+    likelihood.set_expert(unique)  # each distinct pair once; counts [n_u, J] give every set's sum
+
+    def per_set(theta: Tensor) -> Tensor:  # [B, d] -> [B, J]: log L of every simulated set
+        return torch.cat([likelihood.per_pair(None, theta[i:i + block]).to(torch.float64) @ counts
+                          for i in range(0, theta.shape[0], block)])
+
+    design_ll = per_set(design).T.contiguous()  # [J, P]
+    truth_ll = per_set(truths).diagonal().clone()  # [J]: each set at its own truth
+    if prior == "uniform":
+        lp_design = lp_truth = None
+    else:
+        lp_design, lp_truth = prior_d.log_prob(design), prior_d.log_prob(truths)
+    tau, errors = choose_tau(design_ll, truth_ll, design_logprior=lp_design, truth_logprior=lp_truth)
+    u_tau, ess = credible_levels(tau, design_ll, truth_ll, lp_design, lp_truth)
+    u_one, _ = credible_levels(1.0, design_ll, truth_ll, lp_design, lp_truth)
+    nominal = torch.tensor(CALIBRATION_LEVELS, dtype=torch.float64)
+    plain_error = float((coverage_curve(u_one) - nominal).pow(2).mean().sqrt())
+    return Tempering(
+        tau=tau, expert_pairs=n, simulations=J, design_points=P,
+        coverage_error=float(errors.min()), coverage_error_plain=plain_error,
+        coverage_90=float((u_tau <= 0.9).double().mean()), coverage_90_plain=float((u_one <= 0.9).double().mean()),
+        min_design_ess=float(ess.min()),
+    )
+
+
+__all__ = [
+    "CALIBRATION_LEVELS", "TAU_GRID", "Tempering", "calibrate_tempering", "choose_tau", "coverage_curve",
+    "credible_levels", "prior_design", "simulate_experts",
+]
