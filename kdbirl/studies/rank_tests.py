@@ -168,8 +168,9 @@ def ecdf_test(ranks: Tensor, num_draws: int, *, alpha: float = 0.05, num_points:
     cdf = _binomial_cdf_table(N, edges)
 
     def below_counts(r: Tensor) -> Tensor:  # r [..., N] -> [..., K - 1] counts of ranks below each edge
-        bins = torch.nn.functional.one_hot(r * K // (L + 1), K).sum(-2)
-        return torch.cumsum(bins, -1)[..., :-1]
+        idx = r * K // (L + 1)
+        hist = torch.zeros(*idx.shape[:-1], K, dtype=torch.long).scatter_add_(-1, idx, torch.ones_like(idx))
+        return torch.cumsum(hist, -1)[..., :-1]
 
     gen = torch.Generator().manual_seed(check_seed("seed", seed))
     null = torch.randint(0, L + 1, (S, N), generator=gen)
@@ -194,9 +195,10 @@ def coverage_from_ranks(ranks: Tensor, num_draws: int, levels: tuple[float, ...]
     """Share of simulations whose truth lies in the central credible interval.
 
     With ``L`` draws the truth is inside the central ``q`` interval when its
-    fractional rank ``(r + 1/2) / (L + 1)`` lies in ``[(1 - q) / 2, (1 + q) / 2]``;
-    under uniform ranks and ``q (L + 1)`` an even integer this happens with
-    probability exactly ``q``.
+    fractional rank ``(r + 1/2) / (L + 1)`` lies in ``[(1 - q) / 2, (1 + q) / 2)``
+    (half-open, so that under uniform ranks this happens with probability
+    exactly ``q`` whenever ``q (L + 1)`` is an integer: ``L = 99`` and the
+    levels 0.5, 0.8, 0.9, 0.95).
 
     Returns:
         ``{"0.9": share, ...}`` keyed by the level as text.
@@ -206,7 +208,7 @@ def coverage_from_ranks(ranks: Tensor, num_draws: int, levels: tuple[float, ...]
     out = {}
     for q in levels:
         q = check_float("levels", q, low=0.0, high=1.0, low_open=True, high_open=True)
-        inside = (u >= (1 - q) / 2 - 1e-12) & (u <= (1 + q) / 2 + 1e-12)
+        inside = (u >= (1 - q) / 2 - 1e-12) & (u < (1 + q) / 2 - 1e-12)
         out[f"{q:g}"] = float(inside.double().mean())
     return out
 
