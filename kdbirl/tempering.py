@@ -107,7 +107,8 @@ def credible_levels(tau: float, design_loglik: Tensor, truth_loglik: Tensor, des
     else:
         dens = tau * design_loglik + (0.0 if design_logprior is None else design_logprior)
         dens_truth = tau * truth_loglik + (0.0 if truth_logprior is None else truth_logprior)
-    w = torch.exp(tau * (design_loglik - design_loglik.max(1, keepdim=True).values))
+    # clamped: weights below e^-600 are zero to any sum here, and denormal floats are slow
+    w = torch.exp((tau * (design_loglik - design_loglik.max(1, keepdim=True).values)).clamp_(min=-600.0))
     total = w.sum(1)
     above = (w * (dens > dens_truth[:, None])).sum(1) / total
     equal = (w * (dens == dens_truth[:, None])).sum(1) / total

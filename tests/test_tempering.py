@@ -1,0 +1,105 @@
+"""Tempering by simulation: recovers a known overconfidence factor; KD-BIRL's default uses it."""
+import math
+
+import pytest
+import torch
+
+from kdbirl import LinearReward, expert_demonstrations
+from kdbirl.envs import gridworld_model
+from kdbirl.pipeline import KDBIRL
+from kdbirl.tempering import TAU_GRID, Tempering, choose_tau, credible_levels, prior_design, simulate_experts
+
+
+def gaussian_location(scale: float, seed: int, J: int = 300, P: int = 800):
+    """theta ~ U(-3, 3), ybar ~ N(theta, 0.3^2); the pseudo log-likelihood is
+    ``scale`` times the true one, so the calibrated power is ``1 / scale``."""
+    g = torch.Generator().manual_seed(seed)
+    truth = -3 + 6 * torch.rand(J, dtype=torch.float64, generator=g)
+    ybar = truth + 0.3 * torch.randn(J, dtype=torch.float64, generator=g)
+    design = -3 + 6 * torch.rand(P, dtype=torch.float64, generator=g)
+
+    def loglik(theta):
+        return -scale * (theta - ybar[:, None]) ** 2 / (2 * 0.09)
+
+    return loglik(design[None, :]), loglik(truth[:, None])[:, 0]
+
+
+@pytest.mark.parametrize("scale", [1.0, 5.0, 0.25])
+def test_choose_tau_recovers_a_known_overconfidence_factor(scale):
+    design_ll, truth_ll = gaussian_location(scale, seed=int(scale * 10))
+    tau, errors = choose_tau(design_ll, truth_ll)
+    assert abs(math.log(tau * scale)) < math.log(1.5)
+    assert float(errors.min()) < 0.04
+
+
+def test_plain_likelihood_of_an_overconfident_model_undercovers():
+    design_ll, truth_ll = gaussian_location(5.0, seed=3)
+    u, ess = credible_levels(1.0, design_ll, truth_ll)
+    assert float((u <= 0.9).double().mean()) < 0.6
+    u, _ = credible_levels(0.2, design_ll, truth_ll)
+    assert abs(float((u <= 0.9).double().mean()) - 0.9) < 0.05
+    assert float(ess.min()) > 3  # the design still resolves the narrow plain posterior
+
+
+def test_prior_design_fills_the_box_and_is_seeded():
+    family = LinearReward(gridworld_model(3), low=[-1.0, 0.0], high=[1.0, 2.0])
+    a = prior_design(family, 1024, seed=1)
+    assert torch.equal(a, prior_design(family, 1024, seed=1))
+    assert (a[:, 0] >= -1).all() and (a[:, 1] <= 2).all()
+    assert a.mean(0).tolist() == pytest.approx([0.0, 1.0], abs=0.02)
+
+
+def test_simulated_experts_follow_the_expert_protocol():
+    model = gridworld_model(4)
+    family = LinearReward(model)
+    rewards = family.rewards(torch.tensor([[1.0, 1.0], [-1.0, -1.0]], dtype=torch.float64))
+    pairs, owner = simulate_experts(model, rewards, 10, horizon=8, agent="optimal", alpha=1.0,
+                                    generator=torch.Generator().manual_seed(0))
+    assert owner.tolist() == [0] * 10 + [1] * 10
+    # optimal agents never move away from their corner: (3, 3) for beta = (1, 1), (0, 0) for (-1, -1)
+    moves = model.action_moves[pairs.actions]
+    assert (moves[:10] >= 0).all() and (moves[10:] <= 0).all()
+    assert len(set(pairs.trajectory_ids[:10].tolist())) == 2  # ceil(10 / 8) trajectories per reward
+
+
+@pytest.fixture(scope="module")
+def fig1_expert():
+    model = gridworld_model(4)
+    family = LinearReward(model)
+    expert = expert_demonstrations(model, family.rewards(torch.tensor([-1.0, 1.0], dtype=torch.float64)), 30,
+                                   horizon=8, seed=0)
+    return model, family, expert
+
+
+def test_default_kdbirl_is_tempered_and_the_paper_setting_is_one_option_away(fig1_expert):
+    model, family, expert = fig1_expert
+    kd = KDBIRL(model, family, horizon=8, inference="grid", calibration_sims=60, calibration_points=1024)
+    post = kd.fit(expert, seed=0, show_progress=False)
+    assert isinstance(kd.tempering, Tempering) and kd.tempering.expert_pairs == 30
+    assert kd.tempering.tau < 0.5  # the plain CKDE is overconfident on this problem
+    assert kd.tempering.coverage_error < kd.tempering.coverage_error_plain
+    assert post.diagnostics["tau"] == kd.tempering.tau
+    plain = KDBIRL(model, family, horizon=8, inference="grid", calibration="none").fit(expert, seed=0,
+                                                                                         show_progress=False)
+    assert plain.diagnostics["tau"] == 1.0
+    # tempering widens the posterior, it does not move its centre much
+    assert float(post.std_reward.mean()) > 1.5 * float(plain.std_reward.mean())
+    cos = torch.nn.functional.cosine_similarity(post.mean_params, plain.mean_params, dim=0)
+    assert float(cos) > 0.95
+
+
+def test_tempering_is_seeded_and_recalibrated_for_a_new_expert_size(fig1_expert):
+    model, family, expert = fig1_expert
+    kd = KDBIRL(model, family, horizon=8, inference="grid", calibration_sims=40, calibration_points=512)
+    kd.fit_likelihood(seed=1, show_progress=False, expert_pairs=30)
+    first = kd.tempering
+    again = KDBIRL(model, family, horizon=8, inference="grid", calibration_sims=40, calibration_points=512)
+    again.fit_likelihood(seed=1, show_progress=False, expert_pairs=30)
+    assert first == again.tempering
+    kd.fit(expert.subset(slice(0, 12)), seed=1, show_progress=False)
+    assert kd.tempering.expert_pairs == 12
+
+
+def test_tau_grid_spans_tempering_and_sharpening():
+    assert TAU_GRID[0] == pytest.approx(1e-3) and TAU_GRID[-1] == pytest.approx(10.0)
+    assert any(abs(t - 1.0) < 1e-12 for t in TAU_GRID)
