@@ -1,0 +1,82 @@
+"""The exact posterior under the expert model, for tabular problems with ``d <= 3``.
+
+The expert's pairs come from a Markov policy ``pi_theta`` (the optimal agent
+greedy in ``Q`` with ties broken uniformly, or the Boltzmann agent), and the
+start and transition probabilities do not depend on the reward, so the exact
+likelihood of the pairs is ``prod_i pi_theta(a_i | s_i)``:
+
+- Boltzmann experts: ``pi = softmax(alpha Q)``, BIRL's likelihood;
+- optimal experts: ``1 / |A*(s_i)|`` when every expert action is optimal and
+  0 otherwise, so the posterior is the prior restricted to the rewards under
+  which the expert is optimal (weighted by the tie factor, which only matters
+  on the measure-zero set of exact ties).
+
+It is evaluated on the same parameter grid as KD-BIRL's grid posterior by one
+batched value iteration over all grid rewards (:func:`kdbirl.demos.agent_policy`,
+the very agent that generated the data), and any method's posterior is
+compared to it by Wasserstein-1 (:func:`reference_distance`).
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from kdbirl.demos import Agent, Demonstrations, agent_policy
+from kdbirl.envs.mdp import TabularMDP
+from kdbirl.inference import grid_posterior
+from kdbirl.metrics import wasserstein1
+from kdbirl.posterior import Posterior
+from kdbirl.rewards import RewardFamily
+
+
+def expert_log_likelihood(model: TabularMDP, family: RewardFamily, expert: Demonstrations, theta: Tensor, *,
+                          agent: Agent = "optimal", alpha: float = 1.0, block: int = 4096) -> Tensor:
+    """``[B]`` exact ``sum_i log pi_theta(a_i | s_i)`` of the expert pairs for parameters ``theta [B, d]``.
+
+    ``-inf`` where an optimal agent could not have taken some expert action.
+    """
+    expert.validate_for(model.n_states, model.n_actions)
+    counts = torch.zeros(model.n_states, model.n_actions, dtype=torch.float64)
+    counts.index_put_((expert.states, expert.actions), torch.ones((), dtype=torch.float64), accumulate=True)
+    seen = counts > 0
+    out = []
+    for i in range(0, theta.shape[0], block):
+        pi = agent_policy(model, family.rewards(theta[i:i + block]), agent, alpha)  # [b, S, A]
+        log_pi = torch.where(seen, torch.log(pi), torch.zeros((), dtype=torch.float64))
+        out.append((log_pi * counts).sum((1, 2)))
+    return torch.cat(out)
+
+
+def reference_posterior(model: TabularMDP, family: RewardFamily, expert: Demonstrations, *,
+                        agent: Agent = "optimal", alpha: float = 1.0, resolution: int = 101) -> Posterior:
+    """The exact posterior of the expert model on the prior box's grid (``d <= 3``).
+
+    Returns:
+        A weighted :class:`~kdbirl.posterior.Posterior` (method ``reference``)
+        over the ``resolution ** d`` grid points.
+
+    Raises:
+        ValueError: no grid point explains the data (refine ``resolution``).
+    """
+    grid = grid_posterior(lambda th: expert_log_likelihood(model, family, expert, th, agent=agent, alpha=alpha),
+                          family, resolution=resolution)
+    if not torch.isfinite(grid.log_density).any():
+        raise ValueError(f"resolution: got {resolution}, but no grid point makes every expert action optimal; "
+                         "expected a finer grid")
+    return Posterior("reference", family.rewards(grid.points), param_samples=grid.points, weights=grid.probs,
+                     diagnostics={"grid_resolution": resolution,
+                                  "support_points": int(torch.isfinite(grid.log_density).sum())})
+
+
+def reference_distance(posterior: Posterior, reference: Posterior) -> dict[str, float]:
+    """Wasserstein-1 of ``posterior`` to ``reference``: ``rewards`` (mean over
+    states of the marginal W1) and, when both have parameters, ``params``."""
+    out = {"rewards": wasserstein1(posterior.reward_samples, reference.reward_samples, posterior.weights,
+                                   reference.weights)}
+    if posterior.param_samples is not None and reference.param_samples is not None:
+        out["params"] = wasserstein1(posterior.param_samples, reference.param_samples, posterior.weights,
+                                     reference.weights)
+    return out
+
+
+__all__ = ["expert_log_likelihood", "reference_distance", "reference_posterior"]
