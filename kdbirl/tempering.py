@@ -107,8 +107,7 @@ def credible_levels(tau: float, design_loglik: Tensor, truth_loglik: Tensor, des
     else:
         dens = tau * design_loglik + (0.0 if design_logprior is None else design_logprior)
         dens_truth = tau * truth_loglik + (0.0 if truth_logprior is None else truth_logprior)
-    # clamped: weights below e^-600 are zero to any sum here, and denormal floats are slow
-    w = torch.exp((tau * (design_loglik - design_loglik.max(1, keepdim=True).values)).clamp_(min=-600.0))
+    w = _weights(tau, design_loglik)
     total = w.sum(1)
     above = (w * (dens > dens_truth[:, None])).sum(1) / total
     equal = (w * (dens == dens_truth[:, None])).sum(1) / total
@@ -122,28 +121,62 @@ def coverage_curve(levels_u: Tensor, levels: tuple[float, ...] = CALIBRATION_LEV
     return (levels_u[None, :] <= q[:, None]).double().mean(1)
 
 
-def choose_tau(design_loglik: Tensor, truth_loglik: Tensor, *, design_logprior: Tensor | None = None,
-               truth_logprior: Tensor | None = None, taus: tuple[float, ...] = TAU_GRID,
-               levels: tuple[float, ...] = CALIBRATION_LEVELS) -> tuple[float, Tensor]:
-    """The ``tau`` of ``taus`` whose coverage curve is closest to nominal.
+def _weights(tau: float, design_loglik: Tensor) -> Tensor:
+    """``[J, P]`` unnormalised tempered posterior weights of the design points."""
+    # clamped: weights below e^-600 are zero to any sum here, and denormal floats are slow
+    return torch.exp((tau * (design_loglik - design_loglik.max(1, keepdim=True).values)).clamp_(min=-600.0))
 
-    The error is evaluated on every 4th candidate first, then on all
+
+def marginal_levels(weights: Tensor, below: Tensor, equal: Tensor) -> Tensor:
+    """``[d, J]`` posterior CDF of each coordinate at the truth, ``P(theta_k < theta*_k) + P(=) / 2``.
+
+    Args:
+        weights: ``[J, P]`` design weights (unnormalised).
+        below, equal: ``[d, J, P]`` design coordinate below / equal to the truth's.
+    """
+    total = weights.sum(1)
+    return ((weights * below).sum(2) + 0.5 * (weights * equal).sum(2)) / total
+
+
+def choose_tau(design_loglik: Tensor, truth_loglik: Tensor, *, design_logprior: Tensor | None = None,
+               truth_logprior: Tensor | None = None, design: Tensor | None = None, truths: Tensor | None = None,
+               taus: tuple[float, ...] = TAU_GRID, levels: tuple[float, ...] = CALIBRATION_LEVELS,
+               standardized: bool = True) -> tuple[float, Tensor]:
+    """The ``tau`` of ``taus`` whose credible regions have the most nearly nominal coverage.
+
+    The statistics: the truth's highest-density level (:func:`credible_levels`,
+    coverage of HPD regions) and, when ``design [P, d]`` and ``truths [J, d]``
+    are given, each coordinate's posterior CDF at the truth (coverage of its
+    central intervals). The error of a candidate is the mean over the
+    statistics of the RMS gap between empirical and nominal coverage at
+    ``levels``. It is evaluated on every 4th candidate first, then on all
     candidates within 4 steps of the best of those (the error is smooth in
     ``log tau``; this saves three quarters of the work).
 
     Returns:
-        ``(tau, errors [T])``, the RMS coverage error of every evaluated
-        candidate (``inf`` where skipped); ties go to the candidate nearest 1
-        (least tempering).
+        ``(tau, errors [T])``, the error of every evaluated candidate
+        (``inf`` where skipped); ties go to the candidate nearest 1 (least tempering).
     """
     q = torch.tensor(levels, dtype=torch.float64)
+    weight = 1.0 / (q * (1 - q)) if standardized else torch.ones_like(q)
+    weight = weight / weight.sum()
     err = torch.full((len(taus),), math.inf, dtype=torch.float64)
+    if design is not None and truths is not None:
+        below = (design.T[:, None, :] < truths.T[:, :, None]).to(torch.float64)  # [d, J, P]
+        equal = (design.T[:, None, :] == truths.T[:, :, None]).to(torch.float64)
+    else:
+        below = equal = None
 
     def evaluate(indices: list[int]) -> None:
         for i in indices:
             if math.isinf(float(err[i])):
                 u, _ = credible_levels(taus[i], design_loglik, truth_loglik, design_logprior, truth_logprior)
-                err[i] = (coverage_curve(u, levels) - q).pow(2).mean().sqrt()
+                errors = [((coverage_curve(u, levels) - q).pow(2) * weight).sum().sqrt()]
+                if below is not None:
+                    pit = marginal_levels(_weights(taus[i], design_loglik), below, equal)  # [d, J]
+                    central = ((pit - 0.5).abs()[:, None, :] < q[None, :, None] / 2).double().mean(2)  # [d, Q]
+                    errors.extend(((central - q).pow(2) * weight).sum(1).sqrt())
+                err[i] = torch.stack(errors).mean()
 
     coarse = sorted(set(range(0, len(taus), 4)) | {len(taus) - 1})
     evaluate(coarse)
@@ -190,7 +223,8 @@ def simulate_experts(model: TabularMDP, rewards: Tensor, n_pairs: int, *, horizo
 def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, expert_pairs: int, horizon: int,
                         encoding: str = "coords_move", agent: Agent = "optimal", alpha: float = 1.0,
                         prior: Prior = "uniform", prior_scale: float = 1.0, simulations: int = 200,
-                        design_points: int = 4096, seed: int = 0, block: int = 1024) -> Tempering:
+                        design_points: int = 4096, seed: int = 0, block: int = 1024,
+                        marginals: bool = False, standardized: bool = True) -> Tempering:
     """Choose the power ``tau`` of a fitted CKDE likelihood by simulation on the prior.
 
     Args:
@@ -205,6 +239,8 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
         design_points: ``P`` prior draws for the tempered posteriors.
         seed: seeds the truths, the rollouts and the design.
         block: rewards per likelihood evaluation.
+        marginals: calibrate each parameter's central intervals too, not only
+            the highest-density regions (:func:`choose_tau`).
 
     Returns:
         :class:`Tempering`.
@@ -239,7 +275,9 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
         lp_design = lp_truth = None
     else:
         lp_design, lp_truth = prior_d.log_prob(design), prior_d.log_prob(truths)
-    tau, errors = choose_tau(design_ll, truth_ll, design_logprior=lp_design, truth_logprior=lp_truth)
+    tau, errors = choose_tau(design_ll, truth_ll, design_logprior=lp_design, truth_logprior=lp_truth,
+                             design=design if marginals else None, truths=truths if marginals else None,
+                             standardized=standardized)
     u_tau, ess = credible_levels(tau, design_ll, truth_ll, lp_design, lp_truth)
     u_one, _ = credible_levels(1.0, design_ll, truth_ll, lp_design, lp_truth)
     nominal = torch.tensor(CALIBRATION_LEVELS, dtype=torch.float64)
