@@ -41,7 +41,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from kdbirl._validate import check_int, check_seed
+from kdbirl.validate import check_int, check_seed
 from kdbirl.demos import Agent, Demonstrations, agent_policy, encode_pairs, rollout
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.inference import Prior, prior_distribution

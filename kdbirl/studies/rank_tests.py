@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from kdbirl._validate import check_float, check_int, check_seed
+from kdbirl.validate import check_float, check_int, check_seed
 
 COVERAGE_LEVELS: tuple[float, ...] = (0.5, 0.8, 0.9, 0.95)
 """Central credible levels whose coverage every SBC summary reports."""

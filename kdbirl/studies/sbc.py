@@ -32,7 +32,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from kdbirl import io
-from kdbirl._validate import check_int
+from kdbirl.validate import check_int
 from kdbirl.config import ExperimentConfig
 from kdbirl.harness import _versions, config_hash, environment, make_problem
 from kdbirl.methods import get_method
