@@ -33,7 +33,8 @@ from kdbirl.rewards import RewardFamily, make_reward_family
 RESULTS_FORMAT_VERSION = 1
 
 
-def _versions() -> dict[str, str]:
+def package_versions() -> dict[str, str]:
+    """Versions of python and the packages behind a result file."""
     out = {"python": platform.python_version()}
     for pkg in ("kdbirl", "torch", "pyro-ppl", "gymnasium", "numpy", "pydantic"):
         try:
@@ -185,7 +186,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
         "format_version": RESULTS_FORMAT_VERSION,
         "config": cfg.model_dump(mode="json"),
         "config_hash": digest,
-        "versions": _versions(),
+        "versions": package_versions(),
         "env": {"state_coords": first["state_coords"], "size": cfg.env.size},
         "runs": entries,
     }

@@ -34,7 +34,7 @@ from tqdm.auto import tqdm
 from kdbirl import io
 from kdbirl.validate import check_int
 from kdbirl.config import ExperimentConfig
-from kdbirl.harness import _versions, config_hash, environment, make_problem
+from kdbirl.harness import config_hash, environment, make_problem, package_versions
 from kdbirl.methods import get_method
 from kdbirl.metrics import sbc_ranks
 from kdbirl.posterior import Posterior
@@ -310,7 +310,7 @@ def run_sbc(cfg: ExperimentConfig, out_dir: str | Path, sims: int, *, methods: I
         "format_version": SBC_FORMAT_VERSION,
         "config": cfg.model_dump(mode="json"),
         "config_hash": digest,
-        "versions": _versions(),
+        "versions": package_versions(),
         "num_draws": L,
         "coverage_levels": list(COVERAGE_LEVELS),
         "methods": {key: summarize_method(recs, L, prior_var) for key, recs in records.items()},
