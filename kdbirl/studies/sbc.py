@@ -34,6 +34,7 @@ from tqdm.auto import tqdm
 from kdbirl import io
 from kdbirl.validate import check_int
 from kdbirl.config import ExperimentConfig
+from kdbirl.diagnostics import ess_bulk
 from kdbirl.harness import config_hash, environment, make_problem, package_versions
 from kdbirl.methods import get_method
 from kdbirl.metrics import sbc_ranks
@@ -113,34 +114,32 @@ def posterior_draws(posterior: Posterior, num_draws: int, generator: torch.Gener
 
     - Weighted posteriors (a grid, importance weights) are resampled with
       replacement in proportion to their weights.
-    - MCMC output (``ess_min`` in its diagnostics) is thinned to about its
-      effective sample size: every ``floor(N / ESS)``-th draw, then ``L`` of
-      those at even spacing; when the chain has fewer than ``L`` effective
-      draws the thinned draws are resampled (``effective_draws`` says so).
-    - Anything else (AVRIL's Gaussian draws) is taken as independent: ``L``
-      of its draws at random.
+    - Unweighted draws are thinned to about their effective sample size
+      (the smallest bulk ESS over parameters, or over state rewards for
+      methods without parameters, by :func:`kdbirl.diagnostics.ess_bulk` on
+      the posterior's chains): every ``floor(N / ESS)``-th draw, then ``L``
+      of those at even spacing. Independent draws (AVRIL's Gaussian) have an
+      ESS near ``N`` and are kept as they are. When fewer than ``L``
+      effective draws exist the thinned draws are resampled
+      (``effective_draws`` says so).
     """
     L = check_int("num_draws", num_draws, minimum=1)
     N = posterior.reward_samples.shape[0]
-    ess = posterior.diagnostics.get("ess_min")
     if posterior.weights is not None:
         idx = torch.multinomial(posterior.weights, L, replacement=True, generator=generator)
         source, effective = "resampled", float(L)
-    elif ess is not None:
-        ess = float(ess) if ess is not None and math.isfinite(float(ess)) else 1.0
-        stride = max(1, int(N // max(ess, 1.0)))
+    else:
+        chains = posterior.chains(params=True)
+        ess = float(ess_bulk(chains).min()) if chains.shape[1] >= 4 else float(N)
+        ess = ess if math.isfinite(ess) and ess > 0 else 1.0
+        stride = max(1, int(N // ess))
         thinned = torch.arange(0, N, stride)
         if thinned.numel() >= L:
             idx = thinned[torch.linspace(0, thinned.numel() - 1, L).round().long()]
         else:
             idx = thinned[torch.randint(0, thinned.numel(), (L,), generator=generator)]
-        source, effective = "thinned", min(float(ess), float(L))
-    else:
-        if N >= L:
-            idx = torch.randperm(N, generator=generator)[:L]
-        else:
-            idx = torch.randint(0, N, (L,), generator=generator)
-        source, effective = "iid", float(min(N, L))
+        source = "thinned" if stride > 1 else "iid"
+        effective = min(ess, float(L))
     params = None if posterior.param_samples is None else posterior.param_samples[idx]
     return PosteriorDraws(posterior.reward_samples[idx], params, source, effective)
 

@@ -27,8 +27,8 @@ def conjugate_ranks(sims: int, seed: int, *, std_factor: float = 1.0, bias_sd: f
     exact posterior N(sum y / 6, 1 / 6), optionally distorted.
 
     ``rho > 0`` draws an AR(1) chain of 2000 steps with the exact posterior
-    as its stationary law and reports its ESS in the diagnostics (as MCMC
-    does); with ``thin=False`` the chain's first L steps are used as if independent.
+    as its stationary law (thinned by its ESS); with ``thin=False`` only the
+    chain's first L steps are kept, the draws a naive user would take.
     """
     g = torch.Generator().manual_seed(seed)
     theta = torch.randn(sims, dtype=torch.float64, generator=g)
@@ -44,14 +44,12 @@ def conjugate_ranks(sims: int, seed: int, *, std_factor: float = 1.0, bias_sd: f
         samples = mean[:, None] + sd * z
         if not thin:
             samples = samples[:, :L]
-        diag = {"ess_min": steps * (1 - rho) / (1 + rho)} if thin else {}
     else:
         noise = torch.randn(sims, 1000, dtype=torch.float64, generator=g)
         samples = mean[:, None] + bias_sd * sd + std_factor * sd * noise
-        diag = {}
     ranks = []
     for i in range(sims):
-        post = Posterior("toy", samples[i, :, None], param_samples=samples[i, :, None], diagnostics=diag)
+        post = Posterior("toy", samples[i, :, None], param_samples=samples[i, :, None])
         draws = posterior_draws(post, L, g)
         ranks.append(int(ranks_with_ties(theta[i:i + 1], draws.params, g)[0]))
     return torch.tensor(ranks)
