@@ -42,7 +42,7 @@ from kdbirl.likelihood import CKDELikelihood
 from kdbirl.methods import Method, MethodSettings, Problem
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import RewardFamily
-from kdbirl.tempering import Tempering, calibrate_tempering
+from kdbirl.likelihood.tempering import Tempering, calibrate_tempering
 
 Bandwidth = Union[pydantic.PositiveFloat, Literal["silverman", "scott"]]
 
@@ -107,7 +107,7 @@ class KDBIRLSettings(MethodSettings):
     calibration: Literal["tempering", "none"] = "tempering"
     """``tempering`` (default): the likelihood is raised to a power ``tau``
     chosen by simulation on the prior so that credible regions have their
-    nominal coverage (:mod:`kdbirl.tempering`; the plain CKDE posterior is far
+    nominal coverage (:mod:`kdbirl.likelihood.tempering`; the plain CKDE posterior is far
     too narrow, ``docs/calibration.md``). ``none``: the paper's plain CKDE
     posterior (``tau = 1``)."""
     calibration_sims: int = pydantic.Field(200, ge=10)
@@ -182,8 +182,10 @@ class KDBIRL:
         """Choose (and keep) the likelihood's power for expert sets of ``expert_pairs`` pairs.
 
         Simulates ``calibration_sims`` expert data sets from the prior on the
-        fitted likelihood (:func:`kdbirl.tempering.calibrate_tempering`); the
-        training set is reused. ``None`` with ``calibration: none``.
+        fitted likelihood (:func:`kdbirl.likelihood.tempering.calibrate_tempering`); the
+        training set is reused. The result is cached in ``likelihood.tempering[n]``,
+        which :meth:`CKDELikelihood.save` keeps, so a saved likelihood needs no
+        new simulation for an ``n`` it has seen. ``None`` with ``calibration: none``.
         """
         s = self.settings
         if s.calibration == "none":
@@ -196,6 +198,7 @@ class KDBIRL:
             encoding=s.encoding, agent=self.agent, alpha=self.alpha, prior=s.prior, prior_scale=s.prior_scale,
             simulations=s.calibration_sims, design_points=s.calibration_points, seed=seed,
         )
+        self.likelihood.tempering[expert_pairs] = self.tempering  # saved and loaded with the likelihood
         return self.tempering
 
     @property
@@ -216,7 +219,11 @@ class KDBIRL:
             self.fit_likelihood(seed=seed, show_progress=show_progress)
         lik = self.likelihood
         t_data = time.perf_counter() - t0
-        if s.calibration != "none" and (self.tempering is None or self.tempering.expert_pairs != n):
+        if s.calibration == "none":
+            self.tempering = None
+        elif n in lik.tempering:  # calibrated before for this n (also when loaded from a file)
+            self.tempering = lik.tempering[n]
+        else:
             self.calibrate(n, seed=seed)
         lik.set_expert(encode_pairs(self.model, expert.states, expert.actions, s.encoding))
         t_fit = time.perf_counter() - t0 - t_data

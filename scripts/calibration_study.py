@@ -9,7 +9,7 @@ expert data as the harness makes it, exact grid posterior, L = 99 draws):
 - ``per-trajectory``: the likelihood to the power ``n_traj / n`` (as if only
   one pair per trajectory were independent);
 - ``tempered``: the power ``tau`` chosen by simulation on the prior inside
-  ``fit_likelihood`` (:mod:`kdbirl.tempering`), the new default;
+  ``fit_likelihood`` (:mod:`kdbirl.likelihood.tempering`), the new default;
 - ``oracle tau``: the best power on these very simulations (a bound, not a method).
 
 Usage::

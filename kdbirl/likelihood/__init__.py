@@ -62,7 +62,9 @@ The package, one concept per module (each imports only those above it):
 - :mod:`~kdbirl.likelihood.general_path` and :mod:`~kdbirl.likelihood.fast_path`: the
   batched evaluation and the one-reward path beside it;
 - :mod:`~kdbirl.likelihood.ckde`: the :class:`CKDELikelihood` module that ties them;
-- :mod:`~kdbirl.likelihood.cross_validation`: choosing ``(h, h')`` with it.
+- :mod:`~kdbirl.likelihood.cross_validation`: choosing ``(h, h')`` with it;
+- :mod:`~kdbirl.likelihood.tempering`: the power ``tau`` of ``L^tau``, calibrated by
+  simulation on the prior (KD-BIRL's default; kept in the likelihood's file).
 """
 from __future__ import annotations
 

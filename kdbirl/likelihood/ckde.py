@@ -116,6 +116,9 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         self._reward_metric = _resolve_metric("reward_metric", reward_metric)
         self.memory_budget_bytes = memory_budget_bytes
         self.encoding = encoding
+        self.tempering: dict[int, Any] = {}
+        """Calibrated tempering powers by expert-set size ``n``
+        (:class:`kdbirl.likelihood.tempering.Tempering`), kept in the file by :meth:`save`."""
         self._expert_source: tuple[Tensor, int] | None = None
         self._fast_cache: tuple | None = None
         self.register_buffer("train_unique_inputs", merged.unique_inputs.to(dtype))
@@ -447,6 +450,11 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         lik = cls.from_merged(saved.merged, **saved.settings)
         if saved.expert_inputs is not None:
             lik.set_expert(saved.expert_inputs)
+        from kdbirl.likelihood.tempering import Tempering  # above this module in the package
+
+        for record in saved.tempering:
+            t = Tempering.from_dict(record)
+            lik.tempering[t.expert_pairs] = t
         return lik
 
 

@@ -1,7 +1,8 @@
 """The CKDE likelihood's file format: one safetensors file with JSON metadata.
 
 A file holds the merged training data (:data:`DATA_BUFFERS`), the expert set when one
-was cached, and the hyperparameters (bandwidths, metric names, memory budget, dtype,
+was cached, the calibrated tempering powers (metadata key ``tempering``; files
+without it load with none), and the hyperparameters (bandwidths, metric names, memory budget, dtype,
 pair encoding) as metadata, with :data:`FORMAT_KIND` and :data:`FORMAT_VERSION`.
 Writing is atomic (:func:`kdbirl.io.save_tensors`); reading never unpickles and checks
 every saved array, since a file can be edited by anyone.
@@ -37,6 +38,8 @@ class SavedLikelihood:
     """Keyword arguments of :meth:`CKDELikelihood.from_merged` (bandwidths, metrics, budget, dtype, encoding)."""
     expert_inputs: Tensor | None
     """``[n, d_x]`` the cached expert set, if one was saved."""
+    tempering: tuple[dict[str, Any], ...] = ()
+    """Calibrated tempering records (``Tempering.to_dict()``), one per expert-set size."""
 
 
 def save_likelihood(lik: Any, path: str | Path) -> None:
@@ -50,6 +53,7 @@ def save_likelihood(lik: Any, path: str | Path) -> None:
         "memory_budget_bytes": lik.memory_budget_bytes,
         "dtype": str(lik.training_rewards.dtype).removeprefix("torch."),
         "encoding": lik.encoding,
+        "tempering": [t.to_dict() for t in getattr(lik, "tempering", {}).values()],
     }
     io.save_tensors(path, tensors, kind=FORMAT_KIND, metadata=meta, version=FORMAT_VERSION)
 
@@ -69,7 +73,10 @@ def read_likelihood(
         settings = _kwargs_from_metadata(meta, state_metric, reward_metric)
     except (KeyError, TypeError) as exc:
         raise ValueError(f"path: {str(path)!r} has incomplete or malformed contents ({exc!r})") from None
-    return SavedLikelihood(merged, settings, tensors.get("expert_inputs"))
+    tempering = meta.get("tempering", [])
+    if not isinstance(tempering, list) or not all(isinstance(t, dict) for t in tempering):
+        raise ValueError(f"tempering: got {tempering!r} in the file, expected a list of records")
+    return SavedLikelihood(merged, settings, tensors.get("expert_inputs"), tuple(tempering))
 
 
 def _merged_from_tensors(tensors: dict[str, Tensor]) -> MergedPairs:

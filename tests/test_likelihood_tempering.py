@@ -7,7 +7,7 @@ import torch
 from kdbirl import LinearReward, expert_demonstrations
 from kdbirl.envs import gridworld_model
 from kdbirl.pipeline import KDBIRL
-from kdbirl.tempering import TAU_GRID, Tempering, choose_tau, credible_levels, prior_design, simulate_experts
+from kdbirl.likelihood.tempering import TAU_GRID, Tempering, choose_tau, credible_levels, prior_design, simulate_experts
 
 
 def gaussian_location(scale: float, seed: int, J: int = 300, P: int = 800):
@@ -103,3 +103,24 @@ def test_tempering_is_seeded_and_recalibrated_for_a_new_expert_size(fig1_expert)
 def test_tau_grid_spans_tempering_and_sharpening():
     assert TAU_GRID[0] == pytest.approx(1e-3) and TAU_GRID[-1] == pytest.approx(10.0)
     assert any(abs(t - 1.0) < 1e-12 for t in TAU_GRID)
+
+
+def test_tempering_is_saved_and_loaded_with_the_likelihood_and_reused(fig1_expert, tmp_path, monkeypatch):
+    from kdbirl.likelihood import CKDELikelihood
+
+    model, family, expert = fig1_expert
+    kd = KDBIRL(model, family, horizon=8, inference="grid", calibration_sims=30, calibration_points=256)
+    kd.fit_likelihood(seed=2, show_progress=False, expert_pairs=30)
+    kd.likelihood.save(tmp_path / "lik.safetensors")
+    loaded = CKDELikelihood.load(tmp_path / "lik.safetensors")
+    assert loaded.tempering == {30: kd.tempering}
+    fresh = KDBIRL(model, family, horizon=8, inference="grid", calibration_sims=30, calibration_points=256)
+    fresh.likelihood = loaded
+    monkeypatch.setattr(KDBIRL, "calibrate", lambda *a, **k: pytest.fail("recalibrated a cached n"))
+    post = fresh.fit(expert, seed=2, show_progress=False)
+    assert post.diagnostics["tau"] == kd.tempering.tau
+
+
+def test_malformed_tempering_record_in_a_file_is_a_value_error():
+    with pytest.raises(ValueError, match="tempering"):
+        Tempering.from_dict({"tau": 0.1})
