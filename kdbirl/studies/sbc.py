@@ -5,7 +5,7 @@ prior box, generate the expert's data exactly as ``kdbirl run`` does
 (:func:`kdbirl.harness.make_problem`: same agent kind, horizon, random starts
 and number of pairs), fit the method, take ``L`` nearly independent posterior
 draws (:func:`posterior_draws`) and record the rank of every test quantity of
-the truth among them (:func:`test_quantities`). A calibrated posterior gives
+the truth among them (:func:`sbc_quantities`). A calibrated posterior gives
 ranks uniform on ``{0, ..., L}``; :mod:`kdbirl.studies.rank_tests` tests that.
 
 The unit of work is :func:`simulate` ``(config, method key, simulation index)
@@ -144,7 +144,7 @@ def posterior_draws(posterior: Posterior, num_draws: int, generator: torch.Gener
     return PosteriorDraws(posterior.reward_samples[idx], params, source, effective)
 
 
-def test_quantities(family: RewardFamily, rewards: Tensor, params: Tensor | None) -> dict[str, Tensor]:
+def sbc_quantities(family: RewardFamily, rewards: Tensor, params: Tensor | None) -> dict[str, Tensor]:
     """The SBC test quantities of rewards ``[B, S]`` and parameters ``[B, d]``.
 
     - ``theta[j]``: every parameter (when the method has parameters);
@@ -225,8 +225,8 @@ def simulate(cfg: ExperimentConfig, method_key: str, sim_index: int, *, num_draw
     gen = torch.Generator().manual_seed(draws_seed)
     draws = posterior_draws(posterior, L, gen)
     has_params = draws.params is not None
-    q_true = test_quantities(family, reward[None], theta[None] if has_params else None)
-    q_draws = test_quantities(family, draws.rewards, draws.params)
+    q_true = sbc_quantities(family, reward[None], theta[None] if has_params else None)
+    q_draws = sbc_quantities(family, draws.rewards, draws.params)
     names = list(q_draws)
     truth_vec = torch.stack([q_true[k][0] for k in names])
     ranks = ranks_with_ties(truth_vec, torch.stack([q_draws[k] for k in names], 1), gen)
@@ -326,7 +326,7 @@ def run_sbc(cfg: ExperimentConfig, out_dir: str | Path, sims: int, *, methods: I
 def prior_variances(family: RewardFamily) -> dict[str, float]:
     """Prior variance of every continuous test quantity (Monte Carlo, fixed seed)."""
     theta = family.sample_prior(_PRIOR_MC, generator=torch.Generator().manual_seed(0))
-    q = test_quantities(family, family.rewards(theta), theta)
+    q = sbc_quantities(family, family.rewards(theta), theta)
     return {k: float(v.var()) for k, v in q.items() if k not in DISCRETE_QUANTITIES and k != "direction"}
 
 
@@ -406,5 +406,5 @@ def load_sbc(path: str | Path) -> dict[str, Any]:
 __all__ = [
     "DEFAULT_DRAWS", "PosteriorDraws", "SBC_FORMAT_VERSION", "check_sbc_config", "load_sbc", "plan_sbc",
     "posterior_draws", "prior_variances", "ranks_with_ties", "record_path", "run_sbc", "simulate",
-    "simulation_seeds", "summarize_method", "test_quantities",
+    "simulation_seeds", "summarize_method", "sbc_quantities",
 ]
