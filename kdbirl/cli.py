@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     from kdbirl.harness import load_results
 
     try:
-        results = [load_results(d) for d in args.dirs]
+        results = [_with_calibration(load_results(d), d) for d in args.dirs]
     except ValueError as exc:
         return _fail(str(exc))
     from kdbirl.report import write_report
@@ -72,6 +72,16 @@ def main(argv: list[str] | None = None) -> int:
     path = write_report(results, args.out or args.dirs[0])
     print(f"wrote {path}")
     return 0
+
+
+def _with_calibration(results: dict, path: Path) -> dict:
+    """Attach ``sbc.json`` from the results' folder (``kdbirl sbc --out`` the same DIR) as ``calibration``."""
+    from kdbirl.studies.sbc import load_sbc
+
+    folder = path if path.is_dir() else path.parent
+    if (folder / "sbc.json").is_file():
+        results["calibration"] = load_sbc(folder)
+    return results
 
 
 def _parse_caps(items: list[str]) -> dict[str, int]:

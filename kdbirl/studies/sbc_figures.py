@@ -1,5 +1,8 @@
 """Figures of an ``sbc.json`` (matplotlib, Agg): one column per method.
 
+Each function returns a figure; :func:`write_sbc_figures` saves them next to
+``sbc.json`` and the report's calibration section embeds the same ones.
+
 - ``sbc_ranks.png``: the headline quantity's rank histogram with the 99 %
   binomial band of one bin's count under uniform ranks;
 - ``sbc_ecdf.png``: its ECDF minus the uniform CDF, inside the simultaneous
@@ -18,6 +21,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from kdbirl.report.figures import save_png  # noqa: E402
 from kdbirl.studies.rank_tests import binomial_band  # noqa: E402
 
 
@@ -32,7 +36,7 @@ def _title(summary: dict[str, Any], key: str) -> str:
     return f"{key} ({m['sims']} sims)\n{m['headline']}"
 
 
-def rank_histograms(summary: dict[str, Any], path: Path) -> Path:
+def rank_histograms(summary: dict[str, Any]):
     keys, fig, axes = _columns(summary)
     for ax, key in zip(axes, keys):
         m = summary["methods"][key]
@@ -44,10 +48,11 @@ def rank_histograms(summary: dict[str, Any], path: Path) -> Path:
         ax.set_title(_title(summary, key) + f"  chi2 p={q['chi_square']['p']:.2g}", fontsize=8)
         ax.set_xlabel("rank bin")
     axes[0].set_ylabel("simulations")
-    return _save(fig, path)
+    fig.tight_layout()
+    return fig
 
 
-def ecdf_plots(summary: dict[str, Any], path: Path) -> Path:
+def ecdf_plots(summary: dict[str, Any]):
     keys, fig, axes = _columns(summary)
     for ax, key in zip(axes, keys):
         m = summary["methods"][key]
@@ -59,10 +64,11 @@ def ecdf_plots(summary: dict[str, Any], path: Path) -> Path:
         ax.set_title(_title(summary, key) + f"  ECDF p={e['p']:.2g}", fontsize=8)
         ax.set_xlabel("fractional rank")
     axes[0].set_ylabel("ECDF - uniform")
-    return _save(fig, path)
+    fig.tight_layout()
+    return fig
 
 
-def coverage_curves(summary: dict[str, Any], path: Path) -> Path:
+def coverage_curves(summary: dict[str, Any]):
     keys, fig, axes = _columns(summary)
     levels = np.asarray(summary["coverage_levels"])
     for ax, key in zip(axes, keys):
@@ -84,19 +90,20 @@ def coverage_curves(summary: dict[str, Any], path: Path) -> Path:
         ax.set_xlabel("nominal level")
         ax.legend(fontsize=6, loc="lower right")
     axes[0].set_ylabel("empirical coverage")
-    return _save(fig, path)
-
-
-def _save(fig, path: Path) -> Path:
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig
+
+
+SBC_FIGURES = {"sbc_ranks.png": rank_histograms, "sbc_ecdf.png": ecdf_plots, "sbc_coverage.png": coverage_curves}
+"""File name -> the function drawing it from an ``sbc.json`` dict (the report uses the same ones)."""
 
 
 def write_sbc_figures(summary: dict[str, Any], out_dir: str | Path) -> list[Path]:
     """Write the three SBC figures of ``summary`` into ``out_dir``; returns their paths."""
     out = Path(out_dir)
-    return [rank_histograms(summary, out / "sbc_ranks.png"), ecdf_plots(summary, out / "sbc_ecdf.png"),
-            coverage_curves(summary, out / "sbc_coverage.png")]
+    paths = []
+    for name, draw in SBC_FIGURES.items():
+        fig = draw(summary)
+        paths.append(out / name)
+        save_png(fig, paths[-1])
+    return paths

@@ -148,3 +148,15 @@ def test_goal_family_has_an_argmax_quantity():
     rewards = torch.tensor([[0.1, 0.9, 0.2, 0.3], [0.5, 0.1, 0.7, 0.0]], dtype=torch.float64)
     q = sbc_quantities(family, rewards, rewards)
     assert q["argmax"].tolist() == [1.0, 2.0] and "direction" not in q
+
+
+def test_report_of_a_folder_with_results_and_sbc_has_a_calibration_section(tiny, tmp_path):
+    out = tmp_path / "both"
+    assert main(["run", str(tiny), "--out", str(out), "--no-progress"]) == 0
+    assert main(["sbc", str(tiny), "--sims", "2", "--methods", "kdbirl@paper", "--draws", str(L), "--out", str(out),
+                 "--no-progress"]) == 0
+    assert main(["report", str(out / "results.json"), "--out", str(out)]) == 0
+    text = (out / "report.md").read_text()
+    assert "### Calibration (SBC)" in text and "| `kdbirl@paper` | kdbirl-grid | 2 | direction |" in text
+    figures = sorted(p.name for p in (out / "figures").glob("*sbc*.png"))
+    assert figures == ["tiny-sbc_sbc_coverage.png", "tiny-sbc_sbc_ecdf.png", "tiny-sbc_sbc_ranks.png"]
