@@ -158,5 +158,5 @@ def test_report_of_a_folder_with_results_and_sbc_has_a_calibration_section(tiny,
     assert main(["report", str(out / "results.json"), "--out", str(out)]) == 0
     text = (out / "report.md").read_text()
     assert "### Calibration (SBC)" in text and "| `kdbirl@paper` | kdbirl-grid | 2 | direction |" in text
-    figures = sorted(p.name for p in (out / "figures").glob("*sbc*.png"))
+    figures = sorted(p.name for p in (out / "figures").glob("*_sbc_*.png"))
     assert figures == ["tiny-sbc_sbc_coverage.png", "tiny-sbc_sbc_ecdf.png", "tiny-sbc_sbc_ranks.png"]
