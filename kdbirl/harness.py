@@ -197,16 +197,5 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
 
 def load_results(path: str | Path) -> dict[str, Any]:
     """Read a ``results.json`` (or the folder holding one), checking its format."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "results.json"
-    if not path.is_file():
-        raise ValueError(f"results: {str(path)!r} does not exist (run `kdbirl run` first)")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"results: {str(path)!r} is not valid JSON ({exc})") from None
-    if data.get("format_version") != RESULTS_FORMAT_VERSION:
-        raise ValueError(f"results: {str(path)!r} has format_version {data.get('format_version')!r}, "
-                         f"expected {RESULTS_FORMAT_VERSION}")
-    return data
+    return io.load_versioned_json(path, filename="results.json", kind="results", version=RESULTS_FORMAT_VERSION,
+                                  hint="run `kdbirl run` first")

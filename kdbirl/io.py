@@ -125,3 +125,27 @@ def load_tensors(
     if _digest(tensors) != header.get("sha256"):
         raise ValueError(f"path: {str(path)!r} is corrupted (checksum mismatch)")
     return tensors, header["metadata"]
+
+
+def load_versioned_json(path: str | os.PathLike, *, filename: str, kind: str, version: int, hint: str) -> dict:
+    """Read a JSON result file (or ``path/filename`` for a folder) whose ``format_version`` is ``version``.
+
+    Raises:
+        ValueError: naming ``kind``: the file is missing (``hint`` says what writes it),
+            not JSON, or of another format version.
+    """
+    import json
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / filename
+    if not path.is_file():
+        raise ValueError(f"{kind}: {str(path)!r} does not exist ({hint})")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{kind}: {str(path)!r} is not valid JSON ({exc})") from None
+    if not isinstance(data, dict) or data.get("format_version") != version:
+        found = data.get("format_version") if isinstance(data, dict) else None
+        raise ValueError(f"{kind}: {str(path)!r} has format_version {found!r}, expected {version}")
+    return data

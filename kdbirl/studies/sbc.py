@@ -388,19 +388,8 @@ def summarize_method(records: list[dict[str, Any]], num_draws: int, prior_var: d
 
 def load_sbc(path: str | Path) -> dict[str, Any]:
     """Read an ``sbc.json`` (or the folder holding one), checking its format."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "sbc.json"
-    if not path.is_file():
-        raise ValueError(f"sbc: {str(path)!r} does not exist (run `kdbirl sbc` first)")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"sbc: {str(path)!r} is not valid JSON ({exc})") from None
-    if data.get("format_version") != SBC_FORMAT_VERSION:
-        raise ValueError(f"sbc: {str(path)!r} has format_version {data.get('format_version')!r}, "
-                         f"expected {SBC_FORMAT_VERSION}")
-    return data
+    return io.load_versioned_json(path, filename="sbc.json", kind="sbc", version=SBC_FORMAT_VERSION,
+                                  hint="run `kdbirl sbc` first")
 
 
 __all__ = [
