@@ -75,12 +75,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _with_calibration(results: dict, path: Path) -> dict:
-    """Attach ``sbc.json`` from the results' folder (``kdbirl sbc --out`` the same DIR) as ``calibration``."""
+    """Attach ``sbc.json`` from the results' folder (``kdbirl sbc --out`` the same DIR) under the key ``sbc``."""
     from kdbirl.studies.sbc import load_sbc
 
     folder = path if path.is_dir() else path.parent
     if (folder / "sbc.json").is_file():
-        results["calibration"] = load_sbc(folder)
+        results["sbc"] = load_sbc(folder)
     return results
 
 

@@ -325,7 +325,8 @@ def calibration_section():
 
 
 def test_registered_section_renders_only_results_that_hold_its_key(tmp_path, calibration_section):
-    assert [s.name for s in experiment_sections()][-3:] == ["comparison", "test-calibration", "tables"]
+    names = [s.name for s in experiment_sections()]
+    assert names.index("comparison") < names.index("test-calibration") < names.index("tables")
     with_study = nonparametric_results()
     with_study["calibration"] = {"methods": {"kdbirl": {"p_value": 0.25}}}
     without = copy.deepcopy(nonparametric_results())

@@ -16,7 +16,7 @@ fig2          20     Figure 2: the posterior on the parameter grid (a method res
 fig3          30     Figure 3: every method's maps, KD-BIRL scaled (nonparametric family)
 scaling       40     time, EVD, nEVD against the swept value (a sweep of more than one value)
 comparison    50     every method's posterior maps on shared scales; metric and time bars (always)
-calibration   70     SBC table and figures (``calibration``: an ``sbc.json`` attached by ``kdbirl report``)
+calibration   70     SBC table and figures (``sbc``: an ``sbc.json`` attached by ``kdbirl report``)
 (studies)     70     a study's own results (its key in the results: :mod:`kdbirl.report.studies`)
 tables        90     metrics and timings, mean ± sample std over seeds, per sweep value (always)
 ============  =====  ==========================================================================

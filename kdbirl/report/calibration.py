@@ -1,7 +1,7 @@
 """The calibration section: simulation-based calibration of every method (``kdbirl sbc``).
 
 Applies to an experiment whose results carry an ``sbc.json`` under the key
-``calibration`` (``kdbirl report DIR`` attaches ``DIR/sbc.json`` when the folder
+``sbc`` (``kdbirl report DIR`` attaches ``DIR/sbc.json`` when the folder
 has one, so ``kdbirl run CONFIG --out DIR`` and ``kdbirl sbc CONFIG --out DIR``
 report together). Renders a table per method (the headline quantity's
 chi-square and ECDF p-values, coverage of the 50 % and 90 % central
@@ -42,14 +42,14 @@ class CalibrationSection(StudySection):
     """SBC ranks, coverage and contraction per method (METHODS.md section 10)."""
 
     name = "calibration"
-    key = "calibration"
+    key = "sbc"
     order = 70
 
     def check(self, exp: Experiment) -> None:
         summary = self.study(exp)
-        require(summary, "calibration", ["num_draws", "methods", "coverage_levels"])
+        require(summary, "sbc", ["num_draws", "methods", "coverage_levels"])
         for key, m in summary["methods"].items():
-            require(m, f"calibration.methods.{key}", ["method", "sims", "headline", "quantities", "seconds_per_sim"])
+            require(m, f"sbc.methods.{key}", ["method", "sims", "headline", "quantities", "seconds_per_sim"])
 
     def render(self, exp: Experiment, ctx: ReportContext) -> list[str]:
         from kdbirl.studies.sbc_figures import SBC_FIGURES
