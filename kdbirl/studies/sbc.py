@@ -331,15 +331,20 @@ def prior_variances(family: RewardFamily) -> dict[str, float]:
 
 
 HEADLINE_ORDER = ("direction", "argmax")
-"""The quantity a method's table row shows first, when it has it (else the first parameter, else reward[0])."""
+"""The quantity a method's table row shows first, when it has it (else the first parameter, else the
+state reward with the largest prior variance)."""
 
 
-def headline_quantity(quantities: Iterable[str]) -> str:
+def headline_quantity(quantities: Iterable[str], prior_var: dict[str, float] | None = None) -> str:
     names = list(quantities)
     for q in HEADLINE_ORDER:
         if q in names:
             return q
-    return next((q for q in names if q.startswith("theta")), names[0])
+    first = next((q for q in names if q.startswith("theta")), None)
+    if first is not None:
+        return first
+    var = prior_var or {}
+    return max(names, key=lambda q: var.get(q, 0.0))
 
 
 def summarize_method(records: list[dict[str, Any]], num_draws: int, prior_var: dict[str, float]) -> dict[str, Any]:
@@ -380,7 +385,7 @@ def summarize_method(records: list[dict[str, Any]], num_draws: int, prior_var: d
         "seconds_per_sim": float(np.mean([r["seconds"] for r in records])),
         "effective_draws_min": float(min(r["draws"]["effective"] for r in records)),
         "draws_source": records[0]["draws"]["source"],
-        "headline": headline_quantity(names),
+        "headline": headline_quantity(names, prior_var),
         "reward_chi_square_p_min": min(quantities[n]["chi_square"]["p"] for n in rewards) if rewards else None,
         "quantities": quantities,
     }
