@@ -34,7 +34,8 @@ from kdbirl.rewards import RewardFamily, make_reward_family
 RESULTS_FORMAT_VERSION = 1
 
 
-def _versions() -> dict[str, str]:
+def package_versions() -> dict[str, str]:
+    """Versions of python and the packages behind a result file."""
     out = {"python": platform.python_version()}
     for pkg in ("kdbirl", "torch", "pyro-ppl", "gymnasium", "numpy", "pydantic"):
         try:
@@ -149,8 +150,7 @@ def run_inputs(cfg: ExperimentConfig, seed: int) -> RunInputs:
         if reward is None:
             heldout = environment.expert_demonstrations(policy, d.expert_pairs, seed=seed + 1_000_003)
     else:
-        policy = agent_policy(model, reward, d.agent, d.alpha)
-        expert = environment.expert_demonstrations(policy, d.expert_pairs, seed=seed)
+        expert = _simulated_expert(cfg, environment, model, reward, seed)
     return RunInputs(environment, model, family, reward, true_params, environment.horizon, expert, heldout,
                      time.perf_counter() - t0)
 
@@ -179,6 +179,38 @@ def _scalars(d: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def environment(cfg: ExperimentConfig) -> tuple[TabularMDP, RewardFamily]:
+    """The tabular model and the reward family (with its prior box) of a config's environment."""
+    model = make_env(cfg.env.name, cfg.env.settings()).model()
+    return model, reward_family(cfg, model)
+
+
+def _problem(cfg: ExperimentConfig, model: TabularMDP, family: RewardFamily, expert: Demonstrations,
+             horizon: int) -> Problem:
+    """The :class:`Problem` every method of ``cfg`` sees for ``expert``."""
+    d = cfg.demos
+    return Problem(model, family, expert, horizon, d.agent, d.alpha,
+                   *(None if v == "auto" else v for v in (d.training_pairs, d.training_rewards)))
+
+
+def _simulated_expert(cfg: ExperimentConfig, env: Environment, model: TabularMDP, reward: torch.Tensor,
+                      seed: int) -> Demonstrations:
+    """``demos.expert_pairs`` pairs of the ``demos.agent`` for ``reward [S]``, as every run draws them."""
+    d = cfg.demos
+    return env.expert_demonstrations(agent_policy(model, reward, d.agent, d.alpha), d.expert_pairs, seed=seed)
+
+
+def make_problem(cfg: ExperimentConfig, model: TabularMDP, family: RewardFamily, reward: torch.Tensor,
+                 seed: int) -> tuple[Problem, float]:
+    """The expert's data for ``reward [S]`` under ``cfg`` (agent, horizon, pairs) exactly as
+    :func:`run_inputs` simulates it, as every method sees it; also the seconds it took.
+    (Simulation-based calibration draws its truths and data through this.)"""
+    env = make_env(cfg.env.name, cfg.env.settings())
+    t0 = time.perf_counter()
+    expert = _simulated_expert(cfg, env, model, reward, seed)
+    return _problem(cfg, model, family, expert, env.horizon), time.perf_counter() - t0
+
+
 def fit_methods(cfg: ExperimentConfig, problem: Problem, seed: int, *,
                 show_progress: bool = True) -> tuple[dict[str, Posterior], dict[str, float]]:
     """Every method of ``cfg`` on ``problem``: ``(posteriors, wall seconds)`` per methods key."""
@@ -197,8 +229,7 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
     inputs = run_inputs(cfg, seed)
     model, family, reward, true_params = inputs.model, inputs.family, inputs.reward, inputs.true_params
     horizon, expert, expert_s = inputs.horizon, inputs.expert, inputs.expert_s
-    problem = Problem(model, family, expert, horizon, cfg.demos.agent, cfg.demos.alpha,
-                      *(None if v == "auto" else v for v in (cfg.demos.training_pairs, cfg.demos.training_rewards)))
+    problem = _problem(cfg, model, family, expert, horizon)
     posteriors, totals = fit_methods(cfg, problem, seed, show_progress=show_progress)
     if reward is None:  # no true reward: the behaviour evaluation
         from kdbirl.behaviour import behaviour_entry
@@ -292,7 +323,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
         "format_version": RESULTS_FORMAT_VERSION,
         "config": cfg.model_dump(mode="json"),
         "config_hash": digest,
-        "versions": _versions(),
+        "versions": package_versions(),
         "env": {"name": cfg.env.name, "state_coords": first["state_coords"], "size": getattr(cfg.env, "size", None)},
         "runs": entries,
     }
@@ -303,16 +334,5 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
 
 def load_results(path: str | Path) -> dict[str, Any]:
     """Read a ``results.json`` (or the folder holding one), checking its format."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "results.json"
-    if not path.is_file():
-        raise ValueError(f"results: {str(path)!r} does not exist (run `kdbirl run` first)")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"results: {str(path)!r} is not valid JSON ({exc})") from None
-    if data.get("format_version") != RESULTS_FORMAT_VERSION:
-        raise ValueError(f"results: {str(path)!r} has format_version {data.get('format_version')!r}, "
-                         f"expected {RESULTS_FORMAT_VERSION}")
-    return data
+    return io.load_versioned_json(path, filename="results.json", kind="results", version=RESULTS_FORMAT_VERSION,
+                                  hint="run `kdbirl run` first")

@@ -47,6 +47,7 @@ from kdbirl.methods import Method, MethodSettings, Problem
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import RewardFamily
 from kdbirl.samplers import sample_chees, sample_smc
+from kdbirl.likelihood.tempering import Tempering, calibrate_tempering
 
 Bandwidth = Union[pydantic.PositiveFloat, Literal["silverman", "scott"]]
 
@@ -205,6 +206,16 @@ class KDBIRLSettings(MethodSettings):
     svi_particles: pydantic.PositiveInt = 8
     grid_resolution: int = pydantic.Field(101, ge=2)
     memory_budget_mb: pydantic.PositiveInt = 512
+    calibration: Literal["tempering", "none"] = "tempering"
+    """``tempering`` (default): the likelihood is raised to a power ``tau``
+    chosen by simulation on the prior so that credible regions have their
+    nominal coverage (:mod:`kdbirl.likelihood.tempering`; the plain CKDE posterior is far
+    too narrow, ``docs/calibration.md``). ``none``: the paper's plain CKDE
+    posterior (``tau = 1``)."""
+    calibration_sims: int = pydantic.Field(200, ge=10)
+    """Simulated expert data sets behind ``tau``."""
+    calibration_points: int = pydantic.Field(4096, ge=16)
+    """Prior draws on which the simulated tempered posteriors are estimated."""
 
     @pydantic.model_validator(mode="after")
     def _chees_needs_two_chains(self) -> KDBIRLSettings:
@@ -254,6 +265,8 @@ class KDBIRL:
         self.training_rewards = self.sizing.training_rewards if training_rewards is None else training_rewards
         self.training_pairs = self.sizing.training_pairs if training_pairs is None else training_pairs
         self.likelihood: CKDELikelihood | None = None
+        self.tempering: Tempering | None = None
+        """The calibrated power of the likelihood (``None``: not calibrated, ``tau = 1``)."""
         self._check_start()
 
     def _sizing_rule(self) -> TrainingSetSize:
@@ -283,8 +296,14 @@ class KDBIRL:
         s = self.settings.reward_bandwidth
         return s if s is not None else family_default(self.family, "reward_bandwidth")
 
-    def fit_likelihood(self, *, seed: int = 0, show_progress: bool = True) -> CKDELikelihood:
-        """Generate the training set and fit the CKDE (no expert data needed)."""
+    def fit_likelihood(self, *, seed: int = 0, show_progress: bool = True,
+                       expert_pairs: int | None = None) -> CKDELikelihood:
+        """Generate the training set and fit the CKDE (no expert data needed).
+
+        With ``calibration: tempering`` and ``expert_pairs`` (``n``) given, also
+        choose the likelihood's power for expert sets of that size
+        (:meth:`calibrate`); :meth:`fit` does it for its expert's ``n``.
+        """
         s = self.settings
         ts = training_set(self.model, self.family, self.training_rewards, self.training_pairs,
                           horizon=self.horizon, agent=self.agent, alpha=self.alpha, seed=seed,
@@ -294,7 +313,38 @@ class KDBIRL:
             reward_metric=s.reward_metric or self.family.reward_metric,
             memory_budget_bytes=s.memory_budget_mb * 2**20,
         )
+        self.tempering = None
+        if expert_pairs is not None:
+            self.calibrate(expert_pairs, seed=seed)
         return self.likelihood
+
+    def calibrate(self, expert_pairs: int, *, seed: int = 0) -> Tempering | None:
+        """Choose (and keep) the likelihood's power for expert sets of ``expert_pairs`` pairs.
+
+        Simulates ``calibration_sims`` expert data sets from the prior on the
+        fitted likelihood (:func:`kdbirl.likelihood.tempering.calibrate_tempering`); the
+        training set is reused. The result is cached in ``likelihood.tempering[n]``,
+        which :meth:`CKDELikelihood.save` keeps, so a saved likelihood needs no
+        new simulation for an ``n`` it has seen. ``None`` with ``calibration: none``.
+        """
+        s = self.settings
+        if s.calibration == "none":
+            self.tempering = None
+            return None
+        if self.likelihood is None:
+            raise ValueError("likelihood: not fitted yet, call fit_likelihood() first")
+        self.tempering = calibrate_tempering(
+            self.likelihood, self.model, self.family, expert_pairs=expert_pairs, horizon=self.horizon,
+            encoding=s.encoding, agent=self.agent, alpha=self.alpha, prior=s.prior, prior_scale=s.prior_scale,
+            simulations=s.calibration_sims, design_points=s.calibration_points, seed=seed,
+        )
+        self.likelihood.tempering[expert_pairs] = self.tempering  # saved and loaded with the likelihood
+        return self.tempering
+
+    @property
+    def tau(self) -> float:
+        """The power the likelihood is raised to (1 without calibration)."""
+        return 1.0 if self.tempering is None else self.tempering.tau
 
     def fit(self, expert: Demonstrations, *, seed: int = 0, show_progress: bool = True) -> Posterior:
         """Fit the likelihood (if not yet) and infer the posterior for ``expert``.
@@ -304,10 +354,20 @@ class KDBIRL:
         s = self.settings
         expert.validate_for(self.model.n_states, self.model.n_actions)
         t0 = time.perf_counter()
-        lik = self.likelihood or self.fit_likelihood(seed=seed, show_progress=show_progress)
+        n = len(expert)
+        if self.likelihood is None:
+            self.fit_likelihood(seed=seed, show_progress=show_progress)
+        lik = self.likelihood
         t_data = time.perf_counter() - t0
+        if s.calibration == "none":
+            self.tempering = None
+        elif n in lik.tempering:  # calibrated before for this n (also when loaded from a file)
+            self.tempering = lik.tempering[n]
+        else:
+            self.calibrate(n, seed=seed)
         lik.set_expert(encode_pairs(self.model, expert.states, expert.actions, s.encoding))
         t_fit = time.perf_counter() - t0 - t_data
+        tau = self.tau
 
         metric = s.reward_metric or self.family.reward_metric
 
@@ -315,6 +375,8 @@ class KDBIRL:
             # no mass where the reward distance is undefined (the zero vector under the
             # cosine): the clamped cosine there scores every training reward alike
             ll = lik(None, theta)
+            if tau != 1.0:
+                ll = tau * ll
             defined = self.family.distance_defined(theta.detach(), metric)
             return ll if bool(defined.all()) else torch.where(defined, ll, torch.full_like(ll, -math.inf))
 
@@ -322,7 +384,10 @@ class KDBIRL:
         theta, weights, num_chains, diagnostics, extras = self._infer(log_likelihood, seed, show_progress)
         t_sample = time.perf_counter() - t1
         diagnostics.update(training_rewards=self.training_rewards, training_pairs=self.training_pairs,
-                           state_bandwidth=lik.state_bandwidth, reward_bandwidth=lik.reward_bandwidth)
+                           state_bandwidth=lik.state_bandwidth, reward_bandwidth=lik.reward_bandwidth,
+                           calibration=s.calibration, tau=tau)
+        if self.tempering is not None:
+            diagnostics.update({f"tempering_{k}": v for k, v in self.tempering.to_dict().items() if k != "tau"})
         return Posterior(
             method=f"kdbirl-{s.inference}", param_samples=theta, **self._reward_samples(theta), weights=weights, num_chains=num_chains, diagnostics=diagnostics,
             timings={"data": t_data, "fit": t_fit, "sample": t_sample}, extras=extras,

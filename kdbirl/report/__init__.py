@@ -17,6 +17,7 @@ fig3          30     Figure 3: every method's maps, KD-BIRL scaled (nonparametri
 scaling       40     time, EVD, nEVD against the swept value (a sweep of more than one value)
 crossover     45     KD-BIRL vs BIRL time split and nEVD against S (an ``env.size`` sweep with both)
 comparison    50     every method's posterior maps on shared scales; metric and time bars (always)
+calibration   70     SBC table and figures (``sbc``: an ``sbc.json`` attached by ``kdbirl report``)
 (studies)     70     a study's own results (its key in the results: :mod:`kdbirl.report.studies`)
 tables        90     metrics and timings, mean ± sample std over seeds, per sweep value (always)
 ============  =====  ==========================================================================
@@ -64,7 +65,7 @@ from typing import Any
 
 from kdbirl.io import atomic_write_text
 from kdbirl.report import (  # noqa: F401 (register)
-    comparison, crossover, grid_posterior, reward_maps, scaling, summary, tables,
+    calibration, comparison, crossover, grid_posterior, reward_maps, scaling, summary, tables,
 )
 from kdbirl.report.numbers import Spread, mean_pm_std, median_iqr
 from kdbirl.report.registry import (
