@@ -18,11 +18,11 @@ from typing import Literal
 
 import torch
 from torch import Tensor
-from tqdm.auto import tqdm
 
 from kdbirl import io
 from kdbirl._validate import check_float, check_int, check_seed
 from kdbirl.envs.mdp import TabularMDP
+from kdbirl.executors import Executor, SerialExecutor, Task, raise_failures
 from kdbirl.planning import boltzmann_policy, greedy_policy, value_iteration
 from kdbirl.rewards import RewardFamily, check_reward
 
@@ -275,6 +275,25 @@ def expert_demonstrations(
     return trajs.to_pairs().subset(slice(0, n_pairs))
 
 
+@dataclass(frozen=True)
+class _TrainingChunk:
+    """One chunk's pairs (trajectory ids and owners local to the chunk)."""
+
+    pairs: Demonstrations
+    owner: Tensor
+    """``[n]`` long, the reward (within the chunk) behind each pair."""
+
+
+def _training_chunk(model: TabularMDP, rewards: Tensor, agent: Agent, alpha: float, n_traj: int, horizon: int,
+                    per_reward: int, seed: int) -> _TrainingChunk:
+    """Solve ``rewards [k, S]`` and keep the first ``per_reward`` pairs of each (an executor task)."""
+    trajs, owner = rollout(model, agent_policy(model, rewards, agent, alpha), n_traj, horizon, seed=seed)
+    pairs = trajs.to_pairs()
+    pair_owner = owner.repeat_interleave(horizon)
+    keep = torch.arange(len(pairs)) - pair_owner * n_traj * horizon < per_reward  # in trajectory order
+    return _TrainingChunk(pairs.subset(keep), pair_owner[keep])
+
+
 def training_set(
     model: TabularMDP,
     family: RewardFamily,
@@ -287,35 +306,38 @@ def training_set(
     seed: int | torch.Generator = 0,
     chunk_size: int = 256,
     show_progress: bool = True,
+    executor: Executor | None = None,
 ) -> TrainingSet:
-    """Draw ``K = n_rewards`` parameters from the prior, solve them in batches,
+    """Draw ``K = n_rewards`` parameters from the prior, solve them in chunks,
     roll out, and keep ``m = n_pairs`` pairs in all (``ceil(m / K)`` per reward,
     the surplus trimmed from the last rewards' trajectories' ends).
+
+    Seeding: ``seed`` draws the ``K`` parameters, then one rollout seed per
+    chunk of ``chunk_size`` rewards; each chunk is rolled out from its own
+    seed. The chunks are independent tasks of ``executor`` (default: serial,
+    here), so the set is bit-identical on every executor for the same
+    ``seed`` and ``chunk_size``. (Before the executors, one generator ran
+    through all chunks in turn; sets drawn then differ from today's.)
     """
     K = check_int("n_rewards", n_rewards, minimum=1)
     m = check_int("n_pairs", n_pairs, minimum=1)
     horizon = check_int("horizon", horizon, minimum=1)
+    chunk_size = check_int("chunk_size", chunk_size, minimum=1)
     gen = _generator(seed)
     params = family.sample_prior(K, generator=gen)
     rewards = family.rewards(params)
     per_reward = math.ceil(m / K)
     n_traj = math.ceil(per_reward / horizon)
-    parts, owners = [], []
-    for start in tqdm(range(0, K, chunk_size), desc="training set", unit="chunk", disable=not show_progress):
-        R = rewards[start : start + chunk_size]
-        pol = agent_policy(model, R, agent, alpha)
-        trajs, owner = rollout(model, pol, n_traj, horizon, seed=gen)
-        pairs = trajs.to_pairs()
-        # keep the first `per_reward` pairs of each reward, in trajectory order
-        pair_owner = owner.repeat_interleave(horizon)
-        rank = torch.arange(len(pairs)) - (pair_owner * n_traj * horizon)
-        keep = rank < per_reward
-        ids = pairs.trajectory_ids + start * n_traj
-        parts.append(Demonstrations(pairs.states, pairs.actions, pairs.next_states,
-                                    pairs.next_actions, ids).subset(keep))
-        owners.append(pair_owner[keep] + start)
-    pairs = _concat(parts)
-    owner = torch.cat(owners)
+    starts = range(0, K, chunk_size)
+    chunk_seeds = torch.randint(0, 2**62, (len(starts),), generator=gen).tolist()
+    tasks = [Task(f"chunk-{i}", _training_chunk,
+                  (model, rewards[start : start + chunk_size], agent, alpha, n_traj, horizon, per_reward, chunk_seeds[i]))
+             for i, start in enumerate(starts)]
+    chunks = raise_failures((executor or SerialExecutor()).run(tasks, show_progress=show_progress,
+                                                               desc="training set", unit="chunk"))
+    pairs = _concat([Demonstrations(c.pairs.states, c.pairs.actions, c.pairs.next_states, c.pairs.next_actions,
+                                    c.pairs.trajectory_ids + start * n_traj) for c, start in zip(chunks, starts)])
+    owner = torch.cat([c.owner + start for c, start in zip(chunks, starts)])
     if len(pairs) > m:  # drop the surplus evenly from the end of the rewards' blocks
         excess = len(pairs) - m
         rank = torch.arange(len(pairs)) % per_reward

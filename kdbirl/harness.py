@@ -19,12 +19,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tqdm.auto import tqdm
 
 from kdbirl import io, metrics
 from kdbirl.config import ExperimentConfig
 from kdbirl.demos import expert_demonstrations
 from kdbirl.envs import gridworld_model
+from kdbirl.executors import Executor, SerialExecutor, Task, TaskOutcome, raise_failures
 from kdbirl.methods import Problem, get_method
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import make_reward_family
@@ -137,33 +137,66 @@ def _plan(cfg: ExperimentConfig) -> list[tuple[str, ExperimentConfig, Any, int]]
     return plan
 
 
-def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress: bool | None = None) -> Path:
+def run_task(cfg: ExperimentConfig, seed: int, sweep: dict[str, Any] | None, show_progress: bool) -> dict[str, Any]:
+    """One planned run as an executor task (module level, so workers can import it)."""
+    entry = run_one(cfg, seed, show_progress=show_progress)
+    if sweep is not None:
+        entry["sweep"] = sweep
+    return entry
+
+
+def _saved_run(path: Path, digest: str) -> dict[str, Any] | None:
+    """The run stored at ``path`` if it was written for this config hash."""
+    if path.is_file():
+        try:
+            saved = json.loads(path.read_text())
+            if saved.get("config_hash") == digest:
+                return saved["run"]
+        except (json.JSONDecodeError, KeyError):
+            pass  # rewritten when the run is redone
+    return None
+
+
+def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress: bool | None = None,
+                   executor: Executor | None = None) -> Path:
     """Run every (sweep value, seed) of ``cfg`` and write ``out_dir/results.json``.
+
+    Each run is one task of ``executor`` (default: serial, in this process).
+    Finished runs are saved as they end; runs already saved are skipped.
 
     Returns:
         The path of ``results.json``.
+
+    Raises:
+        TaskFailures: some runs failed (each with its run id and error); the
+            others are saved and ``results.json`` is not written, so a rerun
+            redoes only the failed runs.
     """
     out = Path(out_dir)
     progress = cfg.show_progress if show_progress is None else show_progress
+    executor = executor or SerialExecutor()
     digest = config_hash(cfg)
     runs_dir = out / "runs"
-    entries = []
+    done: dict[str, dict[str, Any]] = {}
+    tasks = []
     plan = _plan(cfg)
-    for rid, c, value, seed in tqdm(plan, desc=f"{cfg.name}", unit="run", disable=not progress):
-        path = runs_dir / f"{rid}.json"
-        if path.is_file():
-            try:
-                saved = json.loads(path.read_text())
-                if saved.get("config_hash") == digest:
-                    entries.append(saved["run"])
-                    continue
-            except (json.JSONDecodeError, KeyError):
-                pass  # rewritten below
-        entry = run_one(c, seed, show_progress=progress)
-        if value is not None:
-            entry["sweep"] = {"key": cfg.sweep.key, "value": value}  # type: ignore[union-attr]
-        io.atomic_write_text(path, json.dumps({"config_hash": digest, "run": entry}))
-        entries.append(entry)
+    for rid, c, value, seed in plan:
+        saved = _saved_run(runs_dir / f"{rid}.json", digest)
+        if saved is not None:
+            done[rid] = saved
+            continue
+        sweep = None if value is None else {"key": cfg.sweep.key, "value": value}  # type: ignore[union-attr]
+        # one bar over all runs: a run's own bars only when runs go one by one here
+        tasks.append(Task(rid, run_task, (c, seed, sweep, progress and isinstance(executor, SerialExecutor))))
+
+    def save(outcome: TaskOutcome) -> None:
+        if outcome.ok:
+            io.atomic_write_text(runs_dir / f"{outcome.task_id}.json",
+                                 json.dumps({"config_hash": digest, "run": outcome.value}))
+            done[outcome.task_id] = outcome.value
+
+    raise_failures(executor.run(tasks, on_done=save, show_progress=progress, desc=cfg.name, unit="run"))
+    entries = [done[rid] for rid, *_ in plan]
     first = entries[0]
     results = {
         "format_version": RESULTS_FORMAT_VERSION,

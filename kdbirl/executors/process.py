@@ -1,0 +1,90 @@
+"""A local process pool (standard library ``concurrent.futures``).
+
+Workers are started with the ``spawn`` method, so each begins with a clean
+torch / MKL state (a forked child inherits the parent's thread pools and
+locks), and each calls :func:`~kdbirl.executors.base.worker_setup` (one torch
+thread) once. Workers ignore SIGINT: Ctrl-C reaches the calling process,
+which stops the workers itself, so a worker is never killed half-way through
+handing back a result.
+
+A worker that dies (killed, out of memory, a crash in native code) breaks a
+``ProcessPoolExecutor`` and every task then in flight fails with it. Those
+tasks are run again one at a time in a fresh pool; the one that breaks a
+pool while running alone is reported as failed, and the others finish.
+"""
+from __future__ import annotations
+
+import multiprocessing
+import signal
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+
+from kdbirl.executors.base import Task, TaskOutcome, WindowedExecutor, available_cores, call_task, worker_setup
+
+
+def _init_worker() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    worker_setup()
+
+
+class ProcessExecutor(WindowedExecutor):
+    """``workers`` spawned processes on this machine (default: one per core)."""
+
+    name = "process"
+
+    def __init__(self, workers: int | None = None) -> None:
+        super().__init__(available_cores() if workers is None else workers)
+        self._pool: ProcessPoolExecutor | None = None
+        self._suspects: set[str] = set()
+        """Tasks that were in flight when a worker died; run one at a time until cleared."""
+
+    def _get_pool(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_init_worker)
+        return self._pool
+
+    def _window(self) -> int:
+        return 1 if self._suspects else self.workers
+
+    def _submit(self, task: Task) -> Future:
+        return self._get_pool().submit(call_task, task)
+
+    def _wait(self, handles: list[Future]) -> list[Future]:
+        return list(wait(handles, return_when=FIRST_COMPLETED).done)
+
+    def _outcome(self, handle: Future, task: Task, *, alone: bool) -> TaskOutcome | None:
+        try:
+            outcome = handle.result()
+        except BrokenProcessPool:
+            if self._pool is not None and getattr(self._pool, "_broken", False):
+                self._discard_pool(kill=True)
+            if not (alone and task.task_id in self._suspects):
+                self._suspects.add(task.task_id)
+                return None
+            outcome = TaskOutcome(task.task_id, error="WorkerDied: the worker process running this task exited "
+                                                      "unexpectedly (killed, out of memory or crashed)")
+        except Exception as exc:  # noqa: BLE001 - e.g. arguments or a result that cannot be pickled
+            outcome = TaskOutcome(task.task_id, error=f"{type(exc).__name__}: {exc}")
+        self._suspects.discard(task.task_id)
+        return outcome
+
+    def _abort(self, handles: list[Future]) -> None:
+        for f in handles:
+            f.cancel()
+        self._discard_pool(kill=True)
+
+    def _discard_pool(self, *, kill: bool) -> None:
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        if kill:
+            # Python 3.11's pool has no public terminate (3.14 adds terminate_workers); its
+            # process table is the only handle on the workers.
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                if proc.is_alive():
+                    proc.terminate()
+        pool.shutdown(wait=not kill, cancel_futures=True)
+
+    def close(self) -> None:
+        self._discard_pool(kill=False)

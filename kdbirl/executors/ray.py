@@ -1,0 +1,110 @@
+"""Tasks on Ray: a local instance, or a running cluster (``address="auto"``).
+
+Ray is the optional extra ``kdbirl[ray]``. Each task is one Ray task with
+``num_cpus=1`` and no automatic retries (a failure is reported, and the
+caller's rerun redoes it). Every Ray worker process runs
+:func:`~kdbirl.executors.base.worker_setup` once at start through the job's
+``worker_process_setup_hook``. Tasks and results travel through Ray's object
+store; the workers must be able to import ``kdbirl`` (on a cluster: install
+the package on every node).
+"""
+from __future__ import annotations
+
+import re
+import socket
+from typing import Any
+
+from kdbirl.executors.base import Task, TaskOutcome, WindowedExecutor, available_cores, call_task
+
+RUNTIME_ENV = {"worker_process_setup_hook": "kdbirl.executors.base.worker_setup"}
+"""Pass this to your own ``ray.init(runtime_env=...)`` to get the same worker setup."""
+
+_ADDRESS = re.compile(r"^(ray://)?(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>\d{1,5})$")
+_PROBE_TIMEOUT_S = 5.0
+
+
+def import_ray() -> Any:
+    """The ``ray`` module, or one ``ValueError`` naming the extra."""
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("executor: got 'ray', expected the optional Ray extra (install kdbirl[ray])") from None
+    return ray
+
+
+def check_ray_address(address: str | None) -> str | None:
+    """Validate ``address``: ``None`` (start a local instance), ``auto`` or ``[ray://]HOST:PORT``.
+
+    A ``HOST:PORT`` is probed with one TCP connection, because ``ray.init``
+    waits minutes on an address where nothing listens.
+    """
+    if address is None or address == "auto":
+        return address
+    match = _ADDRESS.match(str(address))
+    expected = "'auto' or HOST:PORT of a running Ray head (ray start --head)"
+    if match is None:
+        raise ValueError(f"ray_address: got {address!r}, expected {expected}")
+    host, port = match["host"].strip("[]"), int(match["port"])
+    try:
+        socket.create_connection((host, port), timeout=_PROBE_TIMEOUT_S).close()
+    except OSError as exc:
+        raise ValueError(f"ray_address: got {address!r}, expected {expected} (cannot connect: {exc})") from None
+    return address
+
+
+class RayExecutor(WindowedExecutor):
+    """Tasks on Ray, at most ``workers`` in flight.
+
+    Args:
+        workers: local instance: its CPUs (default: this machine's cores);
+            a cluster: tasks in flight at once (default: the cluster's CPUs).
+        address: ``None`` starts a local instance (shut down by :meth:`close`);
+            ``"auto"`` joins the cluster that ``ray start --head`` started on
+            this machine; ``HOST:PORT`` or ``ray://HOST:PORT`` joins another.
+            If Ray is already initialised in this process, that instance is
+            used as it is and left running.
+    """
+
+    name = "ray"
+
+    def __init__(self, workers: int | None = None, address: str | None = None) -> None:
+        ray = import_ray()
+        super().__init__(1 if workers is None else workers)  # validates; the real default needs Ray up
+        address = check_ray_address(address)
+        self._ray, self._owned = ray, False
+        if not ray.is_initialized():
+            kwargs: dict[str, Any] = {"runtime_env": RUNTIME_ENV, "log_to_driver": False}
+            if address is None:
+                kwargs.update(num_cpus=available_cores() if workers is None else workers, include_dashboard=False)
+            try:
+                ray.init(address=address, **kwargs)
+            except ConnectionError as exc:  # "auto" with no cluster running
+                first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                raise ValueError(f"ray_address: got {address!r}, expected a running Ray cluster ({first})") from None
+            self._owned = True
+        if workers is None:
+            self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        self._remote = ray.remote(num_cpus=1, max_retries=0)(call_task)
+
+    def _submit(self, task: Task) -> Any:
+        return self._remote.remote(task)
+
+    def _wait(self, handles: list[Any]) -> list[Any]:
+        ready, _ = self._ray.wait(handles, num_returns=1)
+        return ready
+
+    def _outcome(self, handle: Any, task: Task, *, alone: bool) -> TaskOutcome | None:
+        try:
+            return self._ray.get(handle)
+        except self._ray.exceptions.RayError as exc:  # the worker died, or the task could not run
+            first = next((line for line in str(exc).splitlines() if line.strip()), "")
+            return TaskOutcome(task.task_id, error=f"{type(exc).__name__}: {first}")
+
+    def _abort(self, handles: list[Any]) -> None:
+        for ref in handles:
+            self._ray.cancel(ref, force=True)
+
+    def close(self) -> None:
+        if self._owned and self._ray.is_initialized():
+            self._ray.shutdown()
+        self._owned = False
