@@ -226,3 +226,23 @@ def load_results(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"results: {str(path)!r} has format_version {data.get('format_version')!r}, "
                          f"expected {RESULTS_FORMAT_VERSION}")
     return data
+
+
+HOST_FIELDS = ("versions",)
+"""Top-level ``results.json`` fields that describe the machine, not the experiment."""
+
+
+def comparable_results(data: Any) -> Any:
+    """``results.json`` (or a part of it) without timings and host fields.
+
+    Equal configs and seeds give equal comparable results on every executor;
+    only wall times (keys ending in ``_s`` or naming seconds, such as
+    ``runtime_s``, ``expert_data_s``, ``steps_per_second``) and the host's
+    package versions may differ.
+    """
+    if isinstance(data, dict):
+        return {k: comparable_results(v) for k, v in data.items()
+                if not (k.endswith("_s") or "second" in k or k in HOST_FIELDS)}
+    if isinstance(data, list):
+        return [comparable_results(v) for v in data]
+    return data

@@ -1,7 +1,7 @@
 """The tabular MDP every planner, agent and metric works on."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import torch
 from torch import Tensor
@@ -48,6 +48,11 @@ class TabularMDP:
                 raise ValueError(f"{name}: got leading size {t.shape[0]}, expected S = {S}")
         if abs(float(self.start_distribution.sum()) - 1.0) > 1e-8:
             raise ValueError("start_distribution: must sum to one")
+
+    def __getstate__(self) -> dict:
+        """Pickle the fields only: planners cache closures on the model (not picklable),
+        and a model sent to a worker (``kdbirl/executors``) rebuilds them there."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
     @property
     def n_states(self) -> int:

@@ -16,14 +16,20 @@ from __future__ import annotations
 
 import multiprocessing
 import signal
+import threading
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+
+from tqdm.auto import tqdm
 
 from kdbirl.executors.base import Task, TaskOutcome, WindowedExecutor, available_cores, call_task, worker_setup
 
 
 def _init_worker() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # tqdm's default lock is a multiprocessing semaphore; one made in a worker that is later
+    # terminated is never unlinked, and the resource tracker warns about it at exit
+    tqdm.set_lock(threading.RLock())
     worker_setup()
 
 
@@ -81,10 +87,14 @@ class ProcessExecutor(WindowedExecutor):
         if kill:
             # Python 3.11's pool has no public terminate (3.14 adds terminate_workers); its
             # process table is the only handle on the workers.
-            for proc in list(getattr(pool, "_processes", {}).values()):
+            procs = list((getattr(pool, "_processes", None) or {}).values())
+            for proc in procs:
                 if proc.is_alive():
                     proc.terminate()
-        pool.shutdown(wait=not kill, cancel_futures=True)
+            for proc in procs:
+                proc.join(timeout=5)
+        # waiting lets the pool's manager thread see the dead workers and release its queues
+        pool.shutdown(wait=True, cancel_futures=True)
 
     def close(self) -> None:
         self._discard_pool(kill=False)

@@ -5,13 +5,16 @@ Ray is the optional extra ``kdbirl[ray]``. Each task is one Ray task with
 caller's rerun redoes it). Every Ray worker process runs
 :func:`~kdbirl.executors.base.worker_setup` once at start through the job's
 ``worker_process_setup_hook``. Tasks and results travel through Ray's object
-store; the workers must be able to import ``kdbirl`` (on a cluster: install
-the package on every node).
+store; the workers must be able to import ``kdbirl`` and the task functions
+(a local instance gets this process's ``sys.path``; on a cluster, install the
+package on every node).
 """
 from __future__ import annotations
 
+import os
 import re
 import socket
+import sys
 from typing import Any
 
 from kdbirl.executors.base import Task, TaskOutcome, WindowedExecutor, available_cores, call_task
@@ -21,6 +24,7 @@ RUNTIME_ENV = {"worker_process_setup_hook": "kdbirl.executors.base.worker_setup"
 
 _ADDRESS = re.compile(r"^(ray://)?(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>\d{1,5})$")
 _PROBE_TIMEOUT_S = 5.0
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
 def import_ray() -> Any:
@@ -73,9 +77,11 @@ class RayExecutor(WindowedExecutor):
         address = check_ray_address(address)
         self._ray, self._owned = ray, False
         if not ray.is_initialized():
-            kwargs: dict[str, Any] = {"runtime_env": RUNTIME_ENV, "log_to_driver": False}
+            kwargs: dict[str, Any] = {"runtime_env": dict(RUNTIME_ENV), "log_to_driver": False}
             if address is None:
                 kwargs.update(num_cpus=available_cores() if workers is None else workers, include_dashboard=False)
+                # a local instance imports what this process imports, as spawned processes do
+                kwargs["runtime_env"]["env_vars"] = {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
             try:
                 ray.init(address=address, **kwargs)
             except ConnectionError as exc:  # "auto" with no cluster running
@@ -97,8 +103,10 @@ class RayExecutor(WindowedExecutor):
         try:
             return self._ray.get(handle)
         except self._ray.exceptions.RayError as exc:  # the worker died, or the task could not run
-            first = next((line for line in str(exc).splitlines() if line.strip()), "")
-            return TaskOutcome(task.task_id, error=f"{type(exc).__name__}: {first}")
+            cause = getattr(exc, "cause", None) or exc
+            text = _ANSI.sub("", str(cause))
+            first = next((line.strip() for line in text.splitlines() if line.strip()), "")
+            return TaskOutcome(task.task_id, error=f"{type(cause).__name__}: {first}")
 
     def _abort(self, handles: list[Any]) -> None:
         for ref in handles:
