@@ -1,9 +1,11 @@
-"""Command line: ``kdbirl run CONFIG --out DIR`` and ``kdbirl report DIR [DIR...]``.
+"""Command line: ``kdbirl run CONFIG --out DIR``, ``kdbirl sbc CONFIG --sims N --out DIR``
+and ``kdbirl report DIR [DIR...]``.
 
-``kdbirl run`` takes ``--executor serial|process|ray``, ``--workers N`` and
-``--ray-address ADDRESS`` (``kdbirl/executors``). Runs that fail are listed
-one line each with their run id and error, and the command exits 1 (the
-other runs are saved; a rerun redoes only the failed ones); Ctrl-C exits 130.
+``kdbirl run`` and ``kdbirl sbc`` take ``--executor serial|process|ray``,
+``--workers N`` and ``--ray-address ADDRESS`` (``kdbirl/executors``). Runs or
+simulations that fail are listed one line each with their id and error, and
+the command exits 1 (the others are saved; a rerun redoes only the failed
+ones); Ctrl-C exits 130.
 
 Invalid input (a config that does not validate, a missing results folder)
 exits with code 2 and one line naming the key, the value and what was
@@ -25,6 +27,16 @@ def _parser() -> argparse.ArgumentParser:
                      help="output folder (with several configs: one subfolder per config name)")
     run.add_argument("--no-progress", action="store_true", help="turn progress bars off")
     _executor_args(run)
+    sbc = sub.add_parser("sbc", help="simulation-based calibration of every method of a config -> DIR/sbc.json")
+    sbc.add_argument("config", type=Path, help="YAML experiment file (its reward.true is ignored)")
+    sbc.add_argument("--sims", type=int, required=True, help="simulations per method")
+    sbc.add_argument("--out", type=Path, required=True, help="output folder (resumable)")
+    sbc.add_argument("--methods", default=None, help="comma-separated method keys (default: all of the config's)")
+    sbc.add_argument("--max-sims", action="append", default=[], metavar="KEY=N",
+                     help="fewer simulations for one method key (repeatable), e.g. avril=60")
+    sbc.add_argument("--draws", type=int, default=None, help="posterior draws per rank L (default 99)")
+    sbc.add_argument("--no-progress", action="store_true", help="turn progress bars off")
+    _executor_args(sbc)
     rep = sub.add_parser("report", help="write report.md and figures from result folders")
     rep.add_argument("dirs", nargs="+", type=Path, help="folders holding results.json")
     rep.add_argument("--out", type=Path, default=None, help="report folder (default: the first DIR)")
@@ -47,6 +59,30 @@ def _executor(args: argparse.Namespace):
     return make_executor(args.executor, args.workers, args.ray_address)
 
 
+def _on_executor(args: argparse.Namespace, body, noun: str) -> int:
+    """Run ``body(executor)``; failed tasks exit 1 (one line each), Ctrl-C exits 130."""
+    from kdbirl.executors import TaskFailures
+
+    try:
+        executor = _executor(args)
+    except ValueError as exc:
+        return _fail(str(exc))
+    try:
+        with executor:
+            body(executor)
+    except TaskFailures as exc:
+        for f in exc.failures:
+            print(f"kdbirl: {noun} {f.task_id} failed: {f.error}", file=sys.stderr)
+        print(f"kdbirl: {len(exc.failures)} of {exc.total} {noun}s failed; the others are saved, "
+              f"run the same command again to redo only the failed ones", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"kdbirl: interrupted; finished {noun}s are saved, run the same command again to go on",
+              file=sys.stderr)
+        return 130
+    return 0
+
+
 def _fail(message: str) -> int:
     print(f"kdbirl: error: {message}", file=sys.stderr)
     return 2
@@ -66,30 +102,17 @@ def main(argv: list[str] | None = None) -> int:
             cfgs = [load_config(path) for path in args.configs]
         except ValueError as exc:
             return _fail(str(exc))
-        from kdbirl.executors import TaskFailures
 
-        try:
-            executor = _executor(args)
-        except ValueError as exc:
-            return _fail(str(exc))
-        try:
-            with executor:
-                for cfg in cfgs:
-                    out = args.out if len(cfgs) == 1 else args.out / cfg.name
-                    path = run_experiment(cfg, out, show_progress=False if args.no_progress else None,
-                                          executor=executor)
-                    print(f"wrote {path}")
-        except TaskFailures as exc:
-            for f in exc.failures:
-                print(f"kdbirl: run {f.task_id} failed: {f.error}", file=sys.stderr)
-            print(f"kdbirl: {len(exc.failures)} of {exc.total} runs failed; the others are saved, "
-                  "run the same command again to redo only the failed ones", file=sys.stderr)
-            return 1
-        except KeyboardInterrupt:
-            print("kdbirl: interrupted; finished runs are saved, run the same command again to go on",
-                  file=sys.stderr)
-            return 130
-        return 0
+        def run_all(executor) -> None:
+            for cfg in cfgs:
+                out = args.out if len(cfgs) == 1 else args.out / cfg.name
+                path = run_experiment(cfg, out, show_progress=False if args.no_progress else None,
+                                      executor=executor)
+                print(f"wrote {path}")
+
+        return _on_executor(args, run_all, "run")
+    if args.command == "sbc":
+        return _sbc(args, load_config)
     from kdbirl.harness import load_results
 
     try:
@@ -101,6 +124,41 @@ def main(argv: list[str] | None = None) -> int:
     path = write_report(results, args.out or args.dirs[0])
     print(f"wrote {path}")
     return 0
+
+
+def _parse_caps(items: list[str]) -> dict[str, int]:
+    caps = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        try:
+            caps[key] = int(value) if sep else int("x")
+        except ValueError:
+            raise ValueError(f"--max-sims: got {item!r}, expected KEY=N with N an integer") from None
+    return caps
+
+
+def _sbc(args: argparse.Namespace, load_config) -> int:
+    from kdbirl.studies.sbc import DEFAULT_DRAWS, plan_sbc, run_sbc
+
+    try:  # validate everything before writing anything
+        cfg = load_config(args.config)
+        methods = None if args.methods is None else [m.strip() for m in args.methods.split(",") if m.strip()]
+        caps = _parse_caps(args.max_sims)
+        draws = DEFAULT_DRAWS if args.draws is None else args.draws
+        if draws < 1:
+            raise ValueError(f"--draws: got {draws}, expected an integer >= 1")
+        if args.sims < 1:
+            raise ValueError(f"--sims: got {args.sims}, expected an integer >= 1")
+        plan_sbc(cfg, args.sims, methods, caps)
+    except ValueError as exc:
+        return _fail(str(exc))
+
+    def run_all(executor) -> None:
+        path = run_sbc(cfg, args.out, args.sims, methods=methods, max_sims=caps, num_draws=draws,
+                       show_progress=False if args.no_progress else None, executor=executor)
+        print(f"wrote {path}")
+
+    return _on_executor(args, run_all, "simulation")
 
 
 if __name__ == "__main__":

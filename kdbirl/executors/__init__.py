@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from kdbirl._validate import check_int
+from kdbirl.validate import check_int
 
 from kdbirl.executors.base import (
     Executor, Progress, SerialExecutor, Task, TaskFailures, TaskOutcome, available_cores, call_task,

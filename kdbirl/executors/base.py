@@ -26,7 +26,7 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from kdbirl._validate import check_int
+from kdbirl.validate import check_int
 
 
 @dataclass(frozen=True)
