@@ -1,0 +1,132 @@
+"""Benchmark: the serial, process and Ray executors on the issue-14 workloads,
+side by side in one run. Prints its figures; targets from issue 14.
+
+    .venv/bin/python scripts/bench_executors.py            # both workloads, 2 workers
+    .venv/bin/python scripts/bench_executors.py --skip-sweep --sims 50
+
+Workloads (wall time from creating the executor to closing it, so process
+spawn and Ray start-up are included):
+
+- ``sweep``: the 6 runs of ``configs/default/sweep-size-small.yaml``.
+- ``sbc``: a 200-simulation SBC of ``configs/sbc-fig1-optimal.yaml`` with
+  ``--sims`` simulations per method for ``kdbirl@paper`` and a shorter BIRL
+  chain (``--birl-steps``), so that the serial side fits in a couple of minutes.
+
+Each parallel result is checked against the serial one with
+:func:`kdbirl.harness.comparable_results` (equal except timings). Last, the
+Ray overhead per task is measured with empty tasks. The machine's load
+average is printed before and after: on a shared machine the speed-ups move
+with it, so run it more than once and read the best.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+from kdbirl.config import load_config, parse_config
+from kdbirl.executors import Task, make_executor
+from kdbirl.harness import comparable_results, load_results, run_experiment
+from kdbirl.threads import use_single_thread
+
+ROOT = Path(__file__).resolve().parents[1]
+KINDS = ("serial", "process", "ray")
+SPEEDUP_TARGET = 1.7
+OVERHEAD_TARGET_MS = 50.0
+
+
+def empty() -> None:
+    """The empty task of the overhead measurement."""
+
+
+def _sweep(executor, out: Path) -> dict:
+    cfg = load_config(ROOT / "configs/default/sweep-size-small.yaml")
+    return load_results(run_experiment(cfg, out, show_progress=False, executor=executor))
+
+
+def _sbc_config(birl_steps: int):
+    data = load_config(ROOT / "configs/sbc-fig1-optimal.yaml").model_dump(mode="json")
+    data["methods"] = {"kdbirl@paper": data["methods"]["kdbirl@paper"],
+                       "birl": {**data["methods"]["birl"], "steps": birl_steps, "burn_in": birl_steps // 10}}
+    data["show_progress"] = False
+    return parse_config(data)
+
+
+def _sbc(executor, out: Path, sims: int, birl_steps: int) -> dict:
+    from kdbirl.studies.sbc import run_sbc
+
+    path = run_sbc(_sbc_config(birl_steps), out, sims, show_progress=False, figures=False, executor=executor)
+    return json.loads(path.read_text())
+
+
+def _compare(name: str, workload, workers: int) -> list[tuple[str, float, bool]]:
+    rows, reference = [], None
+    for kind in KINDS:
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            with make_executor(kind, None if kind == "serial" else workers) as ex:
+                result = workload(ex, Path(tmp))
+            seconds = time.perf_counter() - t0
+        same = True if reference is None else comparable_results(result) == comparable_results(reference)
+        reference = reference or result
+        rows.append((kind, seconds, same))
+        print(f"  {name:<6} {kind:<8} {seconds:8.1f} s", flush=True)
+    return rows
+
+
+def _overhead(workers: int, n: int) -> tuple[float, float]:
+    """Ray: ms per empty task with ``workers`` in flight, and one task's round trip alone."""
+    with make_executor("ray", workers) as ex:
+        ex.run([Task(f"w{i}", empty) for i in range(4 * workers)], show_progress=False)  # workers up
+        t0 = time.perf_counter()
+        ex.run([Task(f"e{i}", empty) for i in range(n)], show_progress=False)
+        per_task = (time.perf_counter() - t0) / n
+        t0 = time.perf_counter()
+        for i in range(50):
+            ex.run([Task(f"r{i}", empty)], show_progress=False)
+        round_trip = (time.perf_counter() - t0) / 50
+    return 1000 * per_task, 1000 * round_trip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--sims", type=int, default=100, help="SBC simulations per method (2 methods)")
+    parser.add_argument("--birl-steps", type=int, default=4000)
+    parser.add_argument("--empty-tasks", type=int, default=1000)
+    parser.add_argument("--skip-sweep", action="store_true")
+    parser.add_argument("--skip-sbc", action="store_true")
+    args = parser.parse_args()
+    use_single_thread()  # see kdbirl.threads; the workers set the same
+    print(f"cores {os.cpu_count()}, workers {args.workers}, load average before {os.getloadavg()[0]:.1f}")
+    table = []
+    if not args.skip_sweep:
+        table.append(("sweep-size-small (6 runs)", _compare("sweep", _sweep, args.workers)))
+    if not args.skip_sbc:
+        sims = args.sims
+
+        def sbc(ex, out):
+            return _sbc(ex, out, sims, args.birl_steps)
+
+        table.append((f"SBC ({2 * sims} simulations)", _compare("sbc", sbc, args.workers)))
+    per_task, round_trip = _overhead(args.workers, args.empty_tasks)
+    print(f"load average after {os.getloadavg()[0]:.1f}\n")
+    print(f"{'workload':<28}{'executor':<10}{'seconds':>9}{'speed-up':>10}{'target':>9}{'same':>6}{'status':>8}")
+    for name, rows in table:
+        serial = rows[0][1]
+        for kind, seconds, same in rows:
+            speedup = serial / seconds
+            ok = kind == "serial" or speedup >= SPEEDUP_TARGET
+            target = "" if kind == "serial" else f">= {SPEEDUP_TARGET}x"
+            print(f"{name:<28}{kind:<10}{seconds:9.1f}{speedup:9.2f}x{target:>9}{'yes' if same else 'NO':>6}"
+                  f"{'' if kind == 'serial' else ('ok' if ok and same else 'MISS'):>8}")
+    print(f"{'Ray, empty task':<28}{'ray':<10}{per_task:7.2f} ms per task ({args.workers} in flight), "
+          f"{round_trip:.2f} ms round trip alone; target < {OVERHEAD_TARGET_MS:.0f} ms: "
+          f"{'ok' if max(per_task, round_trip) < OVERHEAD_TARGET_MS else 'MISS'}")
+
+
+if __name__ == "__main__":
+    main()
