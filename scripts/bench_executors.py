@@ -91,6 +91,42 @@ def _overhead(workers: int, n: int) -> tuple[float, float]:
     return 1000 * per_task, 1000 * round_trip
 
 
+def measure_task(task: Task) -> dict:
+    """In a fresh worker: run ``task``; report its peak memory above the worker's baseline
+    and the pickled sizes of the task and of its result (what an executor moves)."""
+    import pickle
+    import resource
+
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    value = task.fn(*task.args, **task.kwargs)
+    return {"seconds": time.perf_counter() - t0, "baseline_mb": base / 1024,
+            "peak_extra_mb": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024,
+            "task_kb": len(pickle.dumps(task)) / 1024, "result_kb": len(pickle.dumps(value)) / 1024}
+
+
+def _footprint(sizes: list[int]) -> None:
+    """One run of ``configs/sweep-size.yaml`` per grid size, and one SBC simulation, each in a fresh process."""
+    from kdbirl.harness import run_task
+    from kdbirl.studies.sbc import simulate
+
+    base = load_config(ROOT / "configs/sweep-size.yaml")
+    cases = [(f"sweep-size run, l = {size}", Task(f"l{size}", run_task, (base.with_sweep_value(size), 0, None, False)))
+             for size in sizes]
+    sbc = load_config(ROOT / "configs/sbc-fig1-optimal.yaml")
+    cases += [(f"SBC simulation, {key}", Task(key, simulate, (sbc, key, 0))) for key in sbc.methods]
+    print(f"{'task':<34}{'seconds':>9}{'worker base MB':>16}{'peak extra MB':>15}{'task KB':>9}{'result KB':>11}")
+    for name, task in cases:
+        with make_executor("process", 1) as ex:
+            (outcome,) = ex.run([Task(task.task_id, measure_task, (task,))], show_progress=False)
+        if not outcome.ok:
+            print(f"{name:<34} failed: {outcome.error}")
+            continue
+        m = outcome.value
+        print(f"{name:<34}{m['seconds']:9.1f}{m['baseline_mb']:16.0f}{m['peak_extra_mb']:15.0f}"
+              f"{m['task_kb']:9.1f}{m['result_kb']:11.1f}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workers", type=int, default=2)
@@ -99,8 +135,13 @@ def main() -> None:
     parser.add_argument("--empty-tasks", type=int, default=1000)
     parser.add_argument("--skip-sweep", action="store_true")
     parser.add_argument("--skip-sbc", action="store_true")
+    parser.add_argument("--footprint", type=int, nargs="*", default=None, metavar="L",
+                        help="instead: memory and data moved per task, for sweep-size runs at these grid sizes")
     args = parser.parse_args()
     use_single_thread()  # see kdbirl.threads; the workers set the same
+    if args.footprint is not None:
+        _footprint(args.footprint or [4, 8, 16])
+        return
     print(f"cores {os.cpu_count()}, workers {args.workers}, load average before {os.getloadavg()[0]:.1f}")
     table = []
     if not args.skip_sweep:

@@ -185,3 +185,39 @@ def test_ctrl_c_on_the_process_executor_exits_130_and_kills_every_worker(tmp_pat
         time.sleep(0.1)
     else:
         pytest.fail("worker processes outlived the interrupted run")
+
+
+SBC_CONFIG = {
+    "name": "tiny-sbc",
+    "seeds": [0],
+    "env": {"size": 3, "gamma": 0.9, "horizon": 6},
+    "reward": {"family": "linear", "true": [-1.0, 1.0], "prior": {"low": -1.0, "high": 1.0}},
+    "demos": {"expert_pairs": 20, "training_pairs": 200, "training_rewards": 20},
+    "methods": {"kdbirl@paper": {"inference": "grid", "grid_resolution": 11, "calibration": "none"},
+                "birl": {"steps": 300, "burn_in": 50}},
+    "show_progress": False,
+}
+
+
+@pytest.fixture(scope="module")
+def sbc_reference(tmp_path_factory):
+    from kdbirl.studies.sbc import run_sbc
+
+    path = run_sbc(parse_config(SBC_CONFIG), tmp_path_factory.mktemp("sbc-serial"), 3, figures=False)
+    return json.loads(path.read_text())
+
+
+def test_sbc_json_is_identical_on_every_executor_and_a_failed_simulation_is_redone_alone(executor, sbc_reference,
+                                                                                         tmp_path):
+    from kdbirl.studies.sbc import run_sbc
+
+    cfg = parse_config(SBC_CONFIG)
+    rigged = Rigged(executor, fail=("birl/sim-00001",))
+    with pytest.raises(TaskFailures, match=r"1 of 6 tasks failed: birl/sim-00001: RuntimeError: deliberate"):
+        run_sbc(cfg, tmp_path, 3, figures=False, executor=rigged)
+    assert not (tmp_path / "sbc.json").exists()
+    again = Rigged(executor)
+    got = json.loads(run_sbc(cfg, tmp_path, 3, figures=False, executor=again).read_text())
+    assert again.submitted == ["birl/sim-00001"]
+    assert got["methods"]["birl"]["seconds_per_sim"] > 0
+    assert_same_results(got, sbc_reference)
