@@ -254,8 +254,11 @@ def comparable_results(data: Any) -> Any:
     Equal configs and seeds give equal comparable results on every executor;
     only wall times (keys ending in ``_s`` or naming seconds, such as
     ``runtime_s``, ``expert_data_s``, ``steps_per_second``) and the host's
-    package versions may differ.
+    package versions may differ. NaN becomes the text ``"NaN"`` so that
+    ``==`` compares two results as wholes (NaN is unequal to itself).
     """
+    if isinstance(data, float) and data != data:
+        return "NaN"
     if isinstance(data, dict):
         return {k: comparable_results(v) for k, v in data.items()
                 if not (k.endswith("_s") or "second" in k or k in HOST_FIELDS)}
