@@ -49,8 +49,11 @@ def _sweep(executor, out: Path) -> dict:
 
 def _sbc_config(birl_steps: int):
     data = load_config(ROOT / "configs/sbc-fig1-optimal.yaml").model_dump(mode="json")
+    birl = {k: v for k, v in data["methods"]["birl"].items()
+            if k not in ("steps", "burn_in", "num_samples", "warmup_steps")}
+    warmup = birl_steps // 10
     data["methods"] = {"kdbirl@paper": data["methods"]["kdbirl@paper"],
-                       "birl": {**data["methods"]["birl"], "steps": birl_steps, "burn_in": birl_steps // 10}}
+                       "birl": {**birl, "num_samples": birl_steps - warmup, "warmup_steps": warmup}}
     data["show_progress"] = False
     return parse_config(data)
 

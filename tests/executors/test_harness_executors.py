@@ -24,7 +24,7 @@ CONFIG = {
     "demos": {"expert_pairs": 20, "training_pairs": 200, "training_rewards": 20},
     "sweep": {"key": "env.size", "values": [3, 4]},
     "methods": {"kdbirl@grid": {"inference": "grid", "grid_resolution": 11},
-                "birl": {"steps": 300, "burn_in": 50}},
+                "birl": {"num_samples": 250, "warmup_steps": 50}},
     "show_progress": False,
 }
 RUN_IDS = ["env.size=3-seed-0", "env.size=3-seed-1", "env.size=4-seed-0", "env.size=4-seed-1"]
@@ -160,7 +160,7 @@ def test_cli_lists_failed_runs_and_exits_1(tmp_path, capsys, monkeypatch):
 @pytest.mark.slow
 def test_ctrl_c_on_the_process_executor_exits_130_and_kills_every_worker(tmp_path):
     """A real SIGINT to the whole process group, as a terminal sends it."""
-    data = dict(CONFIG, seeds=list(range(6)), sweep=None, methods={"birl": {"steps": 20000, "burn_in": 100}})
+    data = dict(CONFIG, seeds=list(range(6)), sweep=None, methods={"birl": {"num_samples": 19900, "warmup_steps": 100}})
     cfg = tmp_path / "c.yaml"
     cfg.write_text(json.dumps(data))
     out = tmp_path / "out"
@@ -194,7 +194,7 @@ SBC_CONFIG = {
     "reward": {"family": "linear", "true": [-1.0, 1.0], "prior": {"low": -1.0, "high": 1.0}},
     "demos": {"expert_pairs": 20, "training_pairs": 200, "training_rewards": 20},
     "methods": {"kdbirl@paper": {"inference": "grid", "grid_resolution": 11, "calibration": "none"},
-                "birl": {"steps": 300, "burn_in": 50}},
+                "birl": {"num_samples": 250, "warmup_steps": 50}},
     "show_progress": False,
 }
 
