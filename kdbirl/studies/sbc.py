@@ -12,8 +12,8 @@ The unit of work is :func:`simulate` ``(config, method key, simulation index)
 -> record``, a pure function of its arguments (seeds are derived from the
 config's first seed and the index), so an executor can run simulations as
 independent tasks. :func:`run_sbc` runs the plan on an executor
-(``kdbirl/executors``; serial by default), writes each record atomically to ``DIR/sims/<method key>/sim-<index>.json`` as soon as it
-is done (a rerun reuses the records whose config hash matches, like
+(``kdbirl/executors``; serial by default), writes each record atomically to
+``DIR/sims/<method key>/sim-<index>.json`` as soon as it is done (a rerun reuses the records whose config hash matches, like
 ``kdbirl run``), then writes ``DIR/sbc.json`` (format in ``docs/calibration.md``)
 and the figures.
 """
