@@ -1,6 +1,12 @@
 """Command line: ``kdbirl run CONFIG --out DIR``, ``kdbirl sbc CONFIG --sims N --out DIR``
 and ``kdbirl report DIR [DIR...]``.
 
+``kdbirl run`` and ``kdbirl sbc`` take ``--executor serial|process|ray``,
+``--workers N`` and ``--ray-address ADDRESS`` (``kdbirl/executors``). Runs or
+simulations that fail are listed one line each with their id and error, and
+the command exits 1 (the others are saved; a rerun redoes only the failed
+ones); Ctrl-C exits 130.
+
 Invalid input (a config that does not validate, a missing results folder)
 exits with code 2 and one line naming the key, the value and what was
 expected, and writes nothing.
@@ -20,6 +26,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, required=True,
                      help="output folder (with several configs: one subfolder per config name)")
     run.add_argument("--no-progress", action="store_true", help="turn progress bars off")
+    _executor_args(run)
     sbc = sub.add_parser("sbc", help="simulation-based calibration of every method of a config -> DIR/sbc.json")
     sbc.add_argument("config", type=Path, help="YAML experiment file (its reward.true is ignored)")
     sbc.add_argument("--sims", type=int, required=True, help="simulations per method")
@@ -29,10 +36,51 @@ def _parser() -> argparse.ArgumentParser:
                      help="fewer simulations for one method key (repeatable), e.g. avril=60")
     sbc.add_argument("--draws", type=int, default=None, help="posterior draws per rank L (default 99)")
     sbc.add_argument("--no-progress", action="store_true", help="turn progress bars off")
+    _executor_args(sbc)
     rep = sub.add_parser("report", help="write report.md and figures from result folders")
     rep.add_argument("dirs", nargs="+", type=Path, help="folders holding results.json")
     rep.add_argument("--out", type=Path, default=None, help="report folder (default: the first DIR)")
     return p
+
+
+def _executor_args(p: argparse.ArgumentParser) -> None:
+    """``--executor``, ``--workers``, ``--ray-address`` (shared by the commands that run many tasks)."""
+    p.add_argument("--executor", default="serial", help="serial (default) | process | ray: where the tasks run")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes or Ray CPUs (default: one per core; Ray cluster: its CPUs)")
+    p.add_argument("--ray-address", default=None,
+                   help="Ray only: default starts a local instance; 'auto' joins a running cluster; or HOST:PORT")
+
+
+def _executor(args: argparse.Namespace):
+    """The executor the arguments ask for (``ValueError`` on bad input)."""
+    from kdbirl.executors import make_executor
+
+    return make_executor(args.executor, args.workers, args.ray_address)
+
+
+def _on_executor(args: argparse.Namespace, body, noun: str) -> int:
+    """Run ``body(executor)``; failed tasks exit 1 (one line each), Ctrl-C exits 130."""
+    from kdbirl.executors import TaskFailures
+
+    try:
+        executor = _executor(args)
+    except ValueError as exc:
+        return _fail(str(exc))
+    try:
+        with executor:
+            body(executor)
+    except TaskFailures as exc:
+        for f in exc.failures:
+            print(f"kdbirl: {noun} {f.task_id} failed: {f.error}", file=sys.stderr)
+        print(f"kdbirl: {len(exc.failures)} of {exc.total} {noun}s failed; the others are saved, "
+              f"run the same command again to redo only the failed ones", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"kdbirl: interrupted; finished {noun}s are saved, run the same command again to go on",
+              file=sys.stderr)
+        return 130
+    return 0
 
 
 def _fail(message: str) -> int:
@@ -56,11 +104,15 @@ def main(argv: list[str] | None = None) -> int:
                 check_inputs(cfg)
         except ValueError as exc:
             return _fail(str(exc))
-        for cfg in cfgs:
-            out = args.out if len(cfgs) == 1 else args.out / cfg.name
-            path = run_experiment(cfg, out, show_progress=False if args.no_progress else None)
-            print(f"wrote {path}")
-        return 0
+
+        def run_all(executor) -> None:
+            for cfg in cfgs:
+                out = args.out if len(cfgs) == 1 else args.out / cfg.name
+                path = run_experiment(cfg, out, show_progress=False if args.no_progress else None,
+                                      executor=executor)
+                print(f"wrote {path}")
+
+        return _on_executor(args, run_all, "run")
     if args.command == "sbc":
         return _sbc(args, load_config)
     from kdbirl.harness import load_results
@@ -112,10 +164,13 @@ def _sbc(args: argparse.Namespace, load_config) -> int:
         plan_sbc(cfg, args.sims, methods, caps)
     except ValueError as exc:
         return _fail(str(exc))
-    path = run_sbc(cfg, args.out, args.sims, methods=methods, max_sims=caps, num_draws=draws,
-                   show_progress=False if args.no_progress else None)
-    print(f"wrote {path}")
-    return 0
+
+    def run_all(executor) -> None:
+        path = run_sbc(cfg, args.out, args.sims, methods=methods, max_sims=caps, num_draws=draws,
+                       show_progress=False if args.no_progress else None, executor=executor)
+        print(f"wrote {path}")
+
+    return _on_executor(args, run_all, "simulation")
 
 
 if __name__ == "__main__":

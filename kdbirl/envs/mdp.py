@@ -1,7 +1,7 @@
 """The tabular MDP every planner, agent and metric works on."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import torch
 from torch import Tensor
@@ -65,6 +65,11 @@ class TabularMDP:
         if self.action_mask is None:
             return None
         return torch.zeros(self.action_mask.shape, dtype=dtype).masked_fill_(~self.action_mask, float("-inf"))
+
+    def __getstate__(self) -> dict:
+        """Pickle the fields only: planners cache closures on the model (not picklable),
+        and a model sent to a worker (``kdbirl/executors``) rebuilds them there."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
     @property
     def n_states(self) -> int:

@@ -11,9 +11,9 @@ ranks uniform on ``{0, ..., L}``; :mod:`kdbirl.studies.rank_tests` tests that.
 The unit of work is :func:`simulate` ``(config, method key, simulation index)
 -> record``, a pure function of its arguments (seeds are derived from the
 config's first seed and the index), so an executor can run simulations as
-independent tasks. :func:`run_sbc` runs the plan in this process, writes each
-record atomically to ``DIR/sims/<method key>/sim-<index>.json`` as soon as it
-is done (a rerun reuses the records whose config hash matches, like
+independent tasks. :func:`run_sbc` runs the plan on an executor
+(``kdbirl/executors``; serial by default), writes each record atomically to
+``DIR/sims/<method key>/sim-<index>.json`` as soon as it is done (a rerun reuses the records whose config hash matches, like
 ``kdbirl run``), then writes ``DIR/sbc.json`` (format in ``docs/calibration.md``)
 and the figures.
 """
@@ -29,12 +29,12 @@ from typing import Any, Iterable
 import numpy as np
 import torch
 from torch import Tensor
-from tqdm.auto import tqdm
 
 from kdbirl import io
 from kdbirl.validate import check_int
 from kdbirl.config import ExperimentConfig
 from kdbirl.diagnostics import ess_bulk
+from kdbirl.executors import Executor, SerialExecutor, Task, TaskOutcome, raise_failures
 from kdbirl.harness import config_hash, environment, make_problem, package_versions
 from kdbirl.methods import get_method
 from kdbirl.metrics import sbc_ranks
@@ -284,25 +284,47 @@ def _load_record(path: Path, digest: str, num_draws: int) -> dict[str, Any] | No
 
 def run_sbc(cfg: ExperimentConfig, out_dir: str | Path, sims: int, *, methods: Iterable[str] | None = None,
             max_sims: dict[str, int] | None = None, num_draws: int = DEFAULT_DRAWS,
-            show_progress: bool | None = None, figures: bool = True) -> Path:
+            show_progress: bool | None = None, figures: bool = True, executor: Executor | None = None) -> Path:
     """Run (or resume) the SBC plan of ``cfg`` and write ``out_dir/sbc.json``.
+
+    Each simulation is one task of ``executor`` (default: serial, here); its
+    record is written as it ends, so an interrupted or partly failed study
+    resumes with only the missing simulations.
 
     Returns:
         The path of ``sbc.json``.
+
+    Raises:
+        TaskFailures: some simulations failed (each named ``KEY/sim-NNNNN``
+            with its error); the others are saved and ``sbc.json`` is not written.
     """
     out = Path(out_dir)
     plan = plan_sbc(cfg, sims, methods, max_sims)
     L = check_int("num_draws", num_draws, minimum=1)
     progress = cfg.show_progress if show_progress is None else show_progress
     digest = config_hash(cfg)
+    done: dict[tuple[str, int], dict[str, Any]] = {}
+    tasks, where = [], {}
+    for key, i in plan:
+        rec = _load_record(record_path(out, key, i), digest, L)
+        if rec is not None:
+            done[key, i] = rec
+            continue
+        task_id = f"{key}/sim-{i:05d}"
+        where[task_id] = (key, i)
+        tasks.append(Task(task_id, simulate, (cfg, key, i), {"num_draws": L}))
+
+    def save(outcome: TaskOutcome) -> None:
+        if outcome.ok:
+            key, i = where[outcome.task_id]
+            io.atomic_write_text(record_path(out, key, i), json.dumps({"config_hash": digest, "record": outcome.value}))
+            done[key, i] = outcome.value
+
+    raise_failures((executor or SerialExecutor()).run(tasks, on_done=save, show_progress=progress,
+                                                      desc=f"sbc {cfg.name}", unit="sim"))
     records: dict[str, list[dict[str, Any]]] = {}
-    for key, i in tqdm(plan, desc=f"sbc {cfg.name}", unit="sim", disable=not progress):
-        path = record_path(out, key, i)
-        rec = _load_record(path, digest, L)
-        if rec is None:
-            rec = simulate(cfg, key, i, num_draws=L)
-            io.atomic_write_text(path, json.dumps({"config_hash": digest, "record": rec}))
-        records.setdefault(key, []).append(rec)
+    for key, i in plan:
+        records.setdefault(key, []).append(done[key, i])
     model, family = environment(cfg)
     prior_var = prior_variances(family)
     summary = {
