@@ -21,6 +21,10 @@ restored), seeds are set per run (chain ``c`` of MCMC uses ``seed + c``), and
 JIT is off unless asked for (see :func:`run_mcmc` for why). Torch's thread
 count is never touched here: the entry points set it once per process
 (:mod:`kdbirl.threads`).
+
+Size: about 530 lines, because the three Pyro routes share one model, one prior
+and its unconstrained transform, and the parameter-store scoping; the population
+samplers, which share none of that, live in :mod:`kdbirl.samplers`.
 """
 from __future__ import annotations
 

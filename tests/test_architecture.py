@@ -25,9 +25,7 @@ MAX_LINES = 500
 
 # Modules other helpers are restructuring at the time of writing; the integrator removes
 # each entry once its restructuring has landed.
-SIZE_ALLOW = {
-    "kdbirl/inference.py",  # being restructured on another branch (inference methods)
-}
+SIZE_ALLOW: set[str] = set()
 
 
 @dataclass(frozen=True)
