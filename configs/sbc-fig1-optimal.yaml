@@ -9,6 +9,6 @@ demos: {expert_pairs: 30, agent: optimal, training_pairs: 1000, training_rewards
 methods:
   kdbirl@grid: {inference: grid}
   kdbirl@paper: {inference: grid, calibration: none}
-  birl: {alpha: 1.0, step_size: 0.05, steps: 20000, burn_in: 2000}
+  birl: {alpha: 1.0, step_size: 0.05, num_samples: 18000, warmup_steps: 2000}
   avril: {}
 show_progress: true

@@ -9,6 +9,6 @@ reward: {family: nonparametric, target: [3, 3], prior: {low: 0.0, high: 1.0}}
 demos: {expert_pairs: 30, agent: optimal, training_pairs: 10000, training_rewards: 1000}
 methods:
   kdbirl: {inference: nuts, num_samples: 500, warmup_steps: 300}
-  birl: {alpha: 1.0, step_size: 0.05, steps: 20000, burn_in: 2000}
+  birl: {alpha: 1.0, step_size: 0.05, num_samples: 18000, warmup_steps: 2000}
   avril: {}
 show_progress: true

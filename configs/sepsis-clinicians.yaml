@@ -27,6 +27,6 @@ demos:
 methods:
   kdbirl: {inference: nuts, reward_metric: euclidean, state_bandwidth: 0.25, reward_bandwidth: 20,
            num_samples: 300, warmup_steps: 200}
-  birl: {alpha: 5.0, steps: 300, burn_in: 100, step_size: 0.1}
+  birl: {alpha: 5.0, num_samples: 200, warmup_steps: 100, step_size: 0.1}
   avril: {encoding: coords, steps: 2000}
 show_progress: false

@@ -21,7 +21,7 @@ methods:
   kdbirl: {inference: nuts, num_samples: 60, warmup_steps: 60}
   kdbirl@svi: {inference: svi, svi_steps: 100, num_samples: 100}
   avril: {steps: 100}
-  birl: {steps: 300, burn_in: 50}
+  birl: {num_samples: 250, warmup_steps: 50}
 show_progress: false
 """
 
