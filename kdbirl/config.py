@@ -143,11 +143,17 @@ class DemosConfig(_Strict):
     expert: str | None = None
     """A behaviour policy the environment ships (``clinicians`` on ICU-Sepsis) as the expert;
     ``None``: the ``agent`` for the true reward."""
+    expert_trajectories: PositiveInt | None = None
+    """The simulated expert gives this many whole trajectories (every pair before each
+    episode ends) instead of ``expert_pairs`` pairs (AVRIL's protocol counts trajectories)."""
 
     @model_validator(mode="after")
     def _one_source(self) -> DemosConfig:
         if self.file is not None and self.expert is not None:
             raise ValueError(f"demos.expert: got {self.expert!r}, expected no 'expert' with 'file'")
+        if self.expert_trajectories is not None and (self.file is not None or self.expert is not None):
+            raise ValueError(f"demos.expert_trajectories: got {self.expert_trajectories}, expected it only "
+                             "with a simulated expert (no 'file' or 'expert')")
         if self.file is not None and not Path(self.file).is_file():
             raise ValueError(f"demos.file: got {self.file!r}, expected an existing .npz or .csv file")
         return self
@@ -160,7 +166,7 @@ class MetricsConfig(_Strict):
 
 
 class SweepConfig(_Strict):
-    key: Literal["env.size", "demos.expert_pairs", "demos.training_pairs", "env.slip"]
+    key: Literal["env.size", "demos.expert_pairs", "demos.expert_trajectories", "demos.training_pairs", "env.slip"]
     values: list[float | int] = Field(min_length=1)
 
 

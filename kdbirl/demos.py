@@ -84,11 +84,28 @@ class Demonstrations:
     """``[n]`` long ``a'``; ``-1`` where the trajectory ends (no next action)."""
     trajectory_ids: Tensor
     """``[n]`` long id of the trajectory each pair comes from."""
+    observations: Tensor | None = None
+    """``[n, p]`` float64 continuous observation of ``s`` (a control task's
+    state, whose ``states`` are its discretisation's), or ``None`` (tabular data)."""
+    next_observations: Tensor | None = None
+    """``[n, p]`` float64 observation of ``s'`` (with ``observations``)."""
 
     def __post_init__(self) -> None:
         n = torch.as_tensor(self.states).shape[0] if torch.as_tensor(self.states).ndim == 1 else None
         for name in ("states", "actions", "next_states", "next_actions", "trajectory_ids"):
             object.__setattr__(self, name, _check_long(name, getattr(self, name), n))
+        if (self.observations is None) != (self.next_observations is None):
+            raise ValueError("next_observations: expected observations and next_observations together (or neither)")
+        for name in ("observations", "next_observations"):
+            t = getattr(self, name)
+            if t is None:
+                continue
+            t = torch.as_tensor(t, dtype=torch.float64)
+            if t.ndim != 2 or t.shape[0] != self.states.shape[0]:
+                raise ValueError(f"{name}: got shape {tuple(t.shape)}, expected [{self.states.shape[0]}, p]")
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{name}: got a non-finite value, expected finite observations")
+            object.__setattr__(self, name, t)
 
     def __len__(self) -> int:
         return self.states.shape[0]
@@ -110,9 +127,10 @@ class Demonstrations:
                 )
 
     def subset(self, index: Tensor | slice) -> Demonstrations:
+        obs = (None, None) if self.observations is None else (self.observations[index], self.next_observations[index])
         return Demonstrations(
             self.states[index], self.actions[index], self.next_states[index],
-            self.next_actions[index], self.trajectory_ids[index],
+            self.next_actions[index], self.trajectory_ids[index], *obs,
         )
 
     def quadruples(self) -> Demonstrations:
@@ -120,15 +138,19 @@ class Demonstrations:
         return self.subset(self.next_actions >= 0)
 
     def to_tensors(self, prefix: str = "") -> dict[str, Tensor]:
-        return {
+        out = {
             f"{prefix}states": self.states, f"{prefix}actions": self.actions,
             f"{prefix}next_states": self.next_states, f"{prefix}next_actions": self.next_actions,
             f"{prefix}trajectory_ids": self.trajectory_ids,
         }
+        if self.observations is not None:
+            out.update({f"{prefix}observations": self.observations, f"{prefix}next_observations": self.next_observations})
+        return out
 
     @classmethod
     def from_tensors(cls, tensors: dict[str, Tensor], prefix: str = "") -> Demonstrations:
-        return cls(*(tensors[f"{prefix}{k}"] for k in ("states", "actions", "next_states", "next_actions", "trajectory_ids")))
+        return cls(*(tensors[f"{prefix}{k}"] for k in ("states", "actions", "next_states", "next_actions", "trajectory_ids")),
+                   *(tensors.get(f"{prefix}{k}") for k in ("observations", "next_observations")))
 
     def save(self, path: str | Path, metadata: dict | None = None) -> None:
         """Write atomically to a safetensors file."""
@@ -349,8 +371,10 @@ def training_set(
 
 def concat_demonstrations(parts: list[Demonstrations]) -> Demonstrations:
     """The pairs of ``parts`` one after another (trajectory ids kept as they are)."""
-    return Demonstrations(*(torch.cat([getattr(p, k) for p in parts]) for k in
-                            ("states", "actions", "next_states", "next_actions", "trajectory_ids")))
+    obs = all(p.observations is not None for p in parts)
+    keys = ("states", "actions", "next_states", "next_actions", "trajectory_ids") + \
+        (("observations", "next_observations") if obs else ())
+    return Demonstrations(*(torch.cat([getattr(p, k) for p in parts]) for k in keys))
 
 
 def encode_pairs(model: TabularMDP, states: Tensor, actions: Tensor, encoding: Encoding = "coords_move") -> Tensor:

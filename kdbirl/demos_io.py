@@ -101,7 +101,12 @@ class LoggedDemonstrations:
         recorded = self.next_states if next_states is None else next_states
         nxt = torch.where(same_next, s.roll(-1), s) if recorded is None else recorded
         next_actions = torch.where(same_next, self.actions.roll(-1), torch.full_like(self.actions, -1))
-        return Demonstrations(s, self.actions, nxt, next_actions, self.episode_ids)
+        obs: tuple[Tensor, ...] = ()
+        if self.observations is not None:  # kept beside their discretisation, for methods that use them
+            rec = self.next_observations
+            obs = (self.observations, torch.where(same_next[:, None], self.observations.roll(-1, 0),
+                                                  self.observations) if rec is None else rec)
+        return Demonstrations(s, self.actions, nxt, next_actions, self.episode_ids, *obs)
 
 
 def _check_range(name: str, t: Tensor, n: int, source: str, what: str) -> None:

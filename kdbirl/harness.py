@@ -45,8 +45,18 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+_UNHASHED_DEFAULTS = {"demos": {"expert_trajectories": None}}
+"""Settings added after results were saved: left out of the hash at these values, so the
+runs saved before them still match their configs."""
+
+
 def config_hash(cfg: ExperimentConfig) -> str:
-    return hashlib.sha256(json.dumps(cfg.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()[:16]
+    data = cfg.model_dump(mode="json")
+    for section, defaults in _UNHASHED_DEFAULTS.items():
+        for key, value in defaults.items():
+            if data[section].get(key, value) == value:
+                data[section].pop(key, None)
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def reward_family(cfg: ExperimentConfig, model) -> RewardFamily:
@@ -118,7 +128,14 @@ def _logged_expert(cfg: ExperimentConfig, environment: Environment) -> tuple[Dem
 
     model = environment.model()
     logged = load_demonstrations(cfg.demos.file, n_states=model.n_states, n_actions=model.n_actions)
-    pairs = logged.to_demonstrations(model.n_states, model.n_actions)
+    task = environment.control_task()
+    if task is not None and logged.observations is not None:  # a control task discretises observations
+        logged.check_for(obs_dim=task.grid.low.shape[0])
+        nxt = logged.next_observations
+        pairs = logged.to_demonstrations(model.n_states, model.n_actions, states=task.states_of(logged.observations),
+                                         next_states=None if nxt is None else task.states_of(nxt))
+    else:
+        pairs = logged.to_demonstrations(model.n_states, model.n_actions)
     pairs.validate_for(model.n_states, model.n_actions)
     episodes = pairs.trajectory_ids.unique_consecutive()
     if cfg.reward.true is not None or cfg.reward.target is not None or episodes.numel() < 2:
@@ -186,17 +203,22 @@ def environment(cfg: ExperimentConfig) -> tuple[TabularMDP, RewardFamily]:
 
 
 def _problem(cfg: ExperimentConfig, model: TabularMDP, family: RewardFamily, expert: Demonstrations,
-             horizon: int) -> Problem:
-    """The :class:`Problem` every method of ``cfg`` sees for ``expert``."""
+             horizon: int, env: Environment | None = None) -> Problem:
+    """The :class:`Problem` every method of ``cfg`` sees for ``expert`` (with ``env``'s control task, if any)."""
     d = cfg.demos
     return Problem(model, family, expert, horizon, d.agent, d.alpha,
-                   *(None if v == "auto" else v for v in (d.training_pairs, d.training_rewards)))
+                   *(None if v == "auto" else v for v in (d.training_pairs, d.training_rewards)),
+                   simulator=None if env is None else env.control_task())
 
 
 def _simulated_expert(cfg: ExperimentConfig, env: Environment, model: TabularMDP, reward: torch.Tensor,
                       seed: int) -> Demonstrations:
-    """``demos.expert_pairs`` pairs of the ``demos.agent`` for ``reward [S]``, as every run draws them."""
+    """``demos.expert_pairs`` pairs (or ``demos.expert_trajectories`` whole trajectories) of the
+    ``demos.agent`` for ``reward [S]``, as every run draws them."""
     d = cfg.demos
+    if d.expert_trajectories is not None or env.control_task() is not None:
+        return env.agent_demonstrations(reward, d.agent, d.alpha, seed=seed, n_trajectories=d.expert_trajectories,
+                                        n_pairs=None if d.expert_trajectories is not None else d.expert_pairs)
     return env.expert_demonstrations(agent_policy(model, reward, d.agent, d.alpha), d.expert_pairs, seed=seed)
 
 
@@ -208,7 +230,7 @@ def make_problem(cfg: ExperimentConfig, model: TabularMDP, family: RewardFamily,
     env = make_env(cfg.env.name, cfg.env.settings())
     t0 = time.perf_counter()
     expert = _simulated_expert(cfg, env, model, reward, seed)
-    return _problem(cfg, model, family, expert, env.horizon), time.perf_counter() - t0
+    return _problem(cfg, model, family, expert, env.horizon, env), time.perf_counter() - t0
 
 
 def fit_methods(cfg: ExperimentConfig, problem: Problem, seed: int, *,
@@ -229,7 +251,7 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
     inputs = run_inputs(cfg, seed)
     model, family, reward, true_params = inputs.model, inputs.family, inputs.reward, inputs.true_params
     horizon, expert, expert_s = inputs.horizon, inputs.expert, inputs.expert_s
-    problem = _problem(cfg, model, family, expert, horizon)
+    problem = _problem(cfg, model, family, expert, horizon, inputs.environment)
     posteriors, totals = fit_methods(cfg, problem, seed, show_progress=show_progress)
     if reward is None:  # no true reward: the behaviour evaluation
         from kdbirl.behaviour import behaviour_entry
@@ -276,6 +298,17 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
                                     post.param_samples.reshape(n, n, 2)[0, :, 1].tolist()],
                            "probs": post.weights.reshape(n, n).tolist()}
         entry["methods"][key] = rec
+    task = inputs.environment.control_task()
+    if task is not None:  # AVRIL's protocol: the apprentices act in the continuous task
+        from kdbirl.envs.control import control_study
+
+        t3 = time.perf_counter()
+        study = control_study(task, reward, {k: p.mean_reward for k, p in posteriors.items()}, horizon=horizon,
+                              agent=cfg.demos.agent, alpha=cfg.demos.alpha)
+        study["expert_trajectories"] = int(expert.trajectory_ids.unique().numel())
+        study["seconds"] = time.perf_counter() - t3
+        entry["state_grid"] = study.pop("state_grid")
+        entry["control"] = study
     return entry
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import pydantic
 from torch import Tensor
@@ -22,6 +22,9 @@ from kdbirl.demos import Agent, Demonstrations
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import RewardFamily
+
+if TYPE_CHECKING:
+    from kdbirl.envs.control import ControlTask
 
 
 @dataclass(frozen=True)
@@ -42,6 +45,10 @@ class Problem:
     """KD-BIRL's training-set size ``m``; ``None``: its sizing rule."""
     training_rewards: int | None = None
     """KD-BIRL's number of training rewards ``K``; ``None``: its sizing rule."""
+    simulator: ControlTask | None = None
+    """The continuous-state task the model discretises (:mod:`kdbirl.envs.control`), or
+    ``None``; with it the expert's pairs carry observations, and methods that work on
+    continuous states (KD-BIRL, AVRIL) use them and its agents."""
 
 
 class MethodSettings(pydantic.BaseModel):

@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Literal, Union
+from typing import TYPE_CHECKING, Any, Literal, Union
 
 import pydantic
 import torch
@@ -42,12 +42,15 @@ import torch
 from kdbirl.demos import Agent, Demonstrations, encode_pairs, training_set
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.inference import grid_posterior, make_model, prior_distribution, run_mcmc, run_svi
-from kdbirl.likelihood import CKDELikelihood, cosine_distance, euclidean_distance
+from kdbirl.likelihood import CKDELikelihood, cosine_distance, euclidean_distance, merge_training_pairs
 from kdbirl.methods import Method, MethodSettings, Problem
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import RewardFamily
 from kdbirl.samplers import sample_chees, sample_smc
 from kdbirl.likelihood.tempering import Tempering, calibrate_tempering
+
+if TYPE_CHECKING:
+    from kdbirl.envs.control import ControlTask
 
 Bandwidth = Union[pydantic.PositiveFloat, Literal["silverman", "scott"]]
 
@@ -253,10 +256,14 @@ class KDBIRL:
 
     def __init__(self, model: TabularMDP, family: RewardFamily, *, training_rewards: int | None = None,
                  training_pairs: int | None = None, horizon: int = 8, agent: Agent = "optimal",
-                 alpha: float = 1.0, settings: KDBIRLSettings | None = None, **kwargs: Any) -> None:
+                 alpha: float = 1.0, settings: KDBIRLSettings | None = None, simulator: ControlTask | None = None,
+                 **kwargs: Any) -> None:
         if settings is not None and kwargs:
             raise ValueError(f"settings: got a KDBIRLSettings and the fields {sorted(kwargs)}, expected one or the other")
         self.model, self.family = model, family
+        self.simulator = simulator
+        """A control task (:mod:`kdbirl.envs.control`): training agents act in it and the CKDE is on
+        continuous ``(observation, action)`` pairs (observations scaled to its unit box)."""
         self.horizon, self.agent, self.alpha = horizon, agent, alpha
         self.settings = settings if settings is not None else KDBIRLSettings(**kwargs)
         self.sizing: TrainingSetSize | None = None
@@ -305,18 +312,41 @@ class KDBIRL:
         (:meth:`calibrate`); :meth:`fit` does it for its expert's ``n``.
         """
         s = self.settings
-        ts = training_set(self.model, self.family, self.training_rewards, self.training_pairs,
-                          horizon=self.horizon, agent=self.agent, alpha=self.alpha, seed=seed,
-                          show_progress=show_progress)
-        self.likelihood = CKDELikelihood.from_training_set(
-            ts, encoding=s.encoding, state_bandwidth=s.state_bandwidth, reward_bandwidth=self.reward_bandwidth,
-            reward_metric=s.reward_metric or self.family.reward_metric,
-            memory_budget_bytes=s.memory_budget_mb * 2**20,
-        )
+        kernel = dict(encoding=s.encoding, state_bandwidth=s.state_bandwidth, reward_bandwidth=self.reward_bandwidth,
+                      reward_metric=s.reward_metric or self.family.reward_metric,
+                      memory_budget_bytes=s.memory_budget_mb * 2**20)
+        if self.simulator is not None:
+            self._check_continuous()
+            ts = self.simulator.training_set(self.family, self.training_rewards, self.training_pairs,
+                                             horizon=self.horizon, agent=self.agent, alpha=self.alpha, seed=seed,
+                                             show_progress=show_progress)
+            inputs = self.simulator.encode(ts.pairs.observations, ts.pairs.actions, s.encoding)
+            self.likelihood = CKDELikelihood.from_merged(
+                merge_training_pairs(inputs, ts.reward_params, ts.reward_index), **kernel)
+        else:
+            ts = training_set(self.model, self.family, self.training_rewards, self.training_pairs,
+                              horizon=self.horizon, agent=self.agent, alpha=self.alpha, seed=seed,
+                              show_progress=show_progress)
+            self.likelihood = CKDELikelihood.from_training_set(ts, **kernel)
         self.tempering = None
         if expert_pairs is not None:
             self.calibrate(expert_pairs, seed=seed)
         return self.likelihood
+
+    def _check_continuous(self) -> None:
+        if self.settings.calibration != "none":
+            raise ValueError(f"calibration: got {self.settings.calibration!r}, expected 'none' on a control task "
+                             "(the tempering simulation draws tabular experts, not continuous ones)")
+
+    def _expert_inputs(self, expert: Demonstrations) -> torch.Tensor:
+        """``[n, d_x]`` the expert's pairs encoded as the training pairs are."""
+        enc = self.settings.encoding
+        if self.simulator is None:
+            return encode_pairs(self.model, expert.states, expert.actions, enc)
+        if expert.observations is None:
+            raise ValueError("demonstrations.observations: got None, expected the continuous states of the "
+                             "expert's pairs on a control task")
+        return self.simulator.encode(expert.observations, expert.actions, enc)
 
     def calibrate(self, expert_pairs: int, *, seed: int = 0) -> Tempering | None:
         """Choose (and keep) the likelihood's power for expert sets of ``expert_pairs`` pairs.
@@ -355,6 +385,8 @@ class KDBIRL:
         expert.validate_for(self.model.n_states, self.model.n_actions)
         t0 = time.perf_counter()
         n = len(expert)
+        if self.simulator is not None:
+            self._check_continuous()
         if self.likelihood is None:
             self.fit_likelihood(seed=seed, show_progress=show_progress)
         lik = self.likelihood
@@ -365,7 +397,7 @@ class KDBIRL:
             self.tempering = lik.tempering[n]
         else:
             self.calibrate(n, seed=seed)
-        lik.set_expert(encode_pairs(self.model, expert.states, expert.actions, s.encoding))
+        lik.set_expert(self._expert_inputs(expert))
         t_fit = time.perf_counter() - t0 - t_data
         tau = self.tau
 
@@ -447,5 +479,6 @@ class KDBIRLMethod(Method):
     def fit(self, problem: Problem, *, seed: int = 0, show_progress: bool = True) -> Posterior:
         kd = KDBIRL(problem.model, problem.family, training_rewards=problem.training_rewards,
                     training_pairs=problem.training_pairs, horizon=problem.horizon, agent=problem.agent,
-                    alpha=problem.alpha, settings=self.settings)
+                    alpha=problem.alpha, settings=self.settings,
+                    simulator=problem.simulator if problem.expert.observations is not None else None)
         return kd.fit(problem.expert, seed=seed, show_progress=show_progress)

@@ -243,7 +243,10 @@ def feature_matrix(model: TabularMDP, spec: FeatureSpec) -> Tensor:
     if phi.ndim != 2 or phi.shape[0] != model.n_states:
         raise ValueError(f"reward.features.kind: {spec.kind!r} built shape {tuple(phi.shape)}, "
                          f"expected [{model.n_states}, D]")
-    return phi.to(torch.float64)
+    phi = phi.to(torch.float64)
+    if model.terminal_mask is not None:  # an ended episode earns nothing, whatever the features
+        phi = phi.masked_fill(model.terminal_mask[:, None], 0.0)
+    return phi
 
 
 def lattice_shape(count: int) -> tuple[int, int]:

@@ -23,7 +23,7 @@ import pydantic
 import torch
 from torch import Tensor
 
-from baselines.avril.data import quadruples_from_demonstrations
+from baselines.avril.data import Quadruples, quadruples_from_demonstrations
 from baselines.avril.model import AVRIL
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.methods import Method, MethodSettings, Problem
@@ -61,6 +61,15 @@ def state_reward_moments(net: AVRIL, state_observations: Tensor) -> tuple[Tensor
         return mu, sigma
     A = mu.shape[-1]
     return mu.mean(-1), sigma.square().sum(-1).sqrt() / A
+
+
+def continuous_task(problem: Problem):
+    """The problem's control task when its expert pairs carry continuous observations, else ``None``."""
+    return problem.simulator if problem.expert.observations is not None else None
+
+
+def _continuous_obs(problem: Problem, observations: Tensor) -> Tensor:
+    return (2.0 * problem.simulator.normalise(observations) - 1.0).to(torch.float32)
 
 
 class AVRILSettings(MethodSettings):
@@ -113,6 +122,14 @@ class AVRILMethod(Method):
     network: AVRIL | None = None
     """The networks trained by the last :meth:`fit` (save them with :meth:`AVRIL.save`)."""
 
+    def state_observations(self, problem: Problem) -> Tensor:
+        """``[S, d]`` float32 the observation the networks see for every state of the model:
+        :func:`encode_states`, or on a control task (expert pairs with observations) the
+        states' continuous coordinates mapped to ``[-1, 1]`` over the task's box."""
+        if continuous_task(problem) is None:
+            return encode_states(problem.model, self.settings.encoding)
+        return _continuous_obs(problem, problem.model.state_coords)
+
     def build(self, problem: Problem) -> AVRIL:
         """The untrained network for ``problem``, with the settings' hyperparameters."""
         s = self.settings
@@ -121,7 +138,7 @@ class AVRILMethod(Method):
         else:
             gamma = None if s.released else problem.model.gamma
         return AVRIL(
-            obs_dim=encode_states(problem.model, s.encoding).shape[1], n_actions=problem.model.n_actions,
+            obs_dim=self.state_observations(problem).shape[1], n_actions=problem.model.n_actions,
             state_only=s.state_only, hidden=s.hidden, gamma=gamma, lam=s.lam, beta=s.beta,
             lr=s.lr, batch_size=s.batch_size, steps=s.steps, released=s.released,
         )
@@ -140,8 +157,15 @@ class AVRILMethod(Method):
         fit_seed, sample_seed = (int(v) for v in np.random.SeedSequence(seed).generate_state(2))
         model = problem.model
         problem.expert.validate_for(model.n_states, model.n_actions)
-        state_obs = encode_states(model, self.settings.encoding)
-        data = quadruples_from_demonstrations(problem.expert, state_obs)
+        state_obs = self.state_observations(problem)
+        if continuous_task(problem) is None:
+            data = quadruples_from_demonstrations(problem.expert, state_obs)
+        else:  # the released code's setting: the networks see the continuous observations
+            quads = problem.expert.quadruples()
+            if len(quads) == 0:
+                raise ValueError("demonstrations: no pair has a next action; AVRIL needs trajectories of two steps")
+            data = Quadruples(_continuous_obs(problem, quads.observations), quads.actions,
+                              _continuous_obs(problem, quads.next_observations), quads.next_actions)
         net = self.build(problem)
 
         start = time.perf_counter()
@@ -151,6 +175,8 @@ class AVRILMethod(Method):
 
         start = time.perf_counter()
         mean, std = state_reward_moments(net, state_obs)
+        if model.terminal_mask is not None:  # the episode has ended there: no reward
+            mean, std = mean.masked_fill(model.terminal_mask, 0.0), std.masked_fill(model.terminal_mask, 0.0)
         generator = torch.Generator().manual_seed(sample_seed)
         noise = torch.randn(self.settings.num_samples, model.n_states, dtype=torch.float64, generator=generator)
         samples = mean + std * noise

@@ -33,6 +33,10 @@ class TabularMDP:
     """``[S, A]`` bool, the actions planning and agents may choose in each state
     (``None``: all). Planners give the others ``Q = -inf``, so greedy and
     Boltzmann agents never take them; their transitions stay defined."""
+    terminal_mask: Tensor | None = None
+    """``[S]`` bool, states where an episode has ended (absorbing, e.g. a control
+    task's goal; ``None``: none). Every feature set is zero there
+    (:func:`kdbirl.rewards.feature_matrix`), so a feature reward earns nothing after the end."""
     _successors: tuple[Tensor, Tensor] | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -59,6 +63,10 @@ class TabularMDP:
             if not m.any(-1).all():
                 row = int((~m.any(-1)).nonzero()[0, 0])
                 raise ValueError(f"action_mask: got no allowed action in state {row}, expected at least one per state")
+        if self.terminal_mask is not None:
+            t = self.terminal_mask
+            if t.shape != (S,) or t.dtype != torch.bool:
+                raise ValueError(f"terminal_mask: got shape {tuple(t.shape)} dtype {t.dtype}, expected bool ({S},)")
 
     def action_bias(self, dtype: torch.dtype = torch.float64) -> Tensor | None:
         """``[S, A]`` 0 where an action is allowed and ``-inf`` where masked (``None`` without a mask)."""

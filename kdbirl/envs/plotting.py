@@ -4,7 +4,8 @@ The report draws every per-state quantity through a *state plotter*: an object w
 ``draw(ax, values, *, title, cmap="viridis", norm=None, colorbar=True) -> mappable``
 method. :func:`state_plotter` asks each registered factory in turn whether it can draw a
 run record (a ``results.json`` run) and returns the first plotter it gets; the Gridworld's
-(:mod:`kdbirl.envs.gridworld_plots`, for runs with ``state_coords``) is built in, and
+(:mod:`kdbirl.envs.gridworld_plots`, for runs with ``state_coords``) and a control
+task's (:mod:`kdbirl.envs.control_plots`, for runs with ``state_grid``) are built in, and
 :class:`IndexPlotter` (values along the state index) draws anything else. A new
 environment brings its own::
 
@@ -30,6 +31,7 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.cm import ScalarMappable  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 
+from kdbirl.envs.control_plots import control_plotter  # noqa: E402
 from kdbirl.envs.gridworld_plots import grid_plotter  # noqa: E402
 
 
@@ -51,7 +53,8 @@ class StatePlotter(Protocol):
 PlotterFactory = Callable[[Mapping[str, Any]], "StatePlotter | None"]
 """``factory(run) -> plotter or None``: a plotter for a ``results.json`` run record, if it can draw it."""
 
-_FACTORIES: list[PlotterFactory] = [grid_plotter]
+_FACTORIES: list[PlotterFactory] = [grid_plotter, control_plotter]
+_BUILT_IN = (grid_plotter, control_plotter)
 
 
 def register_state_plotter(factory: PlotterFactory) -> None:
@@ -64,7 +67,7 @@ def register_state_plotter(factory: PlotterFactory) -> None:
 
 def unregister_state_plotter(factory: PlotterFactory) -> None:
     """Remove a factory added by :func:`register_state_plotter` (a no-op if it is not there)."""
-    if factory in _FACTORIES and factory is not grid_plotter:
+    if factory in _FACTORIES and factory not in _BUILT_IN:
         _FACTORIES.remove(factory)
 
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from functools import cached_property
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import pydantic
 import torch
@@ -34,6 +34,9 @@ from torch import Tensor
 from kdbirl.plugins import PluginRegistry, settings_of
 from kdbirl.envs.gridworld import gridworld_model, state_index
 from kdbirl.envs.mdp import TabularMDP
+
+if TYPE_CHECKING:
+    from kdbirl.envs.control import ControlTask
 
 
 class EnvSettings(pydantic.BaseModel):
@@ -95,20 +98,52 @@ class Environment:
         has one (ICU-Sepsis: the survival probability); ``None`` otherwise."""
         return None
 
+    def control_task(self) -> ControlTask | None:
+        """The continuous-state task behind the model, for environments that discretise one
+        (:mod:`kdbirl.envs.control`; its agents act on continuous states); ``None`` for tabular ones."""
+        return None
+
+    def agent_demonstrations(self, reward: Tensor, agent: str = "optimal", alpha: float = 1.0, *,
+                             n_pairs: int | None = None, n_trajectories: int | None = None,
+                             seed: int | torch.Generator = 0):
+        """Demonstrations of the ``agent`` for ``reward [S]``: ``n_pairs`` pairs, or all pairs of
+        ``n_trajectories`` whole trajectories (exactly one of the two).
+
+        Tabular environments sample the agent's policy on the model
+        (:meth:`expert_demonstrations`); a control task's agents act in the continuous task
+        (:meth:`ControlTask.agent_demonstrations`), their pairs carrying observations.
+        """
+        task = self.control_task()
+        if task is not None:
+            return task.agent_demonstrations(reward, n_pairs=n_pairs, n_trajectories=n_trajectories,
+                                             horizon=self.horizon, agent=agent, alpha=alpha, seed=seed)
+        from kdbirl.demos import agent_policy  # demos imports the envs package
+
+        policy = agent_policy(self.model(), reward, agent, alpha)
+        return self.expert_demonstrations(policy, n_pairs, seed=seed, n_trajectories=n_trajectories)
+
     def keep_pair(self, states: Tensor) -> Tensor:
         """``[n]`` bool: which expert pairs count as demonstrations (all, by default;
         environments with absorbing terminal states drop the pairs taken there)."""
         return torch.ones_like(states, dtype=torch.bool)
 
-    def expert_demonstrations(self, policy: Tensor, n_pairs: int, *, seed: int | torch.Generator = 0):
+    def expert_demonstrations(self, policy: Tensor, n_pairs: int | None, *, seed: int | torch.Generator = 0,
+                              n_trajectories: int | None = None):
         """``n_pairs`` pairs of ``policy [S, A]`` in trajectories of :attr:`horizon` steps.
 
         Trajectories are drawn ``ceil(n / horizon)`` at a time until ``n_pairs``
-        pairs pass :meth:`keep_pair`; the first ``n_pairs`` are kept.
+        pairs pass :meth:`keep_pair`; the first ``n_pairs`` are kept. With
+        ``n_trajectories`` (and ``n_pairs=None``), the pairs of that many whole
+        trajectories that pass :meth:`keep_pair`.
         """
         from kdbirl.demos import as_generator, concat_demonstrations, rollout  # demos imports the envs package
 
         gen = as_generator(seed)
+        if n_trajectories is not None:
+            if n_pairs is not None:
+                raise ValueError("n_pairs: expected exactly one of n_pairs and n_trajectories")
+            pairs = rollout(self.model(), policy, n_trajectories, self.horizon, seed=gen)[0].to_pairs()
+            return pairs.subset(self.keep_pair(pairs.states))
         parts, have, batch, tries = [], 0, math.ceil(n_pairs / self.horizon), 0
         while have < n_pairs:
             pairs = rollout(self.model(), policy, batch, self.horizon, seed=gen)[0].to_pairs()

@@ -1,0 +1,167 @@
+"""MountainCar-v0 as a control task: gymnasium's physics, the interpolation MDP, its certificate,
+continuous agents and the harness run (coarse grids, so the file runs in seconds)."""
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from kdbirl import harness
+from kdbirl.cli import main
+from kdbirl.config import ConfigError, parse_config
+from kdbirl.demos import Demonstrations
+from kdbirl.envs.control import RegularGrid
+from kdbirl.envs.mountaincar import MountainCar, MountainCarDynamics
+from kdbirl.harness import run_one
+from kdbirl.methods import Problem, get_method
+from kdbirl.rewards import make_reward_family
+
+COARSE = {"bins": [21, 21], "quadrature": 11}
+W_TRUE = [0.8, -0.5, 0.3, -0.9]
+
+
+@pytest.fixture(scope="module")
+def car():
+    return MountainCar(COARSE)
+
+
+def test_dynamics_are_gymnasiums_step_for_step(car):
+    """Our rollout of the planned agent, replayed action by action in gymnasium's own env."""
+    task = car.task
+    reward = make_reward_family("features", car.model()).rewards(torch.tensor(W_TRUE))
+    env = gym.make("MountainCar-v0")
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        start = torch.tensor(np.asarray(env.unwrapped.state, dtype=np.float64))[None]
+        trajs = task.rollout(task.plan(reward)[None], 1, 200, starts=start)
+        obs, alive = trajs.observations[0], trajs.alive[0]
+        for t in range(200):
+            if not alive[t]:
+                break
+            _, _, terminated, truncated, _ = env.step(int(trajs.actions[0, t]))
+            state = np.asarray(env.unwrapped.state, dtype=np.float64)
+            np.testing.assert_allclose(obs[t + 1].numpy(), state, rtol=0, atol=1e-12)
+            assert terminated == (not bool(alive[t + 1]))
+            if terminated or truncated:
+                break
+
+
+def test_gymnasium_reward_reaches_the_goal_and_terminates_like_gymnasium():
+    car = MountainCar({**COARSE, "bins": [31, 31], "bias": True, "rbf_count": 1})
+    task = car.task
+    reward = make_reward_family("features", car.model()).rewards(torch.tensor([0.0, -1.0]))  # -1 per step
+    dyn = MountainCarDynamics()
+    trajs = task.rollout(task.plan(reward)[None], task.quadrature, 200, starts=dyn.start_states(task.quadrature))
+    ended = ~trajs.alive[:, -1]
+    assert bool(ended.all())  # every start reaches the flag within gymnasium's 200 steps
+    env = gym.make("MountainCar-v0")
+    env.reset(seed=0)
+    env.unwrapped.state = trajs.observations[0, 0].numpy().copy()
+    steps = int(trajs.alive[0].sum())
+    for t in range(steps):
+        _, _, terminated, _, _ = env.step(int(trajs.actions[0, t]))
+        assert terminated == (t == steps - 1)
+
+
+def test_interpolation_weights_and_model_rows(car):
+    grid = RegularGrid(torch.tensor([-1.0, 0.0]), torch.tensor([1.0, 2.0]), (5, 3))
+    x = torch.rand(200, 2, dtype=torch.float64) * torch.tensor([2.0, 2.0]) + torch.tensor([-1.0, 0.0])
+    index, weight = grid.corners(x)
+    assert torch.allclose(weight.sum(1), torch.ones(200, dtype=torch.float64), atol=1e-14) and (weight >= 0).all()
+    # multilinear interpolation reproduces affine functions exactly, and is exact at nodes
+    assert torch.allclose((grid.nodes[index] * weight[..., None]).sum(1), x, atol=1e-12)
+    i, w = grid.corners(grid.nodes)
+    assert torch.allclose((grid.nodes[i] * w[..., None]).sum(1), grid.nodes, atol=1e-12)
+    model = car.model()
+    P = model.transitions
+    assert torch.allclose(P.sum(-1), torch.ones_like(P.sum(-1)), atol=1e-12) and (P >= 0).all()
+    goal = car.task.goal
+    assert torch.equal(P[goal, :, goal], torch.ones(3, dtype=torch.float64))
+    assert model.terminal_mask.nonzero().flatten().tolist() == [goal]
+    assert torch.equal(model.features[goal], torch.zeros(4, dtype=torch.float64))
+    assert abs(float(model.start_distribution.sum()) - 1.0) < 1e-12
+
+
+def test_certificate_gap_below_bound(car):
+    """The stated bounds (coarse 21 x 21 grid, gamma 0.99; measured values in docs/envs.md)."""
+    reward = make_reward_family("features", car.model()).rewards(torch.tensor(W_TRUE))
+    cert = car.task.certificate(reward, samples=1024)
+    assert cert.value_error_bound < 1e-6
+    assert cert.prediction_gap < PREDICTION_BOUND
+    assert cert.refined_states == 41 * 41 - cert_goal_nodes(41) + 1
+    assert abs(cert.refinement_gap) < REFINEMENT_BOUND
+
+
+def cert_goal_nodes(b: int) -> int:
+    grid = RegularGrid(MountainCarDynamics().low, MountainCarDynamics().high, (b, b))
+    return int(MountainCarDynamics().terminal(grid.nodes).sum())
+
+
+PREDICTION_BOUND = 0.05
+REFINEMENT_BOUND = 0.05
+
+
+def test_demonstrations_carry_observations_and_round_trip(car, tmp_path):
+    reward = make_reward_family("features", car.model()).rewards(torch.tensor(W_TRUE))
+    demos = car.agent_demonstrations(reward, n_trajectories=2, seed=3)
+    assert demos.observations.shape == (len(demos), 2)
+    assert torch.equal(demos.states, car.task.states_of(demos.observations))
+    assert (demos.states != car.task.goal).all()
+    again = car.agent_demonstrations(reward, n_trajectories=2, seed=3)
+    assert torch.equal(demos.observations, again.observations)
+    demos.save(tmp_path / "d.safetensors")
+    back = Demonstrations.load(tmp_path / "d.safetensors")
+    assert torch.equal(back.observations, demos.observations) and torch.equal(back.actions, demos.actions)
+    pairs = car.agent_demonstrations(reward, n_pairs=37, seed=3)
+    assert len(pairs) == 37 and pairs.next_observations.shape == (37, 2)
+
+
+MC = {"name": "mc", "seeds": [0], "env": {"name": "mountaincar", "bins": [15, 15], "horizon": 60, "quadrature": 5},
+      "reward": {"family": "features", "true": "sample"},
+      "demos": {"expert_trajectories": 2, "training_rewards": 20, "training_pairs": 400},
+      "methods": {"kdbirl": {"inference": "svi", "svi_steps": 50, "num_samples": 50, "calibration": "none",
+                             "state_bandwidth": 0.01},
+                  "avril": {"steps": 50}, "birl": {"num_samples": 20, "warmup_steps": 10}},
+      "metrics": {"posterior_evd_samples": 10}, "show_progress": False}
+
+
+@pytest.mark.parametrize("env, match", [
+    ({"name": "mountaincar", "bins": [2, 40]}, r"^env.bins: got \[2, 40\]"),
+    ({"name": "mountaincar", "colour": 1}, r"^env.colour: got 1, expected no such key"),
+    ({"name": "mountaincar", "gamma": 1.0}, r"^env.gamma: got 1.0"),
+    ({"name": "mountaincar", "rbf_width": 0}, r"^env.rbf_width: got 0"),
+])
+def test_bad_settings_name_the_key(env, match):
+    with pytest.raises(ConfigError, match=match):
+        parse_config({**MC, "env": env})
+
+
+def test_cli_exits_2_on_a_bad_setting(tmp_path, capsys):
+    import yaml
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({**MC, "env": {"name": "mountaincar", "bins": [41]}}))
+    assert main(["run", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("env.bins")
+
+
+def test_tempering_is_refused_on_a_control_task(car):
+    family = make_reward_family("features", car.model())
+    demos = car.agent_demonstrations(family.rewards(torch.tensor(W_TRUE)), n_trajectories=1, seed=0)
+    problem = Problem(car.model(), family, demos, car.horizon, simulator=car.task)
+    with pytest.raises(ValueError, match="^calibration: got 'tempering'"):
+        get_method("kdbirl")({"inference": "svi"}).fit(problem, show_progress=False)
+
+
+def test_harness_run_end_to_end(tmp_path):
+    cfg = parse_config(MC)
+    entry = run_one(cfg, 0, show_progress=False)
+    control = entry["control"]
+    assert control["expert_trajectories"] == 2 and set(control["methods"]) == {"kdbirl", "avril", "birl"}
+    for rec in control["methods"].values():
+        assert np.isfinite(rec["return"]) and np.isfinite(rec["normalised"])
+    assert control["certificate"]["states"] == len(entry["true_reward"])
+    grid = entry["state_grid"]
+    assert len(grid["node_state"]) == 15 * 15 and max(grid["node_state"]) == len(entry["true_reward"]) - 2
+    again = run_one(cfg, 0, show_progress=False)
+    assert harness.comparable_results(again) == harness.comparable_results(entry)
