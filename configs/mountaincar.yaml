@@ -1,32 +1,36 @@
-# MountainCar-v0 (gymnasium's physics) with a synthetic feature reward over (position, velocity):
-# R(x) = w . phi(x), phi = 4 Gaussian bumps on a 2 x 2 lattice over the state box (width 0.3 of the
-# unit square), zero once the car has reached the flag; w drawn from the prior box [-1, 1]^4 with each
-# run's seed. Agents plan by value iteration on a 41 x 41 interpolation MDP of the known dynamics and
-# act in the continuous task by a one-step lookahead (kdbirl/envs/control.py).
-# AVRIL's protocol: 1, 3, 7, 10, 15 expert trajectories of gymnasium's 200 steps; every method's
-# apprentice (planning on its posterior-mean reward) is scored by its return under the true reward.
+# MountainCar-v0 with gymnasium's own physics and reward: the expert drives to the flag, paying
+# -1 per step until it gets there. Rewards R(x) = w . phi(x) over 4 Gaussian bumps on a 2 x 2
+# lattice over the (position, velocity) box (width 0.3 of the unit square) and a constant feature
+# ("bias"), all zero once the car has reached the flag; the truth w = (0, 0, 0, 0, -1) is gymnasium's
+# reward; the prior box is [-1, 1]^5. Agents plan by value iteration on a 41 x 41 interpolation MDP
+# of the known dynamics and act in the continuous task by a one-step lookahead
+# (kdbirl/envs/control.py, kdbirl/envs/mountaincar.py).
+# AVRIL's protocol: 1, 3, 7, 10, 15 expert trajectories of gymnasium's 200 steps; each method's
+# apprentice (planning on its posterior-mean reward) is scored by its discounted return under the
+# true reward, beside the expert's and a random agent's (report section "control").
 name: mountaincar
-seeds: [0, 1, 2]
+seeds: [0, 1]
 env:
   name: mountaincar
   gamma: 0.99
   bins: [41, 41]
   rbf_count: 4
   rbf_width: 0.3
+  bias: true
 reward:
   family: features
-  true: sample
+  true: [0, 0, 0, 0, -1]
 demos:
   expert_trajectories: 10
-  training_rewards: 200
-  training_pairs: 20000
+  training_rewards: 100
+  training_pairs: 10000
 sweep:
   key: demos.expert_trajectories
   values: [1, 3, 7, 10, 15]
 methods:
-  kdbirl: {inference: nuts, calibration: none, state_bandwidth: 0.002, num_samples: 300, warmup_steps: 200}
-  birl: {num_samples: 200, warmup_steps: 100}
+  kdbirl: {inference: nuts, calibration: none, state_bandwidth: 0.002, num_samples: 200, warmup_steps: 100}
+  birl: {num_samples: 80, warmup_steps: 40, step_size: 0.1}
   avril: {steps: 2000}
 metrics:
-  posterior_evd_samples: 100
+  posterior_evd_samples: 20
 show_progress: false

@@ -300,7 +300,7 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
         entry["methods"][key] = rec
     task = inputs.environment.control_task()
     if task is not None:  # AVRIL's protocol: the apprentices act in the continuous task
-        from kdbirl.envs.control import control_study
+        from kdbirl.envs.control_eval import control_study
 
         t3 = time.perf_counter()
         study = control_study(task, reward, {k: p.mean_reward for k, p in posteriors.items()}, horizon=horizon,

@@ -1,6 +1,6 @@
 """Maps of per-state values of a control task over its 2-D state space (matplotlib; plotting code only).
 
-A control task's run record carries ``state_grid`` (:func:`kdbirl.envs.control.control_study`):
+A control task's run record carries ``state_grid`` (:func:`kdbirl.envs.control_eval.control_study`):
 the node coordinates along each dimension (``axes``) and the model state of every node
 (``node_state``, flat index ``i * len(axes[1]) + j``; ``-1`` for the goal region, drawn blank).
 """

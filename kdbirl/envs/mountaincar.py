@@ -82,8 +82,8 @@ class MountainCarDynamics:
 class MountainCarSettings(EnvSettings):
     gamma: float = Field(0.99, gt=0.0, lt=1.0)
     """Discount in (0, 1); MountainCar needs a long horizon (about 100 steps to the goal)."""
-    bins: tuple[int, int] = (41, 41)
-    """Grid nodes along position and velocity (each >= 3)."""
+    bins: list[int] = Field(default_factory=lambda: [31, 31])
+    """Grid nodes along position and velocity (two values, each >= 3)."""
     rbf_count: int = Field(4, ge=1)
     """Gaussian bumps of the default features (a lattice, :func:`kdbirl.rewards.lattice_shape`)."""
     rbf_width: float = Field(0.3, gt=0.0)
@@ -95,8 +95,8 @@ class MountainCarSettings(EnvSettings):
 
     @field_validator("bins")
     @classmethod
-    def _bins(cls, v: tuple[int, int]) -> tuple[int, int]:
-        if any(b < 3 for b in v):
+    def _bins(cls, v: list[int]) -> list[int]:
+        if len(v) != 2 or any(b < 3 for b in v):
             raise ValueError(f"bins: got {list(v)}, expected two values >= 3 (position, velocity)")
         if v[0] * v[1] > 6000:
             raise ValueError(f"bins: got {list(v)}, expected at most 6000 nodes (the model is dense, "

@@ -1,6 +1,6 @@
 """The control-task section: AVRIL's protocol (apprentice return against expert trajectories)
 and the discretisation's certificate, for runs that carry ``control``
-(:func:`kdbirl.envs.control.control_study`; the reward maps over the 2-D state space are
+(:func:`kdbirl.envs.control_eval.control_study`; the reward maps over the 2-D state space are
 the comparison section's, drawn by :mod:`kdbirl.envs.control_plots`).
 
 - ``apprentice_<name>.png``: per method, the discounted return under the true reward of

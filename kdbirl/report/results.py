@@ -22,7 +22,7 @@ FORMAT_VERSION = 1
 _REQUIRED: dict[str, tuple[str, ...]] = {
     "results": ("format_version", "config", "versions", "runs"),
     "config": ("name", "seeds", "env", "reward", "demos", "methods"),
-    "config.env": ("size",),
+    "config.env": (),  # every environment has its own settings (Gridworld: size, slip)
     "config.reward": ("family",),
     "config.demos": ("expert_pairs", "training_pairs", "training_rewards"),
     "run": ("seed", "true_reward", "expert_pairs", "methods"),

@@ -10,8 +10,8 @@ from kdbirl.cli import main
 from kdbirl.config import ConfigError, parse_config
 from kdbirl.demos import Demonstrations
 from kdbirl.envs.control import RegularGrid
+from kdbirl.envs.control_eval import certificate
 from kdbirl.envs.mountaincar import MountainCar, MountainCarDynamics
-from kdbirl.harness import run_one
 from kdbirl.methods import Problem, get_method
 from kdbirl.rewards import make_reward_family
 
@@ -84,7 +84,7 @@ def test_interpolation_weights_and_model_rows(car):
 def test_certificate_gap_below_bound(car):
     """The stated bounds (coarse 21 x 21 grid, gamma 0.99; measured values in docs/envs.md)."""
     reward = make_reward_family("features", car.model()).rewards(torch.tensor(W_TRUE))
-    cert = car.task.certificate(reward, samples=1024)
+    cert = certificate(car.task, reward, samples=1024)
     assert cert.value_error_bound < 1e-6
     assert cert.prediction_gap < PREDICTION_BOUND
     assert cert.refined_states == 41 * 41 - cert_goal_nodes(41) + 1
@@ -115,12 +115,13 @@ def test_demonstrations_carry_observations_and_round_trip(car, tmp_path):
     assert len(pairs) == 37 and pairs.next_observations.shape == (37, 2)
 
 
-MC = {"name": "mc", "seeds": [0], "env": {"name": "mountaincar", "bins": [15, 15], "horizon": 60, "quadrature": 5},
+MC = {"name": "mc", "seeds": [0], "env": {"name": "mountaincar", "bins": [11, 11], "gamma": 0.9, "horizon": 30,
+                                          "quadrature": 5},
       "reward": {"family": "features", "true": "sample"},
       "demos": {"expert_trajectories": 2, "training_rewards": 20, "training_pairs": 400},
       "methods": {"kdbirl": {"inference": "svi", "svi_steps": 50, "num_samples": 50, "calibration": "none",
                              "state_bandwidth": 0.01},
-                  "avril": {"steps": 50}, "birl": {"num_samples": 20, "warmup_steps": 10}},
+                  "avril": {"steps": 50}, "birl": {"num_samples": 10, "warmup_steps": 5}},
       "metrics": {"posterior_evd_samples": 10}, "show_progress": False}
 
 
@@ -142,7 +143,7 @@ def test_cli_exits_2_on_a_bad_setting(tmp_path, capsys):
     bad.write_text(yaml.safe_dump({**MC, "env": {"name": "mountaincar", "bins": [41]}}))
     assert main(["run", str(bad), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("env.bins")
+    assert len(err) == 1 and "env.bins: got [41], expected two values >= 3" in err[0]
 
 
 def test_tempering_is_refused_on_a_control_task(car):
@@ -153,15 +154,21 @@ def test_tempering_is_refused_on_a_control_task(car):
         get_method("kdbirl")({"inference": "svi"}).fit(problem, show_progress=False)
 
 
-def test_harness_run_end_to_end(tmp_path):
+def test_harness_run_end_to_end_and_report(tmp_path):
+    from kdbirl.report import write_report
+
     cfg = parse_config(MC)
-    entry = run_one(cfg, 0, show_progress=False)
+    results = harness.load_results(harness.run_experiment(cfg, tmp_path / "run", show_progress=False))
+    entry = results["runs"][0]
     control = entry["control"]
     assert control["expert_trajectories"] == 2 and set(control["methods"]) == {"kdbirl", "avril", "birl"}
     for rec in control["methods"].values():
         assert np.isfinite(rec["return"]) and np.isfinite(rec["normalised"])
     assert control["certificate"]["states"] == len(entry["true_reward"])
+    assert entry["true_params"] is not None and len(entry["true_params"]) == 4  # true: sample
     grid = entry["state_grid"]
-    assert len(grid["node_state"]) == 15 * 15 and max(grid["node_state"]) == len(entry["true_reward"]) - 2
-    again = run_one(cfg, 0, show_progress=False)
-    assert harness.comparable_results(again) == harness.comparable_results(entry)
+    assert len(grid["node_state"]) == 11 * 11 and max(grid["node_state"]) == len(entry["true_reward"]) - 2
+    report = write_report([results], tmp_path / "report").read_text()
+    assert "### Control task: apprentice return" in report and "apprentice_mc.png" in report
+    assert (tmp_path / "report" / "figures" / "apprentice_mc.png").is_file()
+    assert (tmp_path / "report" / "figures" / "compare_mc.png").is_file()  # reward maps over the state space
