@@ -8,7 +8,7 @@ import torch
 from kdbirl import harness
 from kdbirl.cli import main
 from kdbirl.config import ConfigError, parse_config
-from kdbirl.demos import Demonstrations
+from kdbirl.demos import Demonstrations, concat_demonstrations
 from kdbirl.envs.control import RegularGrid
 from kdbirl.envs.control_eval import certificate
 from kdbirl.envs.mountaincar import MountainCar, MountainCarDynamics
@@ -172,3 +172,27 @@ def test_harness_run_end_to_end_and_report(tmp_path):
     assert "### Control task: apprentice return" in report and "apprentice_mc.png" in report
     assert (tmp_path / "report" / "figures" / "apprentice_mc.png").is_file()
     assert (tmp_path / "report" / "figures" / "compare_mc.png").is_file()  # reward maps over the state space
+
+
+def test_expert_trajectories_on_gridworld_count_whole_trajectories():
+    cfg = parse_config({"name": "g", "env": {"size": 4}, "reward": {"family": "linear", "true": [1.0, -1.0]},
+                        "demos": {"expert_trajectories": 3}, "methods": {"kdbirl": {}}})
+    inputs = harness.run_inputs(cfg, 0)
+    assert len(inputs.expert) == 3 * 8 and inputs.expert.trajectory_ids.unique().tolist() == [0, 1, 2]
+    with pytest.raises(ConfigError, match="^demos.expert_trajectories: got 2, expected it only with a simulated"):
+        parse_config({**MC, "demos": {"expert_trajectories": 2, "expert": "clinicians"}})
+
+
+def test_logged_observations_are_discretised_on_the_control_task(car, tmp_path):
+    reward = make_reward_family("features", car.model()).rewards(torch.tensor(W_TRUE))
+    demos = car.agent_demonstrations(reward, n_trajectories=2, seed=1)
+    path = tmp_path / "logged.npz"
+    np.savez(path, observations=demos.observations.numpy(), actions=demos.actions.numpy(),
+             episode_ids=demos.trajectory_ids.numpy())
+    cfg = parse_config({**MC, "env": {"name": "mountaincar", **COARSE}, "reward": {"family": "features"},
+                        "demos": {"file": str(path)}})
+    inputs = harness.run_inputs(cfg, 0)
+    pairs = inputs.expert if inputs.heldout is None else concat_demonstrations([inputs.expert, inputs.heldout])
+    assert torch.equal(pairs.states, demos.states) and torch.equal(pairs.observations, demos.observations)
+    within = demos.next_actions >= 0
+    assert torch.equal(pairs.next_observations[within], demos.next_observations[within])
