@@ -11,6 +11,11 @@ encoder evaluated at every state of the model:
 
 The policy reported (``extras["policy"]``) is greedy in the Q network, never
 read off the reward (the misuse METHODS.md section 6 warns about).
+
+On a control task (a problem with a ``simulator`` whose expert pairs carry
+observations), both networks see the continuous observations, as the released
+code does on its gym tasks (scaled to ``[-1, 1]`` over the task's box), and the
+state reward is the encoder at the discretisation's nodes (zero at terminal states).
 """
 from __future__ import annotations
 

@@ -11,7 +11,12 @@ field defaulted) that, from its settings, provides:
 - its demonstration sampler (:meth:`Environment.expert_demonstrations`), and
   optionally a behaviour policy of its own (``expert: clinicians`` on
   ICU-Sepsis) through :meth:`Environment.behaviour_policy`;
-- the trajectory length of every agent (:attr:`Environment.horizon`).
+- the trajectory length of every agent (:attr:`Environment.horizon`);
+- for a continuous-state task, its :class:`~kdbirl.envs.control.ControlTask`
+  (:meth:`Environment.control_task`): then the model is the task's
+  discretisation, and every agent (:meth:`Environment.agent_demonstrations`)
+  acts in the continuous task, its pairs carrying the observations
+  (MountainCar-v0, :mod:`kdbirl.envs.mountaincar`).
 
 Environments register under a name with :func:`register_env` or through the
 ``kdbirl.envs`` entry-point group (``setup.cfg``), like methods

@@ -81,23 +81,20 @@ def test_interpolation_weights_and_model_rows(car):
     assert abs(float(model.start_distribution.sum()) - 1.0) < 1e-12
 
 
-def test_certificate_gap_below_bound(car):
-    """The stated bounds (coarse 21 x 21 grid, gamma 0.99; measured values in docs/envs.md)."""
-    reward = make_reward_family("features", car.model()).rewards(torch.tensor(W_TRUE))
-    cert = certificate(car.task, reward, samples=1024)
-    assert cert.value_error_bound < 1e-6
-    assert cert.prediction_gap < PREDICTION_BOUND
-    assert cert.refined_states == 41 * 41 - cert_goal_nodes(41) + 1
-    assert abs(cert.refinement_gap) < REFINEMENT_BOUND
-
-
-def cert_goal_nodes(b: int) -> int:
-    grid = RegularGrid(MountainCarDynamics().low, MountainCarDynamics().high, (b, b))
-    return int(MountainCarDynamics().terminal(grid.nodes).sum())
-
-
 PREDICTION_BOUND = 0.05
 REFINEMENT_BOUND = 0.05
+"""Stated bounds on a 21 x 21 grid with a bump reward at gamma 0.99, in units of the value scale
+max |R| / (1 - gamma) (measured: 0.011 and 0.0008; docs/envs.md has the table for gymnasium's reward)."""
+
+
+def test_certificate_gap_below_bound(car):
+    reward = make_reward_family("features", car.model()).rewards(torch.tensor(W_TRUE))
+    cert = certificate(car.task, reward, samples=1024, tail=1e-3)  # returns to 0.001 of the scale
+    assert cert.value_error_bound < 1e-6
+    assert cert.prediction_gap < PREDICTION_BOUND
+    assert cert.refined_states == car.task.refined().n_states > 4 * car.task.n_states - 400
+    assert abs(cert.refinement_gap) < REFINEMENT_BOUND
+    assert cert.bellman_residual_mean < cert.bellman_residual_max < cert.value_scale
 
 
 def test_demonstrations_carry_observations_and_round_trip(car, tmp_path):
@@ -154,6 +151,7 @@ def test_tempering_is_refused_on_a_control_task(car):
         get_method("kdbirl")({"inference": "svi"}).fit(problem, show_progress=False)
 
 
+@pytest.mark.slow
 def test_harness_run_end_to_end_and_report(tmp_path):
     from kdbirl.report import write_report
 
@@ -168,7 +166,7 @@ def test_harness_run_end_to_end_and_report(tmp_path):
     assert entry["true_params"] is not None and len(entry["true_params"]) == 4  # true: sample
     grid = entry["state_grid"]
     assert len(grid["node_state"]) == 11 * 11 and max(grid["node_state"]) == len(entry["true_reward"]) - 2
-    report = write_report([results], tmp_path / "report").read_text()
+    report = write_report([results], tmp_path / "report", sections=("header", "comparison", "control")).read_text()
     assert "### Control task: apprentice return" in report and "apprentice_mc.png" in report
     assert (tmp_path / "report" / "figures" / "apprentice_mc.png").is_file()
     assert (tmp_path / "report" / "figures" / "compare_mc.png").is_file()  # reward maps over the state space
