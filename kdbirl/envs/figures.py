@@ -99,7 +99,9 @@ def feature_posterior_plot(results: dict[str, Any], names: list[str] | None = No
             interval = rec.get("posterior_interval_params")
             if interval is not None:
                 lo, hi = np.asarray(interval[0]), np.asarray(interval[1])
-                ax.errorbar(x, mean, yerr=[mean - lo, hi - mean], fmt="o", ms=4, color=f"C{i}", capsize=2,
+                # a short chain's mean can fall outside its own central interval: no negative bars
+                ax.errorbar(x, mean, yerr=[np.maximum(mean - lo, 0), np.maximum(hi - mean, 0)], fmt="o", ms=4,
+                            color=f"C{i}", capsize=2,
                             label=key if j == 0 else None)
             else:
                 ax.plot(x, mean, "o", ms=4, color=f"C{i}", label=key if j == 0 else None)

@@ -57,7 +57,7 @@ def apprentice_figure(exp: Experiment) -> plt.Figure:
     ax.set_xlabel("expert trajectories")
     ax.set_ylabel("discounted return under the true reward")
     ax.legend(fontsize=8)
-    ax.set_title(f"{exp.name}: {CAPTION.lower()}", fontsize=9)
+    ax.set_title(f"{exp.name}: apprentice return against expert trajectories (AVRIL's protocol)", fontsize=9)
     return fig
 
 
