@@ -248,9 +248,9 @@ class ControlTask:
     # -- agents in the continuous task --------------------------------------------------
 
     def plan(self, rewards: Tensor) -> Tensor:
-        """``V [K, S]`` of rewards ``[K, S]`` (or ``[S]``) by value iteration on the model."""
-        R = check_reward("rewards", rewards, self.n_states).reshape(-1, self.n_states)
-        return value_iteration(self.model, R).values.reshape(R.shape)
+        """``V [K, S]`` of rewards ``[K, S]`` (``[S]`` of ``[S]``) by value iteration on the model."""
+        R = check_reward("rewards", rewards, self.n_states)
+        return value_iteration(self.model, R).values
 
     def lookahead(self, values: Tensor, x: Tensor, owner: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``(gamma V(f(x, a)) [n, A], successors [A, n, p], terminated [A, n])`` for ``values [K, S]``."""
