@@ -194,3 +194,20 @@ def test_logged_observations_are_discretised_on_the_control_task(car, tmp_path):
     assert torch.equal(pairs.states, demos.states) and torch.equal(pairs.observations, demos.observations)
     within = demos.next_actions >= 0
     assert torch.equal(pairs.next_observations[within], demos.next_observations[within])
+
+
+def test_continuous_ckde_prefers_the_true_reward_to_its_opposite():
+    """KD-BIRL's likelihood on continuous (observation, action) pairs of gymnasium's-reward experts."""
+    from kdbirl.pipeline import KDBIRL
+
+    car = MountainCar({"bins": [15, 15], "bias": True, "quadrature": 5})
+    family = make_reward_family("features", car.model())
+    truth = torch.tensor([0.0, 0.0, 0.0, 0.0, -1.0], dtype=torch.float64)
+    demos = car.agent_demonstrations(family.rewards(truth), n_trajectories=3, seed=0)
+    kd = KDBIRL(car.model(), family, training_rewards=60, training_pairs=3000, horizon=car.horizon,
+                simulator=car.task, inference="svi", calibration="none", state_bandwidth=0.002)
+    lik = kd.fit_likelihood(seed=0, show_progress=False)
+    assert lik.input_dim == 3 and lik.num_training_rewards == 60 and lik.num_training_pairs == 3000
+    lik.set_expert(car.task.encode(demos.observations, demos.actions))
+    ll = lik(None, torch.stack([truth, -truth]))
+    assert float(ll[0]) > float(ll[1]) + 100.0  # measured margins 900-1400 nats over training seeds 0-2
