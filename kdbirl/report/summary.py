@@ -56,9 +56,13 @@ def _summary_table(exps: Sequence[Experiment]) -> str:
     for e in exps:
         c = e.config
         values = ", ".join(value_text(v) for v in e.sweep.get("values", [])) if e.sweep else ""
+        # the expert's data: pairs, or whole trajectories where the config counts those
+        n_key = "demos.expert_trajectories" if c["demos"].get("expert_trajectories") is not None else "demos.expert_pairs"
         cells = [f"{values} (swept)" if e.sweep and e.sweep["key"] == key
                  else value_text(c[key.split(".")[0]].get(key.split(".")[1], c["env"].get("name", "—")))
-                 for key in ("env.size", "demos.expert_pairs", "demos.training_pairs", "demos.training_rewards")]
+                 for key in ("env.size", n_key, "demos.training_pairs", "demos.training_rewards")]
+        if n_key == "demos.expert_trajectories":
+            cells[1] += " trajectories"
         sweep = f"{e.sweep['key']} ∈ {{{values}}}" if e.sweep else "—"
         rows.append([f"`{e.slug}`", e.reward_summary(), *cells, ", ".join(str(s) for s in c["seeds"]),
                      ", ".join(f"`{k}`" for k in c["methods"]), sweep])
