@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Literal, Union
+from typing import Any, Callable, Literal, Union
 
 import pydantic
 import torch
@@ -368,20 +368,8 @@ class KDBIRL:
         lik.set_expert(encode_pairs(self.model, expert.states, expert.actions, s.encoding))
         t_fit = time.perf_counter() - t0 - t_data
         tau = self.tau
-
-        metric = s.reward_metric or self.family.reward_metric
-
-        def log_likelihood(theta: torch.Tensor) -> torch.Tensor:
-            # no mass where the reward distance is undefined (the zero vector under the
-            # cosine): the clamped cosine there scores every training reward alike
-            ll = lik(None, theta)
-            if tau != 1.0:
-                ll = tau * ll
-            defined = self.family.distance_defined(theta.detach(), metric)
-            return ll if bool(defined.all()) else torch.where(defined, ll, torch.full_like(ll, -math.inf))
-
         t1 = time.perf_counter()
-        theta, weights, num_chains, diagnostics, extras = self._infer(log_likelihood, seed, show_progress)
+        theta, weights, num_chains, diagnostics, extras = self._infer(self.log_likelihood(), seed, show_progress)
         t_sample = time.perf_counter() - t1
         diagnostics.update(training_rewards=self.training_rewards, training_pairs=self.training_pairs,
                            state_bandwidth=lik.state_bandwidth, reward_bandwidth=lik.reward_bandwidth,
@@ -392,6 +380,29 @@ class KDBIRL:
             method=f"kdbirl-{s.inference}", param_samples=theta, **self._reward_samples(theta), weights=weights, num_chains=num_chains, diagnostics=diagnostics,
             timings={"data": t_data, "fit": t_fit, "sample": t_sample}, extras=extras,
         )
+
+    def log_likelihood(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The log-likelihood every inference route sees, ``theta [B, d] -> [B]`` (or ``[d] -> []``).
+
+        ``tau log L(theta)`` on the fitted likelihood's cached expert set (``tau`` =
+        :attr:`tau`, 1 without calibration), ``-inf`` where the reward distance is
+        undefined (the zero reward under the cosine, whose clamped distance scores every
+        training reward alike). :meth:`fit` builds it after setting the expert; the
+        benchmarks call it on a likelihood whose expert set and ``tau`` are set.
+        """
+        if self.likelihood is None:
+            raise ValueError("likelihood: not fitted yet, call fit_likelihood() first")
+        lik, tau = self.likelihood, self.tau
+        metric = self.settings.reward_metric or self.family.reward_metric
+
+        def log_likelihood(theta: torch.Tensor) -> torch.Tensor:
+            ll = lik(None, theta)
+            if tau != 1.0:
+                ll = tau * ll
+            defined = self.family.distance_defined(theta.detach(), metric)
+            return ll if bool(defined.all()) else torch.where(defined, ll, torch.full_like(ll, -math.inf))
+
+        return log_likelihood
 
     def _reward_samples(self, theta: torch.Tensor) -> dict[str, torch.Tensor]:
         """The posterior's rewards: a basis for families linear in theta (kept lazy), else samples."""

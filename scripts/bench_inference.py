@@ -59,16 +59,22 @@ GRID_TARGET_S, ESS_PER_S_TARGET = 1.0, 20.0
 CHEES_ESS_PER_S, CHEES_VS_NUTS, GOAL_VS_NUTS, LOG_Z_TOL, SMC_SECONDS = 500.0, 20.0, 10.0, 0.1, 2.0
 
 
-def figure1(beta: tuple[float, float]):
-    """``(kd, expert, log_likelihood)`` with the likelihood fitted and the expert set cached."""
+def figure1(beta: tuple[float, float], calibration: str = "none"):
+    """``(kd, expert, log_likelihood)`` with the likelihood fitted and the expert set cached.
+
+    ``calibration``: ``"none"`` is the paper's plain CKDE posterior, ``"tempering"``
+    KD-BIRL's default (the likelihood raised to the calibrated power ``kd.tau``).
+    ``log_likelihood`` is the pipeline's own (:meth:`KDBIRL.log_likelihood`).
+    """
     model = gridworld_model(4, gamma=0.9)
     family = LinearReward(model)
     reward = family.rewards(torch.tensor(beta, dtype=torch.float64))
     expert = expert_demonstrations(model, reward, 30, horizon=8, seed=EXPERT_SEED)
-    kd = KDBIRL(model, family, training_rewards=100, training_pairs=1000, horizon=8)
-    lik = kd.fit_likelihood(seed=TRAINING_SEED, show_progress=False)
+    kd = KDBIRL(model, family, training_rewards=100, training_pairs=1000, horizon=8, calibration=calibration)
+    lik = kd.fit_likelihood(seed=TRAINING_SEED, show_progress=False,
+                            expert_pairs=len(expert) if calibration != "none" else None)
     lik.set_expert(encode_pairs(model, expert.states, expert.actions))
-    return kd, expert, lambda theta: lik(None, theta)
+    return kd, expert, kd.log_likelihood()
 
 
 def timeit(fn: Callable[[], object], repeats: int, warmup: int = 1) -> tuple[float, float]:
@@ -97,7 +103,8 @@ def bench_grid(repeats: int) -> bool:
           f"(target < {GRID_TARGET_S:.0f} s) {verdict(best < GRID_TARGET_S)}")
 
     def total():
-        fresh = KDBIRL(kd.model, kd.family, training_rewards=100, training_pairs=1000, horizon=8, inference="grid")
+        fresh = KDBIRL(kd.model, kd.family, training_rewards=100, training_pairs=1000, horizon=8, inference="grid",
+                       calibration="none")
         fresh.fit(expert, seed=TRAINING_SEED, show_progress=False)
 
     best_t, med_t = timeit(total, max(3, repeats // 3))
@@ -221,33 +228,44 @@ def summarize(rows: list[dict]) -> dict[str, float]:
     return {name: statistics.median(r[name][1] / r[name][0].seconds for r in rows) for name in rows[0]}
 
 
+POSTERIORS = (("tempering", "default (tempered)"), ("none", "paper (plain)"))
+"""The Figure 1 posteriors compared: KD-BIRL's default (``calibration: tempering``) and the paper's."""
+
+
 def bench_population(seeds: int) -> dict[str, bool]:
     nuts_s, chees_s, smc_s = sampler_defaults("nuts"), sampler_defaults("chees"), sampler_defaults("smc")
     print(f"population samplers, pipeline defaults: NUTS {nuts_s}\n  ChEES {chees_s}\n  SMC {smc_s}")
-    rows, log_z_errors, smc_seconds = [], [], []
-    for beta in BETAS:
-        kd, _, log_likelihood = figure1(beta)
-        prior = prior_distribution(kd.family)
-        exact = grid_posterior(log_likelihood, kd.family, resolution=401).log_evidence
-        print(f"Figure 1, beta={list(beta)}: exact log evidence (401 x 401 grid) {exact:.4f}")
-        for seed in range(seeds):
-            row = run_three(log_likelihood, prior, seed, nuts_s, chees_s, smc_s)
-            for name, (res, ess) in row.items():
-                print(population_row(f"{name} seed {seed}", res, ess), flush=True)
-            log_z_errors.append(abs(row["SMC"][0].diagnostics["log_evidence"] - exact))
-            smc_seconds.append(row["SMC"][0].seconds)
-            rows.append(row)
-    fig1 = summarize(rows)
-    ok = {"chees_ess_per_s": fig1["ChEES"] >= CHEES_ESS_PER_S,
-          "chees_vs_nuts": fig1["ChEES"] >= CHEES_VS_NUTS * fig1["NUTS"],
-          "smc_log_z": max(log_z_errors) <= LOG_Z_TOL, "smc_seconds": max(smc_seconds) < SMC_SECONDS}
-    print(f"Figure 1 median ESS/s over {len(rows)} runs: " + ", ".join(f"{k} {v:.1f}" for k, v in fig1.items()))
-    print(f"  ChEES {fig1['ChEES']:.1f} ESS/s (target >= {CHEES_ESS_PER_S:.0f}) {verdict(ok['chees_ess_per_s'])}; "
-          f"ChEES / NUTS {fig1['ChEES'] / fig1['NUTS']:.1f}x (target >= {CHEES_VS_NUTS:.0f}x) "
-          f"{verdict(ok['chees_vs_nuts'])}; SMC / NUTS {fig1['SMC'] / fig1['NUTS']:.1f}x")
-    print(f"  SMC |log Z - exact| max {max(log_z_errors):.3f} (target <= {LOG_Z_TOL}) {verdict(ok['smc_log_z'])}; "
-          f"SMC wall time max {max(smc_seconds):.2f} s for 1000 particles (target < {SMC_SECONDS:.0f} s) "
-          f"{verdict(ok['smc_seconds'])}")
+    ok: dict[str, bool] = {}
+    for calibration, name in POSTERIORS:
+        rows, log_z_errors, smc_seconds = [], [], []
+        for beta in BETAS:
+            kd, _, log_likelihood = figure1(beta, calibration)
+            prior = prior_distribution(kd.family)
+            exact = grid_posterior(log_likelihood, kd.family, resolution=401).log_evidence
+            print(f"Figure 1, {name} posterior, tau {kd.tau:.4f}, beta={list(beta)}: exact log evidence "
+                  f"(401 x 401 grid) {exact:.4f}")
+            for seed in range(seeds):
+                row = run_three(log_likelihood, prior, seed, nuts_s, chees_s, smc_s)
+                for sampler, (res, ess) in row.items():
+                    print(population_row(f"{sampler} seed {seed}", res, ess), flush=True)
+                log_z_errors.append(abs(row["SMC"][0].diagnostics["log_evidence"] - exact))
+                smc_seconds.append(row["SMC"][0].seconds)
+                rows.append(row)
+        fig1 = summarize(rows)
+        tag = "" if calibration == "tempering" else "_plain"  # the targets count for the default a user gets
+        checks = {f"chees_ess_per_s{tag}": fig1["ChEES"] >= CHEES_ESS_PER_S,
+                  f"chees_vs_nuts{tag}": fig1["ChEES"] >= CHEES_VS_NUTS * fig1["NUTS"],
+                  f"smc_log_z{tag}": max(log_z_errors) <= LOG_Z_TOL, f"smc_seconds{tag}": max(smc_seconds) < SMC_SECONDS}
+        ok.update(checks)
+        v = list(checks.values())
+        print(f"Figure 1 {name}, median ESS/s over {len(rows)} runs: "
+              + ", ".join(f"{k} {x:.1f}" for k, x in fig1.items()))
+        print(f"  ChEES {fig1['ChEES']:.1f} ESS/s (target >= {CHEES_ESS_PER_S:.0f}) {verdict(v[0])}; "
+              f"ChEES / NUTS {fig1['ChEES'] / fig1['NUTS']:.1f}x (target >= {CHEES_VS_NUTS:.0f}x) "
+              f"{verdict(v[1])}; SMC / NUTS {fig1['SMC'] / fig1['NUTS']:.1f}x")
+        print(f"  SMC |log Z - exact| max {max(log_z_errors):.3f} (target <= {LOG_Z_TOL}) {verdict(v[2])}; "
+              f"SMC wall time max {max(smc_seconds):.2f} s for 1000 particles (target < {SMC_SECONDS:.0f} s) "
+              f"{verdict(v[3])}")
     ok.update(bench_goal(seeds, nuts_s, chees_s, smc_s))
     return ok
 
@@ -260,14 +278,15 @@ def goal_problem(seed: int):
     reward = torch.zeros(model.n_states, dtype=torch.float64)
     reward[target] = 1.0
     expert = expert_demonstrations(model, reward, 30, horizon=8, seed=seed)
-    kd = KDBIRL(model, family, horizon=8)
-    lik = kd.fit_likelihood(seed=seed, show_progress=False)
+    kd = KDBIRL(model, family, horizon=8)  # KD-BIRL's defaults: K = 1000, m = 10000, h' = 0.4, tempered
+    lik = kd.fit_likelihood(seed=seed, show_progress=False, expert_pairs=len(expert))
     lik.set_expert(encode_pairs(model, expert.states, expert.actions))
-    return family, (lambda theta: lik(None, theta)), target
+    return family, kd.log_likelihood(), target
 
 
 def bench_goal(seeds: int, nuts_s: dict, chees_s: dict, smc_s: dict) -> dict[str, bool]:
-    print("nonparametric 4x4 goal reward (d = 16, K = 1000, m = 10000, h' = 0.4), seed s draws the data and the sampler:")
+    print("nonparametric 4x4 goal reward (d = 16, K = 1000, m = 10000, h' = 0.4, tempered as by default), "
+          "seed s draws the data and the sampler:")
     rows, right = [], {"NUTS": 0, "ChEES": 0, "SMC": 0, "SMC, HMC moves": 0}
     for seed in range(seeds):
         family, log_likelihood, target = goal_problem(seed)

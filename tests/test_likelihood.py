@@ -570,18 +570,21 @@ def test_from_training_set_merges_by_reward_and_matches_per_pair_rewards() -> No
 
 
 def _general_value_and_grad(lik: CKDELikelihood, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Value and gradient by the general path (a ``[1, d_r]`` batch never takes the fast path)."""
+    """Value and gradient by the general path's own reduction and autograd, for ``R [d_r]`` or ``[B, d_r]``."""
     r = R.detach().clone().requires_grad_(True)
-    value = lik(None, r[None])[0]
-    (grad,) = torch.autograd.grad(value, r)
-    return value.detach(), grad
+    batch = r if r.ndim == 2 else r[None]
+    value = torch.cat([chunk @ lik.expert_weights for chunk in lik._log_numerators(batch)])
+    (grad,) = torch.autograd.grad(value.sum(), r)
+    return (value if r.ndim == 2 else value[0]).detach(), grad
 
 
 def _fast_value_and_grad(lik: CKDELikelihood, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Value and gradient by a closed form: the one-reward path for ``R [d_r]``, the batched one for ``[B, d_r]``."""
     r = R.detach().clone().requires_grad_(True)
     value = lik(None, r)
-    assert value.shape == () and value.grad_fn is not None and "SingleReward" in type(value.grad_fn).__name__
-    (grad,) = torch.autograd.grad(value, r)
+    assert value.shape == r.shape[:-1] and value.grad_fn is not None
+    assert "ClosedForm" in type(value.grad_fn).__name__
+    (grad,) = torch.autograd.grad(value.sum(), r)
     return value.detach(), grad
 
 
@@ -612,6 +615,49 @@ def test_single_reward_fast_path_equals_the_general_path(metric: str, h_r: float
     v_ref, g_ref = _general_value_and_grad(lik, zero)
     assert abs(float(v_fast - v_ref)) <= 1e-12 * abs(float(v_ref))
     torch.testing.assert_close(g_fast, g_ref, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("metric", ["cosine", "euclidean"])
+@pytest.mark.parametrize("h_r", [0.03, 0.001, 0.4])
+def test_batched_closed_form_gradient_equals_the_general_path(metric: str, h_r: float) -> None:
+    """Batches with a gradient (the population samplers' call) take the closed form: value and gradient as autograd's."""
+    expert, train, params, index = paper_problem(4)
+    lik = build(train, params, index, reward_metric=metric, reward_bandwidth=h_r)
+    lik.set_expert(expert)
+    gen = torch.Generator().manual_seed(11)
+    scales = torch.tensor([1e-3, 0.3, 1.0, 3.0, 1e3] + ([1e-13, 1e6] if metric == "cosine" else []),
+                          dtype=torch.float64)
+    R = torch.randn(scales.numel(), 9, 2, generator=gen, dtype=torch.float64) * scales[:, None, None]
+    R = torch.cat([R.reshape(-1, 2), torch.zeros(1, 2, dtype=torch.float64)])  # and the cosine's singular point
+    keep = torch.tensor([lik._single_reward(r) is not None for r in R])  # not where the exact recomputation is needed
+    assert int(keep.sum()) >= 30
+    v_fast, g_fast = _fast_value_and_grad(lik, R[keep])
+    v_ref, g_ref = _general_value_and_grad(lik, R[keep])
+    assert ((v_fast - v_ref).abs() <= 1e-12 * v_ref.abs().clamp_min(1.0)).all()
+    noise = 1e-13 * (1.0 + (R[keep].norm(dim=1, keepdim=True) / h_r if metric == "euclidean" else 0.0))
+    assert ((g_fast - g_ref).abs() <= 1e-12 * g_ref.abs().amax(1, keepdim=True).clamp_min(1.0) + noise).all()
+
+
+def test_batched_closed_form_falls_back_where_the_general_path_differs() -> None:
+    expert, train, params, index, rewards = small_problem(3)
+    lik = build(train, params, index, state_bandwidth=0.3, reward_bandwidth=0.2)
+    lik.set_expert(expert)
+    R = rewards.clone().requires_grad_(True)
+    assert lik._many_rewards(R) is not None
+    with torch.no_grad():  # no gradient wanted: the general path
+        assert lik(None, R).grad_fn is None
+    lik.memory_budget_bytes = 100  # the general path cuts the batch, so the closed form does not apply
+    assert lik._plan(R.shape[0])[0] < R.shape[0] and lik._many_rewards(R) is None
+    (g_split,) = torch.autograd.grad(lik(None, R).sum(), R)
+    lik.memory_budget_bytes = 2**28
+    (g_whole,) = torch.autograd.grad(lik(None, R).sum(), R)
+    torch.testing.assert_close(g_split, g_whole, rtol=1e-12, atol=1e-12)
+    assert lik._many_rewards(R.float()) is None  # another dtype than the buffers'
+    callable_lik = build(train, params, index, state_bandwidth=0.3, reward_bandwidth=0.2, reward_metric=cosine_distance)
+    callable_lik.set_expert(expert)
+    assert callable_lik._many_rewards(R) is None
+    with pytest.raises(ValueError, match="rewards"):
+        lik(None, torch.tensor([[math.nan, 0.0]], dtype=torch.float64, requires_grad=True))
 
 
 @pytest.mark.parametrize("metric", ["cosine", "euclidean"])

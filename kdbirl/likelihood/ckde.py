@@ -384,6 +384,10 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
             value = self._single_reward(rewards)
             if value is not None:
                 return value
+        elif isinstance(rewards, Tensor) and rewards.ndim == 2 and rewards.requires_grad and torch.is_grad_enabled():
+            value = self._many_rewards(rewards)
+            if value is not None:
+                return value
         R, single = self._check_rewards(rewards)
         parts = [chunk @ self.expert_weights for chunk in self._log_numerators(R)]
         out = parts[0] if len(parts) == 1 else torch.cat(parts)

@@ -11,6 +11,12 @@ devices or dtypes, a callable reward metric, the training rewards split into chu
 product entry that needs the exact recomputation) it answers ``None`` and the general
 path runs, so both always agree to rounding error; ``tests/test_likelihood.py`` pins that.
 
+Samplers that move many chains at once (:mod:`kdbirl.samplers`) ask for a batch of rewards with
+the gradient. There the general path's forward pass is cheap but its autograd backward costs three
+to four times the forward (measured at B = 64 to 1024, ``docs/bench_inference.md``), so
+:meth:`_FastPath._many_rewards` takes the general path's own reward factor and shifted product for
+the value and writes the same closed-form gradient out for the whole batch, with no autograd graph.
+
 The gradient. With ``P_ik = softmax_k(G_ik + lk_k)`` the derivative of ``log L`` in the
 reward kernel is ``g_k = sum_i w_i P_ik = f_k (S (w / s))_k`` for the factor
 ``f = exp(lk - shift + s)``, the cached ``S = exp(G - max + s)^T`` and the product
@@ -28,7 +34,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from kdbirl.likelihood.distances import _DIRECT_MAX_ELEMENTS, COSINE_NORM_EPS, METRICS, MetricLike
+from kdbirl.likelihood.distances import _DIRECT_MAX_ELEMENTS, COSINE_NORM_EPS, METRICS, MetricLike, _prepare
 from kdbirl.likelihood.kernels import _KernelChunk
 
 
@@ -111,6 +117,47 @@ class _FastPath:
         arrays = self._fast_arrays()
         return None if arrays is None else single_reward_loglik(arrays, rewards)
 
+    def _many_rewards(self, rewards: Tensor) -> Tensor | None:
+        """``log L [B]`` for rewards ``[B, d_r]`` that require a gradient, the gradient in closed form; or ``None``.
+
+        Applies where the general path makes one shifted product for the whole batch
+        (a built-in reward metric, all ``B`` rewards and ``K`` training rewards in one
+        chunk within the memory budget, the broadcast test hook off) and the rewards
+        have the buffers' dtype and device; ``None`` also for a non-finite reward (the
+        general path raises) or a product entry that needs the exact recomputation.
+        The value is the general path's to rounding (the same factor and product).
+        """
+        ref = self.training_rewards
+        B, K = rewards.shape[0], ref.shape[0]
+        if (B == 0 or self._reward_metric not in METRICS or self._expert_scaled_kernel_T is None
+                or self._direct_max_elements > 0 or rewards.dtype != ref.dtype or rewards.device != ref.device
+                or self._plan(B) != (B, K)):
+            return None
+        R = rewards.detach()
+        if not bool(torch.isfinite(R).all()):
+            return None
+        chunk = self._cached_chunk()
+        Rp = _prepare(self._reward_metric, R, self._reward_center)
+        factor, shift = self._reward_factor(Rp, 0, chunk)  # [B, K]
+        scaled = factor @ chunk.scaled_T  # [B, n_u + 1]
+        if float(scaled.amin()) < chunk.threshold:
+            return None
+        w = self.expert_weights
+        value = (scaled.log() + chunk.offset) @ w
+        g = ((w / scaled) @ chunk.scaled_T.T) * factor  # d log L / d lk_k, [B, K]
+        if shift is not None:  # entries clamped at the floor do not move
+            g = g * (factor > math.exp(chunk.floor))
+        train, coef = self._prepared_rewards, -0.5 / self._reward_bandwidth
+        if self._reward_metric == "cosine":
+            cos_minus_one = torch.addmm(Rp.new_full((), -1.0), Rp, train.T)
+            g_unit = ((g * cos_minus_one) @ train) * (2.0 * coef)  # d log L / d unit vector, [B, d_r]
+            norm = torch.linalg.vector_norm(R, dim=1, keepdim=True)
+            tangent = g_unit - (g_unit * Rp).sum(1, keepdim=True) * Rp
+            grad = torch.where(norm < COSINE_NORM_EPS, g_unit, tangent) / norm.clamp_min(COSINE_NORM_EPS)
+        else:  # lk_k = coef |Rp - R_k|^2 up to a per-reward constant, which log L does not see
+            grad = (g.sum(1, keepdim=True) * Rp - g @ train) * (2.0 * coef)
+        return _ClosedFormLogLik.apply(rewards, value, grad)
+
     def _fast_arrays(self) -> SingleRewardArrays | None:
         """The fast path's arrays, cached while the buffers and settings they depend on stay."""
         key = (self._expert_scaled_kernel_T, self._prepared_rewards, self.expert_weights, self._reward_center,
@@ -178,11 +225,14 @@ def single_reward_loglik(arrays: SingleRewardArrays, rewards: Tensor) -> Tensor 
         grad = g_unit / nc if norm < COSINE_NORM_EPS else (g_unit - (g_unit @ unit) * unit) / nc
     else:
         grad = (g @ diff) * (2.0 * coef)
-    return _SingleRewardLogLik.apply(rewards, value, torch.from_numpy(np.asarray(grad, dtype=R.dtype)))
+    return _ClosedFormLogLik.apply(rewards, value, torch.from_numpy(np.asarray(grad, dtype=R.dtype)))
 
 
-class _SingleRewardLogLik(torch.autograd.Function):
-    """A value with a precomputed gradient: ``apply(R, value, grad)`` is ``value`` with ``d value / dR = grad``."""
+class _ClosedFormLogLik(torch.autograd.Function):
+    """A value with a precomputed gradient: ``apply(R, value, grad)`` is ``value`` with ``d value / dR = grad``.
+
+    ``R [d_r]`` with a scalar value, or ``R [B, d_r]`` with ``value [B]`` (one reward per row).
+    """
 
     @staticmethod
     def forward(ctx: Any, R: Tensor, value: Tensor, grad: Tensor) -> Tensor:
@@ -191,4 +241,4 @@ class _SingleRewardLogLik(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx: Any, grad_output: Tensor) -> tuple[Tensor, None, None]:
-        return grad_output * ctx.grad, None, None
+        return grad_output.unsqueeze(-1) * ctx.grad, None, None

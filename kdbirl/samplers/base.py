@@ -51,14 +51,14 @@ class Evaluation:
 
     def log_target(self, beta: float = 1.0) -> Tensor:
         """``[B]`` log density of the tempered target ``prior * L^beta`` (``-inf`` where undefined)."""
-        out = self.log_prior + beta * self.log_likelihood if beta != 0.0 else self.log_prior.clone()
+        out = torch.add(self.log_prior, self.log_likelihood, alpha=beta) if beta != 0.0 else self.log_prior.clone()
         return out.nan_to_num(nan=-math.inf, posinf=-math.inf)
 
     def grad_log_target(self, beta: float = 1.0) -> Tensor:
         """``[B, d]`` gradient of :meth:`log_target`."""
         if self.grad_log_prior is None or self.grad_log_likelihood is None:
             raise RuntimeError("this evaluation was made without gradients")
-        return self.grad_log_prior + beta * self.grad_log_likelihood
+        return torch.add(self.grad_log_prior, self.grad_log_likelihood, alpha=beta)
 
     def index(self, idx: Tensor) -> Evaluation:
         """The points ``idx [B']`` (with repeats, as resampling needs)."""
@@ -137,14 +137,24 @@ class UnconstrainedTarget:
         """Log prior (in ``u``) and log-likelihood at ``u [B, d]``, with gradients if asked.
 
         One call of the log-likelihood for the whole batch (and one backward pass).
+        Samplers call this once per leapfrog step, so the common case (every point
+        and value finite) takes one host check and no masking; only a batch with a
+        non-finite point, value or gradient pays for the per-point repair.
         """
+        u = u.detach()
         finite = torch.isfinite(u).all(-1)
-        u = torch.where(finite[:, None], u, torch.zeros_like(u)).detach()
+        all_finite = bool(finite.all())
+        if not all_finite:
+            u = torch.where(finite[:, None], u, torch.zeros_like(u))
         if self.box is not None:
             log_prior, g_prior, log_lik, g_lik = self._evaluate_box(u, grad)
         else:
             log_prior, g_prior, log_lik, g_lik = self._evaluate_general(u, grad)
         self.evaluations += 1
+        # one reduction sees every non-finite value: NaN and +-inf propagate through the sum
+        probe = log_lik + log_prior if not grad else log_lik + log_prior + (g_lik + g_prior).sum(-1)
+        if all_finite and bool(torch.isfinite(probe).all()):
+            return Evaluation(log_prior, log_lik, g_prior, g_lik)
         ok = finite & torch.isfinite(log_lik) & torch.isfinite(log_prior)
         if grad:
             ok &= torch.isfinite(g_lik).all(-1) & torch.isfinite(g_prior).all(-1)
@@ -167,13 +177,14 @@ class UnconstrainedTarget:
 
     def _evaluate_box(self, u: Tensor, grad: bool):
         # the transform's derivatives in closed form: one backward pass, through the likelihood only
+        # log sigmoid(-u) = log sigmoid(u) - u; d theta / d u = width s (1 - s); d log_prior / d u = 1 - 2 s
         low, width = self.box
         s = torch.sigmoid(u)
         log_lik, g_theta = self._call(torch.addcmul(low, width, s), grad)
-        log_prior = (torch.nn.functional.logsigmoid(u) + torch.nn.functional.logsigmoid(-u)).sum(-1)
+        log_prior = torch.nn.functional.logsigmoid(u).mul_(2.0).sub_(u).sum(-1)
         if not grad:
             return log_prior, None, log_lik, None
-        return log_prior, 1 - 2 * s, log_lik, g_theta * width * s * (1 - s)
+        return log_prior, torch.rsub(s, 1.0, alpha=2.0), log_lik, g_theta * torch.addcmul(s, s, s, value=-1.0) * width
 
     def _evaluate_general(self, u: Tensor, grad: bool):
         with torch.enable_grad() if grad else torch.no_grad():

@@ -46,7 +46,8 @@ from kdbirl.validate import as_tensor, check_float, check_int, check_seed
 from kdbirl.diagnostics import chain_diagnostics
 from kdbirl.inference import InferenceResult
 from kdbirl.samplers.base import LogDensity, UnconstrainedTarget, halton
-from kdbirl.samplers.hmc import ChainState, DualAveraging, Metric, Transition, harmonic_mean_acceptance, hmc_step
+from kdbirl.samplers.hmc import (MAX_ENERGY_ERROR, ChainState, DualAveraging, Metric, Transition,
+                                harmonic_mean_acceptance, hmc_step)
 
 TARGET_ACCEPT = 0.651
 LOG_UPDATE_CLIP = 0.35
@@ -77,13 +78,14 @@ class _TrajectoryLength:
         self.log_bar = (1 - w) * self.log_bar + w * self.log_length
 
 
-def chees_gradient(start: Tensor, step: Transition, jitter: float, length: float, metric: Metric) -> float:
+def chees_gradient(start: Tensor, step: Transition, duration: float | Tensor, metric: Metric) -> float:
     """The ChEES gradient estimate with respect to ``log T`` (see the module docstring).
 
     Args:
         start: ``[C, d]`` positions before the trajectories.
         step: the transition (proposals, end velocities, acceptance, divergences).
-        jitter, length: ``u_t`` and ``T`` of this iteration.
+        duration: ``u_t T``, the integration time of this iteration's trajectories
+            (``[C]`` when the chains' step sizes differ).
         metric: the mass matrix the trajectories used.
     """
     ok = ~step.divergent
@@ -97,7 +99,7 @@ def chees_gradient(start: Tensor, step: Transition, jitter: float, length: float
     # <x', v'> is the plain <x', p'> (position and momentum are conjugate)
     change = metric.whiten(proposal_c).square().sum(-1) - metric.whiten(start_c).square().sum(-1)
     momentum = torch.where(ok[:, None], step.momentum, torch.zeros_like(step.momentum))
-    per_chain = jitter * length * change * (proposal_c * momentum).sum(-1)
+    per_chain = duration * change * (proposal_c * momentum).sum(-1)
     return float((w * per_chain.nan_to_num(0.0)).sum() / w.sum())
 
 
@@ -116,6 +118,8 @@ def sample_chees(
     init_radius: float = 2.0,
     initial_positions: Tensor | None = None,
     dense_mass: bool = True,
+    step_size_jitter: float = 0.0,
+    divergence_threshold: float = MAX_ENERGY_ERROR,
     num_superchains: int = 4,
     seed: int = 0,
     show_progress: bool = True,
@@ -140,6 +144,10 @@ def sample_chees(
             space (Pyro's default start for ``r = 2``), unless
         initial_positions: ``[C, d]`` constrained starting points are given.
         dense_mass: a dense mass matrix (the pooled covariance) instead of its diagonal.
+        step_size_jitter: each chain's step in an iteration is ``eps exp(j v)``,
+            ``v`` uniform in ``(-1, 1)`` per chain (0: all chains take ``eps``).
+        divergence_threshold: an energy error above this makes a transition
+            divergent (counted, and left out of the step size's harmonic mean).
         num_superchains: groups of consecutive chains for nested R-hat (must divide ``C``).
         seed: seeds the start, momenta, Metropolis tests (same seed, same samples).
         show_progress: a tqdm bar over iterations.
@@ -166,6 +174,8 @@ def sample_chees(
     check_float("learning_rate", learning_rate, low=0.0, low_open=True)
     max_leapfrog_steps = check_int("max_leapfrog_steps", max_leapfrog_steps, minimum=1)
     check_float("init_radius", init_radius, low=0.0, low_open=True)
+    check_float("step_size_jitter", step_size_jitter, low=0.0)
+    check_float("divergence_threshold", divergence_threshold, low=0.0, low_open=True)
     num_superchains = check_int("num_superchains", num_superchains, minimum=1)
     if num_chains % num_superchains:
         raise ValueError(f"num_superchains: got {num_superchains}, expected a divisor of num_chains = {num_chains}")
@@ -197,12 +207,16 @@ def sample_chees(
         trajectory = min(max(math.exp(length.log_length if warm else length.log_bar), eps), max_leapfrog_steps * eps)
         jitter = halton(it + 1)
         n_steps = min(max(1, math.ceil(jitter * trajectory / eps)), max_leapfrog_steps)
-        step = hmc_step(grad_log_density, state, step_size=eps, num_steps=n_steps, metric=metric,
-                        generator=generator)
+        chain_eps: float | Tensor = eps
+        if step_size_jitter > 0.0:  # per chain, independent of the state: each chain's move stays reversible
+            spread = 2.0 * torch.rand(num_chains, dtype=target.dtype, generator=generator) - 1.0
+            chain_eps = eps * torch.exp(step_size_jitter * spread)
+        step = hmc_step(grad_log_density, state, step_size=chain_eps, num_steps=n_steps, metric=metric,
+                        generator=generator, divergence_threshold=divergence_threshold)
         stats["leapfrog"] += n_steps
         if warm:
             averaging.update(harmonic_mean_acceptance(step.accept_prob, step.divergent))
-            length.update(chees_gradient(state.position, step, jitter, trajectory, metric))
+            length.update(chees_gradient(state.position, step, n_steps * chain_eps, metric))
             stats["warmup_divergences"] += int(step.divergent.sum())
             window.append(step.state.position)
             if it + 1 in windows:

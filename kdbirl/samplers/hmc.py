@@ -112,37 +112,48 @@ class Transition:
     """``[C]`` bool: non-finite energy, or an energy error above :data:`MAX_ENERGY_ERROR`."""
     num_steps: int
     """Leapfrog steps taken (one batched gradient call each)."""
+    energy_error: Tensor
+    """``[C]`` the change of the Hamiltonian along each trajectory (``nan``/``inf`` where it broke down)."""
 
 
-def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: float, num_steps: int,
-             metric: Metric, generator: torch.Generator) -> Transition:
+def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: float | Tensor, num_steps: int,
+             metric: Metric, generator: torch.Generator,
+             divergence_threshold: float = MAX_ENERGY_ERROR) -> Transition:
     """Leapfrog trajectories of ``num_steps`` steps for all chains, then one Metropolis test each.
 
     Args:
         grad_log_density: see :data:`GradLogDensity`.
         state: the current chains.
-        step_size: the leapfrog step, shared by all chains.
+        step_size: the leapfrog step, shared by all chains, or one per chain (``[C]``).
         num_steps: leapfrog steps (>= 1), shared by all chains.
         metric: the mass matrix (:class:`Metric`).
         generator: draws momenta and the Metropolis uniforms.
+        divergence_threshold: an energy error above this marks a chain divergent.
     """
     momentum = metric.momentum(state.position.shape, generator)
     kinetic0 = metric.kinetic(momentum)
     position, grad = state.position, state.grad
-    p = momentum + 0.5 * step_size * grad
+    eps = step_size if isinstance(step_size, float) else step_size[:, None]
+    p = _axpy(momentum, 0.5 * eps, grad)
     for i in range(num_steps):
-        position = position + step_size * metric.velocity(p)
+        position = _axpy(position, eps, metric.velocity(p))
         log_density, grad = grad_log_density(position)
-        p = p + (step_size if i < num_steps - 1 else 0.5 * step_size) * grad
+        p = _axpy(p, eps if i < num_steps - 1 else 0.5 * eps, grad)
     kinetic1 = metric.kinetic(p)
     energy_error = (-log_density + kinetic1) - (-state.log_density + kinetic0)
-    divergent = ~torch.isfinite(energy_error) | (energy_error > MAX_ENERGY_ERROR)
+    divergent = ~torch.isfinite(energy_error) | (energy_error > divergence_threshold)
     accept_prob = torch.where(divergent, torch.zeros_like(energy_error), torch.exp(-energy_error.clamp_min(0.0)))
     u = torch.rand(energy_error.shape, dtype=energy_error.dtype, generator=generator)
     accepted = u < accept_prob
     proposed = ChainState(position, log_density, grad)
     velocity = torch.where(divergent[:, None], torch.zeros_like(p), metric.velocity(p))
-    return Transition(proposed.select(accepted, state), position, velocity, p, accept_prob, divergent, num_steps)
+    return Transition(proposed.select(accepted, state), position, velocity, p, accept_prob, divergent, num_steps,
+                      energy_error)
+
+
+def _axpy(x: Tensor, a: float | Tensor, y: Tensor) -> Tensor:
+    """``x + a y`` for a scalar ``a`` or per-row ``a [C, 1]``, one fused operation."""
+    return torch.add(x, y, alpha=a) if isinstance(a, float) else torch.addcmul(x, a, y)
 
 
 def harmonic_mean_acceptance(accept_prob: Tensor, divergent: Tensor) -> float:
