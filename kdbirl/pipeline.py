@@ -63,7 +63,7 @@ FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
 INFERENCE_DEFAULTS: dict[str, dict[str, Any]] = {
     "nuts": {"num_samples": 1000, "warmup_steps": 500, "num_chains": 1, "target_accept_prob": 0.8},
     "hmc": {"num_samples": 1000, "warmup_steps": 500, "num_chains": 1, "target_accept_prob": 0.8},
-    "chees": {"num_samples": 200, "warmup_steps": 200, "num_chains": 64, "target_accept_prob": 0.651},
+    "chees": {"num_samples": 100, "warmup_steps": 100, "num_chains": 128, "target_accept_prob": 0.5},
     "svi": {"num_samples": 1000},
     "smc": {"num_samples": 1000},
     "grid": {},
@@ -156,9 +156,15 @@ class KDBIRLSettings(MethodSettings):
     settings, the inference route's (:data:`INFERENCE_DEFAULTS`, see :meth:`sampler`).
     """
 
-    inference: Literal["nuts", "hmc", "svi", "grid", "chees", "smc"] = "nuts"
-    """``chees`` (ChEES-HMC, many chains as one batch) and ``smc`` (adaptive
-    tempered SMC, with the log evidence) are :mod:`kdbirl.samplers`."""
+    inference: Literal["nuts", "hmc", "svi", "grid", "chees", "smc"] = "smc"
+    """``smc`` (default: adaptive tempered SMC with random-walk moves, with the log
+    evidence) and ``chees`` (ChEES-HMC, many chains as one batch) are
+    :mod:`kdbirl.samplers`; ``nuts`` is Pyro's NUTS, one chain after another (the
+    paper's sampler, which the main-job configs name). Why SMC: on Figure 1 it was
+    about 800x NUTS in effective samples per second and the only route that kept
+    KD-BIRL's total time below BIRL's in the size sweep; it needs no step size, so
+    the wedge-shaped linear posterior cannot stall it, and it finds every mode of
+    a multimodal posterior in proportion (``docs/bench_inference.md``)."""
     state_bandwidth: Bandwidth = 0.03
     """``h`` (variance convention), or a rule of thumb."""
     reward_bandwidth: Bandwidth | None = None
@@ -175,9 +181,9 @@ class KDBIRLSettings(MethodSettings):
     """Warm-up iterations per chain; ``None``: the route's default."""
     num_chains: pydantic.PositiveInt | None = None
     """MCMC chains; NUTS/HMC run them one after another (chain ``c`` seeded
-    ``seed + c``), ChEES as one batch (at least 2). ``None``: 1 for NUTS/HMC, 64 for ChEES."""
+    ``seed + c``), ChEES as one batch (at least 2). ``None``: 1 for NUTS/HMC, 128 for ChEES."""
     target_accept_prob: float | None = pydantic.Field(None, gt=0.0, lt=1.0)
-    """NUTS/HMC: mean acceptance (0.8); ChEES: harmonic mean over chains (0.651)."""
+    """NUTS/HMC: mean acceptance (0.8); ChEES: harmonic mean over chains (0.5)."""
     smc_target_ess: float = pydantic.Field(0.5, gt=0.0, lt=1.0)
     """SMC: the ESS fraction kept at each temperature step."""
     smc_kernel: Literal["hmc", "rwm"] = "rwm"

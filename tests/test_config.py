@@ -24,7 +24,7 @@ def test_shipped_configs_validate(path):
 def test_every_method_setting_has_a_default():
     cfg = parse_config(_with(methods={"kdbirl": {}, "avril": {}, "birl": {}}))
     settings = cfg.method_settings()
-    assert settings["kdbirl"].inference == "nuts" and settings["kdbirl"].state_bandwidth == 0.03
+    assert settings["kdbirl"].inference == "smc" and settings["kdbirl"].state_bandwidth == 0.03
     assert set(settings) == {"kdbirl", "avril", "birl"}
 
 

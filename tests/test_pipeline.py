@@ -139,12 +139,18 @@ def test_figure3_nonparametric_posterior_mean_peaks_at_the_target():
     reward = torch.zeros(model.n_states, dtype=torch.float64)
     reward[target] = 1.0
     expert = expert_demonstrations(model, reward, EXPERT_PAIRS, horizon=HORIZON, seed=0)
-    kd = KDBIRL(model, NonparametricReward(model.n_states), horizon=HORIZON)
+    kd = KDBIRL(model, NonparametricReward(model.n_states), horizon=HORIZON)  # the defaults: tempered SMC
     posterior = kd.fit(expert, seed=0, show_progress=False)
     mean = posterior.mean_reward
     others = torch.cat([mean[:target], mean[target + 1:]])
+    assert posterior.method == "kdbirl-smc" and posterior.diagnostics["temperatures"][-1] == 1.0
     assert int(mean.argmax()) == target and float(mean[target] - others.max()) > 0.05
-    assert posterior.diagnostics["divergences"] == 0
+    nuts = KDBIRL(model, NonparametricReward(model.n_states), horizon=HORIZON, inference="nuts", num_samples=300,
+                  warmup_steps=300)  # one setting away: the paper's sampler
+    nuts.likelihood = kd.likelihood
+    by_nuts = nuts.fit(expert, seed=0, show_progress=False)
+    assert by_nuts.method == "kdbirl-nuts" and int(by_nuts.mean_reward.argmax()) == target
+    assert by_nuts.diagnostics["divergences"] == 0
 
 
 def test_nonparametric_family_gets_its_documented_defaults_unless_given():

@@ -32,7 +32,7 @@ def kdbirl_key(methods: dict[str, Any]) -> str | None:
     keys = [k for k in methods if k.split("@", 1)[0] == "kdbirl"]
     if not keys:
         return None
-    rank = [lambda k: methods[k].get("method") in ("kdbirl-nuts", "kdbirl-hmc"),
+    rank = [lambda k: methods[k].get("method") in ("kdbirl-nuts", "kdbirl-hmc", "kdbirl-chees"),
             lambda k: k == "kdbirl",
             lambda k: "grid" not in methods[k] and methods[k].get("method") != "kdbirl-grid"]
     for is_preferred in rank:

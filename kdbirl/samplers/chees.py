@@ -11,8 +11,11 @@ per step for all chains.
 Warm-up (then frozen):
 
 - ``eps``: dual averaging on the harmonic mean of the chains' acceptance
-  probabilities, divergent chains left out, toward ``target_accept``
-  (0.651 by default, the optimum of Beskos et al. 2013);
+  probabilities toward ``target_accept``, divergent chains left out, and with
+  them chains whose energy error exceeds ``max_energy_error`` (by default
+  0.651, the optimum of Beskos et al. 2013, and 10: see
+  :data:`MAX_EXCLUDED_ENERGY_ERROR`; the references leave out divergent chains
+  only, energy error above 1000);
 - ``T``: Adam (no momentum, ``beta_2 = 0.95``, as TFP) ascending the ChEES
   criterion ``E[(|x' - E x'|^2 - |x - E x|^2)^2] / 4`` in ``log T``; the
   per-chain gradient estimate is
@@ -46,10 +49,25 @@ from kdbirl.validate import as_tensor, check_float, check_int, check_seed
 from kdbirl.diagnostics import chain_diagnostics
 from kdbirl.inference import InferenceResult
 from kdbirl.samplers.base import LogDensity, UnconstrainedTarget, halton
-from kdbirl.samplers.hmc import (MAX_ENERGY_ERROR, ChainState, DualAveraging, Metric, Transition,
-                                harmonic_mean_acceptance, hmc_step)
+from kdbirl.samplers.hmc import ChainState, DualAveraging, Metric, Transition, harmonic_mean_acceptance, hmc_step
 
 TARGET_ACCEPT = 0.651
+"""The harmonic-mean acceptance the step size is tuned to by default (the optimum of Beskos et al. 2013)."""
+MAX_EXCLUDED_ENERGY_ERROR = 10.0
+"""Chains whose energy error exceeds this (acceptance below ``e^-10``) are left out of the step size's
+harmonic mean in warm-up, as divergent ones are.
+
+Why not only the divergent chains (energy error above 1000, Stan's threshold, as the references do):
+the harmonic mean is set by the worst chain, and on a posterior with a narrow neck (KD-BIRL's linear
+posterior is a wedge whose apex is the zero reward, where the cosine distance's gradient grows like
+``1 / |beta|``) some chain is near the neck in most iterations, so the step size shrinks until the
+neck is safe for all: 0.006-0.01 on the tempered Figure 1 posterior, 75000 leapfrog steps for
+150 + 150 iterations of 64 chains. Leaving out chains whose move was all but certain to be rejected
+gave step sizes of 0.05-0.1 there (mean acceptance 0.93-0.96) and, with KD-BIRL's target of 0.5
+(``kdbirl.pipeline.INFERENCE_DEFAULTS``), R-hat 1.012-1.016, marginals within W1 0.006 of the exact
+grid and 8-17x the effective samples per second (``docs/bench_inference.md`` has the table). On a
+Gaussian target it changes nothing (no chain comes near the threshold).
+"""
 LOG_UPDATE_CLIP = 0.35
 """Largest change of ``log T`` in one Adam step (TFP's and BlackJAX's value, about ``log(2) / 2``)."""
 MASS_WINDOWS = (0.25, 0.5, 0.75)
@@ -118,8 +136,7 @@ def sample_chees(
     init_radius: float = 2.0,
     initial_positions: Tensor | None = None,
     dense_mass: bool = True,
-    step_size_jitter: float = 0.0,
-    divergence_threshold: float = MAX_ENERGY_ERROR,
+    max_energy_error: float = MAX_EXCLUDED_ENERGY_ERROR,
     num_superchains: int = 4,
     seed: int = 0,
     show_progress: bool = True,
@@ -144,10 +161,10 @@ def sample_chees(
             space (Pyro's default start for ``r = 2``), unless
         initial_positions: ``[C, d]`` constrained starting points are given.
         dense_mass: a dense mass matrix (the pooled covariance) instead of its diagonal.
-        step_size_jitter: each chain's step in an iteration is ``eps exp(j v)``,
-            ``v`` uniform in ``(-1, 1)`` per chain (0: all chains take ``eps``).
-        divergence_threshold: an energy error above this makes a transition
-            divergent (counted, and left out of the step size's harmonic mean).
+        max_energy_error: in warm-up, chains whose energy error exceeds this are
+            left out of the step size's harmonic mean, as divergent ones are
+            (see :data:`MAX_EXCLUDED_ENERGY_ERROR`; 1000, Stan's divergence
+            threshold, leaves out divergent chains only).
         num_superchains: groups of consecutive chains for nested R-hat (must divide ``C``).
         seed: seeds the start, momenta, Metropolis tests (same seed, same samples).
         show_progress: a tqdm bar over iterations.
@@ -174,8 +191,7 @@ def sample_chees(
     check_float("learning_rate", learning_rate, low=0.0, low_open=True)
     max_leapfrog_steps = check_int("max_leapfrog_steps", max_leapfrog_steps, minimum=1)
     check_float("init_radius", init_radius, low=0.0, low_open=True)
-    check_float("step_size_jitter", step_size_jitter, low=0.0)
-    check_float("divergence_threshold", divergence_threshold, low=0.0, low_open=True)
+    check_float("max_energy_error", max_energy_error, low=0.0, low_open=True)
     num_superchains = check_int("num_superchains", num_superchains, minimum=1)
     if num_chains % num_superchains:
         raise ValueError(f"num_superchains: got {num_superchains}, expected a divisor of num_chains = {num_chains}")
@@ -196,7 +212,7 @@ def sample_chees(
     windows = {max(1, int(f * warmup_steps)) for f in MASS_WINDOWS} if warmup_steps >= 20 else set()
     window: list[Tensor] = []
     draws = torch.empty(num_chains, num_samples, target.dim, dtype=target.dtype)
-    stats = {"accept": 0.0, "divergences": 0, "warmup_divergences": 0, "leapfrog": 0}
+    stats = {"accept": 0.0, "divergences": 0, "warmup_divergences": 0, "warmup_excluded": 0, "leapfrog": 0}
     t0 = time.perf_counter()
     bar = tqdm(range(warmup_steps + num_samples), desc="ChEES-HMC", disable=not show_progress)
     for it in bar:
@@ -207,16 +223,14 @@ def sample_chees(
         trajectory = min(max(math.exp(length.log_length if warm else length.log_bar), eps), max_leapfrog_steps * eps)
         jitter = halton(it + 1)
         n_steps = min(max(1, math.ceil(jitter * trajectory / eps)), max_leapfrog_steps)
-        chain_eps: float | Tensor = eps
-        if step_size_jitter > 0.0:  # per chain, independent of the state: each chain's move stays reversible
-            spread = 2.0 * torch.rand(num_chains, dtype=target.dtype, generator=generator) - 1.0
-            chain_eps = eps * torch.exp(step_size_jitter * spread)
-        step = hmc_step(grad_log_density, state, step_size=chain_eps, num_steps=n_steps, metric=metric,
-                        generator=generator, divergence_threshold=divergence_threshold)
+        step = hmc_step(grad_log_density, state, step_size=eps, num_steps=n_steps, metric=metric,
+                        generator=generator)
         stats["leapfrog"] += n_steps
         if warm:
-            averaging.update(harmonic_mean_acceptance(step.accept_prob, step.divergent))
-            length.update(chees_gradient(state.position, step, n_steps * chain_eps, metric))
+            excluded = step.divergent | (step.energy_error > max_energy_error)
+            averaging.update(harmonic_mean_acceptance(step.accept_prob, excluded))
+            length.update(chees_gradient(state.position, step, n_steps * eps, metric))
+            stats["warmup_excluded"] += int(excluded.sum())
             stats["warmup_divergences"] += int(step.divergent.sum())
             window.append(step.state.position)
             if it + 1 in windows:
@@ -243,6 +257,7 @@ def sample_chees(
         trajectory_length=min(max(math.exp(length.log_bar), averaging.final), max_leapfrog_steps * averaging.final),
         inverse_mass=metric.inverse_mass.tolist(), dense_mass=dense_mass,
         divergences=stats["divergences"], warmup_divergences=stats["warmup_divergences"],
+        warmup_excluded=stats["warmup_excluded"], max_energy_error=max_energy_error,
         leapfrog_steps=stats["leapfrog"], batched_calls=target.evaluations, gradient_evaluations=gradients,
         gradients_per_sample=gradients / (num_chains * (num_samples + warmup_steps)),
         seconds_per_gradient=seconds / max(gradients, 1),
@@ -271,4 +286,4 @@ def _pooled_covariance(positions: Tensor, dense: bool) -> Tensor:
     return shrunk if dense else torch.diagonal(shrunk).clone()
 
 
-__all__ = ["TARGET_ACCEPT", "chees_gradient", "sample_chees"]
+__all__ = ["MAX_EXCLUDED_ENERGY_ERROR", "TARGET_ACCEPT", "chees_gradient", "sample_chees"]

@@ -116,7 +116,7 @@ class Transition:
     """``[C]`` the change of the Hamiltonian along each trajectory (``nan``/``inf`` where it broke down)."""
 
 
-def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: float | Tensor, num_steps: int,
+def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: float, num_steps: int,
              metric: Metric, generator: torch.Generator,
              divergence_threshold: float = MAX_ENERGY_ERROR) -> Transition:
     """Leapfrog trajectories of ``num_steps`` steps for all chains, then one Metropolis test each.
@@ -124,7 +124,7 @@ def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: 
     Args:
         grad_log_density: see :data:`GradLogDensity`.
         state: the current chains.
-        step_size: the leapfrog step, shared by all chains, or one per chain (``[C]``).
+        step_size: the leapfrog step, shared by all chains.
         num_steps: leapfrog steps (>= 1), shared by all chains.
         metric: the mass matrix (:class:`Metric`).
         generator: draws momenta and the Metropolis uniforms.
@@ -133,12 +133,11 @@ def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: 
     momentum = metric.momentum(state.position.shape, generator)
     kinetic0 = metric.kinetic(momentum)
     position, grad = state.position, state.grad
-    eps = step_size if isinstance(step_size, float) else step_size[:, None]
-    p = _axpy(momentum, 0.5 * eps, grad)
+    p = torch.add(momentum, grad, alpha=0.5 * step_size)
     for i in range(num_steps):
-        position = _axpy(position, eps, metric.velocity(p))
+        position = torch.add(position, metric.velocity(p), alpha=step_size)
         log_density, grad = grad_log_density(position)
-        p = _axpy(p, eps if i < num_steps - 1 else 0.5 * eps, grad)
+        p = torch.add(p, grad, alpha=step_size if i < num_steps - 1 else 0.5 * step_size)
     kinetic1 = metric.kinetic(p)
     energy_error = (-log_density + kinetic1) - (-state.log_density + kinetic0)
     divergent = ~torch.isfinite(energy_error) | (energy_error > divergence_threshold)
@@ -151,18 +150,14 @@ def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: 
                       energy_error)
 
 
-def _axpy(x: Tensor, a: float | Tensor, y: Tensor) -> Tensor:
-    """``x + a y`` for a scalar ``a`` or per-row ``a [C, 1]``, one fused operation."""
-    return torch.add(x, y, alpha=a) if isinstance(a, float) else torch.addcmul(x, a, y)
-
-
-def harmonic_mean_acceptance(accept_prob: Tensor, divergent: Tensor) -> float:
-    """Harmonic mean of the non-divergent chains' acceptance probabilities (0 if none).
+def harmonic_mean_acceptance(accept_prob: Tensor, excluded: Tensor) -> float:
+    """Harmonic mean of the acceptance probabilities of the chains not ``excluded`` (0 if none).
 
     The harmonic mean is dominated by the worst chains, so a step size tuned on
-    it keeps every chain moving (Hoffman, Radul and Sountsov 2021).
+    it keeps every chain moving (Hoffman, Radul and Sountsov 2021); divergent
+    chains are left out (``excluded [C]`` bool).
     """
-    a = accept_prob[~divergent]
+    a = accept_prob[~excluded]
     if a.numel() == 0 or bool((a <= 0).any()):
         return 0.0
     return float(1.0 / (1.0 / a).mean())
