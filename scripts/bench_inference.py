@@ -21,8 +21,16 @@ Targets:
       and its wall time for 1000 particles under 2 s. SMC runs with the
       pipeline's moves (random walk) and, for comparison, with HMC moves.
 
+The Figure 1 comparison runs on two posteriors: KD-BIRL's default (the
+likelihood tempered by its calibrated power, ``calibration: tempering``), for
+which the targets count, and the paper's plain one (``calibration: none``),
+reported beside it. The goal reward runs on KD-BIRL's defaults (tempered).
+
 ESS is the bulk ESS of the worst coordinate (kdbirl.diagnostics) over the
-whole run's wall time, warm-up included. SMC has no chains: its ESS is the
+whole run's wall time, warm-up included. Each row also gives the process's CPU
+seconds and ESS per CPU-second: on a shared machine other jobs inflate wall
+times unevenly, and CPU time is what a quiet machine's wall time would be. The
+load average is printed at the start and the end. SMC has no chains: its ESS is the
 importance-sampling ESS of its last reweighting (before the final
 resample-and-move), a conservative count of its independent draws.
 
@@ -35,10 +43,12 @@ and Pyro's NUTS machinery.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
-from typing import Callable
+from dataclasses import dataclass
+from typing import Any, Callable
 
 import torch
 from pyro.infer.mcmc.util import initialize_model
@@ -188,26 +198,55 @@ def profile(repeats: int) -> None:
 # ---------------------------------------------------------------- (3) population samplers
 
 
-def population_row(label: str, result, ess: float) -> str:
-    d = result.diagnostics
+@dataclass(frozen=True)
+class SamplerRun:
+    """One sampler run: its result, its ESS (worst coordinate) and the CPU seconds this process spent."""
+
+    result: Any
+    ess: float
+    cpu_seconds: float
+
+    @property
+    def ess_per_second(self) -> float:
+        """Over wall time, warm-up included (the targets' measure)."""
+        return self.ess / self.result.seconds
+
+    @property
+    def ess_per_cpu_second(self) -> float:
+        """Over this process's CPU time: what a quiet machine would give as wall time."""
+        return self.ess / self.cpu_seconds
+
+
+def population_row(label: str, run: SamplerRun) -> str:
+    d = run.result.diagnostics
     extra = (f"R-hat {d['r_hat_max']:.3f}  nested {d['r_hat_nested_max']:.3f}  eps {d['step_size']:.3g}  "
              f"T {d['trajectory_length']:.2f}  div {d['divergences']}" if "r_hat_nested_max" in d else
              f"stages {d['num_stages']}  log Z {d['log_evidence']:.3f}" if "log_evidence" in d else
              f"R-hat {d['r_hat_max']:.3f}  div {d['divergences']}")
-    return (f"  {label:<30} {result.seconds:6.2f} s  ESS {ess:7.1f}  ESS/s {ess / result.seconds:7.1f}  "
+    return (f"  {label:<30} {run.result.seconds:6.2f} s (cpu {run.cpu_seconds:6.2f})  ESS {run.ess:7.1f}  "
+            f"ESS/s {run.ess_per_second:7.1f} (per cpu-s {run.ess_per_cpu_second:7.1f})  "
             f"grads {d.get('gradient_evaluations', 0):8d}  accept {d['accept_prob']:.2f}  {extra}")
 
 
-def run_three(log_likelihood, prior, seed: int, nuts_settings: dict, chees_settings: dict, smc_settings: dict):
-    """``{name: (result, ess)}`` for NUTS, ChEES and SMC on one problem, one seed, back to back."""
-    model = make_model(log_likelihood, prior)
-    nuts = run_mcmc(model, seed=seed, show_progress=False, **nuts_settings)
-    chees = sample_chees(log_likelihood, prior, seed=seed, show_progress=False, **chees_settings)
-    smc = sample_smc(log_likelihood, prior, seed=seed, show_progress=False, **smc_settings)
+def timed(sampler: Callable[..., Any], ess_key: str, *args: Any, **kwargs: Any) -> SamplerRun:
+    t0 = time.process_time()
+    result = sampler(*args, **kwargs)
+    return SamplerRun(result, float(result.diagnostics[ess_key]), time.process_time() - t0)
+
+
+def run_three(log_likelihood, prior, seed: int, nuts_settings: dict, chees_settings: dict,
+              smc_settings: dict) -> dict[str, SamplerRun]:
+    """NUTS, ChEES and SMC (with its random-walk and with HMC moves) on one problem, one seed, back to back."""
     hmc_moves = dict(smc_settings, kernel="hmc", num_mcmc_steps=5)
-    smc_hmc = sample_smc(log_likelihood, prior, seed=seed, show_progress=False, **hmc_moves)
-    return {"NUTS": (nuts, nuts.diagnostics["ess_bulk_min"]), "ChEES": (chees, chees.diagnostics["ess_bulk_min"]),
-            "SMC": (smc, smc.diagnostics["ess_final"]), "SMC, HMC moves": (smc_hmc, smc_hmc.diagnostics["ess_final"])}
+    return {
+        "NUTS": timed(run_mcmc, "ess_bulk_min", make_model(log_likelihood, prior), seed=seed, show_progress=False,
+                      **nuts_settings),
+        "ChEES": timed(sample_chees, "ess_bulk_min", log_likelihood, prior, seed=seed, show_progress=False,
+                       **chees_settings),
+        "SMC": timed(sample_smc, "ess_final", log_likelihood, prior, seed=seed, show_progress=False, **smc_settings),
+        "SMC, HMC moves": timed(sample_smc, "ess_final", log_likelihood, prior, seed=seed, show_progress=False,
+                                **hmc_moves),
+    }
 
 
 def sampler_defaults(inference: str) -> dict:
@@ -223,9 +262,10 @@ def sampler_defaults(inference: str) -> dict:
                 num_mcmc_steps=s.smc_mcmc_steps)
 
 
-def summarize(rows: list[dict]) -> dict[str, float]:
-    """Median ESS/s per sampler over ``rows``."""
-    return {name: statistics.median(r[name][1] / r[name][0].seconds for r in rows) for name in rows[0]}
+def summarize(rows: list[dict[str, SamplerRun]], cpu: bool = False) -> dict[str, float]:
+    """Median ESS/s per sampler over ``rows`` (over wall time, or ``cpu`` seconds)."""
+    return {name: statistics.median(r[name].ess_per_cpu_second if cpu else r[name].ess_per_second for r in rows)
+            for name in rows[0]}
 
 
 POSTERIORS = (("tempering", "default (tempered)"), ("none", "paper (plain)"))
@@ -246,12 +286,12 @@ def bench_population(seeds: int) -> dict[str, bool]:
                   f"(401 x 401 grid) {exact:.4f}")
             for seed in range(seeds):
                 row = run_three(log_likelihood, prior, seed, nuts_s, chees_s, smc_s)
-                for sampler, (res, ess) in row.items():
-                    print(population_row(f"{sampler} seed {seed}", res, ess), flush=True)
-                log_z_errors.append(abs(row["SMC"][0].diagnostics["log_evidence"] - exact))
-                smc_seconds.append(row["SMC"][0].seconds)
+                for sampler, run in row.items():
+                    print(population_row(f"{sampler} seed {seed}", run), flush=True)
+                log_z_errors.append(abs(row["SMC"].result.diagnostics["log_evidence"] - exact))
+                smc_seconds.append(row["SMC"].result.seconds)
                 rows.append(row)
-        fig1 = summarize(rows)
+        fig1, fig1_cpu = summarize(rows), summarize(rows, cpu=True)
         tag = "" if calibration == "tempering" else "_plain"  # the targets count for the default a user gets
         checks = {f"chees_ess_per_s{tag}": fig1["ChEES"] >= CHEES_ESS_PER_S,
                   f"chees_vs_nuts{tag}": fig1["ChEES"] >= CHEES_VS_NUTS * fig1["NUTS"],
@@ -259,7 +299,8 @@ def bench_population(seeds: int) -> dict[str, bool]:
         ok.update(checks)
         v = list(checks.values())
         print(f"Figure 1 {name}, median ESS/s over {len(rows)} runs: "
-              + ", ".join(f"{k} {x:.1f}" for k, x in fig1.items()))
+              + ", ".join(f"{k} {x:.1f}" for k, x in fig1.items())
+              + "; per CPU-second: " + ", ".join(f"{k} {x:.1f}" for k, x in fig1_cpu.items()))
         print(f"  ChEES {fig1['ChEES']:.1f} ESS/s (target >= {CHEES_ESS_PER_S:.0f}) {verdict(v[0])}; "
               f"ChEES / NUTS {fig1['ChEES'] / fig1['NUTS']:.1f}x (target >= {CHEES_VS_NUTS:.0f}x) "
               f"{verdict(v[1])}; SMC / NUTS {fig1['SMC'] / fig1['NUTS']:.1f}x")
@@ -291,11 +332,11 @@ def bench_goal(seeds: int, nuts_s: dict, chees_s: dict, smc_s: dict) -> dict[str
     for seed in range(seeds):
         family, log_likelihood, target = goal_problem(seed)
         row = run_three(log_likelihood, prior_distribution(family), seed, nuts_s, chees_s, smc_s)
-        for name, (res, ess) in row.items():
-            mean = family.rewards(res.samples.reshape(-1, family.dim)).mean(0)
+        for name, run in row.items():
+            mean = family.rewards(run.result.samples.reshape(-1, family.dim)).mean(0)
             hit = int(mean.argmax()) == target
             right[name] += hit
-            print(population_row(f"{name} seed {seed}", res, ess) + f"  argmax at target: {hit}", flush=True)
+            print(population_row(f"{name} seed {seed}", run) + f"  argmax at target: {hit}", flush=True)
         rows.append(row)
     goal = summarize(rows)
     ok = {"goal_chees": goal["ChEES"] >= GOAL_VS_NUTS * goal["NUTS"] and right["ChEES"] == seeds,
@@ -317,7 +358,8 @@ def main() -> None:
     args = parser.parse_args()
     use_single_thread()
     print(f"torch {torch.__version__}, {platform.machine()}, {torch.get_num_threads()} torch thread, "
-          f"Figure 1 problem (n=30, K=100, m=1000, h=h'=0.03, cosine)")
+          f"Figure 1 problem (n=30, K=100, m=1000, h=h'=0.03, cosine); load average "
+          + " ".join(f"{x:.1f}" for x in os.getloadavg()))
     if args.only == "all":
         ok_grid = bench_grid(args.repeats)
         profile(args.repeats)
@@ -325,6 +367,7 @@ def main() -> None:
         print(f"targets: grid {verdict(ok_grid)}, NUTS ESS/s {verdict(ok_nuts)}")
     ok = bench_population(args.seeds)
     print("issue 11 targets: " + ", ".join(f"{k} {verdict(v)}" for k, v in ok.items()))
+    print("load average at the end " + " ".join(f"{x:.1f}" for x in os.getloadavg()))
 
 
 if __name__ == "__main__":

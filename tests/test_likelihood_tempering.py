@@ -32,6 +32,20 @@ def test_choose_tau_recovers_a_known_overconfidence_factor(scale):
     assert float(errors.min()) < 0.04
 
 
+@pytest.mark.parametrize("scale", [1.0, 5.0, 0.25])
+def test_the_flat_prior_search_equals_the_general_one(scale):
+    """A flat prior takes a precomputed search; a zero log prior takes the general path: same errors, same tau."""
+    design_ll, truth_ll = gaussian_location(scale, seed=int(scale * 10) + 1)
+    tau, errors = choose_tau(design_ll, truth_ll)
+    zero = torch.zeros_like(design_ll[0])
+    tau_general, errors_general = choose_tau(design_ll, truth_ll, design_logprior=zero,
+                                             truth_logprior=torch.zeros_like(truth_ll))
+    assert tau == tau_general
+    finite = torch.isfinite(errors)
+    assert torch.equal(finite, torch.isfinite(errors_general)) and int(finite.sum()) >= 21
+    torch.testing.assert_close(errors[finite], errors_general[finite], rtol=1e-12, atol=1e-12)
+
+
 def test_plain_likelihood_of_an_overconfident_model_undercovers():
     design_ll, truth_ll = gaussian_location(5.0, seed=3)
     u, ess = credible_levels(1.0, design_ll, truth_ll)

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import Tensor
@@ -167,10 +167,16 @@ def choose_tau(design_loglik: Tensor, truth_loglik: Tensor, *, design_logprior: 
     else:
         below = equal = None
 
+    if design_logprior is None and truth_logprior is None:
+        levels_at = _flat_prior_levels(design_loglik, truth_loglik)
+    else:
+        def levels_at(tau: float) -> Tensor:
+            return credible_levels(tau, design_loglik, truth_loglik, design_logprior, truth_logprior)[0]
+
     def evaluate(indices: list[int]) -> None:
         for i in indices:
             if math.isinf(float(err[i])):
-                u, _ = credible_levels(taus[i], design_loglik, truth_loglik, design_logprior, truth_logprior)
+                u = levels_at(taus[i])
                 errors = [((coverage_curve(u, levels) - q).pow(2) * weight).sum().sqrt()]
                 if below is not None:
                     pit = marginal_levels(_weights(taus[i], design_loglik), below, equal)  # [d, J]
@@ -185,6 +191,28 @@ def choose_tau(design_loglik: Tensor, truth_loglik: Tensor, *, design_logprior: 
     near = torch.nonzero(err <= err.min() + 1e-12).reshape(-1)
     logs = torch.tensor([abs(math.log(taus[i])) for i in near.tolist()])
     return float(taus[int(near[int(logs.argmin())])]), err
+
+
+def _flat_prior_levels(design_loglik: Tensor, truth_loglik: Tensor) -> Callable[[float], Tensor]:
+    """``tau -> u [J]``, :func:`credible_levels` under a flat prior for many ``tau``.
+
+    With a flat prior the density order is the likelihood's whatever ``tau``, so which design
+    points lie above (or level with) each truth, and the centring of the weights, are found
+    once; each ``tau`` then costs one pass for the weights and one batched product for the
+    three sums (about a third of the work, measured: calibration was 95 % of KD-BIRL's time in
+    the size sweep, ``docs/bench_inference.md``).
+    """
+    centered = design_loglik - design_loglik.max(1, keepdim=True).values  # [J, P]
+    truth = truth_loglik[:, None]
+    sums = torch.stack([design_loglik > truth, design_loglik == truth, torch.ones_like(design_loglik, dtype=torch.bool)],
+                       -1).to(design_loglik.dtype)  # [J, P, 3]: above, equal, all
+
+    def levels(tau: float) -> Tensor:
+        w = (tau * centered).clamp_(min=-600.0).exp_()  # as _weights
+        above, equal, total = torch.bmm(w[:, None, :], sums)[:, 0].unbind(-1)
+        return (above + 0.5 * equal) / total
+
+    return levels
 
 
 def prior_design(family: RewardFamily, n: int, *, prior: Prior = "uniform", prior_scale: float = 1.0,
