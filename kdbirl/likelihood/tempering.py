@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any, Callable
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -167,11 +167,12 @@ def choose_tau(design_loglik: Tensor, truth_loglik: Tensor, *, design_logprior: 
     else:
         below = equal = None
 
-    if design_logprior is None and truth_logprior is None:
-        levels_at = _flat_prior_levels(design_loglik, truth_loglik)
-    else:
-        def levels_at(tau: float) -> Tensor:
-            return credible_levels(tau, design_loglik, truth_loglik, design_logprior, truth_logprior)[0]
+    flat = _FlatPriorLevels(design_loglik, truth_loglik) if design_logprior is None and truth_logprior is None else None
+
+    def levels_at(tau: float) -> Tensor:
+        if flat is not None:
+            return flat(tau)[0]
+        return credible_levels(tau, design_loglik, truth_loglik, design_logprior, truth_logprior)[0]
 
     def evaluate(indices: list[int]) -> None:
         for i in indices:
@@ -193,26 +194,32 @@ def choose_tau(design_loglik: Tensor, truth_loglik: Tensor, *, design_logprior: 
     return float(taus[int(near[int(logs.argmin())])]), err
 
 
-def _flat_prior_levels(design_loglik: Tensor, truth_loglik: Tensor) -> Callable[[float], Tensor]:
-    """``tau -> u [J]``, :func:`credible_levels` under a flat prior for many ``tau``.
+class _FlatPriorLevels:
+    """:func:`credible_levels` under a flat prior, for many ``tau``: ``levels(tau) -> (u [J], ess [J])``.
 
-    With a flat prior the density order is the likelihood's whatever ``tau``, so which design
-    points lie above (or level with) each truth, and the centring of the weights, are found
-    once; each ``tau`` then costs one pass for the weights and one batched product for the
-    three sums (about a third of the work, measured: calibration was 95 % of KD-BIRL's time in
-    the size sweep, ``docs/bench_inference.md``).
+    With a flat prior the density order is the likelihood's whatever ``tau``, so each row of
+    design log-likelihoods is sorted (descending) once, with the number of design points above
+    and level with each truth; each ``tau`` then costs one pass for the weights and one
+    cumulative sum, read at those two counts. Calibration was 95 % of KD-BIRL's time in the
+    size sweep, and these searches most of it (``docs/bench_inference.md``).
     """
-    centered = design_loglik - design_loglik.max(1, keepdim=True).values  # [J, P]
-    truth = truth_loglik[:, None]
-    sums = torch.stack([design_loglik > truth, design_loglik == truth, torch.ones_like(design_loglik, dtype=torch.bool)],
-                       -1).to(design_loglik.dtype)  # [J, P, 3]: above, equal, all
 
-    def levels(tau: float) -> Tensor:
-        w = (tau * centered).clamp_(min=-600.0).exp_()  # as _weights
-        above, equal, total = torch.bmm(w[:, None, :], sums)[:, 0].unbind(-1)
-        return (above + 0.5 * equal) / total
+    def __init__(self, design_loglik: Tensor, truth_loglik: Tensor) -> None:
+        ordered = design_loglik.sort(1, descending=True).values
+        self.centered = ordered - ordered[:, :1]  # [J, P], as _weights centres
+        truth = truth_loglik[:, None]
+        above = (design_loglik > truth).sum(1)
+        level = above + (design_loglik == truth).sum(1)
+        self.above, self.level = above, level  # [J] counts
 
-    return levels
+    def __call__(self, tau: float, with_ess: bool = False) -> tuple[Tensor, Tensor | None]:
+        w = (tau * self.centered).clamp_(min=-600.0).exp_()  # as _weights, in sorted order
+        cum = torch.nn.functional.pad(w.cumsum(1), (1, 0))  # cum[:, k] = sum of the k largest weights
+        above = cum.gather(1, self.above[:, None])[:, 0]
+        equal = cum.gather(1, self.level[:, None])[:, 0] - above
+        total = cum[:, -1]
+        ess = total.pow(2) / w.pow(2).sum(1) if with_ess else None
+        return (above + 0.5 * equal) / total, ess
 
 
 def prior_design(family: RewardFamily, n: int, *, prior: Prior = "uniform", prior_scale: float = 1.0,
