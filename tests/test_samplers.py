@@ -18,7 +18,7 @@ from kdbirl.metrics import wasserstein1
 from kdbirl.rewards import FeatureReward
 from kdbirl.samplers import UnconstrainedTarget, sample_chees, sample_smc
 from kdbirl.samplers.base import halton
-from kdbirl.samplers.hmc import Metric
+from kdbirl.samplers.hmc import Metric, harmonic_mean_acceptance
 from kdbirl.samplers.smc import next_increment, ess_fraction, systematic_resample
 
 # ------------------------------------------------------------------ targets
@@ -195,6 +195,22 @@ def test_chees_reports_non_convergence_on_two_separated_modes():
         assert 0 < float(in_low.mean()) < 1 and res.diagnostics["r_hat_max"] > 1.5  # ... and R-hat says so
 
 
+def test_harmonic_mean_leaves_out_the_excluded_chains():
+    accept = torch.tensor([0.9, 0.8, 1e-6, 0.0], dtype=torch.float64)
+    excluded = torch.tensor([False, False, True, True])
+    assert harmonic_mean_acceptance(accept, excluded) == pytest.approx(1 / ((1 / 0.9 + 1 / 0.8) / 2), rel=1e-12)
+    assert harmonic_mean_acceptance(accept, torch.zeros(4, dtype=torch.bool)) == 0.0  # a chain at 0 sets it
+    assert harmonic_mean_acceptance(accept, torch.ones(4, dtype=torch.bool)) == 0.0
+
+
+def test_chees_leaves_out_chains_above_the_energy_error_threshold_in_warm_up():
+    kwargs = dict(num_chains=8, num_samples=20, warmup_steps=40, seed=0, show_progress=False)
+    stan = sample_chees(gaussian_log_likelihood, normal_prior(), max_energy_error=1000.0, **kwargs).diagnostics
+    tight = sample_chees(gaussian_log_likelihood, normal_prior(), max_energy_error=0.01, **kwargs).diagnostics
+    assert stan["warmup_excluded"] == stan["warmup_divergences"]  # 1000: the divergent chains only
+    assert tight["warmup_excluded"] > tight["warmup_divergences"] and tight["max_energy_error"] == 0.01
+
+
 # ------------------------------------------------------------------ seeding and bad settings
 
 
@@ -216,6 +232,7 @@ def test_same_seed_same_samples_and_different_seeds_differ(sampler, kwargs):
     ({"target_accept": 0.0}, "target_accept"),
     ({"num_chains": 6, "num_superchains": 4}, "num_superchains"),
     ({"initial_positions": torch.zeros(3, 2)}, "initial_positions"),
+    ({"max_energy_error": 0.0}, "max_energy_error"),
 ])
 def test_chees_bad_settings_raise_value_error_naming_the_argument(kwargs, name):
     with pytest.raises(ValueError, match=f"^{name}: "):

@@ -19,7 +19,8 @@ Warm-up (then frozen):
 - ``T``: Adam (no momentum, ``beta_2 = 0.95``, as TFP) ascending the ChEES
   criterion ``E[(|x' - E x'|^2 - |x - E x|^2)^2] / 4`` in ``log T``; the
   per-chain gradient estimate is
-  ``u_t T (|x'_c|^2 - |x_c|^2) <x'_c, v'>`` with ``x_c`` and ``x'_c`` centred
+  ``t (|x'_c|^2 - |x_c|^2) <x'_c, v'>`` (``t = n eps``, the integration time,
+  ``u_t T`` rounded up to whole steps) with ``x_c`` and ``x'_c`` centred
   across chains (the proposal mean weighted by acceptance), norms in the
   metric of the mass matrix and ``v'`` the end-of-trajectory velocity, averaged
   with acceptance weights over non-divergent chains. Each update is clipped
@@ -65,7 +66,7 @@ neck is safe for all: 0.006-0.01 on the tempered Figure 1 posterior, 75000 leapf
 150 + 150 iterations of 64 chains. Leaving out chains whose move was all but certain to be rejected
 gave step sizes of 0.05-0.1 there (mean acceptance 0.93-0.96) and, with KD-BIRL's target of 0.5
 (``kdbirl.pipeline.INFERENCE_DEFAULTS``), R-hat 1.012-1.016, marginals within W1 0.006 of the exact
-grid and 8-17x the effective samples per second (``docs/bench_inference.md`` has the table). On a
+grid and 8-11x the effective samples per second (``docs/bench_inference.md`` has the table). On a
 Gaussian target it changes nothing (no chain comes near the threshold).
 """
 LOG_UPDATE_CLIP = 0.35
@@ -96,14 +97,14 @@ class _TrajectoryLength:
         self.log_bar = (1 - w) * self.log_bar + w * self.log_length
 
 
-def chees_gradient(start: Tensor, step: Transition, duration: float | Tensor, metric: Metric) -> float:
+def chees_gradient(start: Tensor, step: Transition, duration: float, metric: Metric) -> float:
     """The ChEES gradient estimate with respect to ``log T`` (see the module docstring).
 
     Args:
         start: ``[C, d]`` positions before the trajectories.
         step: the transition (proposals, end velocities, acceptance, divergences).
-        duration: ``u_t T``, the integration time of this iteration's trajectories
-            (``[C]`` when the chains' step sizes differ).
+        duration: ``t = n eps``, the integration time of this iteration's
+            trajectories (``u_t T`` rounded up to whole steps).
         metric: the mass matrix the trajectories used.
     """
     ok = ~step.divergent
