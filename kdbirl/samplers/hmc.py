@@ -117,8 +117,7 @@ class Transition:
 
 
 def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: float, num_steps: int,
-             metric: Metric, generator: torch.Generator,
-             divergence_threshold: float = MAX_ENERGY_ERROR) -> Transition:
+             metric: Metric, generator: torch.Generator) -> Transition:
     """Leapfrog trajectories of ``num_steps`` steps for all chains, then one Metropolis test each.
 
     Args:
@@ -128,7 +127,6 @@ def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: 
         num_steps: leapfrog steps (>= 1), shared by all chains.
         metric: the mass matrix (:class:`Metric`).
         generator: draws momenta and the Metropolis uniforms.
-        divergence_threshold: an energy error above this marks a chain divergent.
     """
     momentum = metric.momentum(state.position.shape, generator)
     kinetic0 = metric.kinetic(momentum)
@@ -140,7 +138,7 @@ def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: 
         p = torch.add(p, grad, alpha=step_size if i < num_steps - 1 else 0.5 * step_size)
     kinetic1 = metric.kinetic(p)
     energy_error = (-log_density + kinetic1) - (-state.log_density + kinetic0)
-    divergent = ~torch.isfinite(energy_error) | (energy_error > divergence_threshold)
+    divergent = ~torch.isfinite(energy_error) | (energy_error > MAX_ENERGY_ERROR)
     accept_prob = torch.where(divergent, torch.zeros_like(energy_error), torch.exp(-energy_error.clamp_min(0.0)))
     u = torch.rand(energy_error.shape, dtype=energy_error.dtype, generator=generator)
     accepted = u < accept_prob
