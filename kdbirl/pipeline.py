@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal, Union
+from typing import TYPE_CHECKING, Any, Callable, Literal, Union
 
 import pydantic
 import torch
@@ -66,7 +66,7 @@ FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
 INFERENCE_DEFAULTS: dict[str, dict[str, Any]] = {
     "nuts": {"num_samples": 1000, "warmup_steps": 500, "num_chains": 1, "target_accept_prob": 0.8},
     "hmc": {"num_samples": 1000, "warmup_steps": 500, "num_chains": 1, "target_accept_prob": 0.8},
-    "chees": {"num_samples": 200, "warmup_steps": 200, "num_chains": 64, "target_accept_prob": 0.651},
+    "chees": {"num_samples": 100, "warmup_steps": 100, "num_chains": 128, "target_accept_prob": 0.5},
     "svi": {"num_samples": 1000},
     "smc": {"num_samples": 1000},
     "grid": {},
@@ -159,9 +159,15 @@ class KDBIRLSettings(MethodSettings):
     settings, the inference route's (:data:`INFERENCE_DEFAULTS`, see :meth:`sampler`).
     """
 
-    inference: Literal["nuts", "hmc", "svi", "grid", "chees", "smc"] = "nuts"
-    """``chees`` (ChEES-HMC, many chains as one batch) and ``smc`` (adaptive
-    tempered SMC, with the log evidence) are :mod:`kdbirl.samplers`."""
+    inference: Literal["nuts", "hmc", "svi", "grid", "chees", "smc"] = "smc"
+    """``smc`` (default: adaptive tempered SMC with random-walk moves, with the log
+    evidence) and ``chees`` (ChEES-HMC, many chains as one batch) are
+    :mod:`kdbirl.samplers`; ``nuts`` is Pyro's NUTS, one chain after another (the
+    paper's sampler, which the main-job configs name). Why SMC: on Figure 1 it was
+    about 800x NUTS in effective samples per second and the only route that kept
+    KD-BIRL's total time below BIRL's in the size sweep; it needs no step size, so
+    the wedge-shaped linear posterior cannot stall it, and it finds every mode of
+    a multimodal posterior in proportion (``docs/bench_inference.md``)."""
     state_bandwidth: Bandwidth = 0.03
     """``h`` (variance convention), or a rule of thumb."""
     reward_bandwidth: Bandwidth | None = None
@@ -178,9 +184,9 @@ class KDBIRLSettings(MethodSettings):
     """Warm-up iterations per chain; ``None``: the route's default."""
     num_chains: pydantic.PositiveInt | None = None
     """MCMC chains; NUTS/HMC run them one after another (chain ``c`` seeded
-    ``seed + c``), ChEES as one batch (at least 2). ``None``: 1 for NUTS/HMC, 64 for ChEES."""
+    ``seed + c``), ChEES as one batch (at least 2). ``None``: 1 for NUTS/HMC, 128 for ChEES."""
     target_accept_prob: float | None = pydantic.Field(None, gt=0.0, lt=1.0)
-    """NUTS/HMC: mean acceptance (0.8); ChEES: harmonic mean over chains (0.651)."""
+    """NUTS/HMC: mean acceptance (0.8); ChEES: harmonic mean over chains (0.5)."""
     smc_target_ess: float = pydantic.Field(0.5, gt=0.0, lt=1.0)
     """SMC: the ESS fraction kept at each temperature step."""
     smc_kernel: Literal["hmc", "rwm"] = "rwm"
@@ -400,20 +406,8 @@ class KDBIRL:
         lik.set_expert(self._expert_inputs(expert))
         t_fit = time.perf_counter() - t0 - t_data
         tau = self.tau
-
-        metric = s.reward_metric or self.family.reward_metric
-
-        def log_likelihood(theta: torch.Tensor) -> torch.Tensor:
-            # no mass where the reward distance is undefined (the zero vector under the
-            # cosine): the clamped cosine there scores every training reward alike
-            ll = lik(None, theta)
-            if tau != 1.0:
-                ll = tau * ll
-            defined = self.family.distance_defined(theta.detach(), metric)
-            return ll if bool(defined.all()) else torch.where(defined, ll, torch.full_like(ll, -math.inf))
-
         t1 = time.perf_counter()
-        theta, weights, num_chains, diagnostics, extras = self._infer(log_likelihood, seed, show_progress)
+        theta, weights, num_chains, diagnostics, extras = self._infer(self.log_likelihood(), seed, show_progress)
         t_sample = time.perf_counter() - t1
         diagnostics.update(training_rewards=self.training_rewards, training_pairs=self.training_pairs,
                            state_bandwidth=lik.state_bandwidth, reward_bandwidth=lik.reward_bandwidth,
@@ -424,6 +418,29 @@ class KDBIRL:
             method=f"kdbirl-{s.inference}", param_samples=theta, **self._reward_samples(theta), weights=weights, num_chains=num_chains, diagnostics=diagnostics,
             timings={"data": t_data, "fit": t_fit, "sample": t_sample}, extras=extras,
         )
+
+    def log_likelihood(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The log-likelihood every inference route sees, ``theta [B, d] -> [B]`` (or ``[d] -> []``).
+
+        ``tau log L(theta)`` on the fitted likelihood's cached expert set (``tau`` =
+        :attr:`tau`, 1 without calibration), ``-inf`` where the reward distance is
+        undefined (the zero reward under the cosine, whose clamped distance scores every
+        training reward alike). :meth:`fit` builds it after setting the expert; the
+        benchmarks call it on a likelihood whose expert set and ``tau`` are set.
+        """
+        if self.likelihood is None:
+            raise ValueError("likelihood: not fitted yet, call fit_likelihood() first")
+        lik, tau = self.likelihood, self.tau
+        metric = self.settings.reward_metric or self.family.reward_metric
+
+        def log_likelihood(theta: torch.Tensor) -> torch.Tensor:
+            ll = lik(None, theta)
+            if tau != 1.0:
+                ll = tau * ll
+            defined = self.family.distance_defined(theta.detach(), metric)
+            return ll if bool(defined.all()) else torch.where(defined, ll, torch.full_like(ll, -math.inf))
+
+        return log_likelihood
 
     def _reward_samples(self, theta: torch.Tensor) -> dict[str, torch.Tensor]:
         """The posterior's rewards: a basis for families linear in theta (kept lazy), else samples."""

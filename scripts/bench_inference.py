@@ -21,8 +21,16 @@ Targets:
       and its wall time for 1000 particles under 2 s. SMC runs with the
       pipeline's moves (random walk) and, for comparison, with HMC moves.
 
+The Figure 1 comparison runs on two posteriors: KD-BIRL's default (the
+likelihood tempered by its calibrated power, ``calibration: tempering``), for
+which the targets count, and the paper's plain one (``calibration: none``),
+reported beside it. The goal reward runs on KD-BIRL's defaults (tempered).
+
 ESS is the bulk ESS of the worst coordinate (kdbirl.diagnostics) over the
-whole run's wall time, warm-up included. SMC has no chains: its ESS is the
+whole run's wall time, warm-up included. Each row also gives the process's CPU
+seconds and ESS per CPU-second: on a shared machine other jobs inflate wall
+times unevenly, and CPU time is what a quiet machine's wall time would be. The
+load average is printed at the start and the end. SMC has no chains: its ESS is the
 importance-sampling ESS of its last reweighting (before the final
 resample-and-move), a conservative count of its independent draws.
 
@@ -35,10 +43,12 @@ and Pyro's NUTS machinery.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
-from typing import Callable
+from dataclasses import dataclass
+from typing import Any, Callable
 
 import torch
 from pyro.infer.mcmc.util import initialize_model
@@ -59,16 +69,22 @@ GRID_TARGET_S, ESS_PER_S_TARGET = 1.0, 20.0
 CHEES_ESS_PER_S, CHEES_VS_NUTS, GOAL_VS_NUTS, LOG_Z_TOL, SMC_SECONDS = 500.0, 20.0, 10.0, 0.1, 2.0
 
 
-def figure1(beta: tuple[float, float]):
-    """``(kd, expert, log_likelihood)`` with the likelihood fitted and the expert set cached."""
+def figure1(beta: tuple[float, float], calibration: str = "none"):
+    """``(kd, expert, log_likelihood)`` with the likelihood fitted and the expert set cached.
+
+    ``calibration``: ``"none"`` is the paper's plain CKDE posterior, ``"tempering"``
+    KD-BIRL's default (the likelihood raised to the calibrated power ``kd.tau``).
+    ``log_likelihood`` is the pipeline's own (:meth:`KDBIRL.log_likelihood`).
+    """
     model = gridworld_model(4, gamma=0.9)
     family = LinearReward(model)
     reward = family.rewards(torch.tensor(beta, dtype=torch.float64))
     expert = expert_demonstrations(model, reward, 30, horizon=8, seed=EXPERT_SEED)
-    kd = KDBIRL(model, family, training_rewards=100, training_pairs=1000, horizon=8)
-    lik = kd.fit_likelihood(seed=TRAINING_SEED, show_progress=False)
+    kd = KDBIRL(model, family, training_rewards=100, training_pairs=1000, horizon=8, calibration=calibration)
+    lik = kd.fit_likelihood(seed=TRAINING_SEED, show_progress=False,
+                            expert_pairs=len(expert) if calibration != "none" else None)
     lik.set_expert(encode_pairs(model, expert.states, expert.actions))
-    return kd, expert, lambda theta: lik(None, theta)
+    return kd, expert, kd.log_likelihood()
 
 
 def timeit(fn: Callable[[], object], repeats: int, warmup: int = 1) -> tuple[float, float]:
@@ -97,7 +113,8 @@ def bench_grid(repeats: int) -> bool:
           f"(target < {GRID_TARGET_S:.0f} s) {verdict(best < GRID_TARGET_S)}")
 
     def total():
-        fresh = KDBIRL(kd.model, kd.family, training_rewards=100, training_pairs=1000, horizon=8, inference="grid")
+        fresh = KDBIRL(kd.model, kd.family, training_rewards=100, training_pairs=1000, horizon=8, inference="grid",
+                       calibration="none")
         fresh.fit(expert, seed=TRAINING_SEED, show_progress=False)
 
     best_t, med_t = timeit(total, max(3, repeats // 3))
@@ -181,26 +198,55 @@ def profile(repeats: int) -> None:
 # ---------------------------------------------------------------- (3) population samplers
 
 
-def population_row(label: str, result, ess: float) -> str:
-    d = result.diagnostics
+@dataclass(frozen=True)
+class SamplerRun:
+    """One sampler run: its result, its ESS (worst coordinate) and the CPU seconds this process spent."""
+
+    result: Any
+    ess: float
+    cpu_seconds: float
+
+    @property
+    def ess_per_second(self) -> float:
+        """Over wall time, warm-up included (the targets' measure)."""
+        return self.ess / self.result.seconds
+
+    @property
+    def ess_per_cpu_second(self) -> float:
+        """Over this process's CPU time: what a quiet machine would give as wall time."""
+        return self.ess / self.cpu_seconds
+
+
+def population_row(label: str, run: SamplerRun) -> str:
+    d = run.result.diagnostics
     extra = (f"R-hat {d['r_hat_max']:.3f}  nested {d['r_hat_nested_max']:.3f}  eps {d['step_size']:.3g}  "
              f"T {d['trajectory_length']:.2f}  div {d['divergences']}" if "r_hat_nested_max" in d else
              f"stages {d['num_stages']}  log Z {d['log_evidence']:.3f}" if "log_evidence" in d else
              f"R-hat {d['r_hat_max']:.3f}  div {d['divergences']}")
-    return (f"  {label:<30} {result.seconds:6.2f} s  ESS {ess:7.1f}  ESS/s {ess / result.seconds:7.1f}  "
+    return (f"  {label:<30} {run.result.seconds:6.2f} s (cpu {run.cpu_seconds:6.2f})  ESS {run.ess:7.1f}  "
+            f"ESS/s {run.ess_per_second:7.1f} (per cpu-s {run.ess_per_cpu_second:7.1f})  "
             f"grads {d.get('gradient_evaluations', 0):8d}  accept {d['accept_prob']:.2f}  {extra}")
 
 
-def run_three(log_likelihood, prior, seed: int, nuts_settings: dict, chees_settings: dict, smc_settings: dict):
-    """``{name: (result, ess)}`` for NUTS, ChEES and SMC on one problem, one seed, back to back."""
-    model = make_model(log_likelihood, prior)
-    nuts = run_mcmc(model, seed=seed, show_progress=False, **nuts_settings)
-    chees = sample_chees(log_likelihood, prior, seed=seed, show_progress=False, **chees_settings)
-    smc = sample_smc(log_likelihood, prior, seed=seed, show_progress=False, **smc_settings)
+def timed(sampler: Callable[..., Any], ess_key: str, *args: Any, **kwargs: Any) -> SamplerRun:
+    t0 = time.process_time()
+    result = sampler(*args, **kwargs)
+    return SamplerRun(result, float(result.diagnostics[ess_key]), time.process_time() - t0)
+
+
+def run_three(log_likelihood, prior, seed: int, nuts_settings: dict, chees_settings: dict,
+              smc_settings: dict) -> dict[str, SamplerRun]:
+    """NUTS, ChEES and SMC (with its random-walk and with HMC moves) on one problem, one seed, back to back."""
     hmc_moves = dict(smc_settings, kernel="hmc", num_mcmc_steps=5)
-    smc_hmc = sample_smc(log_likelihood, prior, seed=seed, show_progress=False, **hmc_moves)
-    return {"NUTS": (nuts, nuts.diagnostics["ess_bulk_min"]), "ChEES": (chees, chees.diagnostics["ess_bulk_min"]),
-            "SMC": (smc, smc.diagnostics["ess_final"]), "SMC, HMC moves": (smc_hmc, smc_hmc.diagnostics["ess_final"])}
+    return {
+        "NUTS": timed(run_mcmc, "ess_bulk_min", make_model(log_likelihood, prior), seed=seed, show_progress=False,
+                      **nuts_settings),
+        "ChEES": timed(sample_chees, "ess_bulk_min", log_likelihood, prior, seed=seed, show_progress=False,
+                       **chees_settings),
+        "SMC": timed(sample_smc, "ess_final", log_likelihood, prior, seed=seed, show_progress=False, **smc_settings),
+        "SMC, HMC moves": timed(sample_smc, "ess_final", log_likelihood, prior, seed=seed, show_progress=False,
+                                **hmc_moves),
+    }
 
 
 def sampler_defaults(inference: str) -> dict:
@@ -216,38 +262,51 @@ def sampler_defaults(inference: str) -> dict:
                 num_mcmc_steps=s.smc_mcmc_steps)
 
 
-def summarize(rows: list[dict]) -> dict[str, float]:
-    """Median ESS/s per sampler over ``rows``."""
-    return {name: statistics.median(r[name][1] / r[name][0].seconds for r in rows) for name in rows[0]}
+def summarize(rows: list[dict[str, SamplerRun]], cpu: bool = False) -> dict[str, float]:
+    """Median ESS/s per sampler over ``rows`` (over wall time, or ``cpu`` seconds)."""
+    return {name: statistics.median(r[name].ess_per_cpu_second if cpu else r[name].ess_per_second for r in rows)
+            for name in rows[0]}
+
+
+POSTERIORS = (("tempering", "default (tempered)"), ("none", "paper (plain)"))
+"""The Figure 1 posteriors compared: KD-BIRL's default (``calibration: tempering``) and the paper's."""
 
 
 def bench_population(seeds: int) -> dict[str, bool]:
     nuts_s, chees_s, smc_s = sampler_defaults("nuts"), sampler_defaults("chees"), sampler_defaults("smc")
     print(f"population samplers, pipeline defaults: NUTS {nuts_s}\n  ChEES {chees_s}\n  SMC {smc_s}")
-    rows, log_z_errors, smc_seconds = [], [], []
-    for beta in BETAS:
-        kd, _, log_likelihood = figure1(beta)
-        prior = prior_distribution(kd.family)
-        exact = grid_posterior(log_likelihood, kd.family, resolution=401).log_evidence
-        print(f"Figure 1, beta={list(beta)}: exact log evidence (401 x 401 grid) {exact:.4f}")
-        for seed in range(seeds):
-            row = run_three(log_likelihood, prior, seed, nuts_s, chees_s, smc_s)
-            for name, (res, ess) in row.items():
-                print(population_row(f"{name} seed {seed}", res, ess), flush=True)
-            log_z_errors.append(abs(row["SMC"][0].diagnostics["log_evidence"] - exact))
-            smc_seconds.append(row["SMC"][0].seconds)
-            rows.append(row)
-    fig1 = summarize(rows)
-    ok = {"chees_ess_per_s": fig1["ChEES"] >= CHEES_ESS_PER_S,
-          "chees_vs_nuts": fig1["ChEES"] >= CHEES_VS_NUTS * fig1["NUTS"],
-          "smc_log_z": max(log_z_errors) <= LOG_Z_TOL, "smc_seconds": max(smc_seconds) < SMC_SECONDS}
-    print(f"Figure 1 median ESS/s over {len(rows)} runs: " + ", ".join(f"{k} {v:.1f}" for k, v in fig1.items()))
-    print(f"  ChEES {fig1['ChEES']:.1f} ESS/s (target >= {CHEES_ESS_PER_S:.0f}) {verdict(ok['chees_ess_per_s'])}; "
-          f"ChEES / NUTS {fig1['ChEES'] / fig1['NUTS']:.1f}x (target >= {CHEES_VS_NUTS:.0f}x) "
-          f"{verdict(ok['chees_vs_nuts'])}; SMC / NUTS {fig1['SMC'] / fig1['NUTS']:.1f}x")
-    print(f"  SMC |log Z - exact| max {max(log_z_errors):.3f} (target <= {LOG_Z_TOL}) {verdict(ok['smc_log_z'])}; "
-          f"SMC wall time max {max(smc_seconds):.2f} s for 1000 particles (target < {SMC_SECONDS:.0f} s) "
-          f"{verdict(ok['smc_seconds'])}")
+    ok: dict[str, bool] = {}
+    for calibration, name in POSTERIORS:
+        rows, log_z_errors, smc_seconds = [], [], []
+        for beta in BETAS:
+            kd, _, log_likelihood = figure1(beta, calibration)
+            prior = prior_distribution(kd.family)
+            exact = grid_posterior(log_likelihood, kd.family, resolution=401).log_evidence
+            print(f"Figure 1, {name} posterior, tau {kd.tau:.4f}, beta={list(beta)}: exact log evidence "
+                  f"(401 x 401 grid) {exact:.4f}")
+            for seed in range(seeds):
+                row = run_three(log_likelihood, prior, seed, nuts_s, chees_s, smc_s)
+                for sampler, run in row.items():
+                    print(population_row(f"{sampler} seed {seed}", run), flush=True)
+                log_z_errors.append(abs(row["SMC"].result.diagnostics["log_evidence"] - exact))
+                smc_seconds.append(row["SMC"].result.seconds)
+                rows.append(row)
+        fig1, fig1_cpu = summarize(rows), summarize(rows, cpu=True)
+        tag = "" if calibration == "tempering" else "_plain"  # the targets count for the default a user gets
+        checks = {f"chees_ess_per_s{tag}": fig1["ChEES"] >= CHEES_ESS_PER_S,
+                  f"chees_vs_nuts{tag}": fig1["ChEES"] >= CHEES_VS_NUTS * fig1["NUTS"],
+                  f"smc_log_z{tag}": max(log_z_errors) <= LOG_Z_TOL, f"smc_seconds{tag}": max(smc_seconds) < SMC_SECONDS}
+        ok.update(checks)
+        v = list(checks.values())
+        print(f"Figure 1 {name}, median ESS/s over {len(rows)} runs: "
+              + ", ".join(f"{k} {x:.1f}" for k, x in fig1.items())
+              + "; per CPU-second: " + ", ".join(f"{k} {x:.1f}" for k, x in fig1_cpu.items()))
+        print(f"  ChEES {fig1['ChEES']:.1f} ESS/s (target >= {CHEES_ESS_PER_S:.0f}) {verdict(v[0])}; "
+              f"ChEES / NUTS {fig1['ChEES'] / fig1['NUTS']:.1f}x (target >= {CHEES_VS_NUTS:.0f}x) "
+              f"{verdict(v[1])}; SMC / NUTS {fig1['SMC'] / fig1['NUTS']:.1f}x")
+        print(f"  SMC |log Z - exact| max {max(log_z_errors):.3f} (target <= {LOG_Z_TOL}) {verdict(v[2])}; "
+              f"SMC wall time max {max(smc_seconds):.2f} s for 1000 particles (target < {SMC_SECONDS:.0f} s) "
+              f"{verdict(v[3])}")
     ok.update(bench_goal(seeds, nuts_s, chees_s, smc_s))
     return ok
 
@@ -260,23 +319,24 @@ def goal_problem(seed: int):
     reward = torch.zeros(model.n_states, dtype=torch.float64)
     reward[target] = 1.0
     expert = expert_demonstrations(model, reward, 30, horizon=8, seed=seed)
-    kd = KDBIRL(model, family, horizon=8)
-    lik = kd.fit_likelihood(seed=seed, show_progress=False)
+    kd = KDBIRL(model, family, horizon=8)  # KD-BIRL's defaults: K = 1000, m = 10000, h' = 0.4, tempered
+    lik = kd.fit_likelihood(seed=seed, show_progress=False, expert_pairs=len(expert))
     lik.set_expert(encode_pairs(model, expert.states, expert.actions))
-    return family, (lambda theta: lik(None, theta)), target
+    return family, kd.log_likelihood(), target
 
 
 def bench_goal(seeds: int, nuts_s: dict, chees_s: dict, smc_s: dict) -> dict[str, bool]:
-    print("nonparametric 4x4 goal reward (d = 16, K = 1000, m = 10000, h' = 0.4), seed s draws the data and the sampler:")
+    print("nonparametric 4x4 goal reward (d = 16, K = 1000, m = 10000, h' = 0.4, tempered as by default), "
+          "seed s draws the data and the sampler:")
     rows, right = [], {"NUTS": 0, "ChEES": 0, "SMC": 0, "SMC, HMC moves": 0}
     for seed in range(seeds):
         family, log_likelihood, target = goal_problem(seed)
         row = run_three(log_likelihood, prior_distribution(family), seed, nuts_s, chees_s, smc_s)
-        for name, (res, ess) in row.items():
-            mean = family.rewards(res.samples.reshape(-1, family.dim)).mean(0)
+        for name, run in row.items():
+            mean = family.rewards(run.result.samples.reshape(-1, family.dim)).mean(0)
             hit = int(mean.argmax()) == target
             right[name] += hit
-            print(population_row(f"{name} seed {seed}", res, ess) + f"  argmax at target: {hit}", flush=True)
+            print(population_row(f"{name} seed {seed}", run) + f"  argmax at target: {hit}", flush=True)
         rows.append(row)
     goal = summarize(rows)
     ok = {"goal_chees": goal["ChEES"] >= GOAL_VS_NUTS * goal["NUTS"] and right["ChEES"] == seeds,
@@ -298,7 +358,8 @@ def main() -> None:
     args = parser.parse_args()
     use_single_thread()
     print(f"torch {torch.__version__}, {platform.machine()}, {torch.get_num_threads()} torch thread, "
-          f"Figure 1 problem (n=30, K=100, m=1000, h=h'=0.03, cosine)")
+          f"Figure 1 problem (n=30, K=100, m=1000, h=h'=0.03, cosine); load average "
+          + " ".join(f"{x:.1f}" for x in os.getloadavg()))
     if args.only == "all":
         ok_grid = bench_grid(args.repeats)
         profile(args.repeats)
@@ -306,6 +367,7 @@ def main() -> None:
         print(f"targets: grid {verdict(ok_grid)}, NUTS ESS/s {verdict(ok_nuts)}")
     ok = bench_population(args.seeds)
     print("issue 11 targets: " + ", ".join(f"{k} {verdict(v)}" for k, v in ok.items()))
+    print("load average at the end " + " ".join(f"{x:.1f}" for x in os.getloadavg()))
 
 
 if __name__ == "__main__":

@@ -167,10 +167,17 @@ def choose_tau(design_loglik: Tensor, truth_loglik: Tensor, *, design_logprior: 
     else:
         below = equal = None
 
+    flat = _FlatPriorLevels(design_loglik, truth_loglik) if design_logprior is None and truth_logprior is None else None
+
+    def levels_at(tau: float) -> Tensor:
+        if flat is not None:
+            return flat(tau)[0]
+        return credible_levels(tau, design_loglik, truth_loglik, design_logprior, truth_logprior)[0]
+
     def evaluate(indices: list[int]) -> None:
         for i in indices:
             if math.isinf(float(err[i])):
-                u, _ = credible_levels(taus[i], design_loglik, truth_loglik, design_logprior, truth_logprior)
+                u = levels_at(taus[i])
                 errors = [((coverage_curve(u, levels) - q).pow(2) * weight).sum().sqrt()]
                 if below is not None:
                     pit = marginal_levels(_weights(taus[i], design_loglik), below, equal)  # [d, J]
@@ -185,6 +192,34 @@ def choose_tau(design_loglik: Tensor, truth_loglik: Tensor, *, design_logprior: 
     near = torch.nonzero(err <= err.min() + 1e-12).reshape(-1)
     logs = torch.tensor([abs(math.log(taus[i])) for i in near.tolist()])
     return float(taus[int(near[int(logs.argmin())])]), err
+
+
+class _FlatPriorLevels:
+    """:func:`credible_levels` under a flat prior, for many ``tau``: ``levels(tau) -> (u [J], ess [J])``.
+
+    With a flat prior the density order is the likelihood's whatever ``tau``, so each row of
+    design log-likelihoods is sorted (descending) once, with the number of design points above
+    and level with each truth; each ``tau`` then costs one pass for the weights and one
+    cumulative sum, read at those two counts. Calibration was 95 % of KD-BIRL's time in the
+    size sweep, and these searches most of it (``docs/bench_inference.md``).
+    """
+
+    def __init__(self, design_loglik: Tensor, truth_loglik: Tensor) -> None:
+        ordered = design_loglik.sort(1, descending=True).values
+        self.centered = ordered - ordered[:, :1]  # [J, P], as _weights centres
+        truth = truth_loglik[:, None]
+        above = (design_loglik > truth).sum(1)
+        level = above + (design_loglik == truth).sum(1)
+        self.above, self.level = above, level  # [J] counts
+
+    def __call__(self, tau: float, with_ess: bool = False) -> tuple[Tensor, Tensor | None]:
+        w = (tau * self.centered).clamp_(min=-600.0).exp_()  # as _weights, in sorted order
+        cum = torch.nn.functional.pad(w.cumsum(1), (1, 0))  # cum[:, k] = sum of the k largest weights
+        above = cum.gather(1, self.above[:, None])[:, 0]
+        equal = cum.gather(1, self.level[:, None])[:, 0] - above
+        total = cum[:, -1]
+        ess = total.pow(2) / w.pow(2).sum(1) if with_ess else None
+        return (above + 0.5 * equal) / total, ess
 
 
 def prior_design(family: RewardFamily, n: int, *, prior: Prior = "uniform", prior_scale: float = 1.0,

@@ -112,6 +112,8 @@ class Transition:
     """``[C]`` bool: non-finite energy, or an energy error above :data:`MAX_ENERGY_ERROR`."""
     num_steps: int
     """Leapfrog steps taken (one batched gradient call each)."""
+    energy_error: Tensor
+    """``[C]`` the change of the Hamiltonian along each trajectory (``nan``/``inf`` where it broke down)."""
 
 
 def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: float, num_steps: int,
@@ -129,11 +131,11 @@ def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: 
     momentum = metric.momentum(state.position.shape, generator)
     kinetic0 = metric.kinetic(momentum)
     position, grad = state.position, state.grad
-    p = momentum + 0.5 * step_size * grad
+    p = torch.add(momentum, grad, alpha=0.5 * step_size)
     for i in range(num_steps):
-        position = position + step_size * metric.velocity(p)
+        position = torch.add(position, metric.velocity(p), alpha=step_size)
         log_density, grad = grad_log_density(position)
-        p = p + (step_size if i < num_steps - 1 else 0.5 * step_size) * grad
+        p = torch.add(p, grad, alpha=step_size if i < num_steps - 1 else 0.5 * step_size)
     kinetic1 = metric.kinetic(p)
     energy_error = (-log_density + kinetic1) - (-state.log_density + kinetic0)
     divergent = ~torch.isfinite(energy_error) | (energy_error > MAX_ENERGY_ERROR)
@@ -142,16 +144,18 @@ def hmc_step(grad_log_density: GradLogDensity, state: ChainState, *, step_size: 
     accepted = u < accept_prob
     proposed = ChainState(position, log_density, grad)
     velocity = torch.where(divergent[:, None], torch.zeros_like(p), metric.velocity(p))
-    return Transition(proposed.select(accepted, state), position, velocity, p, accept_prob, divergent, num_steps)
+    return Transition(proposed.select(accepted, state), position, velocity, p, accept_prob, divergent, num_steps,
+                      energy_error)
 
 
-def harmonic_mean_acceptance(accept_prob: Tensor, divergent: Tensor) -> float:
-    """Harmonic mean of the non-divergent chains' acceptance probabilities (0 if none).
+def harmonic_mean_acceptance(accept_prob: Tensor, excluded: Tensor) -> float:
+    """Harmonic mean of the acceptance probabilities of the chains not ``excluded`` (0 if none).
 
     The harmonic mean is dominated by the worst chains, so a step size tuned on
-    it keeps every chain moving (Hoffman, Radul and Sountsov 2021).
+    it keeps every chain moving (Hoffman, Radul and Sountsov 2021); divergent
+    chains are left out (``excluded [C]`` bool).
     """
-    a = accept_prob[~divergent]
+    a = accept_prob[~excluded]
     if a.numel() == 0 or bool((a <= 0).any()):
         return 0.0
     return float(1.0 / (1.0 / a).mean())
