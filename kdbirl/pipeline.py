@@ -6,6 +6,10 @@
 The likelihood needs no planning once fitted; the only MDP solves are the
 ``K`` batched ones that build the training set.
 
+Size: a little over 500 lines, because this is where the validated settings,
+the sizing rule, the calibration and the dispatch to six inference routes meet;
+each route itself lives in ``kdbirl.inference`` or ``kdbirl.samplers``.
+
 Family defaults. Settings left at ``None`` take the reward family's default
 from :data:`FAMILY_DEFAULTS`; ``KDBIRL``'s ``training_rewards`` and
 ``training_pairs`` left at ``None`` come from the sizing rule
