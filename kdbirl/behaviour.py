@@ -22,6 +22,7 @@ uniform policy are recorded under ``reference``.
 """
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import torch
@@ -30,19 +31,11 @@ from torch import Tensor
 from kdbirl.config import ExperimentConfig
 from kdbirl.demos import Demonstrations
 from kdbirl.envs.mdp import TabularMDP
-from kdbirl.planning import boltzmann_policy, greedy_policy, optimal_action_mask, value_iteration
+from kdbirl.planning import boltzmann_policy, greedy_policy, optimal_action_mask, uniform_policy, value_iteration
 from kdbirl.posterior import Posterior
 
 GREEDY_SMOOTHING = 0.01
 """Share of the uniform policy mixed into the greedy one for its log-likelihood."""
-
-
-def uniform_policy(model: TabularMDP) -> Tensor:
-    """``[S, A]`` uniform over the actions agents may take (all, or the unmasked ones)."""
-    allowed = torch.ones(model.n_states, model.n_actions, dtype=torch.float64)
-    if model.action_mask is not None:
-        allowed = model.action_mask.to(torch.float64)
-    return allowed / allowed.sum(-1, keepdim=True)
 
 
 def policy_fit(policy: Tensor, pairs: Demonstrations) -> dict[str, float]:
@@ -96,13 +89,16 @@ def behaviour_entry(cfg: ExperimentConfig, seed: int, inputs, posteriors: dict[s
     for key, post in posteriors.items():
         interval = post.param_interval(0.9)
         t = post.timings
+        t0 = time.perf_counter()
+        metrics = behaviour_metrics(model, post.mean_reward, heldout, cfg.demos.alpha, env)
+        metrics_s = time.perf_counter() - t0
         entry["methods"][key] = {
             "method": post.method,
-            "metrics": behaviour_metrics(model, post.mean_reward, heldout, cfg.demos.alpha, env),
+            "metrics": metrics,
             "posterior_mean_params": None if post.mean_params is None else post.mean_params.tolist(),
             "posterior_interval_params": None if interval is None else [interval[0].tolist(), interval[1].tolist()],
             "posterior_mean_reward": post.mean_reward.tolist(),
             "runtime_s": {"data": t.get("data", 0.0), "fit": t.get("fit", 0.0), "sample": t.get("sample", 0.0),
-                          "total": totals[key]},
+                          "total": totals[key], "metrics": metrics_s},
         }
     return entry

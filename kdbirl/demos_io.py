@@ -300,36 +300,58 @@ def save_demonstrations(path: str | Path, demos: LoggedDemonstrations | Demonstr
     atomic_write_bytes(Path(path), buf.getvalue())
 
 
-def load_minari(dataset_id: str, *, n_actions: int | None = None) -> LoggedDemonstrations:
-    """Read a locally stored Minari dataset (``minari.load_dataset``, no download).
+def load_minari(dataset_id: str, *, n_states: int | None = None, n_actions: int | None = None,
+                obs_dim: int | None = None) -> LoggedDemonstrations:
+    """Read a locally stored Minari dataset (``minari.load_dataset(..., download=False)``).
 
-    Observations and actions of every episode become rows; an episode's final
-    observation is its last row's ``next_observations``. Needs ``kdbirl[minari]``.
+    Every episode's steps become consecutive rows with its episode id; an
+    episode's final observation is its last row's successor. A dataset whose
+    observation space is ``Discrete`` (a tabular environment, such as
+    ``kdbirl/Gridworld-v0``) gives ``states`` / ``next_states``; any other gives
+    ``observations`` / ``next_observations`` (flattened per step). The action
+    space must be ``Discrete``. Needs the extra ``kdbirl[minari]``; the
+    dataset root is Minari's own (``MINARI_DATASETS_PATH``, else
+    ``~/.minari/datasets``), and nothing is downloaded.
+
+    Args:
+        dataset_id: Minari's id, ``namespace/name-vN``.
+        n_states, n_actions, obs_dim: when given, states, actions and
+            observation widths are checked against them.
+
+    Raises:
+        ValueError: the extra is missing, the dataset is not stored locally or
+            has no episodes, its action space is not discrete, or a row is bad
+            (naming the field, the value and the first bad row).
     """
     try:
         import minari
+        from gymnasium import spaces
     except ImportError:
         raise ValueError("demos.minari: the Minari reader needs the optional extra: install kdbirl[minari]") from None
     try:
         dataset = minari.load_dataset(dataset_id, download=False)
     except Exception as exc:  # minari raises its own error types for a missing local dataset
         raise ValueError(f"demos.minari: got {dataset_id!r}, expected a locally stored Minari dataset ({exc})") from None
+    source = f"minari:{dataset_id}"
+    if not isinstance(dataset.action_space, spaces.Discrete):
+        raise ValueError(f"actions: got the action space {dataset.action_space} in {source}, expected a Discrete one")
+    discrete = isinstance(dataset.observation_space, spaces.Discrete)
     obs, nxt, acts, eps = [], [], [], []
     for episode in dataset.iterate_episodes():
-        o = np.asarray(episode.observations, dtype=np.float64)
-        a = np.asarray(episode.actions)
-        if o.ndim == 1:
-            o = o[:, None]
+        o = np.asarray(episode.observations)
+        o = o.reshape(o.shape[0], -1) if not discrete else o.reshape(-1)
+        a = np.asarray(episode.actions).reshape(-1)
+        if o.shape[0] != a.shape[0] + 1:
+            raise ValueError(f"observations: got {o.shape[0]} in episode {episode.id} of {source}, expected "
+                             f"{a.shape[0] + 1} (one per step and the final one)")
         obs.append(o[:-1])
         nxt.append(o[1:])
         acts.append(a)
         eps.append(np.full(a.shape[0], episode.id, dtype=np.int64))
-    if not acts:
-        raise ValueError(f"demos.minari: got {dataset_id!r} with no episodes, expected at least one")
-    if any(a.ndim != 1 for a in acts):
-        raise ValueError(f"actions: got shape {acts[0].shape} in {dataset_id}, expected discrete actions (n,)")
-    logged = from_arrays({"observations": np.concatenate(obs), "next_observations": np.concatenate(nxt),
-                          "actions": np.concatenate(acts), "episode_ids": np.concatenate(eps)},
-                         source=f"minari:{dataset_id}")
-    logged.check_for(n_actions=n_actions)
+    if not acts or sum(a.shape[0] for a in acts) == 0:
+        raise ValueError(f"demos.minari: got {dataset_id!r} with no steps, expected at least one episode")
+    kind = "states" if discrete else "observations"
+    logged = from_arrays({kind: np.concatenate(obs), f"next_{kind}": np.concatenate(nxt),
+                          "actions": np.concatenate(acts), "episode_ids": np.concatenate(eps)}, source=source)
+    logged.check_for(n_states, n_actions, obs_dim)
     return logged

@@ -225,7 +225,18 @@ def fit_methods(cfg: ExperimentConfig, problem: Problem, seed: int, *,
 
 
 def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> dict[str, Any]:
-    """One seed of one config: expert data, every method, every metric."""
+    """One seed of one config: expert data, every method, every metric.
+
+    The entry's ``run_s`` is the wall time of the whole run (inputs, every
+    method and every metric); each method's ``runtime_s`` splits its part.
+    """
+    t0 = time.perf_counter()
+    entry = _run_entry(cfg, seed, show_progress)
+    entry["run_s"] = time.perf_counter() - t0
+    return entry
+
+
+def _run_entry(cfg: ExperimentConfig, seed: int, show_progress: bool) -> dict[str, Any]:
     inputs = run_inputs(cfg, seed)
     model, family, reward, true_params = inputs.model, inputs.family, inputs.reward, inputs.true_params
     horizon, expert, expert_s = inputs.horizon, inputs.expert, inputs.expert_s

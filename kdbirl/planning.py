@@ -17,7 +17,7 @@ single gather-multiply (sparse models such as Gridworld) or one
 from __future__ import annotations
 
 import math
-import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -25,6 +25,7 @@ from torch import Tensor
 
 from kdbirl.validate import check_float, check_int
 from kdbirl.envs.mdp import TabularMDP
+from kdbirl.envs.sparse import allowed_transitions_csr, mean_row_entries, policy_matrix
 from kdbirl.rewards import check_reward
 
 
@@ -46,13 +47,17 @@ class PlanningResult:
     """Largest Bellman residual ``max |V_{t+1} - V_t|`` at the last sweep."""
 
 
-def _backup_operator(model: TabularMDP):
+def backup_operator(model: TabularMDP) -> Callable[[Tensor], Tensor]:
     """``V [S, K] -> E[V(s') | s, a] [S * A, K]``, the fastest form for the model.
 
     Deterministic models (one successor per pair) gather rows of ``V``;
     small models use one dense ``(S*A, S) @ (S, K)`` product; large sparse
     ones a CSR product. Measured on 2 cores (scripts/bench_planning.py): dense
     wins up to a few hundred states, CSR beyond. Cached on the model.
+
+    The dense and CSR forms give 0 for pairs the model masks
+    (:attr:`TabularMDP.action_mask`), whose ``Q`` every caller sets to ``-inf``:
+    their rows are skipped (:func:`kdbirl.envs.sparse.allowed_transitions_csr`).
     """
     cached = getattr(model, "_backup", None)
     if cached is not None:
@@ -66,13 +71,13 @@ def _backup_operator(model: TabularMDP):
             return V.index_select(0, rows)
     elif S <= 256:
         dense = model.transitions.reshape(S * A, S).contiguous()
+        if model.action_mask is not None:
+            dense = dense * model.action_mask.reshape(S * A, 1)
 
         def op(V: Tensor) -> Tensor:
             return dense.to(V.dtype) @ V
     else:
-        with warnings.catch_warnings():  # torch marks CSR as beta; the product we use is stable
-            warnings.simplefilter("ignore", UserWarning)
-            csr = model.transitions.reshape(S * A, S).to_sparse_csr()
+        csr = allowed_transitions_csr(model)
 
         def op(V: Tensor) -> Tensor:
             return csr.to(V.dtype) @ V
@@ -83,7 +88,7 @@ def _backup_operator(model: TabularMDP):
 def q_from_values(model: TabularMDP, rewards: Tensor, values: Tensor) -> Tensor:
     """One Bellman backup: ``Q [K, S, A]`` from ``R [K, S]`` and ``V [K, S]``."""
     S, A = model.n_states, model.n_actions
-    nxt = _backup_operator(model)(values.T.contiguous()).reshape(S, A, -1).permute(2, 0, 1)
+    nxt = backup_operator(model)(values.T.contiguous()).reshape(S, A, -1).permute(2, 0, 1)
     q = rewards[:, :, None] + model.gamma * nxt
     bias = model.action_bias(q.dtype)
     return q if bias is None else q + bias
@@ -95,7 +100,7 @@ _CACHE_BYTES = 4 * 2**20
 def _sweeps(model: TabularMDP, Rt: Tensor, Vt: Tensor, tol: float, max_iter: int) -> tuple[Tensor, int, float]:
     """Value iteration on ``[S, k]`` columns until the sup-norm change is below ``tol``."""
     S, A = model.n_states, model.n_actions
-    op = _backup_operator(model)
+    op = backup_operator(model)
     Rt, Vt = Rt.contiguous(), Vt.contiguous()
     bias = model.action_bias(Rt.dtype)
     bias = None if bias is None else bias[:, :, None]  # masked actions never attain the max
@@ -177,6 +182,15 @@ def deterministic_greedy(q_values: Tensor, *, tol: float = 1e-8) -> Tensor:
     return optimal_action_mask(q_values, tol=tol).to(torch.int8).argmax(-1)
 
 
+def uniform_policy(model: TabularMDP) -> Tensor:
+    """``[S, A]`` uniform over the actions agents may take (all, or the unmasked ones):
+    the random agent normalised EVD and the behaviour evaluation compare against."""
+    allowed = torch.ones(model.n_states, model.n_actions, dtype=torch.float64)
+    if model.action_mask is not None:
+        allowed = model.action_mask.to(torch.float64)
+    return allowed / allowed.sum(-1, keepdim=True)
+
+
 def boltzmann_policy(q_values: Tensor, alpha: float) -> Tensor:
     """``pi(a|s) ~ exp(alpha Q(s, a))``, ``[..., S, A]``."""
     alpha = check_float("alpha", alpha, low=0.0, low_open=True)
@@ -236,6 +250,46 @@ def _union_successors(model: TabularMDP) -> tuple[Tensor, Tensor]:
     return result
 
 
+def _check_policy(model: TabularMDP, policy: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+    """``(action [K, S] or None, mass [K, S, 1] or None, pi [K, S, A] or None)`` of a batch of policies.
+
+    ``action`` is set when every state has one action (integer policies, or
+    stochastic ones with all mass on one action; ``mass`` is then that mass,
+    one up to rounding); ``pi`` holds a stochastic batch as float64.
+
+    Raises:
+        ValueError: wrong shape, actions out of range, or rows that are not distributions.
+    """
+    S, A = model.n_states, model.n_actions
+    if policy.is_floating_point():
+        if policy.ndim != 3 or policy.shape[1:] != (S, A):
+            raise ValueError(f"policy: got shape {tuple(policy.shape)}, expected [K, {S}, {A}] or [K, {S}]")
+        pi = policy.to(torch.float64)
+        if (pi < 0).any() or not torch.allclose(pi.sum(-1), torch.ones((), dtype=torch.float64), atol=1e-8):
+            raise ValueError("policy: rows must be probability distributions over the actions")
+        action = pi.argmax(-1) if bool(((pi > 0).sum(-1) == 1).all()) else None
+        mass = None if action is None else pi.gather(-1, action.unsqueeze(-1))
+        return action, mass, pi
+    if policy.ndim != 2 or policy.shape[1] != S:
+        raise ValueError(f"policy: got shape {tuple(policy.shape)}, expected [K, {S}, {A}] or [K, {S}]")
+    action = policy.long()
+    if (action < 0).any() or (action >= A).any():
+        raise ValueError(f"policy: actions must lie in [0, {A})")
+    return action, None, None
+
+
+def _sparse_rows_pay(model: TabularMDP) -> bool:
+    """Whether ``P_pi`` is better held as CSR (:mod:`kdbirl.envs.sparse`) than on the padded
+    union of successors: stochastic models whose union is more than twice as wide as a
+    pair's mean row (estimated models such as ICU-Sepsis; not Gridworld, slip or not)."""
+    cached = getattr(model, "_sparse_rows_pay", None)
+    if cached is None:
+        index = model.successors()[0]
+        cached = index.shape[-1] > 1 and _union_successors(model)[0].shape[1] > 2 * mean_row_entries(model)
+        object.__setattr__(model, "_sparse_rows_pay", cached)
+    return cached
+
+
 def policy_successors(model: TabularMDP, policy: Tensor) -> PolicySuccessors:
     """``P_pi`` of ``K`` policies on the model's successor structure, ``O(K S A)``.
 
@@ -251,21 +305,8 @@ def policy_successors(model: TabularMDP, policy: Tensor) -> PolicySuccessors:
     Raises:
         ValueError: wrong shape, actions out of range, or rows that are not distributions.
     """
-    S, A = model.n_states, model.n_actions
-    if policy.is_floating_point():
-        if policy.ndim != 3 or policy.shape[1:] != (S, A):
-            raise ValueError(f"policy: got shape {tuple(policy.shape)}, expected [K, {S}, {A}] or [K, {S}]")
-        pi = policy.to(torch.float64)
-        if (pi < 0).any() or not torch.allclose(pi.sum(-1), torch.ones((), dtype=torch.float64), atol=1e-8):
-            raise ValueError("policy: rows must be probability distributions over the actions")
-        action = pi.argmax(-1) if bool(((pi > 0).sum(-1) == 1).all()) else None
-        mass = None if action is None else pi.gather(-1, action.unsqueeze(-1))  # [K, S, 1], one up to rounding
-    else:
-        if policy.ndim != 2 or policy.shape[1] != S:
-            raise ValueError(f"policy: got shape {tuple(policy.shape)}, expected [K, {S}, {A}] or [K, {S}]")
-        action, mass, pi = policy.long(), None, None
-        if (action < 0).any() or (action >= A).any():
-            raise ValueError(f"policy: actions must lie in [0, {A})")
+    S = model.n_states
+    action, mass, pi = _check_policy(model, policy)
     states = torch.arange(S)
     index, prob = model.successors()
     if action is not None and index.shape[-1] == 1:
@@ -286,38 +327,82 @@ _CHECK_EVERY = 4
 """Sweeps between two evaluations of the stopping bound (each costs a reduction and a sync)."""
 
 
-def _evaluate_columns(gamma: float, index: Tensor, weight: Tensor, R: Tensor, V: Tensor, tol: float,
-                      max_iter: int) -> Tensor:
-    """Sweeps ``V <- R + gamma P_pi V`` until the error bound is below ``tol``.
+def _sweep_to_bound(gamma: float, step: Callable[[Tensor], Tensor], R: Tensor, V: Tensor, tol: float,
+                    max_iter: int, columns: Callable[[Tensor], Tensor]) -> Tensor:
+    """Sweeps ``V <- R + gamma step(V)`` (``step`` applies ``P_pi``) until the error bound is below ``tol``.
 
     Args:
-        index: ``[w, S]`` next states, the same for every column.
-        weight: ``[w, S, k]`` their probabilities per column.
-        R, V: ``[S, k]`` rewards and initial values (columns are rewards).
+        R, V: rewards and initial values in the layout ``step`` takes.
+        columns: a view of that layout as ``[S, c]``, one column per reward,
+            over which the bounds are taken.
     """
-    w, S = index.shape
-    flat = index.reshape(-1)
     bound = float("inf")
     sweeps = 0
     while sweeps < max_iter:
-        # one gather of whole rows (the k columns of a state are contiguous); the
-        # successor slots are the leading axis, so the sum runs over contiguous blocks
         V_prev = V
         for _ in range(min(_CHECK_EVERY, max_iter - sweeps)):
             V_prev = V
-            V = torch.add(R, V.index_select(0, flat).view(w, S, -1).mul_(weight).sum(0), alpha=gamma)
+            V = torch.add(R, step(V), alpha=gamma)
             sweeps += 1
-        delta = V - V_prev
+        delta = columns(V - V_prev)
         # MacQueen's bounds: V^pi - V lies in gamma / (1 - gamma) [min delta, max delta] per
         # column, so its midpoint is within half the span (never more than the sup-norm bound)
         low, high = delta.amin(0), delta.amax(0)
         bound = float((high - low).max()) * gamma / (2 * (1 - gamma))
         if bound <= tol or float(delta.abs().max()) <= _ROUNDING * float(V.abs().max()):
-            return V + (low + high) * (gamma / (2 * (1 - gamma)))
+            out = columns(V) + (low + high) * (gamma / (2 * (1 - gamma)))
+            return out
         if not math.isfinite(bound):
             break
     raise PlanningError(f"policy evaluation did not converge in max_iter={max_iter} sweeps "
                         f"(error bound {bound:.3e} > tol {tol:.1e})")
+
+
+def _evaluate_columns(gamma: float, index: Tensor, weight: Tensor, R: Tensor, V: Tensor, tol: float,
+                      max_iter: int) -> Tensor:
+    """:func:`_sweep_to_bound` on the padded union: ``index [w, S]`` next states shared by
+    every column, ``weight [w, S, k]`` their probabilities per column, ``R, V [S, k]``."""
+    w, S = index.shape
+    flat = index.reshape(-1)
+
+    def step(X: Tensor) -> Tensor:
+        # one gather of whole rows (the k columns of a state are contiguous); the
+        # successor slots are the leading axis, so the sum runs over contiguous blocks
+        return X.index_select(0, flat).view(w, S, -1).mul_(weight).sum(0)
+
+    return _sweep_to_bound(gamma, step, R, V, tol, max_iter, lambda X: X)
+
+
+_SPARSE_BLOCK_ENTRIES = 2**22
+"""Most entries of one block-diagonal ``P_pi`` (:func:`_evaluate_sparse` solves its policies in such blocks)."""
+
+
+def _evaluate_sparse(model: TabularMDP, policy: Tensor, R: Tensor, V: Tensor, tol: float, max_iter: int) -> Tensor:
+    """Values ``[K, S]`` by sweeps with ``P_pi`` in CSR form (:func:`kdbirl.envs.sparse.policy_matrix`).
+
+    One policy: one ``[S, S]`` CSR times the ``[S, K]`` value columns. ``K``
+    policies: blocks of policies as one block-diagonal CSR times their stacked values.
+
+    Args:
+        policy: ``[Kp, S]`` integer or ``[Kp, S, A]`` float, ``Kp`` 1 or ``K``.
+        R, V: ``[K, S]`` rewards and initial values.
+    """
+    S, K = model.n_states, R.shape[0]
+    if policy.shape[0] == 1:
+        P = policy_matrix(model, policy)
+        out = _sweep_to_bound(model.gamma, lambda X: P @ X, R.T.contiguous(), V.T.contiguous(), tol, max_iter,
+                              lambda X: X)
+        return out.T.contiguous()
+    per_policy = max(1.0, mean_row_entries(model)) * S
+    block = max(1, int(_SPARSE_BLOCK_ENTRIES // per_policy))
+    out = torch.empty(K, S, dtype=torch.float64)
+    for start in range(0, K, block):
+        ks = slice(start, min(start + block, K))
+        n = ks.stop - ks.start
+        P = policy_matrix(model, policy[ks])
+        out[ks] = _sweep_to_bound(model.gamma, lambda X: P @ X, R[ks].reshape(-1, 1), V[ks].reshape(-1, 1),
+                                  tol, max_iter, lambda X: X.view(n, S).T).T
+    return out
 
 
 def _evaluate_paths(gamma: float, nxt: Tensor, R: Tensor, tol: float) -> Tensor:
@@ -362,7 +447,10 @@ def policy_evaluation(
       the sweep count in gathers; the remainder is below ``tol``;
     - otherwise sweeps ``V <- R + gamma P_pi V`` (a ``gamma``-contraction in
       the sup norm, ``O(S w)`` per sweep and reward) in column blocks that
-      fit in cache, from ``V_0 = R`` or ``initial_values``. After ``t``
+      fit in cache, from ``V_0 = R`` or ``initial_values``, with ``P_pi`` on
+      the padded union of successors (:func:`policy_successors`), or as CSR
+      where that union is much wider than the rows (estimated models such as
+      ICU-Sepsis, :mod:`kdbirl.envs.sparse`). After ``t``
       sweeps ``V^pi - V_t`` lies between ``gamma / (1 - gamma)`` times the
       smallest and the largest entry of ``V_t - V_{t-1}`` (MacQueen's
       bounds, per reward); the loop stops when half that interval's width is
@@ -389,15 +477,21 @@ def policy_evaluation(
     tol = check_float("tol", tol, low=0.0, low_open=True)
     max_iter = check_int("max_iter", max_iter, minimum=1)
     single = policy.ndim == (2 if policy.is_floating_point() else 1)
-    succ = policy_successors(model, policy[None] if single else policy)
+    batch = policy[None] if single else policy
     R = check_reward("rewards", rewards, model.n_states)
     single = single and R.ndim == 1
-    S, Kp = model.n_states, succ.weight.shape[0]
+    S, Kp = model.n_states, batch.shape[0]
     Kr = 1 if R.ndim == 1 else R.shape[0]
     if Kp != Kr and 1 not in (Kp, Kr):
         raise ValueError(f"rewards: got {Kr} rewards for {Kp} policies, expected as many or one of either")
     K = max(Kp, Kr)
     R = R.reshape(-1, S).expand(K, S)
+    if _sparse_rows_pay(model):
+        action, _, pi = _check_policy(model, batch)
+        V0 = R if initial_values is None else check_reward("initial_values", initial_values, S).reshape(-1, S)
+        out = _evaluate_sparse(model, action if action is not None else pi, R, V0.expand(K, S), tol, max_iter)
+        return out[0] if single else out
+    succ = policy_successors(model, batch)
     if succ.index.shape[0] > 1 or succ.index.shape[-1] == 1:
         out = _evaluate_paths(model.gamma, succ.index[..., 0].expand(K, S), R.contiguous(), tol)
         return out[0] if single else out

@@ -146,3 +146,63 @@ def test_policy_evaluation_scales_without_dense_systems():
     P_pi = torch.einsum("sa,sau->su", pi, P_U)
     bellman = R + model.gamma * (P_pi * V[:, U]).sum(-1)
     assert (bellman - V).abs().max() < 1e-9
+
+
+def _scattered_model(S=40, A=6, width=3, seed=0, mask=False):
+    """A random stochastic model whose pairs reach ``width`` scattered states each, so a
+    state's union of successors is far wider than any row (the CSR route), as on ICU-Sepsis."""
+    import dataclasses
+
+    from kdbirl.envs.mdp import TabularMDP
+
+    gen = torch.Generator().manual_seed(seed)
+    P = torch.zeros(S, A, S, dtype=torch.float64)
+    for s in range(S):
+        for a in range(A):
+            nxt = torch.randperm(S, generator=gen)[:width]
+            P[s, a, nxt] = torch.rand(width, generator=gen, dtype=torch.float64) + 0.1
+    P = P / P.sum(-1, keepdim=True)
+    coords = torch.zeros(S, 1, dtype=torch.float64)
+    model = TabularMDP(P, 0.9, torch.full((S,), 1.0 / S, dtype=torch.float64), coords, coords)
+    if mask:
+        allowed = torch.rand(S, A, generator=gen) < 0.5
+        allowed[torch.arange(S), torch.randint(A, (S,), generator=gen)] = True
+        model = dataclasses.replace(model, action_mask=allowed)
+    return model
+
+
+def test_sparse_route_equals_dense_reference_for_every_policy_kind():
+    from kdbirl.planning import _sparse_rows_pay
+
+    model = _scattered_model()
+    assert _sparse_rows_pay(model) and not _sparse_rows_pay(gridworld_model(4, slip=0.3))
+    R = torch.randn(5, 40, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+    q = value_iteration(model, R).q_values
+    for name, pi in {"deterministic": q.argmax(-1), "greedy": greedy_policy(q),
+                     "boltzmann": boltzmann_policy(q, 1.5)}.items():
+        exact = _dense_values(model, pi, R)
+        assert (policy_evaluation(model, pi, R) - exact).abs().max() < 1e-8, name
+        assert (policy_evaluation(model, pi[2], R[2]) - exact[2]).abs().max() < 1e-8, name
+        assert (policy_evaluation(model, pi, R, initial_values=exact + 3.0) - exact).abs().max() < 1e-8, name
+    one_policy = policy_evaluation(model, q.argmax(-1)[0], R)  # one policy, every reward
+    assert (one_policy - _dense_values(model, q.argmax(-1)[:1].expand(5, 40), R)).abs().max() < 1e-8
+    with pytest.raises(ValueError, match="policy: actions"):
+        policy_evaluation(model, torch.full((40,), 9), R[0])
+
+
+def test_masked_pairs_are_skipped_by_backups_and_never_chosen():
+    from kdbirl.planning import policy_iteration
+
+    model = _scattered_model(mask=True)
+    R = torch.randn(4, 40, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
+    res = value_iteration(model, R, tol=1e-12)
+    # reference: Bellman's equation with the masked pairs removed by hand
+    nxt = torch.einsum("sat,kt->ksa", model.transitions, res.values)
+    q_ref = (R[:, :, None] + model.gamma * nxt).masked_fill(~model.action_mask, float("-inf"))
+    assert torch.isneginf(res.q_values[:, ~model.action_mask]).all()
+    allowed = model.action_mask.expand(4, 40, 6)
+    assert (res.q_values[allowed] - q_ref[allowed]).abs().max() < 1e-9
+    assert (res.values - q_ref.amax(-1)).abs().max() < 1e-9
+    pi = policy_iteration(model, R)
+    assert model.action_mask[torch.arange(40), pi.policy].all()
+    assert (pi.values - res.values).abs().max() < 1e-8

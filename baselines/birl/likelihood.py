@@ -38,6 +38,10 @@ class ExpertCounts:
     """``[U]`` float64, visits per state (row sums of ``action_counts``)."""
     flat_index: np.ndarray
     """``[U, A]`` int64, positions of ``(s, a)`` in a flattened ``[S * A]`` Q vector."""
+    taken_index: np.ndarray
+    """``[T]`` int64, positions in ``[U * A]`` of the pairs the expert took at least once."""
+    taken_counts: np.ndarray
+    """``[T]`` float64, how often each of those pairs was taken."""
 
     @classmethod
     def from_demonstrations(cls, expert: Demonstrations, n_states: int, n_actions: int) -> ExpertCounts:
@@ -53,10 +57,15 @@ class ExpertCounts:
         action_counts = counts[visited].to(torch.float64).numpy()
         states = visited.numpy().astype(np.int64)
         flat = states[:, None] * n_actions + np.arange(n_actions, dtype=np.int64)[None, :]
-        return cls(n_states, n_actions, states, action_counts, action_counts.sum(1), flat)
+        taken = np.flatnonzero(action_counts.reshape(-1))
+        return cls(n_states, n_actions, states, action_counts, action_counts.sum(1), flat, taken,
+                   action_counts.reshape(-1)[taken])
 
     def log_likelihood(self, q_values: np.ndarray, alpha: float) -> float:
         """``log L`` of one reward from its optimal action values.
+
+        Actions a model masks (``Q = -inf``, :attr:`TabularMDP.action_mask`)
+        drop out of the normaliser; a pair taking one has likelihood 0.
 
         Args:
             q_values: ``[S * A]`` (or ``[S, A]``) float64 ``Q*`` of the reward.
@@ -68,7 +77,8 @@ class ExpertCounts:
         x = alpha * q_values.reshape(-1)[self.flat_index]  # [U, A]
         top = np.maximum.reduce(x, axis=1)
         log_norm = top + np.log(np.add.reduce(np.exp(x - top[:, None]), axis=1))
-        return float(np.dot(self.action_counts.reshape(-1), x.reshape(-1)) - np.dot(self.state_counts, log_norm))
+        # only the taken pairs' terms: a never-taken masked action (0 * -inf) must not give NaN
+        return float(np.dot(self.taken_counts, x.reshape(-1)[self.taken_index]) - np.dot(self.state_counts, log_norm))
 
 
 def boltzmann_log_likelihood(q_values: Tensor, expert: Demonstrations, alpha: float) -> Tensor:

@@ -43,7 +43,7 @@ import torch
 from torch import Tensor
 
 from kdbirl.envs.mdp import TabularMDP
-from kdbirl.planning import PlanningError, policy_evaluation
+from kdbirl.planning import PlanningError, backup_operator, policy_evaluation
 from kdbirl.rewards import FeatureReward, NonparametricReward, RewardFamily
 
 
@@ -97,6 +97,10 @@ class PolicyTracker:
         self._index_flat = self._index.reshape(-1)
         self._prob_flat = self._prob.reshape(-1)
         self._gamma = float(model.gamma)
+        bias = model.action_bias()
+        # masked actions (TabularMDP.action_mask) get Q = -inf and a zero direction, as the planners give them
+        self._bias = None if bias is None else bias.numpy().reshape(-1)
+        self._masked = None if bias is None else np.flatnonzero(np.isinf(self._bias))
         self._rebuild(np.asarray(policy, dtype=np.int64))
         self.solves = 1
 
@@ -104,17 +108,27 @@ class PolicyTracker:
         """Set ``policy`` and everything derived from it by a fresh solve."""
         raise NotImplementedError
 
-    def _evaluate(self, policy: np.ndarray, basis: Tensor) -> np.ndarray:
-        """``M_pi basis^T``: values ``[S, m]`` of the ``m`` rewards ``basis [m, S]`` under ``policy``."""
+    def _evaluate(self, policy: np.ndarray, basis: Tensor, start: np.ndarray | None = None) -> np.ndarray:
+        """``M_pi basis^T``: values ``[S, m]`` of the ``m`` rewards ``basis [m, S]`` under ``policy``,
+        by sweeps from ``start [S, m]`` (another policy's values) or from the rewards."""
         scale = max(float(basis.abs().max()), 1e-300)
-        V = policy_evaluation(self._model, torch.from_numpy(policy), basis, tol=_EVALUATION_TOL * scale)
+        initial = None if start is None else torch.from_numpy(start.T)
+        V = policy_evaluation(self._model, torch.from_numpy(policy), basis, tol=_EVALUATION_TOL * scale,
+                              initial_values=initial)
         return np.ascontiguousarray(V.T.numpy())
 
     def _expected(self, Y: np.ndarray) -> np.ndarray:
-        """``P Y``: ``E[Y(s') | s, a]`` for ``Y [S]`` or ``[S, m]``, as ``[S * A]`` or ``[S * A, m]``."""
-        g = Y[self._index_flat].reshape(self._index.shape + Y.shape[1:])
-        p = self._prob.reshape(self._prob.shape + (1,) * (Y.ndim - 1))
-        return (g * p).sum(2).reshape((-1,) + Y.shape[1:])
+        """``P Y``: ``E[Y(s') | s, a]`` for ``Y [S]`` or ``[S, m]``, as ``[S * A]`` or ``[S * A, m]``
+        (the planners' backup, :func:`kdbirl.planning.backup_operator`; 0 on masked pairs)."""
+        y = torch.from_numpy(np.ascontiguousarray(Y, dtype=np.float64))
+        out = backup_operator(self._model)(y.reshape(self.n_states, -1)).numpy()
+        return out.reshape((-1,) + Y.shape[1:])
+
+    def _masked_q(self, q_values: np.ndarray) -> np.ndarray:
+        """``q_values [S * A]`` with ``-inf`` on the masked actions (in place)."""
+        if self._bias is not None:
+            q_values += self._bias
+        return q_values
 
     def _set_policy(self, policy: np.ndarray) -> None:
         self.policy = policy
@@ -194,7 +208,7 @@ class StateRewardTracker(PolicyTracker):
 
     def q_values(self, theta: np.ndarray) -> np.ndarray:
         values = theta @ self._inverse_t  # V^pi = M_pi R
-        return np.repeat(theta, self.n_actions) + self._gamma * self._expected(values)
+        return self._masked_q(np.repeat(theta, self.n_actions) + self._gamma * self._expected(values))
 
     def q_direction(self, k: int) -> np.ndarray:
         column = self._inverse_t[k][self._index_flat]  # M_pi[s', k] per successor
@@ -203,6 +217,8 @@ class StateRewardTracker(PolicyTracker):
         else:
             direction = self._gamma * (self._prob_flat * column).reshape(-1, self._index.shape[2]).sum(1)
         direction[k * self.n_actions : (k + 1) * self.n_actions] += 1.0
+        if self._masked is not None:
+            direction[self._masked] = 0.0
         return direction
 
     def switched(self, states: np.ndarray, actions: np.ndarray) -> PolicyTracker:
@@ -256,19 +272,23 @@ class FeatureRewardTracker(PolicyTracker):
 
     def _rebuild(self, policy: np.ndarray) -> None:
         self._set_policy(policy)
-        X = self._evaluate(policy, self._F.T)  # M_pi F
+        # M_pi F, from the previous policy's values: a switch of a few states moves them little
+        X = self._evaluate(policy, self._F.T, getattr(self, "_values", None))
+        self._values = X
         # (B_pi F)[(s, a)] = F[s] + gamma E[(M_pi F)(s') | s, a]
         self._q_basis = np.ascontiguousarray((self._F_rows + self._gamma * self._expected(X)).T)
+        if self._masked is not None:
+            self._q_basis[:, self._masked] = 0.0
 
     def q_values(self, theta: np.ndarray) -> np.ndarray:
-        return theta @ self._q_basis
+        return self._masked_q(theta @ self._q_basis)
 
     def q_direction(self, k: int) -> np.ndarray:
         return self._q_basis[k]
 
     @property
     def nbytes(self) -> int:
-        return self._q_basis.nbytes
+        return self._q_basis.nbytes + self._values.nbytes
 
 
 def make_tracker(model: TabularMDP, jacobian: Tensor | None, policy: np.ndarray) -> PolicyTracker:

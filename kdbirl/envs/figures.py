@@ -22,7 +22,7 @@ from kdbirl.report.registry import ExperimentSection  # noqa: E402
 SYNTHETIC_METRICS = ("nevd", "evd", "cosine", "action_loss", "coverage_90")
 BEHAVIOUR_METRICS = ("heldout_loglik_greedy", "agreement_greedy", "heldout_loglik_boltzmann",
                      "agreement_boltzmann", "task_return")
-TIME_PARTS = ("data", "fit", "sample", "total")
+TIME_PARTS = ("data", "fit", "sample", "total", "metrics")
 
 
 def _pm(values: list[float]) -> str:
@@ -57,13 +57,17 @@ def metrics_table(results: dict[str, Any]) -> str:
 
 
 def time_table(results: dict[str, Any]) -> str:
-    """Markdown: per method, the wall seconds of each part (mean ± std over runs)."""
+    """Markdown: per method, the wall seconds of each part (mean ± std over runs; ``total`` is
+    the method's fit, ``metrics`` the harness's scoring of it), then the expert data and the
+    whole run (inputs, methods and metrics; older results without ``run_s`` show ``-``)."""
     runs = results["runs"]
-    lines = ["| method | " + " | ".join(f"{p} s" for p in TIME_PARTS) + " |", "|---" * (len(TIME_PARTS) + 1) + "|"]
+    lines = ["| part | " + " | ".join(f"{p} s" for p in TIME_PARTS) + " |", "|---" * (len(TIME_PARTS) + 1) + "|"]
     for key in _keys(results):
-        cells = [_pm([r["methods"][key]["runtime_s"][p] for r in runs]) for p in TIME_PARTS]
+        cells = [_pm([r["methods"][key]["runtime_s"].get(p) for r in runs]) for p in TIME_PARTS]
         lines.append(f"| {key} | " + " | ".join(cells) + " |")
-    lines.append(f"| expert data | | | | {_pm([r['expert_data_s'] for r in runs])} |")
+    pad = " |" * TIME_PARTS.index("total")
+    lines.append(f"| expert data |{pad} {_pm([r['expert_data_s'] for r in runs])} | |")
+    lines.append(f"| whole run |{pad} {_pm([r.get('run_s') for r in runs])} | |")
     return "\n".join(lines)
 
 

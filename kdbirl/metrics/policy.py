@@ -18,6 +18,7 @@ from kdbirl.planning import (
     policy_evaluation,
     policy_iteration,
     policy_q_values,
+    uniform_policy,
     value_iteration,
 )
 from kdbirl.posterior import Posterior
@@ -218,7 +219,8 @@ def normalized_evd(
 ) -> float | Tensor:
     """EVD divided by the optimal return's lead over the uniform-random policy.
 
-    ``nEVD = EVD / (rho0^T V^{pi*}_{R*} - rho0^T V^{unif}_{R*})``: 0 for an
+    ``nEVD = EVD / (rho0^T V^{pi*}_{R*} - rho0^T V^{unif}_{R*})``, ``unif`` uniform over
+    the actions agents may take (:func:`kdbirl.planning.uniform_policy`): 0 for an
     optimal ``pi_hat``, 1 for one exactly as good as acting at random (a
     constant estimate, whose ties make ``pi_hat`` uniform, scores 1), and above
     1 for a ``pi_hat`` worse than random (it is not capped).
@@ -240,8 +242,7 @@ def normalized_evd(
     single = isinstance(values, float)
     values = torch.as_tensor(values, dtype=torch.float64).reshape(-1)
     best = _optimal_return(model, r_true, tie_tol)
-    uniform = torch.full((1, model.n_states, model.n_actions), 1.0 / model.n_actions, dtype=torch.float64)
-    gap = float(best - _returns(model, uniform, r_true)[0])
+    gap = float(best - _returns(model, uniform_policy(model)[None], r_true)[0])
     if gap <= gap_tol * max(1.0, abs(float(best))):
         return _as_output(torch.zeros_like(values), single)
     return _as_output(values / gap, single)

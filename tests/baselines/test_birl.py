@@ -131,6 +131,46 @@ def test_tracked_and_naive_modes_give_the_identical_chain(family_name):
     assert tracked.diagnostics["accept_prob"] == naive.diagnostics["accept_prob"]
 
 
+def _masked_grid(size=3, slip=0.1):
+    """A grid on which every state forbids one action (a different one by state), and
+    state 0 all but ``stay`` and ``right``."""
+    import dataclasses
+
+    model = gridworld_model(size, slip=slip)
+    mask = torch.ones(model.n_states, model.n_actions, dtype=torch.bool)
+    mask[torch.arange(model.n_states), (torch.arange(model.n_states) % 4) + 1] = False
+    mask[0] = torch.tensor([True, False, True, False, False])
+    return dataclasses.replace(model, action_mask=mask)
+
+
+@pytest.mark.parametrize("family_name", ["nonparametric", "linear"])
+def test_masked_actions_are_never_planned_and_leave_the_likelihood_finite(family_name):
+    model = _masked_grid()
+    family = NonparametricReward(9) if family_name == "nonparametric" else LinearReward(model)
+    jacobian = None if family_name == "nonparametric" else family.features
+    tracker = make_tracker(model, jacobian, np.zeros(9, dtype=np.int64))
+    masked = (~model.action_mask).numpy().reshape(-1)
+    for theta in family.sample_prior(4, generator=torch.Generator().manual_seed(2)).numpy():
+        tracker, q, _, _ = track_optimal_q(tracker, theta, tracker.q_values(theta))
+        reference = value_iteration(model, family.rewards(torch.from_numpy(theta)), tol=1e-12).q_values
+        assert np.isneginf(q[masked]).all() and np.isneginf(reference.numpy().reshape(-1)[masked]).all()
+        assert np.abs(q[~masked] - reference.numpy().reshape(-1)[~masked]).max() < 1e-8
+        assert model.action_mask[torch.arange(9), torch.from_numpy(tracker.policy)].all()
+        assert (tracker.q_direction(0)[masked] == 0).all()
+    # the expert (an agent on the masked model) never takes a masked action; the likelihood
+    # normalises over the allowed actions only, and the two modes still give one chain
+    expert = _goal_expert(model)
+    assert model.action_mask[expert.states, expert.actions].all()
+    counts = ExpertCounts.from_demonstrations(expert, 9, 5)
+    q = value_iteration(model, family.rewards(family.sample_prior(1, generator=torch.Generator().manual_seed(0)))).q_values
+    allowed_only = torch.log_softmax(2.0 * q[0], -1)[expert.states, expert.actions].sum()
+    assert abs(counts.log_likelihood(q[0].numpy(), 2.0) - float(allowed_only)) < 1e-9
+    runs = [PolicyWalk(model, family, alpha=2.0, step_size=0.05, steps=200, burn_in=0, mode=mode).run(
+        expert, seed=4, show_progress=False) for mode in ("tracked", "naive")]
+    assert torch.isfinite(runs[0].extras["log_density"]).all()
+    assert torch.equal(runs[0].param_samples, runs[1].param_samples)
+
+
 def test_posterior_mean_matches_exact_lattice_posterior_on_2x2_grid():
     model = gridworld_model(2)
     expert = _goal_expert(model, n_pairs=30, alpha=2.0, low=-1.0)
