@@ -13,7 +13,7 @@ BENCH := scripts/bench_planning.py scripts/bench_likelihood.py scripts/bench_inf
 $(VENV)/.installed: setup.cfg constraints.txt pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
-	$(PY) -m pip install -q -c constraints.txt -e '.[dev,sepsis,ray]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev,sepsis,ray,minari]'
 	touch $@
 
 venv: $(VENV)/.installed

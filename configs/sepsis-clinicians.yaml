@@ -6,6 +6,10 @@
 # clinicians' policy and a uniform one.
 # Inadmissible actions: the package's default semantics ("mean"): the clinicians'
 # policy itself puts 15.6 % of its mass on actions the package lists as inadmissible.
+# Settings by the rules of configs/sepsis-synthetic.yaml, except that KD-BIRL keeps its
+# default tempered likelihood (calibration: tempering): here the credible intervals of w
+# are the result, and tempering is what makes their coverage nominal (docs/calibration.md).
+# The sizing rule gives K = 100, m = 52652 (Boltzmann training agents: every action counts).
 # Needs the extra: pip install -e '.[sepsis]'.
 name: sepsis-clinicians
 seeds: [0, 1, 2]
@@ -22,11 +26,10 @@ demos:
   expert_pairs: 100
   agent: boltzmann
   alpha: 5.0
-  training_pairs: 5000
-  training_rewards: 50
+  training_pairs: auto
+  training_rewards: auto
 methods:
-  kdbirl: {inference: nuts, reward_metric: euclidean, state_bandwidth: 0.25, reward_bandwidth: 20,
-           num_samples: 300, warmup_steps: 200}
+  kdbirl: {inference: nuts, state_bandwidth: 0.4, reward_bandwidth: 0.5, num_samples: 300, warmup_steps: 200}
   birl: {alpha: 5.0, num_samples: 200, warmup_steps: 100, step_size: 0.1}
   avril: {encoding: coords, steps: 2000}
 show_progress: false

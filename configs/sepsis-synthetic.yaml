@@ -2,6 +2,14 @@
 # R(s) = w . phi(s) over [sofa, pc1, pc2, pc3] (standardised; zero at the terminal
 # states), w drawn from the prior box [-1, 1]^4 with each run's seed.
 # Inadmissible actions: restricted (planning and agents never take them).
+# Settings, each by a stated rule (none tuned on these seeds' nEVD):
+# - KD-BIRL: the family's cosine reward distance (the optimal policy depends only on w's
+#   direction), the published KD-BIRL code's sepsis bandwidths h = 0.4, h' = 0.5
+#   (METHODS.md section 4), the paper's untempered likelihood (calibration: none, as the
+#   main-job configs), and K, m by the project's sizing rule (auto: K = 100, m = 2107 here);
+# - BIRL: lattice step 0.1 = 1/20 of the box side, 300 steps of which 100 warm-up;
+# - posterior EVD over 100 systematic posterior draws (its Monte Carlo standard error is
+#   at most a tenth of the EVD's posterior spread; each draw is one MDP solve).
 # Needs the extra: pip install -e '.[sepsis]'.
 name: sepsis-synthetic
 seeds: [0, 1, 2]
@@ -17,11 +25,12 @@ reward:
 demos:
   expert_pairs: 100
   agent: optimal
-  training_pairs: 5000
-  training_rewards: 50
+  training_pairs: auto
+  training_rewards: auto
 methods:
-  kdbirl: {inference: nuts, reward_metric: euclidean, state_bandwidth: 0.25, reward_bandwidth: 20,
+  kdbirl: {inference: nuts, state_bandwidth: 0.4, reward_bandwidth: 0.5, calibration: none,
            num_samples: 300, warmup_steps: 200}
   birl: {num_samples: 200, warmup_steps: 100, step_size: 0.1}
   avril: {encoding: coords, steps: 2000}
+metrics: {posterior_evd_samples: 100}
 show_progress: false

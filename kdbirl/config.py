@@ -100,7 +100,7 @@ class RewardConfig(_Strict):
     """Linear: ``beta``; features: ``w`` (one weight per feature); nonparametric:
     one value per state (``s = x * size + y``); ``sample``: drawn from the
     family's prior with the run's seed. Omitted (with no ``target``) only when
-    the expert is not simulated (``demos.file`` or ``demos.expert``): there is
+    the expert is not simulated (``demos.file``, ``demos.minari`` or ``demos.expert``): there is
     then no true reward."""
     target: tuple[int, int] | None = None
     """Nonparametric only: reward 1 at cell ``(x, y)``, 0 elsewhere."""
@@ -140,14 +140,24 @@ class DemosConfig(_Strict):
     """KD-BIRL's ``K``; ``auto``: its sizing rule (the paper's 1000 and 100 on its own problems)."""
     file: str | None = None
     """Logged expert demonstrations (``.npz`` or ``.csv``, :mod:`kdbirl.demos_io`) instead of simulated ones."""
+    minari: str | None = Field(None, min_length=1)
+    """A locally stored Minari dataset id (``namespace/name-vN``, :func:`kdbirl.demos_io.load_minari`,
+    extra ``kdbirl[minari]``) as logged expert demonstrations."""
     expert: str | None = None
     """A behaviour policy the environment ships (``clinicians`` on ICU-Sepsis) as the expert;
     ``None``: the ``agent`` for the true reward."""
 
+    @property
+    def logged(self) -> bool:
+        """Whether the expert's pairs are logged data (``file`` or ``minari``)."""
+        return self.file is not None or self.minari is not None
+
     @model_validator(mode="after")
     def _one_source(self) -> DemosConfig:
-        if self.file is not None and self.expert is not None:
-            raise ValueError(f"demos.expert: got {self.expert!r}, expected no 'expert' with 'file'")
+        given = [k for k in ("file", "minari", "expert") if getattr(self, k) is not None]
+        if len(given) > 1:
+            raise ValueError(f"demos.{given[1]}: got {getattr(self, given[1])!r}, expected one expert source "
+                             f"(not both {given[0]!r} and {given[1]!r})")
         if self.file is not None and not Path(self.file).is_file():
             raise ValueError(f"demos.file: got {self.file!r}, expected an existing .npz or .csv file")
         return self
@@ -181,10 +191,10 @@ class ExperimentConfig(_Strict):
             raise ValueError(f"seeds: got {self.seeds}, expected non-negative integers")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds: got {self.seeds}, expected distinct values")
-        simulated = self.demos.file is None and self.demos.expert is None
+        simulated = not self.demos.logged and self.demos.expert is None
         if simulated and self.reward.true is None and self.reward.target is None:
             raise ValueError("reward.true: got None, expected exactly one of 'true' and 'target' "
-                             "(or demonstrations from demos.file or demos.expert)")
+                             "(or demonstrations from demos.file, demos.minari or demos.expert)")
         if self.env.name != "gridworld" or self.reward.true == "sample":  # other environments check their rewards when built (harness.check_inputs)
             return self
         sizes = [self.env.size]

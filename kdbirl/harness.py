@@ -112,12 +112,15 @@ class RunInputs:
 
 
 def _logged_expert(cfg: ExperimentConfig, environment: Environment) -> tuple[Demonstrations, Demonstrations | None]:
-    """The file's demonstrations; without a true reward the last fifth of its
-    episodes (at least one, when there are two or more) is held out."""
-    from kdbirl.demos_io import load_demonstrations
+    """The file's (or Minari dataset's) demonstrations; without a true reward the last
+    fifth of its episodes (at least one, when there are two or more) is held out."""
+    from kdbirl.demos_io import load_demonstrations, load_minari
 
     model = environment.model()
-    logged = load_demonstrations(cfg.demos.file, n_states=model.n_states, n_actions=model.n_actions)
+    if cfg.demos.file is not None:
+        logged = load_demonstrations(cfg.demos.file, n_states=model.n_states, n_actions=model.n_actions)
+    else:
+        logged = load_minari(cfg.demos.minari, n_states=model.n_states, n_actions=model.n_actions)
     pairs = logged.to_demonstrations(model.n_states, model.n_actions)
     pairs.validate_for(model.n_states, model.n_actions)
     episodes = pairs.trajectory_ids.unique_consecutive()
@@ -131,7 +134,7 @@ def _logged_expert(cfg: ExperimentConfig, environment: Environment) -> tuple[Dem
 def run_inputs(cfg: ExperimentConfig, seed: int) -> RunInputs:
     """Build the environment, family, truth and expert data of one seed.
 
-    The expert is, in this order: the file ``demos.file``; the environment's
+    The expert is, in this order: the file ``demos.file`` or Minari dataset ``demos.minari``; the environment's
     shipped policy ``demos.expert`` (held-out pairs from an independent
     stream); the ``demos.agent`` for the true reward.
     """
@@ -142,7 +145,7 @@ def run_inputs(cfg: ExperimentConfig, seed: int) -> RunInputs:
     d = cfg.demos
     t0 = time.perf_counter()
     heldout = None
-    if d.file is not None:
+    if d.logged:
         expert, heldout = _logged_expert(cfg, environment)
     elif d.expert is not None:
         policy = environment.behaviour_policy(d.expert)

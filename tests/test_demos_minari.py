@@ -1,4 +1,4 @@
-"""The Minari reader on datasets built here with Minari's own DataCollector (extra kdbirl[minari]).
+"""The Minari reader on datasets written here by Minari itself (extra kdbirl[minari]).
 
 Each test writes its datasets under a temporary ``MINARI_DATASETS_PATH``: nothing is
 downloaded and no dataset outside the test is read.
@@ -8,6 +8,8 @@ import pytest
 import torch
 
 minari = pytest.importorskip("minari")
+# Minari asks for an email, a description and an evaluation env for longevity; tests have none
+pytestmark = pytest.mark.filterwarnings("ignore:.*is set to None:UserWarning")
 gym = pytest.importorskip("gymnasium")
 
 import kdbirl  # noqa: E402,F401  (registers kdbirl/Gridworld-v0)
@@ -21,23 +23,34 @@ def datasets(tmp_path, monkeypatch):
 
 
 def _collect(env_id, dataset_id, episodes, policy, seed=0, **env_kwargs):
-    """Run ``policy(obs, rng)`` for ``episodes`` episodes under Minari's collector; also
+    """Roll ``policy(obs, rng)`` out on the gymnasium env for ``episodes`` episodes and store
+    them with Minari's ``create_dataset_from_buffers`` (Minari's ``DataCollector`` needs jax,
+    its ``minari[create]`` extra, to append steps; the stored dataset is the same). Also
     return what was seen, as ``[(observations, actions)]`` per episode."""
-    env = minari.DataCollector(gym.make(env_id, **env_kwargs))
+    from minari.data_collector import EpisodeBuffer
+
+    env = gym.make(env_id, **env_kwargs)
     rng = np.random.default_rng(seed)
-    seen = []
+    seen, buffers = [], []
     for e in range(episodes):
         obs, _ = env.reset(seed=seed + e)
-        observations, actions = [obs], []
+        observations, actions, rewards, terms, truncs = [obs], [], [], [], []
         while True:
             a = policy(obs, rng)
-            obs, _, terminated, truncated, _ = env.step(a)
+            obs, r, terminated, truncated, _ = env.step(a)
             observations.append(obs)
             actions.append(a)
+            rewards.append(r)
+            terms.append(terminated)
+            truncs.append(truncated)
             if terminated or truncated:
                 break
         seen.append((np.asarray(observations), np.asarray(actions)))
-    env.create_dataset(dataset_id=dataset_id, algorithm_name="scripted", author="kdbirl tests")
+        buffers.append(EpisodeBuffer(id=e, seed=seed + e, observations=np.asarray(observations),
+                                     actions=np.asarray(actions), rewards=rewards, terminations=terms,
+                                     truncations=truncs))
+    minari.create_dataset_from_buffers(dataset_id, buffers, env=env, algorithm_name="scripted",
+                                       author="kdbirl tests")
     env.close()
     return seen
 
@@ -80,3 +93,42 @@ def test_missing_datasets_and_continuous_actions_are_one_value_error(datasets):
              max_episode_steps=5)
     with pytest.raises(ValueError, match=r"actions: got the action space Box.* expected a Discrete one"):
         load_minari("pendulum/zero-v0")
+
+
+CONFIG = """
+name: logged-minari
+seeds: [0]
+env: {{size: 4, horizon: 7}}
+reward: {{family: linear, true: [1.0, -1.0]}}
+demos: {{minari: {dataset}, training_pairs: 200, training_rewards: 20}}
+methods:
+  kdbirl: {{inference: grid, grid_resolution: 21}}
+show_progress: false
+"""
+
+
+def test_config_demos_minari_runs_and_a_bad_dataset_exits_2(datasets, tmp_path, capsys):
+    from kdbirl.cli import main
+    from kdbirl.config import ConfigError, parse_config
+
+    # the expert: greedy for R = x - y on the 4 x 4 grid (right or down, else stay)
+    seen = _collect("kdbirl/Gridworld-v0", "kdbirl/gridworld/greedy-v0", 4,
+                    lambda obs, rng: 2 if obs // 4 < 3 else (4 if obs % 4 > 0 else 0), size=4, horizon=7)
+    cfg = tmp_path / "minari.yaml"
+    cfg.write_text(CONFIG.format(dataset="kdbirl/gridworld/greedy-v0"))
+    assert main(["run", str(cfg), "--out", str(tmp_path / "out")]) == 0
+    import json
+
+    run = json.loads((tmp_path / "out" / "results.json").read_text())["runs"][0]
+    assert [s for s, _ in run["expert_pairs"]] == np.concatenate([o[:-1] for o, _ in seen]).tolist()
+    assert run["methods"]["kdbirl"]["metrics"]["cosine"] > 0.9  # the posterior finds the direction (1, -1)
+
+    _collect("CartPole-v1", "cartpole/short-v0", 1, lambda obs, rng: 0)
+    cfg.write_text(CONFIG.format(dataset="cartpole/short-v0"))
+    capsys.readouterr()
+    assert main(["run", str(cfg), "--out", str(tmp_path / "out2")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "states: got observations only in minari:cartpole/short-v0" in err[0]
+    with pytest.raises(ConfigError, match="demos.minari: got 'a/b-v0', expected one expert source"):
+        parse_config({"name": "x", "reward": {"family": "linear"}, "methods": {"kdbirl": {}},
+                      "demos": {"file": str(cfg), "minari": "a/b-v0"}})

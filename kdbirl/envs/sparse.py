@@ -88,6 +88,16 @@ def _gather_rows(model: TabularMDP, rows: Tensor) -> tuple[Tensor, Tensor, Tenso
     return counts, col[index], val[index]
 
 
+def _identical_rows(model: TabularMDP) -> Tensor:
+    """``[S]`` bool: states where every action has the same transition row (cached)."""
+    cached = getattr(model, "_identical_rows", None)
+    if cached is None:
+        P = model.transitions
+        cached = (P == P[:, :1]).all(-1).all(-1)
+        object.__setattr__(model, "_identical_rows", cached)
+    return cached
+
+
 def policy_matrix(model: TabularMDP, policy: Tensor) -> Tensor:
     """``P_pi`` of ``K`` policies as one block-diagonal CSR ``[K * S, K * S]`` float64 tensor.
 
@@ -108,8 +118,14 @@ def policy_matrix(model: TabularMDP, policy: Tensor) -> Tensor:
         crow = torch.zeros(K * S + 1, dtype=torch.long)
         crow[1:] = torch.cumsum(counts, 0)
         return _csr(crow, col + block, val, (K * S, K * S))
+    # where every action has the same row (absorbing terminal states) any mixture is action 0;
+    # greedy policies tie there, and a batch with one action per row takes the cheap path above
+    pi = policy.to(torch.float64).clone()
+    same = _identical_rows(model)
+    pi[:, same] = torch.nn.functional.one_hot(torch.zeros((), dtype=torch.long), A).to(torch.float64)
+    if bool(((pi > 0).sum(-1) == 1).all()):
+        return policy_matrix(model, pi.argmax(-1))
     K = policy.shape[0]
-    pi = policy.to(torch.float64)
     k, s, a = torch.nonzero(pi > 0, as_tuple=True)  # (k, s) major: rows come out in order
     counts, col, val = _gather_rows(model, s * A + a)
     out_row = torch.repeat_interleave(k * S + s, counts)

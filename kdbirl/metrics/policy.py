@@ -42,7 +42,14 @@ def _optimal_q(model: TabularMDP, rewards: Tensor, initial_policy: Tensor | None
     """
     if initial_policy is not None and model.successors()[0].shape[-1] == 1:
         return policy_iteration(model, rewards, initial_policy=initial_policy, tol=_PI_TOL).q_values
-    return value_iteration(model, rewards).q_values
+    if rewards.shape[0] != 1:
+        return value_iteration(model, rewards).q_values
+    # one reward (a posterior mean) is solved once for the whole metric set, which asks three times
+    cached = getattr(model, "_optimal_q_cache", None)
+    if cached is None or not torch.equal(cached[0], rewards):
+        cached = (rewards.clone(), value_iteration(model, rewards).q_values)
+        object.__setattr__(model, "_optimal_q_cache", cached)
+    return cached[1]
 
 
 def _optimal_policy(model: TabularMDP, rewards: Tensor, tie_tol: float,
@@ -73,7 +80,12 @@ def _deterministic_equivalent(model: TabularMDP, policies: Tensor) -> Tensor | N
 
 
 def _returns(model: TabularMDP, policies: Tensor, reward: Tensor) -> Tensor:
-    """``[K]`` exact returns ``rho0^T V^pi_R`` of policies ``[K, S, A]`` under one reward ``[S]``."""
+    """``[K]`` exact returns ``rho0^T V^pi_R`` of policies ``[K, S, A]`` under one reward ``[S]``
+    (each distinct policy evaluated once: a concentrated posterior's samples share a few)."""
+    if policies.shape[0] > 1:
+        distinct, inverse = torch.unique(policies, dim=0, return_inverse=True)
+        if distinct.shape[0] < policies.shape[0]:
+            return _returns(model, distinct, reward)[inverse]
     det = _deterministic_equivalent(model, policies)
     return policy_evaluation(model, policies if det is None else det, reward) @ model.start_distribution
 
