@@ -6,9 +6,8 @@ successors over all actions. Both are ideal when rows are short and even
 (Gridworld: at most 5 successors). Estimated models are neither: ICU-Sepsis has
 85 successors per pair on average, 213 at most, and a deterministic policy's
 ``P_pi`` holds 35 thousand entries where the padded union holds 152 thousand.
-There a CSR product touches only the real entries (``scripts/bench_planning.py
---sepsis``: policy evaluation of 4 reward columns 0.012 s by CSR, 0.59 s on
-the padded union). torch's CSR tensors are used as they are; what is written
+There a CSR product touches only the real entries (``scripts/bench_sepsis.py``
+times both routes side by side; ``docs/envs.md`` has the figures). torch's CSR tensors are used as they are; what is written
 here is only the gather of a policy's rows out of the model's CSR, which no
 library offers.
 """
@@ -45,8 +44,9 @@ def allowed_transitions_csr(model: TabularMDP) -> Tensor:
     left empty, cached on the model; without a mask, :func:`transitions_csr` itself.
 
     Backups that give masked pairs ``Q = -inf`` never need their expectations;
-    on ICU-Sepsis restricted to the admissible actions this drops 83 % of the
-    entries (the inadmissible rows are the mean of the admissible ones, hence wide).
+    on ICU-Sepsis restricted to the admissible actions this keeps 95 thousand of
+    its 1.5 million entries (the inadmissible rows are the mean of the admissible
+    ones, hence wide, and most actions are inadmissible somewhere).
     """
     if model.action_mask is None:
         return transitions_csr(model)

@@ -10,7 +10,7 @@ def _results(with_truth: bool) -> dict:
     def method(mean, interval):
         rec = {"method": "m", "posterior_mean_params": mean, "posterior_interval_params": interval,
                "posterior_mean_reward": [0.0, 0.0, 0.0],
-               "runtime_s": {"data": 1.0, "fit": 2.0, "sample": 3.0, "total": 6.0}}
+               "runtime_s": {"data": 1.0, "fit": 2.0, "sample": 3.0, "total": 6.0, "metrics": 4.0}}
         rec["metrics"] = ({"nevd": 0.1, "evd": 0.2, "cosine": 0.9, "action_loss": 0.0, "coverage_90": 1.0}
                           if with_truth else {"heldout_loglik_greedy": -1.0, "agreement_greedy": 0.5,
                                               "heldout_loglik_boltzmann": -2.0, "agreement_boltzmann": 0.3,
@@ -21,7 +21,7 @@ def _results(with_truth: bool) -> dict:
     for seed, nevd in ((0, 0.1), (1, 0.3)):
         run = {"seed": seed, "true_reward": [1.0, 0.0, 0.0] if with_truth else None,
                "true_params": [0.5, -0.5] if with_truth else None, "feature_names": ["sofa", "pc1"],
-               "expert_data_s": 0.5, "methods": {"kdbirl": method([0.4, -0.4], [[0.1, -0.8], [0.7, 0.0]]),
+               "expert_data_s": 0.5, "run_s": 20.0 + seed, "methods": {"kdbirl": method([0.4, -0.4], [[0.1, -0.8], [0.7, 0.0]]),
                                                  "avril": method(None, None)}}
         run["methods"]["kdbirl"]["metrics"] = dict(run["methods"]["kdbirl"]["metrics"])
         if with_truth:
@@ -42,7 +42,14 @@ def test_tables_show_mean_and_std_over_runs():
     beh = metrics_table(_results(False))
     assert "*clinicians (reference)* | -1.500 ± 0.000 | 0.200 ± 0.000 |" in beh
     assert "| kdbirl | 6.000 ± 0.000 |" not in time_table(_results(True))
-    assert "| kdbirl | 1.000 ± 0.000 | 2.000 ± 0.000 | 3.000 ± 0.000 | 6.000 ± 0.000 |" in time_table(_results(True))
+    times = time_table(_results(True))
+    assert "| kdbirl | 1.000 ± 0.000 | 2.000 ± 0.000 | 3.000 ± 0.000 | 6.000 ± 0.000 | 4.000 ± 0.000 |" in times
+    assert "| whole run | | | | 20.500 ± 0.500 | |" in times and "| expert data | | | | 0.500 ± 0.000 | |" in times
+    old = _results(True)
+    for run in old["runs"]:  # results written before the metrics time and run_s were recorded
+        del run["run_s"]
+        run["methods"]["kdbirl"]["runtime_s"].pop("metrics")
+    assert "| whole run | | | | - | |" in time_table(old)
 
 
 @pytest.mark.parametrize("with_truth", [True, False])
