@@ -339,6 +339,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
             others are saved and ``results.json`` is not written, so a rerun
             redoes only the failed runs.
     """
+    started = time.perf_counter()
     out = Path(out_dir)
     progress = cfg.show_progress if show_progress is None else show_progress
     executor = executor or SerialExecutor()
@@ -373,6 +374,9 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
         "versions": package_versions(),
         "env": {"name": cfg.env.name, "state_coords": first["state_coords"], "size": getattr(cfg.env, "size", None)},
         "runs": entries,
+        # this invocation's wall time, executor included (runs saved by an earlier one are not in it)
+        "wall_s": time.perf_counter() - started,
+        "executor": type(executor).__name__,
     }
     target = out / "results.json"
     io.atomic_write_text(target, json.dumps(results, indent=1))
@@ -385,8 +389,8 @@ def load_results(path: str | Path) -> dict[str, Any]:
                                   hint="run `kdbirl run` first")
 
 
-HOST_FIELDS = ("versions",)
-"""Top-level ``results.json`` fields that describe the machine, not the experiment."""
+HOST_FIELDS = ("versions", "executor")
+"""Top-level ``results.json`` fields that describe the machine or the invocation, not the experiment."""
 
 
 def comparable_results(data: Any) -> Any:

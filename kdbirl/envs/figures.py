@@ -68,6 +68,8 @@ def time_table(results: dict[str, Any]) -> str:
     pad = " |" * TIME_PARTS.index("total")
     lines.append(f"| expert data |{pad} {_pm([r['expert_data_s'] for r in runs])} | |")
     lines.append(f"| whole run |{pad} {_pm([r.get('run_s') for r in runs])} | |")
+    if results.get("wall_s") is not None:
+        lines.append(f"| all {len(runs)} runs ({results.get('executor', '')}) |{pad} {results['wall_s']:.3f} | |")
     return "\n".join(lines)
 
 

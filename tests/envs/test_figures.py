@@ -49,7 +49,9 @@ def test_tables_show_mean_and_std_over_runs():
     for run in old["runs"]:  # results written before the metrics time and run_s were recorded
         del run["run_s"]
         run["methods"]["kdbirl"]["runtime_s"].pop("metrics")
-    assert "| whole run | | | | - | |" in time_table(old)
+    assert "| whole run | | | | - | |" in time_table(old) and "all 2 runs" not in time_table(old)
+    old.update(wall_s=31.0, executor="ProcessExecutor")
+    assert "| all 2 runs (ProcessExecutor) | | | | 31.000 | |" in time_table(old)
 
 
 @pytest.mark.parametrize("with_truth", [True, False])
