@@ -5,8 +5,11 @@ Nothing here forms or factorises a dense ``S x S`` system: value iteration
 and policy evaluation work on the model's successor structure, ``O(S A)``
 per sweep, with stated error bounds, so they scale to large grids and are
 correct under any torch thread count (batched dense LU is not, see
-:mod:`kdbirl.threads`). Size: the four solvers share one backup operator and one
-successor structure, and read best side by side.
+:mod:`kdbirl.threads`). Size: the four solvers share one backup operator, one
+successor structure and one sweep loop with its error bound (policy evaluation's
+three routes - doubling, padded union, CSR - differ only in how ``P_pi`` is
+applied), and read best side by side; the CSR forms themselves live in
+:mod:`kdbirl.envs.sparse`.
 
 Convention: state rewards ``R [K, S]`` received in the state the agent acts
 in, ``Q(s, a) = R(s) + gamma * sum_s' P(s' | s, a) V(s')``. Everything is
@@ -393,7 +396,8 @@ def _evaluate_sparse(model: TabularMDP, policy: Tensor, R: Tensor, V: Tensor, to
         out = _sweep_to_bound(model.gamma, lambda X: P @ X, R.T.contiguous(), V.T.contiguous(), tol, max_iter,
                               lambda X: X)
         return out.T.contiguous()
-    per_policy = max(1.0, mean_row_entries(model)) * S
+    actions = float((policy > 0).sum(-1).double().mean()) if policy.is_floating_point() else 1.0
+    per_policy = max(1.0, mean_row_entries(model)) * S * actions  # entries gathered per policy
     block = max(1, int(_SPARSE_BLOCK_ENTRIES // per_policy))
     out = torch.empty(K, S, dtype=torch.float64)
     for start in range(0, K, block):
