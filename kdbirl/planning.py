@@ -353,8 +353,7 @@ def _sweep_to_bound(gamma: float, step: Callable[[Tensor], Tensor], R: Tensor, V
         low, high = delta.amin(0), delta.amax(0)
         bound = float((high - low).max()) * gamma / (2 * (1 - gamma))
         if bound <= tol or float(delta.abs().max()) <= _ROUNDING * float(V.abs().max()):
-            out = columns(V) + (low + high) * (gamma / (2 * (1 - gamma)))
-            return out
+            return columns(V) + (low + high) * (gamma / (2 * (1 - gamma)))
         if not math.isfinite(bound):
             break
     raise PlanningError(f"policy evaluation did not converge in max_iter={max_iter} sweeps "
