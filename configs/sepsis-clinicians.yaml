@@ -9,7 +9,8 @@
 # Settings by the rules of configs/sepsis-synthetic.yaml, except that KD-BIRL keeps its
 # default tempered likelihood (calibration: tempering): here the credible intervals of w
 # are the result, and tempering is what makes their coverage nominal (docs/calibration.md).
-# The sizing rule gives K = 100, m = 52652 (Boltzmann training agents: every action counts).
+# The sizing rule gives K = 100, m = 52652 (Boltzmann training agents: every action counts);
+# inference by tempered SMC, as in the synthetic config.
 # Needs the extra: pip install -e '.[sepsis]'.
 name: sepsis-clinicians
 seeds: [0, 1, 2]
@@ -29,7 +30,7 @@ demos:
   training_pairs: auto
   training_rewards: auto
 methods:
-  kdbirl: {inference: nuts, state_bandwidth: 0.4, reward_bandwidth: 0.5, num_samples: 300, warmup_steps: 200}
+  kdbirl: {inference: smc, state_bandwidth: 0.4, reward_bandwidth: 0.5}
   birl: {alpha: 5.0, num_samples: 200, warmup_steps: 100, step_size: 0.1}
   avril: {encoding: coords, steps: 2000}
 show_progress: false

@@ -7,6 +7,9 @@
 #   direction), the published KD-BIRL code's sepsis bandwidths h = 0.4, h' = 0.5
 #   (METHODS.md section 4), the paper's untempered likelihood (calibration: none, as the
 #   main-job configs), and K, m by the project's sizing rule (auto: K = 100, m = 2107 here);
+#   inference by tempered SMC (1000 particles), which samples the same posterior as NUTS
+#   (300 draws: nEVD 0.057 / 0.235 / 0.223 on seeds 0-2, SMC 0.060 / 0.246 / 0.233) in
+#   0.1-0.2 s instead of 6-60 s;
 # - BIRL: lattice step 0.1 = 1/20 of the box side, 300 steps of which 100 warm-up;
 # - posterior EVD over 100 systematic posterior draws (its Monte Carlo standard error is
 #   at most a tenth of the EVD's posterior spread; each draw is one MDP solve).
@@ -28,8 +31,7 @@ demos:
   training_pairs: auto
   training_rewards: auto
 methods:
-  kdbirl: {inference: nuts, state_bandwidth: 0.4, reward_bandwidth: 0.5, calibration: none,
-           num_samples: 300, warmup_steps: 200}
+  kdbirl: {inference: smc, state_bandwidth: 0.4, reward_bandwidth: 0.5, calibration: none}
   birl: {num_samples: 200, warmup_steps: 100, step_size: 0.1}
   avril: {encoding: coords, steps: 2000}
 metrics: {posterior_evd_samples: 100}

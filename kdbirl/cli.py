@@ -123,7 +123,10 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(exc))
     from kdbirl.report import write_report
 
-    path = write_report(results, args.out or args.dirs[0])
+    try:  # a results set the report cannot draw is one line, as bad input is elsewhere
+        path = write_report(results, args.out or args.dirs[0])
+    except ValueError as exc:
+        return _fail(str(exc))
     print(f"wrote {path}")
     return 0
 

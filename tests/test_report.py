@@ -189,6 +189,26 @@ def test_timing_table_has_every_phase(report):
         assert len(_row(section, phase)) == 3
 
 
+def test_a_non_grid_environment_gets_its_metrics_time_and_whole_run(tmp_path):
+    """Results of an environment without a grid size (ICU-Sepsis) validate and render,
+    with the metrics row and the whole run's time where the harness recorded them."""
+    runs = [_run(s, 3, "linear", _linear_methods(i)) for i, s in enumerate(SEEDS)]
+    for i, run in enumerate(runs):
+        run["state_coords"] = None
+        run["run_s"] = (30.0, 50.0)[i]
+        for rec in run["methods"].values():
+            rec["runtime_s"]["metrics"] = 2.0
+    res = _results("icu", "linear", runs, ["kdbirl@grid", "kdbirl", "avril"])
+    res["config"]["env"] = {"name": "sepsis", "gamma": 0.9, "inadmissible": "restrict"}
+    res["env"] = {"name": "sepsis", "state_coords": None, "size": None}
+    res.update(wall_s=61.5, executor="ProcessExecutor")
+    section = _section(write_report([res], tmp_path).read_text(), "icu")
+    assert _row(section, "metrics (s)") == ["2 ± 0", "2 ± 0", "2 ± 0"]
+    assert "A whole run (inputs, every method, every metric) took 40 ± 14.1 s per seed; the `kdbirl run` " \
+           "that wrote these results took 61.5 s in all (ProcessExecutor)." in section
+    assert "| `icu` | linear, β = [-1, 1] | sepsis | 10 |" in (tmp_path / "report.md").read_text()
+
+
 def test_sweep_gets_a_table_per_value(report):
     section = _section(report.read_text(), "sweep")
     assert "### Metrics (env.size = 3)" in section and "### Metrics (env.size = 4)" in section

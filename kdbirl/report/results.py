@@ -59,6 +59,9 @@ def validate_results(results: Sequence[dict[str, Any]]) -> None:
         cfg = res["config"]
         require(cfg, f"{where}.config", _REQUIRED["config"])
         for part in ("env", "reward", "demos"):
+            if part == "env" and cfg["env"].get("name", "gridworld") != "gridworld":
+                require(cfg["env"], f"{where}.config.env", ())  # other environments have no grid size
+                continue
             require(cfg[part], f"{where}.config.{part}", _REQUIRED[f"config.{part}"])
         if not isinstance(res["runs"], list) or not res["runs"]:
             raise ValueError(f"{where}.runs: got {res['runs']!r:.40}, expected a non-empty list of runs")

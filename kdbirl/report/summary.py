@@ -56,8 +56,9 @@ def _summary_table(exps: Sequence[Experiment]) -> str:
     for e in exps:
         c = e.config
         values = ", ".join(value_text(v) for v in e.sweep.get("values", [])) if e.sweep else ""
+        # environments other than Gridworld have no grid side: their name stands in that column
         cells = [f"{values} (swept)" if e.sweep and e.sweep["key"] == key
-                 else value_text(c[key.split(".")[0]][key.split(".")[1]])
+                 else value_text(c[key.split(".")[0]].get(key.split(".")[1], c["env"].get("name")))
                  for key in ("env.size", "demos.expert_pairs", "demos.training_pairs", "demos.training_rewards")]
         sweep = f"{e.sweep['key']} ∈ {{{values}}}" if e.sweep else "—"
         rows.append([f"`{e.slug}`", e.reward_summary(), *cells, ", ".join(str(s) for s in c["seeds"]),

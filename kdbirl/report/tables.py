@@ -5,7 +5,7 @@ import re
 from collections.abc import Sequence
 from typing import Any
 
-from kdbirl.report.numbers import finite, mean_pm_std
+from kdbirl.report.numbers import finite, fmt, mean_pm_std
 from kdbirl.report.registry import ExperimentSection, ReportContext, register_section
 from kdbirl.report.results import Experiment, per_method
 
@@ -53,10 +53,25 @@ def metrics_table(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str
 
 
 def timings_table(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str:
-    """Markdown table: a row per phase (data, fit, sample, total), seconds as ``mean ± std``."""
-    rows = [[f"{phase} (s)"] + [mean_pm_std(per_method(runs, k, lambda rec, p=phase: rec["runtime_s"][p]))
-                                for k in methods] for phase in TIMINGS]
+    """Markdown table: a row per phase (data, fit, sample, total), seconds as ``mean ± std``,
+    then ``metrics`` (the harness's scoring of each posterior, not in ``total``) where recorded."""
+    phases = [*TIMINGS, *(["metrics"] if any("metrics" in rec["runtime_s"] for r in runs
+                                             for rec in r["methods"].values()) else [])]
+    rows = [[f"{phase} (s)"] + [mean_pm_std(per_method(runs, k, lambda rec, p=phase: rec["runtime_s"].get(p)))
+                                for k in methods] for phase in phases]
     return md_table(["phase"] + [f"`{k}`" for k in methods], rows)
+
+
+def whole_run_text(runs: Sequence[dict[str, Any]], results: dict[str, Any]) -> str:
+    """One sentence on the whole runs' wall time (``run_s``, and the invocation's ``wall_s``), or ``""``."""
+    run_s = finite([r.get("run_s") for r in runs])
+    parts = []
+    if run_s:
+        parts.append(f"a whole run (inputs, every method, every metric) took {mean_pm_std(run_s)} s per seed")
+    if results.get("wall_s") is not None:
+        parts.append(f"the `kdbirl run` that wrote these results took {fmt(results['wall_s'])} s in all "
+                     f"({results.get('executor', 'an executor')})")
+    return ("; ".join(parts)[:1].upper() + "; ".join(parts)[1:] + ".") if parts else ""
 
 
 def reference_key(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str | None:
@@ -93,4 +108,7 @@ class MetricTables(ExperimentSection):
             lines += [f"### Timings{where}", "", "Wall time in seconds, mean ± sample std over seeds"
                       + (f"; expert demonstrations took {mean_pm_std(data_s)} s per seed, shared by all methods"
                          if data_s else "") + ".", "", timings_table(runs, exp.methods), ""]
+            whole = whole_run_text(runs, exp.results)
+            if whole:
+                lines += [whole, ""]
         return lines
