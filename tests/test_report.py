@@ -209,6 +209,20 @@ def test_a_non_grid_environment_gets_its_metrics_time_and_whole_run(tmp_path):
     assert "| `icu` | linear, β = [-1, 1] | sepsis | 10 |" in (tmp_path / "report.md").read_text()
 
 
+def test_report_of_results_without_a_truth_exits_2_with_one_line(tmp_path, capsys):
+    import json
+
+    from kdbirl.cli import main
+
+    res = linear_results()
+    for run in res["runs"]:
+        run["true_reward"] = None  # a behaviour run (kdbirl.behaviour): scripts/env_report.py draws it
+    (tmp_path / "results.json").write_text(json.dumps(res))
+    assert main(["report", str(tmp_path), "--out", str(tmp_path / "rep")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "true_reward: got None" in err[0] and "scripts/env_report.py" in err[0]
+
+
 def test_sweep_gets_a_table_per_value(report):
     section = _section(report.read_text(), "sweep")
     assert "### Metrics (env.size = 3)" in section and "### Metrics (env.size = 4)" in section
