@@ -122,12 +122,15 @@ class RunInputs:
 
 
 def _logged_expert(cfg: ExperimentConfig, environment: Environment) -> tuple[Demonstrations, Demonstrations | None]:
-    """The file's demonstrations; without a true reward the last fifth of its
-    episodes (at least one, when there are two or more) is held out."""
-    from kdbirl.demos_io import load_demonstrations
+    """The file's (or Minari dataset's) demonstrations; without a true reward the last
+    fifth of its episodes (at least one, when there are two or more) is held out."""
+    from kdbirl.demos_io import load_demonstrations, load_minari
 
     model = environment.model()
-    logged = load_demonstrations(cfg.demos.file, n_states=model.n_states, n_actions=model.n_actions)
+    if cfg.demos.file is not None:
+        logged = load_demonstrations(cfg.demos.file, n_states=model.n_states, n_actions=model.n_actions)
+    else:
+        logged = load_minari(cfg.demos.minari, n_states=model.n_states, n_actions=model.n_actions)
     task = environment.control_task()
     if task is not None and logged.observations is not None:  # a control task discretises observations
         logged.check_for(obs_dim=task.grid.low.shape[0])
@@ -148,7 +151,7 @@ def _logged_expert(cfg: ExperimentConfig, environment: Environment) -> tuple[Dem
 def run_inputs(cfg: ExperimentConfig, seed: int) -> RunInputs:
     """Build the environment, family, truth and expert data of one seed.
 
-    The expert is, in this order: the file ``demos.file``; the environment's
+    The expert is, in this order: the file ``demos.file`` or Minari dataset ``demos.minari``; the environment's
     shipped policy ``demos.expert`` (held-out pairs from an independent
     stream); the ``demos.agent`` for the true reward.
     """
@@ -159,7 +162,7 @@ def run_inputs(cfg: ExperimentConfig, seed: int) -> RunInputs:
     d = cfg.demos
     t0 = time.perf_counter()
     heldout = None
-    if d.file is not None:
+    if d.logged:
         expert, heldout = _logged_expert(cfg, environment)
     elif d.expert is not None:
         policy = environment.behaviour_policy(d.expert)
@@ -247,7 +250,18 @@ def fit_methods(cfg: ExperimentConfig, problem: Problem, seed: int, *,
 
 
 def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> dict[str, Any]:
-    """One seed of one config: expert data, every method, every metric."""
+    """One seed of one config: expert data, every method, every metric.
+
+    The entry's ``run_s`` is the wall time of the whole run (inputs, every
+    method and every metric); each method's ``runtime_s`` splits its part.
+    """
+    t0 = time.perf_counter()
+    entry = _run_entry(cfg, seed, show_progress)
+    entry["run_s"] = time.perf_counter() - t0
+    return entry
+
+
+def _run_entry(cfg: ExperimentConfig, seed: int, show_progress: bool) -> dict[str, Any]:
     inputs = run_inputs(cfg, seed)
     model, family, reward, true_params = inputs.model, inputs.family, inputs.reward, inputs.true_params
     horizon, expert, expert_s = inputs.horizon, inputs.expert, inputs.expert_s
@@ -358,6 +372,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
             others are saved and ``results.json`` is not written, so a rerun
             redoes only the failed runs.
     """
+    started = time.perf_counter()
     out = Path(out_dir)
     progress = cfg.show_progress if show_progress is None else show_progress
     executor = executor or SerialExecutor()
@@ -392,6 +407,9 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
         "versions": package_versions(),
         "env": {"name": cfg.env.name, "state_coords": first["state_coords"], "size": getattr(cfg.env, "size", None)},
         "runs": entries,
+        # this invocation's wall time, executor included (runs saved by an earlier one are not in it)
+        "wall_s": time.perf_counter() - started,
+        "executor": type(executor).__name__,
     }
     target = out / "results.json"
     io.atomic_write_text(target, json.dumps(results, indent=1))
@@ -404,8 +422,8 @@ def load_results(path: str | Path) -> dict[str, Any]:
                                   hint="run `kdbirl run` first")
 
 
-HOST_FIELDS = ("versions",)
-"""Top-level ``results.json`` fields that describe the machine, not the experiment."""
+HOST_FIELDS = ("versions", "executor")
+"""Top-level ``results.json`` fields that describe the machine or the invocation, not the experiment."""
 
 
 def comparable_results(data: Any) -> Any:

@@ -18,6 +18,7 @@ from kdbirl.planning import (
     policy_evaluation,
     policy_iteration,
     policy_q_values,
+    uniform_policy,
     value_iteration,
 )
 from kdbirl.posterior import Posterior
@@ -41,7 +42,14 @@ def _optimal_q(model: TabularMDP, rewards: Tensor, initial_policy: Tensor | None
     """
     if initial_policy is not None and model.successors()[0].shape[-1] == 1:
         return policy_iteration(model, rewards, initial_policy=initial_policy, tol=_PI_TOL).q_values
-    return value_iteration(model, rewards).q_values
+    if rewards.shape[0] != 1:
+        return value_iteration(model, rewards).q_values
+    # one reward (a posterior mean) is solved once for the whole metric set, which asks three times
+    cached = getattr(model, "_optimal_q_cache", None)
+    if cached is None or not torch.equal(cached[0], rewards):
+        cached = (rewards.clone(), value_iteration(model, rewards).q_values)
+        object.__setattr__(model, "_optimal_q_cache", cached)
+    return cached[1]
 
 
 def _optimal_policy(model: TabularMDP, rewards: Tensor, tie_tol: float,
@@ -72,7 +80,12 @@ def _deterministic_equivalent(model: TabularMDP, policies: Tensor) -> Tensor | N
 
 
 def _returns(model: TabularMDP, policies: Tensor, reward: Tensor) -> Tensor:
-    """``[K]`` exact returns ``rho0^T V^pi_R`` of policies ``[K, S, A]`` under one reward ``[S]``."""
+    """``[K]`` exact returns ``rho0^T V^pi_R`` of policies ``[K, S, A]`` under one reward ``[S]``
+    (each distinct policy evaluated once: a concentrated posterior's samples share a few)."""
+    if policies.shape[0] > 1:
+        distinct, inverse = torch.unique(policies, dim=0, return_inverse=True)
+        if distinct.shape[0] < policies.shape[0]:
+            return _returns(model, distinct, reward)[inverse]
     det = _deterministic_equivalent(model, policies)
     return policy_evaluation(model, policies if det is None else det, reward) @ model.start_distribution
 
@@ -218,7 +231,8 @@ def normalized_evd(
 ) -> float | Tensor:
     """EVD divided by the optimal return's lead over the uniform-random policy.
 
-    ``nEVD = EVD / (rho0^T V^{pi*}_{R*} - rho0^T V^{unif}_{R*})``: 0 for an
+    ``nEVD = EVD / (rho0^T V^{pi*}_{R*} - rho0^T V^{unif}_{R*})``, ``unif`` uniform over
+    the actions agents may take (:func:`kdbirl.planning.uniform_policy`): 0 for an
     optimal ``pi_hat``, 1 for one exactly as good as acting at random (a
     constant estimate, whose ties make ``pi_hat`` uniform, scores 1), and above
     1 for a ``pi_hat`` worse than random (it is not capped).
@@ -240,8 +254,7 @@ def normalized_evd(
     single = isinstance(values, float)
     values = torch.as_tensor(values, dtype=torch.float64).reshape(-1)
     best = _optimal_return(model, r_true, tie_tol)
-    uniform = torch.full((1, model.n_states, model.n_actions), 1.0 / model.n_actions, dtype=torch.float64)
-    gap = float(best - _returns(model, uniform, r_true)[0])
+    gap = float(best - _returns(model, uniform_policy(model)[None], r_true)[0])
     if gap <= gap_tol * max(1.0, abs(float(best))):
         return _as_output(torch.zeros_like(values), single)
     return _as_output(values / gap, single)

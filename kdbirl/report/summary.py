@@ -56,7 +56,8 @@ def _summary_table(exps: Sequence[Experiment]) -> str:
     for e in exps:
         c = e.config
         values = ", ".join(value_text(v) for v in e.sweep.get("values", [])) if e.sweep else ""
-        # the expert's data: pairs, or whole trajectories where the config counts those
+        # the expert's data: pairs, or whole trajectories where the config counts those;
+        # environments other than Gridworld have no grid side: their name stands in that column
         n_key = "demos.expert_trajectories" if c["demos"].get("expert_trajectories") is not None else "demos.expert_pairs"
         cells = [f"{values} (swept)" if e.sweep and e.sweep["key"] == key
                  else value_text(c[key.split(".")[0]].get(key.split(".")[1], c["env"].get("name", "—")))
