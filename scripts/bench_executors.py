@@ -8,9 +8,11 @@ Workloads (wall time from creating the executor to closing it, so process
 spawn and Ray start-up are included):
 
 - ``sweep``: the 6 runs of ``configs/default/sweep-size-small.yaml``.
-- ``sbc``: a 200-simulation SBC of ``configs/sbc-fig1-optimal.yaml`` with
-  ``--sims`` simulations per method for ``kdbirl@paper`` and a shorter BIRL
-  chain (``--birl-steps``), so that the serial side fits in a couple of minutes.
+- ``sbc``: a 200-simulation SBC of ``configs/sbc-fig1-optimal.yaml``: ``--sims``
+  simulations each of two methods (``--sbc-methods``, default the calibrated
+  default KD-BIRL ``kdbirl@grid`` and BIRL with the config's own chain), i.e.
+  the study a user runs, not a shortened stand-in. ``--birl-steps N`` shortens
+  BIRL's chain (for a quick look; a tiny workload measures process start-up).
 
 Each parallel result is checked against the serial one with
 :func:`kdbirl.harness.comparable_results` (equal except timings). Last, the
@@ -47,21 +49,23 @@ def _sweep(executor, out: Path) -> dict:
     return load_results(run_experiment(cfg, out, show_progress=False, executor=executor))
 
 
-def _sbc_config(birl_steps: int):
+def _sbc_config(methods: list[str], birl_steps: int | None):
     data = load_config(ROOT / "configs/sbc-fig1-optimal.yaml").model_dump(mode="json")
-    birl = {k: v for k, v in data["methods"]["birl"].items()
-            if k not in ("steps", "burn_in", "num_samples", "warmup_steps")}
-    warmup = birl_steps // 10
-    data["methods"] = {"kdbirl@paper": data["methods"]["kdbirl@paper"],
-                       "birl": {**birl, "num_samples": birl_steps - warmup, "warmup_steps": warmup}}
+    chosen = {key: data["methods"][key] for key in methods}
+    if birl_steps is not None and "birl" in chosen:
+        birl = {k: v for k, v in chosen["birl"].items()
+                if k not in ("steps", "burn_in", "num_samples", "warmup_steps")}
+        warmup = birl_steps // 10
+        chosen["birl"] = {**birl, "num_samples": birl_steps - warmup, "warmup_steps": warmup}
+    data["methods"] = chosen
     data["show_progress"] = False
     return parse_config(data)
 
 
-def _sbc(executor, out: Path, sims: int, birl_steps: int) -> dict:
+def _sbc(executor, out: Path, sims: int, methods: list[str], birl_steps: int | None) -> dict:
     from kdbirl.studies.sbc import run_sbc
 
-    path = run_sbc(_sbc_config(birl_steps), out, sims, show_progress=False, figures=False, executor=executor)
+    path = run_sbc(_sbc_config(methods, birl_steps), out, sims, show_progress=False, figures=False, executor=executor)
     return json.loads(path.read_text())
 
 
@@ -133,8 +137,11 @@ def _footprint(sizes: list[int]) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--sims", type=int, default=100, help="SBC simulations per method (2 methods)")
-    parser.add_argument("--birl-steps", type=int, default=4000)
+    parser.add_argument("--sims", type=int, default=100, help="SBC simulations per method")
+    parser.add_argument("--sbc-methods", default="kdbirl@grid,birl",
+                        help="method keys of configs/sbc-fig1-optimal.yaml, comma-separated")
+    parser.add_argument("--birl-steps", type=int, default=None,
+                        help="shorten BIRL's chain to this many steps (default: the config's)")
     parser.add_argument("--empty-tasks", type=int, default=1000)
     parser.add_argument("--skip-sweep", action="store_true")
     parser.add_argument("--skip-sbc", action="store_true")
@@ -150,12 +157,13 @@ def main() -> None:
     if not args.skip_sweep:
         table.append(("sweep-size-small (6 runs)", _compare("sweep", _sweep, args.workers)))
     if not args.skip_sbc:
-        sims = args.sims
+        sims, methods = args.sims, [m for m in args.sbc_methods.split(",") if m]
 
         def sbc(ex, out):
-            return _sbc(ex, out, sims, args.birl_steps)
+            return _sbc(ex, out, sims, methods, args.birl_steps)
 
-        table.append((f"SBC ({2 * sims} simulations)", _compare("sbc", sbc, args.workers)))
+        label = f"SBC ({len(methods) * sims} simulations)"
+        table.append((label, _compare("sbc", sbc, args.workers)))
     per_task, round_trip = _overhead(args.workers, args.empty_tasks)
     print(f"load average after {os.getloadavg()[0]:.1f}\n")
     print(f"{'workload':<28}{'executor':<10}{'seconds':>9}{'speed-up':>10}{'target':>9}{'same':>6}{'status':>8}")

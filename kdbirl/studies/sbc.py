@@ -19,6 +19,7 @@ and the figures.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import time
@@ -270,6 +271,16 @@ def plan_sbc(cfg: ExperimentConfig, sims: int, methods: Iterable[str] | None = N
     return [(key, i) for key in keys for i in range(min(sims, caps.get(key, sims)))]
 
 
+def record_digest(cfg: ExperimentConfig, method_key: str) -> str:
+    """What a simulation record of ``method_key`` depends on: the config with only
+    that method (and without ``show_progress``), hashed. Adding, removing or
+    retuning another method keeps this method's records valid on a rerun."""
+    data = cfg.model_dump(mode="json")
+    data["methods"] = {method_key: data["methods"][method_key]}
+    data.pop("show_progress", None)
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
 def _load_record(path: Path, digest: str, num_draws: int) -> dict[str, Any] | None:
     if not path.is_file():
         return None
@@ -303,10 +314,11 @@ def run_sbc(cfg: ExperimentConfig, out_dir: str | Path, sims: int, *, methods: I
     L = check_int("num_draws", num_draws, minimum=1)
     progress = cfg.show_progress if show_progress is None else show_progress
     digest = config_hash(cfg)
+    digests = {key: record_digest(cfg, key) for key in {key for key, _ in plan}}
     done: dict[tuple[str, int], dict[str, Any]] = {}
     tasks, where = [], {}
     for key, i in plan:
-        rec = _load_record(record_path(out, key, i), digest, L)
+        rec = _load_record(record_path(out, key, i), digests[key], L)
         if rec is not None:
             done[key, i] = rec
             continue
@@ -317,7 +329,7 @@ def run_sbc(cfg: ExperimentConfig, out_dir: str | Path, sims: int, *, methods: I
     def save(outcome: TaskOutcome) -> None:
         if outcome.ok:
             key, i = where[outcome.task_id]
-            io.atomic_write_text(record_path(out, key, i), json.dumps({"config_hash": digest, "record": outcome.value}))
+            io.atomic_write_text(record_path(out, key, i), json.dumps({"config_hash": digests[key], "record": outcome.value}))
             done[key, i] = outcome.value
 
     raise_failures((executor or SerialExecutor()).run(tasks, on_done=save, show_progress=progress,

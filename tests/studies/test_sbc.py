@@ -132,6 +132,25 @@ def test_run_writes_documented_sbc_json_and_resumes_from_records(tiny, tmp_path,
     assert load_sbc(out)["methods"]["kdbirl@paper"]["sims"] == 4
 
 
+def test_retuning_one_method_invalidates_only_its_own_records(tiny, tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    cfg = load_config(tiny)
+    run_sbc(cfg, out, 2, num_draws=L, show_progress=False, figures=False)
+    data = cfg.model_dump(mode="json")
+    data["methods"]["kdbirl@paper"]["grid_resolution"] = 11  # retune one method
+    data["show_progress"] = True  # and a field no record depends on
+    from kdbirl.config import parse_config
+
+    retuned = parse_config(data)
+    assert sbc.record_digest(retuned, "kdbirl@grid") == sbc.record_digest(cfg, "kdbirl@grid")
+    assert sbc.record_digest(retuned, "kdbirl@paper") != sbc.record_digest(cfg, "kdbirl@paper")
+    calls = []
+    real = sbc.simulate
+    monkeypatch.setattr(sbc, "simulate", lambda c, key, i, **kw: calls.append((key, i)) or real(c, key, i, **kw))
+    run_sbc(retuned, out, 2, num_draws=L, show_progress=False, figures=False)
+    assert sorted(calls) == [("kdbirl@paper", 0), ("kdbirl@paper", 1)]
+
+
 def test_load_sbc_rejects_a_missing_or_foreign_file(tmp_path):
     with pytest.raises(ValueError, match="does not exist"):
         load_sbc(tmp_path)
