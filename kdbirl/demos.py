@@ -22,7 +22,8 @@ from torch import Tensor
 from kdbirl import io
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.executors import Executor, SerialExecutor, Task, raise_failures
-from kdbirl.planning import boltzmann_policy, greedy_policy, value_iteration
+from kdbirl.optimality import optimal_policies
+from kdbirl.planning import boltzmann_policy, value_iteration
 from kdbirl.rewards import RewardFamily, check_reward
 from kdbirl.validate import check_float, check_int, check_seed
 
@@ -232,24 +233,31 @@ def rollout(
     states = torch.empty(N, horizon + 1, dtype=torch.long)
     actions = torch.empty(N, horizon, dtype=torch.long)
     s = _sample(model.start_distribution.expand(N, S), gen)
-    P = model.transitions.to(torch.float64)
+    # next states by inverse CDF over the successor lists: O(k) per step, and the same draw as
+    # over the dense row P[s, a] (the lists are in state order, see TabularMDP.successors)
+    index, prob = model.successors()
     for t in range(horizon):
         states[:, t] = s
         a = _sample(pol[owner, s], gen)
         actions[:, t] = a
-        s = _sample(P[s, a], gen)
+        s = index[s, a, _sample(prob[s, a], gen)]
     states[:, horizon] = s
     return Trajectories(states, actions), owner
 
 
 def agent_policy(model: TabularMDP, rewards: Tensor, agent: Agent = "optimal", alpha: float = 1.0, **vi_kwargs) -> Tensor:
-    """Policies ``[K, S, A]`` of the optimal or Boltzmann agent for rewards ``[K, S]``."""
+    """Policies ``[K, S, A]`` of the optimal or Boltzmann agent for rewards ``[K, S]``.
+
+    The optimal agent's tie sets come from :func:`kdbirl.optimality.optimal_policies`
+    (value iteration stopped once they are certified); the Boltzmann agent needs
+    ``Q*`` itself, from :func:`kdbirl.planning.value_iteration`. ``vi_kwargs``
+    (``tol``, ``max_iter``) go to either.
+    """
     R = check_reward("rewards", rewards, model.n_states).reshape(-1, model.n_states)
-    q = value_iteration(model, R, **vi_kwargs).q_values
     if agent == "optimal":
-        return greedy_policy(q)
+        return optimal_policies(model, R, **vi_kwargs).policy
     if agent == "boltzmann":
-        return boltzmann_policy(q, alpha)
+        return boltzmann_policy(value_iteration(model, R, **vi_kwargs).q_values, alpha)
     raise ValueError(f"agent: got {agent!r}, expected 'optimal' or 'boltzmann'")
 
 

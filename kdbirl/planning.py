@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from kdbirl.validate import check_float, check_int
-from kdbirl.envs.mdp import TabularMDP
+from kdbirl.envs.mdp import TabularMDP, successors_to_dense
 from kdbirl.rewards import check_reward
 
 
@@ -65,14 +65,20 @@ def _backup_operator(model: TabularMDP):
         def op(V: Tensor) -> Tensor:
             return V.index_select(0, rows)
     elif S <= 256:
-        dense = model.transitions.reshape(S * A, S).contiguous()
+        dense = (model.dense_transitions if model.dense_transitions is not None
+                 else successors_to_dense(model.successors(), S)).reshape(S * A, S).contiguous()
 
         def op(V: Tensor) -> Tensor:
             return dense.to(V.dtype) @ V
     else:
+        # CSR straight from the successor lists (state-ordered, as to_sparse_csr of the dense rows)
+        real = (prob > 0).reshape(S * A, -1)
+        crow = torch.zeros(S * A + 1, dtype=torch.long)
+        crow[1:] = real.sum(-1).cumsum(0)
         with warnings.catch_warnings():  # torch marks CSR as beta; the product we use is stable
             warnings.simplefilter("ignore", UserWarning)
-            csr = model.transitions.reshape(S * A, S).to_sparse_csr()
+            csr = torch.sparse_csr_tensor(crow, index.reshape(S * A, -1)[real], prob.reshape(S * A, -1)[real],
+                                          size=(S * A, S), dtype=torch.float64)
 
         def op(V: Tensor) -> Tensor:
             return csr.to(V.dtype) @ V

@@ -8,9 +8,8 @@ targets from issues 2 and 16.
 
 The dense reference runs on one thread (where batched LU is still correct) in
 the same process, so the ratios compare like with like. Sizes past l = 32 have
-no dense reference (``[K, S, S]`` would not fit); l = 128 uses the Gridworld's
-successor lists directly, because ``gridworld_model`` stores dense
-``[S, A, S]`` transitions (10.7 GB at S = 16384).
+no dense reference (``[K, S, S]`` would not fit); l = 128 uses random
+deterministic policies instead of value iteration's.
 """
 from __future__ import annotations
 
@@ -21,7 +20,6 @@ import torch
 
 from kdbirl.demos import training_set
 from kdbirl.envs import gridworld_model
-from kdbirl.envs.gridworld import ACTION_MOVES
 from kdbirl.planning import (
     boltzmann_policy, greedy_policy, policy_evaluation, policy_transitions, value_iteration,
 )
@@ -38,27 +36,6 @@ def _time(fn, repeat: int = 1) -> float:
     return best
 
 
-class SuccessorGrid:
-    """The Gridworld's successor lists without its dense ``[S, A, S]`` tensor: all that
-    :func:`policy_evaluation` reads (``successors``, ``gamma``, ``n_states``, ``n_actions``)."""
-
-    def __init__(self, size: int, slip: float, gamma: float = 0.9) -> None:
-        xs, ys = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
-        coords = torch.stack([xs.reshape(-1), ys.reshape(-1)], -1)
-        target = (coords[:, None] + torch.tensor(ACTION_MOVES)[None]).clamp(0, size - 1)
-        target = target[..., 0] * size + target[..., 1]  # [S, A]
-        S, A = target.shape
-        self.n_states, self.n_actions, self.gamma = S, A, gamma
-        if slip == 0.0:
-            self._succ = (target[..., None], torch.ones(S, A, 1, dtype=torch.float64))
-        else:  # any action's target, with the slip spread over all actions (duplicates add up)
-            prob = torch.full((S, A, A), slip / A, dtype=torch.float64) + (1 - slip) * torch.eye(A, dtype=torch.float64)
-            self._succ = (target[:, None, :].expand(S, A, A).contiguous(), prob)
-
-    def successors(self):
-        return self._succ
-
-
 def bench_policy_evaluation(sizes: list[int], K: int) -> None:
     """Greedy (near-deterministic) and Boltzmann policies of random rewards, iterative vs dense."""
     print(f"\npolicy evaluation, K = {K} rewards and policies, tol 1e-10 "
@@ -69,12 +46,11 @@ def bench_policy_evaluation(sizes: list[int], K: int) -> None:
         for slip in (0.0, 0.1):
             S = size * size
             R = torch.randn(K, S, generator=g, dtype=torch.float64)
+            model = gridworld_model(size, slip=slip)  # successor lists, no [S, A, S] tensor
             if size <= 64:
-                model = gridworld_model(size, slip=slip)
                 q = value_iteration(model, R).q_values
                 policies = {"greedy": greedy_policy(q), "boltzmann": boltzmann_policy(q, 1.0)}
             else:
-                model = SuccessorGrid(size, slip)
                 q = torch.randn(K, S, 5, generator=g, dtype=torch.float64)
                 policies = {"deterministic": q.argmax(-1), "boltzmann": boltzmann_policy(q, 1.0)}
             for name, pi in policies.items():

@@ -15,12 +15,14 @@ n = 30 expert pairs, single-threaded, fixed seeds. Printed:
    split (training data, fit, inference, metrics), nEVD, and the peak resident
    memory of the process; targets: metrics <= 10 % of the run, KD-BIRL total
    <= 0.1 x BIRL's at equal or better nEVD.
+4. Peak resident memory of one harness run per method at ``--memory-size``
+   (default 128, S = 16384), each in a fresh subprocess (``ru_maxrss``);
+   target: 4 GB. BIRL and AVRIL run shortened chains there
+   (``--memory-steps``): their memory does not grow with the chain length
+   (a few parameters per sample), their time does.
 
-    python scripts/bench_scale.py                          # l = 8, 16, 32, 64
-    python scripts/bench_scale.py --sizes 8 16 --crossover-size 16
-
-l = 128 needs a model that does not store dense ``[S, A, S]`` transitions
-(10.7 GB of float64 there); the script says so instead of trying.
+    python scripts/bench_scale.py                          # l = 8 .. 128
+    python scripts/bench_scale.py --sizes 8 16 --crossover-size 16 --memory-size 0
 """
 from __future__ import annotations
 
@@ -46,16 +48,18 @@ TRUE_W = [1.0, -1.0, 0.5, -0.5]
 FEATURES = {"kind": "rbf", "count": 4, "width": 0.25}
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "scale-features.yaml"
 """The crossover run's settings (part 3) come from the study's config."""
-DENSE_LIMIT_BYTES = 2 * 2**30
-"""Largest dense [S, A, S] float64 model this script builds."""
 
 
 def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--sizes", type=int, nargs="+", default=[8, 16, 32, 64], help="grid sides l")
+    p.add_argument("--sizes", type=int, nargs="+", default=[8, 16, 32, 64, 128], help="grid sides l")
     p.add_argument("--crossover-size", type=int, default=64, help="l of the KD-BIRL vs BIRL run (0: skip)")
+    p.add_argument("--memory-size", type=int, default=128, help="l of the peak-memory runs (0: skip)")
+    p.add_argument("--memory-steps", type=int, default=200,
+                   help="BIRL's samples (and warm-up) and AVRIL's updates in the peak-memory runs")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--run-one", nargs=2, metavar=("METHOD", "SIZE"), help=argparse.SUPPRESS)
+    p.add_argument("--settings", default="{}", help=argparse.SUPPRESS)
     return p.parse_args()
 
 
@@ -70,10 +74,6 @@ def _problem(size: int, seed: int):
     return model, family, expert_demonstrations(model, reward, 30, horizon=2 * size, seed=seed)
 
 
-def _fits(size: int) -> bool:
-    return size**4 * 5 * 8 <= DENSE_LIMIT_BYTES
-
-
 def inference_and_training(sizes: list[int], seed: int) -> None:
     from kdbirl.demos import encode_pairs
     from kdbirl.pipeline import KDBIRL
@@ -82,9 +82,6 @@ def inference_and_training(sizes: list[int], seed: int) -> None:
     print(f"{'l':>4} {'S':>6} {'grad ms':>8} {'SMC s':>7} {'stages':>6} {'train s':>8} {'train ns/(S K)':>15}")
     rows = []
     for size in sizes:
-        if not _fits(size):
-            print(f"{size:>4} skipped: the dense transition tensor would take {size**4 * 40 / 2**30:.1f} GiB")
-            continue
         model, family, expert = _problem(size, seed)
         kd = KDBIRL(model, family, training_rewards=158, training_pairs=2000, horizon=2 * size,
                     inference="smc", smc_kernel="rwm", num_samples=1000)
@@ -114,13 +111,15 @@ def inference_and_training(sizes: list[int], seed: int) -> None:
               "(target <= 1: no faster than S * K)")
 
 
-def run_one(method: str, size: int, seed: int) -> dict:
-    """One harness run of one method of ``configs/scale-features.yaml`` at grid side ``size``."""
+def run_one(method: str, size: int, seed: int, settings: dict | None = None) -> dict:
+    """One harness run of one method of ``configs/scale-features.yaml`` at grid side ``size``
+    (``settings`` override the method's)."""
     from kdbirl import harness
     from kdbirl.config import load_config, parse_config
 
     data = load_config(CONFIG).model_dump()
-    data.update(seeds=[seed], sweep=None, show_progress=False, methods={method: data["methods"][method]})
+    data.update(seeds=[seed], sweep=None, show_progress=False,
+                methods={method: {**data["methods"][method], **(settings or {})}})
     data["env"]["size"] = size
     cfg = parse_config(data)
     t0 = time.perf_counter()
@@ -131,16 +130,15 @@ def run_one(method: str, size: int, seed: int) -> dict:
             "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def _subprocess_run(method: str, size: int, seed: int, settings: dict | None = None) -> dict:
+    proc = subprocess.run([sys.executable, __file__, "--run-one", method, str(size), "--seed", str(seed),
+                           "--settings", json.dumps(settings or {})], capture_output=True, text=True, check=True)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def crossover(size: int, seed: int) -> None:
     print(f"3. one harness run at l = {size} (S = {size * size}), seed {seed}, each method in its own process")
-    if not _fits(size):
-        print(f"   skipped: the dense transition tensor would take {size**4 * 40 / 2**30:.1f} GiB")
-        return
-    out = {}
-    for method in ("kdbirl", "birl"):
-        proc = subprocess.run([sys.executable, __file__, "--run-one", method, str(size), "--seed", str(seed)],
-                              capture_output=True, text=True, check=True)
-        out[method] = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = {method: _subprocess_run(method, size, seed) for method in ("kdbirl", "birl")}
     print(f"{'method':>7} {'data s':>7} {'fit s':>6} {'infer s':>8} {'metrics s':>9} {'total s':>8} {'metrics %':>9} "
           f"{'nEVD':>6} {'peak MB':>8}")
     for method, r in out.items():
@@ -155,16 +153,32 @@ def crossover(size: int, seed: int) -> None:
           f"({kd['nevd']:.3f} vs {birl['nevd']:.3f}); KD-BIRL m = {kd['training_pairs']}")
 
 
+def memory(size: int, seed: int, steps: int) -> None:
+    print(f"4. peak resident memory of one harness run at l = {size} (S = {size * size}), seed {seed}, "
+          f"each method in its own process (BIRL {steps} + {steps} steps, AVRIL {steps} updates)")
+    shortened = {"birl": {"num_samples": steps, "warmup_steps": steps}, "avril": {"steps": steps}}
+    print(f"{'method':>7} {'data s':>7} {'fit s':>7} {'infer s':>8} {'metrics s':>9} {'total s':>8} {'nEVD':>6} "
+          f"{'peak MB':>8}")
+    for method in ("kdbirl", "birl", "avril"):
+        r = _subprocess_run(method, size, seed, shortened.get(method))
+        t = r["runtime"]
+        print(f"{method:>7} {t['data']:>7.2f} {t['fit']:>7.2f} {t['sample']:>8.2f} {t['metrics']:>9.2f} "
+              f"{t['total']:>8.2f} {r['nevd']:>6.3f} {r['rss_mb']:>8.0f}  "
+              f"({'within' if r['rss_mb'] <= 4096 else 'OVER'} 4 GB)", flush=True)
+
+
 def main() -> None:
     args = parse_args()
     use_single_thread()
     if args.run_one:
-        print(json.dumps(run_one(args.run_one[0], int(args.run_one[1]), args.seed)))
+        print(json.dumps(run_one(args.run_one[0], int(args.run_one[1]), args.seed, json.loads(args.settings))))
         return
     print(f"torch {torch.__version__}, 1 thread; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     inference_and_training(args.sizes, args.seed)
     if args.crossover_size:
         crossover(args.crossover_size, args.seed)
+    if args.memory_size:
+        memory(args.memory_size, args.seed, args.memory_steps)
 
 
 if __name__ == "__main__":

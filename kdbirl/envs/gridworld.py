@@ -18,7 +18,7 @@ import torch
 from gymnasium import spaces
 from torch import Tensor
 
-from kdbirl.envs.mdp import TabularMDP
+from kdbirl.envs.mdp import Successors, TabularMDP, canonical_successors
 from kdbirl.validate import check_float, check_int
 
 ACTION_MOVES = ((0, 0), (0, 1), (1, 0), (-1, 0), (0, -1))
@@ -58,9 +58,19 @@ def gridworld_model(
     moves = torch.tensor(ACTION_MOVES)
     target = (coords[:, None, :] + moves[None, :, :]).clamp(0, size - 1)  # walls clip
     target_index = target[..., 0] * size + target[..., 1]  # [S, A]
-    intended = torch.zeros(S, A, S, dtype=torch.float64)
-    intended.scatter_(2, target_index[..., None], 1.0)
-    P = (1.0 - slip) * intended + slip * intended.mean(dim=1, keepdim=True)
+    # Successor lists straight from the moves (no [S, A, S] tensor: 10.7 GB at l = 128). With
+    # slip, action a may reach the target of every action b; each distinct target keeps one slot
+    # (its first action's), holding (1 - eps) [target of a] + eps * (share of actions reaching
+    # it), the dense form's arithmetic, so both give bitwise equal probabilities.
+    if slip == 0.0:
+        successors = Successors(target_index[..., None].contiguous(), torch.ones(S, A, 1, dtype=torch.float64))
+    else:
+        same = target_index[:, :, None] == target_index[:, None, :]  # [S, b, c]: b and c reach one cell
+        share = same.to(torch.float64).mean(dim=1)  # [S, c] as the dense form's mean over actions
+        first = same.to(torch.int8).argmax(1) == torch.arange(A)  # [S, c]: c is the first action to its cell
+        intended = same.to(torch.float64)  # [S, a, c]: c reaches a's cell
+        prob = ((1.0 - slip) * intended + slip * share[:, None, :]) * first[:, None, :]
+        successors = canonical_successors(target_index[:, None, :].expand(S, A, A), prob, S)
     if start_distribution is None:
         rho0 = torch.full((S,), 1.0 / S, dtype=torch.float64)
     else:
@@ -71,7 +81,7 @@ def gridworld_model(
             )
     coords = coords.to(torch.float64)
     return TabularMDP(
-        transitions=P,
+        transitions=successors,
         gamma=gamma,
         start_distribution=rho0,
         state_coords=coords,
@@ -120,7 +130,7 @@ class GridworldEnv(gym.Env):
         self.render_mode = render_mode
         self.observation_space = spaces.Discrete(S)
         self.action_space = spaces.Discrete(len(ACTION_MOVES))
-        self._P = self.model.transitions.numpy()
+        self._next, self._next_prob = (t.numpy() for t in self.model.successors())
         self._rho0 = self.model.start_distribution.numpy()
         self._state = 0
         self._t = 0
@@ -135,7 +145,8 @@ class GridworldEnv(gym.Env):
         if not self.action_space.contains(action):
             raise ValueError(f"action: got {action!r}, expected an integer in [0, {self.action_space.n})")
         reward = float(self.reward[self._state])
-        self._state = int(self.np_random.choice(self.model.n_states, p=self._P[self._state, int(action)]))
+        s, a = self._state, int(action)
+        self._state = int(self._next[s, a, self.np_random.choice(self._next.shape[-1], p=self._next_prob[s, a])])
         self._t += 1
         truncated = self._t >= self.horizon
         return self._state, reward, False, truncated, {}

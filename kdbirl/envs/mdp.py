@@ -1,24 +1,124 @@
-"""The tabular MDP every planner, agent and metric works on."""
+"""The tabular MDP every planner, agent and metric works on.
+
+A model holds its transitions in one of two forms: dense ``[S, A, S]`` (small
+or genuinely dense models such as ICU-Sepsis' ``[716, 25, 716]``), or as
+successor lists (:class:`Successors`: for each ``(s, a)`` its ``k`` possible
+next states and their probabilities, ``k`` the largest branching). Planning,
+rollouts, metrics and the baselines read only the successor lists, which every
+model has (derived from the dense tensor once, if that is what was given), so
+a large sparse model such as Gridworld at ``l = 128`` (``S = 16384``: the
+dense tensor would take 10.7 GB, the lists 1.3 MB) never materialises
+``[S, A, S]``. :attr:`TabularMDP.transitions` still gives the dense tensor for
+inspection and small models, built on first access.
+"""
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from kdbirl.validate import check_float
 
+_ROW_ATOL = 1e-8
+"""How far a transition row's sum may be from one."""
 
-@dataclass(frozen=True)
+
+class Successors(NamedTuple):
+    """Padded successor lists of every ``(s, a)`` (a named tuple, so ``index, prob = ...`` works).
+
+    Canonical form (what :meth:`TabularMDP.successors` returns): the possible
+    next states of a pair in ascending state order, each once, then padding
+    slots of probability zero that repeat the pair's last next state. Sampling
+    by inverse CDF over the slots then picks the same next state as over the
+    dense row ``P[s, a, :]``.
+    """
+
+    index: Tensor
+    """``[S, A, k]`` int64 next states."""
+    prob: Tensor
+    """``[S, A, k]`` float64 their probabilities (zero in padding slots); each ``[s, a]`` row sums to one."""
+
+
+def canonical_successors(index: Tensor, prob: Tensor, n_states: int) -> Successors:
+    """Successor lists in canonical form (:class:`Successors`) from any padded lists.
+
+    Merges repeated next states of a pair (their probabilities add), drops
+    zero-probability entries, sorts by next state and pads with the last one.
+    Lists already in canonical form come back with bitwise equal probabilities.
+
+    Args:
+        index: ``[S, A, j]`` next states (repeats and any order allowed).
+        prob: ``[S, A, j]`` their probabilities.
+        n_states: ``S``.
+    """
+    S, A, j = index.shape
+    key = torch.where(prob > 0, index, n_states)  # impossible entries sort last
+    key, order = key.sort(dim=-1, stable=True)
+    p = prob.gather(-1, order)
+    first = torch.ones_like(key, dtype=torch.bool)
+    first[..., 1:] = key[..., 1:] != key[..., :-1]
+    slot = first.cumsum(-1) - 1  # position of each sorted entry among the distinct next states
+    real = key < n_states
+    nnz = torch.where(real, slot + 1, 0).amax(-1)  # [S, A] distinct next states
+    k = int(nnz.max())
+    if bool((first & real).sum(-1).eq(real.sum(-1)).all()):  # no repeats: a cheap gather keeps the values
+        merged_index, merged_prob = key[..., :k], p[..., :k]
+    else:
+        merged_index = torch.full((S, A, k + 1), n_states, dtype=torch.long)
+        merged_prob = torch.zeros(S, A, k + 1, dtype=p.dtype)
+        target = torch.where(real, slot, k)
+        merged_index.scatter_(-1, target, torch.where(real, key, n_states))
+        merged_prob.scatter_add_(-1, target, torch.where(real, p, 0.0))
+        merged_index, merged_prob = merged_index[..., :k], merged_prob[..., :k]
+    last = merged_index.gather(-1, (nnz - 1).clamp_min(0).unsqueeze(-1))
+    padding = torch.arange(k) >= nnz.unsqueeze(-1)
+    merged_index = torch.where(padding, last, merged_index)
+    merged_prob = torch.where(padding, torch.zeros((), dtype=merged_prob.dtype), merged_prob)
+    return Successors(merged_index.contiguous(), merged_prob.to(torch.float64).contiguous())
+
+
+def dense_to_successors(transitions: Tensor) -> Successors:
+    """Canonical successor lists of a dense ``[S, A, S]`` tensor (its non-zero entries)."""
+    S = transitions.shape[0]
+    nnz = (transitions > 0).sum(-1)
+    k = int(nnz.max())
+    columns = torch.arange(S)
+    key = torch.where(transitions > 0, columns, columns + S)  # non-zeros first, each group in state order
+    index = key.topk(k, dim=-1, largest=False, sorted=True).indices
+    prob = transitions.gather(-1, index).to(torch.float64)
+    last = index.gather(-1, (nnz - 1).unsqueeze(-1))
+    padding = torch.arange(k) >= nnz.unsqueeze(-1)
+    return Successors(torch.where(padding, last, index).contiguous(),
+                      torch.where(padding, torch.zeros((), dtype=prob.dtype), prob).contiguous())
+
+
+def successors_to_dense(successors: Successors, n_states: int) -> Tensor:
+    """The dense ``[S, A, S]`` float64 tensor of successor lists (``S^2 A`` memory)."""
+    index, prob = successors
+    dense = torch.zeros(index.shape[0], index.shape[1], n_states, dtype=torch.float64)
+    return dense.scatter_add_(2, index, prob.to(torch.float64))
+
+
+@dataclass(frozen=True, init=False, eq=False)
 class TabularMDP:
     """A finite MDP in the ``(S, A, S)`` convention, with a state-only reward slot.
 
     Rewards are not part of the model: planners take them as ``[K, S]`` tensors,
     so one model serves every reward a method visits.
+
+    Args:
+        transitions: dense ``[S, A, S]`` float64 with ``transitions[s, a, s'] =
+            P(s' | s, a)``, or :class:`Successors` lists (any padded form:
+            repeats merge, see :func:`canonical_successors`). Rows sum to one.
+        gamma, start_distribution, state_coords, features, action_moves,
+        action_mask: the fields below.
+
+    Raises:
+        ValueError: a shape, a distribution or a mask is invalid (the message names the field).
     """
 
-    transitions: Tensor
-    """``[S, A, S]`` float64, ``transitions[s, a, s'] = P(s' | s, a)``; rows sum to one."""
     gamma: float
     """Discount factor in (0, 1)."""
     start_distribution: Tensor
@@ -27,38 +127,64 @@ class TabularMDP:
     """``[S, p]`` float64, a coordinate vector per state (``(x, y)`` on Gridworld)."""
     features: Tensor
     """``[S, d_phi]`` float64, default reward features (``(x, y)`` on Gridworld)."""
-    action_moves: Tensor | None = None
+    action_moves: Tensor | None
     """``[A, p]`` float64, displacement of each action, where it has one (Gridworld)."""
-    action_mask: Tensor | None = None
+    action_mask: Tensor | None
     """``[S, A]`` bool, the actions planning and agents may choose in each state
     (``None``: all). Planners give the others ``Q = -inf``, so greedy and
     Boltzmann agents never take them; their transitions stay defined."""
-    _successors: tuple[Tensor, Tensor] | None = field(default=None, repr=False, compare=False)
+    successor_lists: Successors
+    """The transitions as canonical successor lists (what everything computes with)."""
+    dense_transitions: Tensor | None
+    """``[S, A, S]`` the dense tensor, when the model was built from one (else ``None``;
+    :attr:`transitions` then builds it on demand)."""
 
-    def __post_init__(self) -> None:
-        P = self.transitions
-        if P.ndim != 3 or P.shape[0] != P.shape[2]:
-            raise ValueError(f"transitions: got shape {tuple(P.shape)}, expected (S, A, S)")
-        S = P.shape[0]
-        check_float("gamma", self.gamma, low=0.0, high=1.0, low_open=True, high_open=True)
-        if not torch.allclose(P.sum(-1), torch.ones((), dtype=P.dtype), atol=1e-8) or (P < 0).any():
-            raise ValueError("transitions: rows must be probability distributions (non-negative, sum to one)")
-        for name, t, shape0 in (
-            ("start_distribution", self.start_distribution, S),
-            ("state_coords", self.state_coords, S),
-            ("features", self.features, S),
-        ):
-            if t.shape[0] != shape0:
-                raise ValueError(f"{name}: got leading size {t.shape[0]}, expected S = {S}")
-        if abs(float(self.start_distribution.sum()) - 1.0) > 1e-8:
+    def __init__(
+        self,
+        transitions: Tensor | Successors,
+        gamma: float,
+        start_distribution: Tensor,
+        state_coords: Tensor,
+        features: Tensor,
+        action_moves: Tensor | None = None,
+        action_mask: Tensor | None = None,
+    ) -> None:
+        S = start_distribution.shape[0] if start_distribution.ndim == 1 else -1
+        if isinstance(transitions, Successors):
+            dense = None
+            succ = _checked_successors(transitions, S)
+        else:
+            P = transitions
+            if P.ndim != 3 or P.shape[0] != P.shape[2]:
+                raise ValueError(f"transitions: got shape {tuple(P.shape)}, expected (S, A, S)")
+            if not torch.allclose(P.sum(-1), torch.ones((), dtype=P.dtype), atol=_ROW_ATOL) or (P < 0).any():
+                raise ValueError("transitions: rows must be probability distributions (non-negative, sum to one)")
+            dense, succ = P, dense_to_successors(P)
+        S, A = succ.index.shape[:2]
+        set_ = object.__setattr__
+        set_(self, "gamma", check_float("gamma", gamma, low=0.0, high=1.0, low_open=True, high_open=True))
+        for name, t in (("start_distribution", start_distribution), ("state_coords", state_coords),
+                        ("features", features)):
+            if t.ndim == 0 or t.shape[0] != S:
+                raise ValueError(f"{name}: got leading size {t.shape[0] if t.ndim else None}, expected S = {S}")
+            set_(self, name, t)
+        if abs(float(start_distribution.sum()) - 1.0) > 1e-8:
             raise ValueError("start_distribution: must sum to one")
-        if self.action_mask is not None:
-            m = self.action_mask
-            if m.shape != P.shape[:2] or m.dtype != torch.bool:
-                raise ValueError(f"action_mask: got shape {tuple(m.shape)} dtype {m.dtype}, expected bool {tuple(P.shape[:2])}")
+        if action_mask is not None:
+            m = action_mask
+            if m.shape != (S, A) or m.dtype != torch.bool:
+                raise ValueError(f"action_mask: got shape {tuple(m.shape)} dtype {m.dtype}, expected bool {(S, A)}")
             if not m.any(-1).all():
                 row = int((~m.any(-1)).nonzero()[0, 0])
                 raise ValueError(f"action_mask: got no allowed action in state {row}, expected at least one per state")
+        set_(self, "action_moves", action_moves)
+        set_(self, "action_mask", action_mask)
+        set_(self, "successor_lists", succ)
+        set_(self, "dense_transitions", dense)
+
+    def __repr__(self) -> str:
+        form = "dense" if self.dense_transitions is not None else f"successor lists, k = {self.successor_lists.index.shape[-1]}"
+        return f"TabularMDP(S={self.n_states}, A={self.n_actions}, gamma={self.gamma}, {form})"
 
     def action_bias(self, dtype: torch.dtype = torch.float64) -> Tensor | None:
         """``[S, A]`` 0 where an action is allowed and ``-inf`` where masked (``None`` without a mask)."""
@@ -69,28 +195,65 @@ class TabularMDP:
     def __getstate__(self) -> dict:
         """Pickle the fields only: planners cache closures on the model (not picklable),
         and a model sent to a worker (``kdbirl/executors``) rebuilds them there."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        return {name: getattr(self, name) for name in self.__dataclass_fields__}
 
     @property
     def n_states(self) -> int:
-        return self.transitions.shape[0]
+        return self.successor_lists.index.shape[0]
 
     @property
     def n_actions(self) -> int:
-        return self.transitions.shape[1]
+        return self.successor_lists.index.shape[1]
 
-    def successors(self) -> tuple[Tensor, Tensor]:
-        """Padded sparse form of the transitions, cached.
+    @property
+    def is_deterministic(self) -> bool:
+        """Whether every ``(s, a)`` has exactly one next state."""
+        return self.successor_lists.index.shape[-1] == 1
 
-        Returns:
-            ``(index, prob)``, both ``[S, A, k]``: the ``k`` possible next states
-            of each ``(s, a)`` and their probabilities (zero-padded), with ``k``
-            the largest number of successors of any pair.
+    @property
+    def transitions(self) -> Tensor:
+        """``[S, A, S]`` float64 dense transitions.
+
+        The given tensor of a dense model; for a model built from successor
+        lists, built on first access and cached (``S^2 A`` doubles: 671 MB at
+        ``S = 4096``). Nothing in the package reads it for computation.
         """
-        if self._successors is None:
-            P = self.transitions
-            nnz = (P > 0).sum(-1)
-            k = int(nnz.max())
-            prob, index = torch.topk(P, k, dim=-1)
-            object.__setattr__(self, "_successors", (index, prob))
-        return self._successors  # type: ignore[return-value]
+        if self.dense_transitions is None:
+            cached = getattr(self, "_dense_cache", None)
+            if cached is None:
+                cached = successors_to_dense(self.successor_lists, self.n_states)
+                object.__setattr__(self, "_dense_cache", cached)
+            return cached
+        return self.dense_transitions
+
+    @property
+    def holds_dense_transitions(self) -> bool:
+        """Whether a dense ``[S, A, S]`` tensor exists on this model (given or materialised)."""
+        return self.dense_transitions is not None or getattr(self, "_dense_cache", None) is not None
+
+    def successors(self) -> Successors:
+        """The padded sparse form of the transitions, ``(index, prob)``, both ``[S, A, k]``.
+
+        The ``k`` possible next states of each ``(s, a)`` in ascending order and
+        their probabilities, zero-padded (see :class:`Successors`), with ``k``
+        the largest number of successors of any pair.
+        """
+        return self.successor_lists
+
+
+def _checked_successors(successors: Successors, n_states: int) -> Successors:
+    """Validate given successor lists and bring them to canonical form."""
+    index, prob = successors
+    if index.ndim != 3 or prob.shape != index.shape or index.is_floating_point():
+        raise ValueError(f"transitions: got successor index {tuple(index.shape)} and prob {tuple(prob.shape)}, "
+                         "expected integer [S, A, k] and float [S, A, k]")
+    S = index.shape[0] if n_states < 0 else n_states
+    if index.shape[0] != S:
+        raise ValueError(f"transitions: got successor lists of {index.shape[0]} states, expected S = {S}")
+    index = index.long()
+    if index.numel() and (index.min() < 0 or index.max() >= S):
+        raise ValueError(f"transitions: successor index must lie in [0, {S})")
+    prob = prob.to(torch.float64)
+    if (prob < 0).any() or not torch.allclose(prob.sum(-1), torch.ones((), dtype=torch.float64), atol=_ROW_ATOL):
+        raise ValueError("transitions: successor probabilities must be non-negative and sum to one per (s, a)")
+    return canonical_successors(index, prob, S)

@@ -1,8 +1,9 @@
 """Policy metrics: EVD, posterior EVD, normalised EVD, 0-1 action loss.
 
-Optimal policies come from policy iteration on deterministic models (warm-started
-from the posterior mean for a posterior's samples) and value iteration otherwise;
-returns from :func:`kdbirl.planning.policy_evaluation` (no dense solve).
+Optimal action sets come from :func:`kdbirl.optimality.optimal_policies`
+(value iteration stopped once the sets are certified; a posterior's samples
+start from the values of their mean); returns from
+:func:`kdbirl.planning.policy_evaluation` (no dense solve).
 """
 from __future__ import annotations
 
@@ -11,47 +12,41 @@ from torch import Tensor
 
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.metrics._common import _as_output, _probabilities, _state_reward
-from kdbirl.planning import (
-    deterministic_greedy,
-    greedy_policy,
-    optimal_action_mask,
-    policy_evaluation,
-    policy_iteration,
-    policy_q_values,
-    value_iteration,
-)
+from kdbirl.optimality import OptimalPolicies, optimal_policies
+from kdbirl.planning import policy_evaluation
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import check_reward
 from kdbirl.validate import check_float, check_int
 
-_PI_TOL = 1e-10
-"""Policy iteration's switching tolerance here (the greedy policy is optimal to ``1e-9``)."""
+_SOLVE_CACHE = 4
+"""Solves remembered per model: the standard metric set asks for the true reward's and
+the estimate's action sets several times (EVD, nEVD, action loss)."""
 
 
-def _optimal_q(model: TabularMDP, rewards: Tensor, initial_policy: Tensor | None = None) -> Tensor:
-    """``[K, S, A]`` optimal action values of rewards ``[K, S]``.
-
-    With a warm start on a deterministic model, policy iteration (each
-    evaluation a doubling of the policy's successor map, ``O(S log T)`` per
-    reward; a posterior's samples need a few improvements from their mean's
-    policy) is much cheaper than the ~220 value-iteration sweeps at
-    ``gamma = 0.9``; cold, it needs about one improvement per step of the
-    longest optimal path, so value iteration is used. Both give ``Q*`` to about
-    ``1e-9``, well inside the tie tolerance.
-    """
-    if initial_policy is not None and model.successors()[0].shape[-1] == 1:
-        return policy_iteration(model, rewards, initial_policy=initial_policy, tol=_PI_TOL).q_values
-    return value_iteration(model, rewards).q_values
-
-
-def _optimal_policy(model: TabularMDP, rewards: Tensor, tie_tol: float,
-                    initial_policy: Tensor | None = None) -> Tensor:
-    """``[K, S, A]`` uniform-over-ties greedy policies of rewards ``[K, S]``."""
-    return greedy_policy(_optimal_q(model, rewards, initial_policy), tol=tie_tol)
+def _solve(model: TabularMDP, rewards: Tensor, tie_tol: float, initial_values: Tensor | None = None) -> OptimalPolicies:
+    """Optimal action sets of rewards ``[K, S]``, remembered for the last few calls on ``model``."""
+    cache = getattr(model, "_metric_solves", None)
+    if cache is None:
+        cache = []
+        object.__setattr__(model, "_metric_solves", cache)
+    for R, tol, result in cache:
+        if tol == tie_tol and R.shape == rewards.shape and torch.equal(R, rewards):
+            return result
+    result = optimal_policies(model, rewards, tie_tol=tie_tol, initial_values=initial_values)
+    cache.append((rewards.clone(), tie_tol, result))
+    del cache[:-_SOLVE_CACHE]
+    return result
 
 
-def _deterministic_equivalent(model: TabularMDP, policies: Tensor) -> Tensor | None:
-    """``[K, S]`` deterministic policies with the same ``P_pi`` as ``policies [K, S, A]``, or ``None``.
+def _optimal_policy(model: TabularMDP, rewards: Tensor, tie_tol: float) -> Tensor:
+    """``[K, S, A]`` uniform-over-ties optimal policies of rewards ``[K, S]``."""
+    return _solve(model, rewards, tie_tol).policy
+
+
+def _deterministic_equivalent(model: TabularMDP, policies: Tensor) -> tuple[Tensor, Tensor] | None:
+    """``([K, S] deterministic policies, [K] bool)``: for each of ``policies [K, S, A]`` the
+    deterministic policy with the same ``P_pi``, and whether there is one; ``None`` on a
+    stochastic model.
 
     On a deterministic model a policy that mixes only actions leading to the
     same next state (Gridworld's ``stay`` and a move into a wall tie in every
@@ -66,15 +61,21 @@ def _deterministic_equivalent(model: TabularMDP, policies: Tensor) -> Tensor | N
     big = torch.iinfo(torch.long).max
     lo = torch.where(used, nxt, big).amin(-1)
     hi = torch.where(used, nxt, -1).amax(-1)
-    if not bool((lo == hi).all()):
-        return None
-    return used.to(torch.int8).argmax(-1)
+    return used.to(torch.int8).argmax(-1), (lo == hi).all(-1)
 
 
 def _returns(model: TabularMDP, policies: Tensor, reward: Tensor) -> Tensor:
     """``[K]`` exact returns ``rho0^T V^pi_R`` of policies ``[K, S, A]`` under one reward ``[S]``."""
     det = _deterministic_equivalent(model, policies)
-    return policy_evaluation(model, policies if det is None else det, reward) @ model.start_distribution
+    if det is None:
+        return policy_evaluation(model, policies, reward) @ model.start_distribution
+    actions, exact = det
+    out = torch.empty(policies.shape[0], dtype=torch.float64)
+    if bool(exact.any()):  # by doubling
+        out[exact] = policy_evaluation(model, actions[exact], reward) @ model.start_distribution
+    if not bool(exact.all()):  # genuine ties between different next states: by sweeps
+        out[~exact] = policy_evaluation(model, policies[~exact], reward) @ model.start_distribution
+    return out
 
 
 def _optimal_return(model: TabularMDP, true_reward: Tensor, tie_tol: float) -> Tensor:
@@ -198,12 +199,12 @@ def posterior_evd(
     rows, inverse = torch.unique(rows, dim=0, return_inverse=True)
     w_keep = torch.zeros(rows.shape[0], dtype=torch.float64).index_add_(0, inverse, w_keep)
     r_true = _state_reward("true_reward", true_reward, model)
-    # policy iteration (deterministic models) starts every sample from the greedy policy of
-    # the samples' mean: a concentrated posterior's samples mostly share it
+    # the samples start from the values of their mean: a concentrated posterior's samples
+    # then need only the sweeps that certify their own action sets
     mean_reward = (w_keep / w_keep.sum()) @ rows
-    start = deterministic_greedy(_optimal_q(model, mean_reward[None]), tol=tie_tol)
+    start = _solve(model, mean_reward[None], tie_tol).values
     best = _optimal_return(model, r_true, tie_tol)
-    achieved = _returns(model, _optimal_policy(model, rows, tie_tol, initial_policy=start), r_true)
+    achieved = _returns(model, _solve(model, rows, tie_tol, initial_values=start).policy, r_true)
     per_sample = (best - achieved).clamp_min(0.0)
     return float(w_keep @ per_sample / w_keep.sum())
 
@@ -257,12 +258,12 @@ def action_loss(
     """0-1 action loss: share of states where ``pi_hat`` acts suboptimally for ``R*``.
 
     ``pi_hat`` is the deterministic greedy policy of the estimate (the first
-    action, in the model's action order, within ``tol`` of its best ``Q``;
-    :func:`kdbirl.planning.deterministic_greedy`), so the loss is a count, not
-    an expectation over tie-breaking. The optimal set of ``R*`` holds the
-    actions within ``tol`` of the best exact ``Q*`` (``Q`` of the optimal
-    policy by exact evaluation, so value-iteration error does not blur the
-    set). States are weighted equally, whatever ``rho0`` is.
+    action, in the model's action order, within ``tol`` of its best ``Q*``;
+    :attr:`kdbirl.optimality.OptimalPolicies.first_action`), so the loss is a
+    count, not an expectation over tie-breaking. The optimal set of ``R*``
+    holds the actions within ``tol`` of the best ``Q*``, certified by
+    :func:`kdbirl.optimality.optimal_policies`, so value-iteration error does
+    not blur the set. States are weighted equally, whatever ``rho0`` is.
 
     Args:
         model, true_reward, estimated_reward: as for :func:`evd`.
@@ -275,9 +276,8 @@ def action_loss(
     r_hat = check_reward("estimated_reward", estimated_reward, model.n_states)
     single = r_hat.ndim == 1
     r_hat = r_hat.reshape(-1, model.n_states)
-    q_true = policy_q_values(model, _optimal_policy(model, r_true[None], tol), r_true)[0]
-    optimal = optimal_action_mask(q_true, tol=tol)  # [S, A]
-    chosen = deterministic_greedy(_optimal_q(model, r_hat), tol=tol)  # [K, S]
+    optimal = _solve(model, r_true[None], tol).optimal_actions[0]  # [S, A], exact (certified) sets
+    chosen = _solve(model, r_hat, tol).first_action  # [K, S]
     states = torch.arange(model.n_states)
     wrong = ~optimal[states, chosen]
     return _as_output(wrong.to(torch.float64).mean(-1), single)
