@@ -16,18 +16,30 @@ policy is certified leave the block, so each reward pays for its own sweeps.
 """
 from __future__ import annotations
 
+import math
+import warnings
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from kdbirl.envs.mdp import TabularMDP
-from kdbirl.planning import _CACHE_BYTES, PlanningError, _backup_operator, optimal_action_mask, q_from_values
+from kdbirl.planning import _CACHE_BYTES, PlanningError, optimal_action_mask, q_from_values
 from kdbirl.rewards import check_reward
 from kdbirl.validate import check_float, check_int
 
-_CHECK_EVERY = 4
-"""Sweeps between two certification checks (a check costs about two sweeps)."""
+_FIRST_CHECK = 8
+"""Sweep of the first certification check. Later checks are scheduled from its margins (a
+check costs several sweeps, so the loop checks when the bound should have shrunk enough)."""
+
+_MIN_CHECK_GAP, _MAX_CHECK_GAP = 4, 64
+"""The fewest and most sweeps between two checks."""
+
+_CHECK_QUANTILE = 0.25
+"""Checks are scheduled for when this share of a block's columns should be decidable."""
+
+_RESIDUAL_EVERY = 4
+"""Sweeps between two residual tests (the stop for rewards that cannot be certified)."""
 
 _ROUNDING = 64 * torch.finfo(torch.float64).eps
 """Relative rounding allowance added to the slack (the bounds are exact in exact arithmetic
@@ -83,28 +95,65 @@ def action_classes(model: TabularMDP) -> Tensor:
     return classes
 
 
-def _decided(raw: Tensor, backed: Tensor, best: Tensor, best_action: Tensor, classes: Tensor,
-             bias: Tensor | None, gamma: float, slack: Tensor, tie_tol: float) -> tuple[Tensor, Tensor]:
-    """``(optimal [S, A, n], undecided [n])`` from one sweep's backups.
+def _action_major_backup(model: TabularMDP):
+    """``V [S, n] -> B [A, S, n]``, ``B[a, s] = E[V(s') | s, a]``, cached on the model.
+
+    The same products as :func:`kdbirl.planning._backup_operator` with the
+    rows in action-major order, so the max over actions runs over the leading
+    axis (contiguous blocks: about 1.5x faster per sweep than over the middle
+    axis on Gridworld at ``l = 64``).
+    """
+    cached = getattr(model, "_action_major_backup", None)
+    if cached is not None:
+        return cached
+    S, A = model.n_states, model.n_actions
+    index, prob = (t.transpose(0, 1).contiguous() for t in model.successors())  # [A, S, k]
+    if index.shape[-1] == 1:
+        rows = index.reshape(A * S)
+
+        def op(V: Tensor) -> Tensor:
+            return V.index_select(0, rows).view(A, S, -1)
+    else:
+        real = (prob > 0).reshape(A * S, -1)
+        crow = torch.zeros(A * S + 1, dtype=torch.long)
+        crow[1:] = real.sum(-1).cumsum(0)
+        with warnings.catch_warnings():  # torch marks CSR as beta; the product we use is stable
+            warnings.simplefilter("ignore", UserWarning)
+            matrix = torch.sparse_csr_tensor(crow, index.reshape(A * S, -1)[real], prob.reshape(A * S, -1)[real],
+                                             size=(A * S, S), dtype=torch.float64)
+            if S <= 256:  # small models: one dense product, as the planner does
+                matrix = matrix.to_dense()
+
+        def op(V: Tensor) -> Tensor:
+            return (matrix @ V).view(A, S, -1)
+    object.__setattr__(model, "_action_major_backup", op)
+    return op
+
+
+def _decide_states(raw: Tensor, bias: Tensor | None, classes: Tensor, gamma: float, slack: Tensor,
+                   tie_tol: float) -> tuple[Tensor, Tensor, Tensor]:
+    """``(optimal [U, A, n], decided [U, n], distance [n])`` for ``U`` states from one sweep's backups.
 
     ``Q(s, b) - Q(s, a) = gamma (B(s, b) - B(s, a))`` with ``B = P V`` (the
     rewards are state-only); against ``Q*`` each such gap is off by at most
-    ``slack = gamma * span`` of the interval holding ``V* - V``, and by
-    nothing between actions of one class. ``a`` is optimal iff the largest gap
-    to an action outside its class is at most ``tie_tol``: certain when even
-    the gap plus the slack is, impossible when the gap minus the slack exceeds it.
+    ``slack``, and by nothing between actions of one class. ``a`` is optimal
+    iff the largest gap to an action outside its class is at most
+    ``tie_tol``: certain when even the gap plus the slack is, impossible when
+    the gap minus the slack exceeds it. A state is decided when all its
+    actions are; ``distance`` is the slack below which a column's closest
+    undecided action would be decided (``inf`` where all are).
 
     Args:
-        raw: ``[S, A, n]`` ``B``.
-        backed: ``raw`` with masked actions at ``-inf``.
-        best, best_action: ``[S, n]`` its max and argmax over actions.
-        classes: ``[S, A]`` :func:`action_classes`.
+        raw: ``[U, A, n]`` ``B`` of the states.
+        bias: ``[U, A]`` 0 or ``-inf`` (masked actions), or ``None``.
+        classes: ``[U, A]`` :func:`action_classes` of the states.
         slack: ``[n]``.
     """
-    S, A, n = backed.shape
-    cls = classes[:, :, None].expand(S, A, n)
-    best_class = classes.gather(1, best_action)  # [S, n]
-    in_best = cls == best_class[:, None, :]  # [S, A, n]
+    U, A, n = raw.shape
+    backed = raw if bias is None else raw + bias[:, :, None]
+    best, best_action = backed.max(1)  # [U, n]
+    cls = classes[:, :, None].expand(U, A, n)
+    in_best = cls == classes.gather(1, best_action)[:, None, :]  # a is in the argmax's class
     second = torch.where(in_best, float("-inf"), backed).amax(1)  # best outside the argmax's class
     rival = torch.where(in_best, second[:, None, :], best[:, None, :])  # best outside a's own class
     own = raw.gather(1, cls)  # one value per class, so a class is decided as one
@@ -114,69 +163,103 @@ def _decided(raw: Tensor, backed: Tensor, best: Tensor, best_action: Tensor, cla
     if bias is not None:
         allowed = torch.isfinite(bias)[:, :, None]
         optimal, decided = optimal & allowed, decided | ~allowed
-    return optimal, ~decided.reshape(S * A, n).all(0)
+    distance = torch.where(decided, float("inf"), (margin - tie_tol).abs()).amin(1).amin(0)
+    return optimal, decided.all(1), distance
 
 
 def _certify_block(model: TabularMDP, R: Tensor, V: Tensor, tie_tol: float, tol: float,
                    max_iter: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Certified value iteration on ``[S, n]`` columns; returns per column
-    ``(optimal [n, S, A], V [S, n], error [n], sweeps [n], certified [n])``."""
+    ``(optimal [n, S, A], V [S, n], error [n], sweeps [n], certified [n])``.
+
+    A state's action set, once decided at a check, is a fact about ``Q*`` and
+    is kept; later checks look only at the states still undecided.
+    """
     S, A = model.n_states, model.n_actions
     n = R.shape[1]
-    op, gamma = _backup_operator(model), model.gamma
+    op, gamma = _action_major_backup(model), model.gamma
     c = gamma / (1 - gamma)
     classes = action_classes(model)
     bias = model.action_bias(R.dtype)
-    bias3 = None if bias is None else bias[:, :, None]
+    bias3 = None if bias is None else bias.T[:, :, None].contiguous()  # [A, S, 1]
     out_opt = torch.zeros(n, S, A, dtype=torch.bool)
     out_V, out_err = torch.empty(S, n, dtype=R.dtype), torch.empty(n, dtype=R.dtype)
     out_sweeps, out_cert = torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.bool)
     active = torch.arange(n)
     R, V = R.contiguous(), V.contiguous()
-    span = None  # [active] span of the last sweep's change, when the next sweep is checked
+    decided = torch.zeros(S, n, dtype=torch.bool)  # states whose sets are in out_opt
+    bound = None  # (span, sup, scale) of the last sweep's change, when this sweep is checked
+    next_check, last = _FIRST_CHECK, None  # last: (sweep, slack) of the previous check
     residual = float("inf")
     for it in range(1, max_iter + 1):
-        raw = op(V).view(S, A, -1)
-        backed = raw if bias3 is None else raw + bias3
-        if span is None:
-            best = backed.amax(1)
-        else:
-            best, best_action = backed.max(1)
-        V_new = torch.add(R, best, alpha=gamma)
-        change = V_new - V
-        done = torch.zeros(active.shape[0], dtype=torch.bool)
-        if span is not None:  # V* - V lies in c [min, max] of the previous change: certify V's policy
+        raw = op(V)  # [A, S, n]
+        V_new = torch.add(R, (raw if bias3 is None else raw + bias3).amax(0), alpha=gamma)
+        done = converged = None
+        if bound is not None:  # V* - V lies in c [min, max] of the previous change: certify V's policy
+            span, sup, scale = bound
             slack = gamma * c * span + _ROUNDING * scale
-            optimal, undecided = _decided(raw, backed, best, best_action, classes, bias, gamma, slack, tie_tol)
-            done = ~undecided
+            rows = (~decided).any(1).nonzero().squeeze(1)
+            opt_u, dec_u, distance = _decide_states(raw.index_select(1, rows).transpose(0, 1),
+                                                    None if bias is None else bias[rows],
+                                                    classes[rows], gamma, slack, tie_tol)
+            u, j = dec_u.nonzero(as_tuple=True)  # (state, column) pairs decided now
+            out_opt[active[j], rows[u]] = opt_u[u, :, j]
+            decided[rows[u], j] = True
+            done = decided.all(0)
             if bool(done.any()):
                 cols = active[done]
-                out_opt[cols] = optimal[:, :, done].permute(2, 0, 1)
-                out_V[:, cols], out_err[cols] = V[:, done], c * prev_bound[done]
+                out_V[:, cols], out_err[cols] = V[:, done], c * sup[done]
                 out_sweeps[cols], out_cert[cols] = it, True
-        col_residual = change.abs().amax(0)
-        converged = (col_residual < tol) & ~done
-        if bool(converged.any()):  # the residual stop of value_iteration: decide as it does
-            cols = active[converged]
-            q = q_from_values(model, R[:, converged].T, V_new[:, converged].T)
-            out_opt[cols] = optimal_action_mask(q, tol=tie_tol)
-            out_V[:, cols], out_err[cols] = V_new[:, converged], c * col_residual[converged]
-            out_sweeps[cols] = it
-        residual = float(col_residual.max())
-        keep = ~(done | converged)
-        if not bool(keep.any()):
-            return out_opt, out_V, out_err, out_sweeps, out_cert
-        if not bool(keep.all()):
-            active, R, V_new, change = active[keep], R[:, keep].contiguous(), V_new[:, keep].contiguous(), change[:, keep]
+            next_check = it + _sweeps_to_next_check(slack[~done], distance[~done], gamma, it, last)
+            last = (it, slack.max())
+        check_next = it + 1 == next_check
+        change = V_new - V if check_next or it % _RESIDUAL_EVERY == 0 else None
+        if it % _RESIDUAL_EVERY == 0:  # the residual stop of value_iteration: decide as it does
+            col_residual = change.abs().amax(0)
+            residual = float(col_residual.max())
+            converged = col_residual < tol
+            if done is not None:
+                converged &= ~done
+            if bool(converged.any()):
+                cols = active[converged]
+                q = q_from_values(model, R[:, converged].T, V_new[:, converged].T)
+                out_opt[cols] = optimal_action_mask(q, tol=tie_tol)
+                out_V[:, cols], out_err[cols] = V_new[:, converged], c * col_residual[converged]
+                out_sweeps[cols] = it
+        if done is not None or converged is not None:
+            keep = ~(done if converged is None else converged if done is None else done | converged)
+            if not bool(keep.any()):
+                return out_opt, out_V, out_err, out_sweeps, out_cert
+            if not bool(keep.all()):
+                active, R, V_new, decided = active[keep], R[:, keep].contiguous(), V_new[:, keep].contiguous(), decided[:, keep]
+                change = None if change is None else change[:, keep]
         V = V_new
-        if (it + 1) % _CHECK_EVERY == 0:
-            span = change.amax(0) - change.amin(0)
-            prev_bound = change.abs().amax(0)
-            scale = V_new.abs().amax(0)
-        else:
-            span = None
+        bound = None
+        if check_next:
+            bound = (change.amax(0) - change.amin(0), change.abs().amax(0), V_new.abs().amax(0))
     raise PlanningError(f"value iteration did not converge in max_iter={max_iter} sweeps "
                         f"(residual {residual:.3e} >= tol {tol:.1e})")
+
+
+def _sweeps_to_next_check(slack: Tensor, distance: Tensor, gamma: float, it: int,
+                          last: tuple[int, Tensor] | None) -> int:
+    """Sweeps until the slack should fall below the distance of some undecided column.
+
+    The span of value iteration's change contracts by at least ``gamma`` per
+    sweep (often faster: the rate seen since the previous check is used when it
+    is faster); the margins move too, so this is a schedule, not a promise.
+    """
+    if slack.numel() == 0:
+        return _MIN_CHECK_GAP
+    rate = gamma
+    if last is not None and it > last[0]:
+        ratio = float((slack.max() / last[1]).clamp(min=1e-300))
+        rate = min(gamma, max(ratio ** (1.0 / (it - last[0])), 1e-3))
+    needed = (distance / slack).clamp(min=1e-300, max=1.0)
+    # when about a quarter of the columns should be decidable (checking at the earliest
+    # column's time checks a block of columns about once per sweep near the end)
+    sweeps = float((needed.log() / math.log(rate)).quantile(_CHECK_QUANTILE))
+    return int(min(max(float(_MIN_CHECK_GAP), math.ceil(sweeps)), _MAX_CHECK_GAP))
 
 
 def optimal_policies(

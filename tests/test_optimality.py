@@ -76,7 +76,7 @@ def test_a_gap_the_bounds_cannot_separate_from_the_threshold_falls_back_to_the_r
     assert not bool(res.certified[0])
     ref = value_iteration(model, R, initial_values=start[None])
     assert torch.equal(res.optimal_actions[0], optimal_action_mask(ref.q_values))
-    assert int(res.sweeps[0]) == ref.iterations
+    assert ref.iterations <= int(res.sweeps[0]) < ref.iterations + 4  # residual tested every 4 sweeps
 
 
 def test_actions_with_identical_rows_share_a_class_and_options_are_checked():
