@@ -1,12 +1,15 @@
 # The crossover study (issue "KD-BIRL at scale"): a feature reward with D = 4 Gaussian bumps on a
-# 2 x 2 lattice over the grid (width 0.25 of the side), l = 8 .. 64, 3 seeds, all three methods.
+# 2 x 2 lattice over the grid (width 0.25 of the side), l = 8 .. 64, 3 seeds, all three methods
+# (l = 128: configs/scale-features-128.yaml, the same settings on one seed).
 # KD-BIRL sizes its training set by the rule in kdbirl.pipeline.training_set_size (demos.training_*
 # left at auto: K = 158, m = 2 S / f with f = 0.064) and samples by tempered SMC with random-walk moves
 # (the batched likelihood makes a population cheap; NUTS's trees saturate on the scale-free cosine
-# posterior). BIRL picks tracked or cold planning per size (mode auto) with alpha = 10 (the optimal
-# experts' choices are nearly deterministic at this reward scale: alpha = 1 gave nEVD 0.35 against
-# 0.09 at l = 16); AVRIL gets 2000 updates (its nEVD stays above 0.5 here either way). l = 128 is not in the sweep: the dense [S, A, S] model
-# would take 10.7 GB. Measured time: docs/scale.md.
+# posterior). Two KD-BIRL variants: `kdbirl`, the default (likelihood tempered, tau calibrated by 200
+# simulated experts, each an MDP solve), and `kdbirl@paper`, the paper's plain CKDE posterior
+# (calibration: none; same training set, so the same posterior mean up to the power). BIRL picks
+# tracked or cold planning per size (mode auto) with alpha = 10 (the optimal experts' choices are
+# nearly deterministic at this reward scale: alpha = 1 gave nEVD 0.35 against 0.09 at l = 16); AVRIL
+# gets 2000 updates (its nEVD stays above 0.5 here either way). Measured time: docs/scale.md.
 name: scale-features
 seeds: [0, 1, 2]
 env: {size: 8, slip: 0.0, gamma: 0.9}
@@ -19,6 +22,7 @@ sweep: {key: env.size, values: [8, 16, 32, 64]}
 metrics: {posterior_evd_samples: 100}   # each posterior-EVD sample is one MDP solve
 methods:
   kdbirl: {inference: smc, smc_kernel: rwm, num_samples: 1000}
+  kdbirl@paper: {inference: smc, smc_kernel: rwm, num_samples: 1000, calibration: none}
   birl: {alpha: 10.0, step_size: 0.1, num_samples: 1500, warmup_steps: 500, mode: auto}
   avril: {steps: 2000}
 show_progress: false

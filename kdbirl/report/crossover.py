@@ -175,5 +175,10 @@ class Crossover(ExperimentSection):
     def render(self, exp: Experiment, ctx: ReportContext) -> list[str]:
         points = crossover_points(exp.results)
         image = ctx.image(crossover_figure(points), f"crossover_{exp.slug}.png", CAPTION)
-        return ["### Crossover with BIRL", "", crossover_statement(points), "", image, "", f"*{CAPTION}.*", "",
+        # one statement per KD-BIRL variant of the config (e.g. `kdbirl` tempered, `kdbirl@paper` plain)
+        variants = [k for k in exp.methods if k == "kdbirl" or k.startswith("kdbirl@")]
+        statements = [line for k in variants
+                      for line in ([f"`{k}`: {crossover_statement(points, kdbirl=k)}", ""] if len(variants) > 1
+                                   else [crossover_statement(points, kdbirl=k), ""])]
+        return ["### Crossover with BIRL", "", *statements, image, "", f"*{CAPTION}.*", "",
                 crossover_table(points), ""]
