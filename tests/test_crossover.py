@@ -52,3 +52,18 @@ def test_table_figure_and_section_applicability():
     assert len(fig.axes) == 3 and fig.axes[0].get_xscale() == "log" and fig.axes[0].get_yscale() == "log"
     with pytest.raises(ValueError, match="env.size"):
         crossover_points({"config": {"sweep": None}, "runs": []})
+
+
+def test_section_states_the_crossover_for_every_kdbirl_variant(tmp_path):
+    from kdbirl.report.registry import ReportContext
+    from kdbirl.report.results import Experiment
+
+    res = _results({"kdbirl": [2.0, 2.0, 2.0], "kdbirl@paper": [0.5, 0.5, 0.5], "birl": [1.0, 4.0, 16.0]},
+                   {"kdbirl": [0.0, 0.0, 0.0], "kdbirl@paper": [0.0, 0.0, 0.3], "birl": [0.0, 0.0, 0.0]})
+    res["config"]["methods"] = {"kdbirl": {}, "kdbirl@paper": {}, "birl": {}}
+    exp = Experiment(res, "toy")
+    assert Crossover().applies(exp)
+    lines = Crossover().render(exp, ReportContext(tmp_path))
+    assert lines[2].startswith("`kdbirl`: From S = 64 on, KD-BIRL is cheaper than BIRL")
+    assert lines[4].startswith("`kdbirl@paper`: KD-BIRL is not cheaper than BIRL at equal accuracy at the largest")
+    assert (tmp_path / "crossover_toy.png").is_file()
