@@ -17,7 +17,6 @@ policy is certified leave the block, so each reward pays for its own sweeps.
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 
 import torch
@@ -107,22 +106,14 @@ def _action_major_backup(model: TabularMDP):
     if cached is not None:
         return cached
     S, A = model.n_states, model.n_actions
-    index, prob = (t.transpose(0, 1).contiguous() for t in model.successors())  # [A, S, k]
+    index = model.successors().index
     if index.shape[-1] == 1:
-        rows = index.reshape(A * S)
+        rows = index[..., 0].T.reshape(A * S)
 
         def op(V: Tensor) -> Tensor:
             return V.index_select(0, rows).view(A, S, -1)
     else:
-        real = (prob > 0).reshape(A * S, -1)
-        crow = torch.zeros(A * S + 1, dtype=torch.long)
-        crow[1:] = real.sum(-1).cumsum(0)
-        with warnings.catch_warnings():  # torch marks CSR as beta; the product we use is stable
-            warnings.simplefilter("ignore", UserWarning)
-            matrix = torch.sparse_csr_tensor(crow, index.reshape(A * S, -1)[real], prob.reshape(A * S, -1)[real],
-                                             size=(A * S, S), dtype=torch.float64)
-            if S <= 256:  # small models: one dense product, as the planner does
-                matrix = matrix.to_dense()
+        matrix = model.transition_matrix(action_major=True, dense=S <= 256)  # dense: as the planner does
 
         def op(V: Tensor) -> Tensor:
             return (matrix @ V).view(A, S, -1)

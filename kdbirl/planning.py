@@ -17,14 +17,13 @@ single gather-multiply (sparse models such as Gridworld) or one
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from kdbirl.validate import check_float, check_int
-from kdbirl.envs.mdp import TabularMDP, successors_to_dense
+from kdbirl.envs.mdp import TabularMDP
 from kdbirl.rewards import check_reward
 
 
@@ -65,20 +64,12 @@ def _backup_operator(model: TabularMDP):
         def op(V: Tensor) -> Tensor:
             return V.index_select(0, rows)
     elif S <= 256:
-        dense = (model.dense_transitions if model.dense_transitions is not None
-                 else successors_to_dense(model.successors(), S)).reshape(S * A, S).contiguous()
+        dense = model.transition_matrix(dense=True)
 
         def op(V: Tensor) -> Tensor:
             return dense.to(V.dtype) @ V
     else:
-        # CSR straight from the successor lists (state-ordered, as to_sparse_csr of the dense rows)
-        real = (prob > 0).reshape(S * A, -1)
-        crow = torch.zeros(S * A + 1, dtype=torch.long)
-        crow[1:] = real.sum(-1).cumsum(0)
-        with warnings.catch_warnings():  # torch marks CSR as beta; the product we use is stable
-            warnings.simplefilter("ignore", UserWarning)
-            csr = torch.sparse_csr_tensor(crow, index.reshape(S * A, -1)[real], prob.reshape(S * A, -1)[real],
-                                          size=(S * A, S), dtype=torch.float64)
+        csr = model.transition_matrix()
 
         def op(V: Tensor) -> Tensor:
             return csr.to(V.dtype) @ V

@@ -13,6 +13,7 @@ inspection and small models, built on first access.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -230,6 +231,27 @@ class TabularMDP:
     def holds_dense_transitions(self) -> bool:
         """Whether a dense ``[S, A, S]`` tensor exists on this model (given or materialised)."""
         return self.dense_transitions is not None or getattr(self, "_dense_cache", None) is not None
+
+    def transition_matrix(self, *, action_major: bool = False, dense: bool = False) -> Tensor:
+        """The transitions as a float64 matrix from the successor lists: CSR, or dense.
+
+        Rows are the pairs ``(s, a)`` in state-major order (``[S * A, S]``, the
+        rows of ``transitions.reshape(S * A, S)``) or action-major (``(a, s)``,
+        ``[A * S, S]``); columns are next states in ascending order, as
+        ``to_sparse_csr`` of the dense rows gives them.
+        """
+        index, prob = self.successor_lists
+        if action_major:
+            index, prob = index.transpose(0, 1), prob.transpose(0, 1)
+        rows = index.shape[0] * index.shape[1]
+        real = (prob > 0).reshape(rows, -1)
+        crow = torch.zeros(rows + 1, dtype=torch.long)
+        crow[1:] = real.sum(-1).cumsum(0)
+        with warnings.catch_warnings():  # torch marks CSR as beta; construction and products are stable
+            warnings.simplefilter("ignore", UserWarning)
+            matrix = torch.sparse_csr_tensor(crow, index.reshape(rows, -1)[real], prob.reshape(rows, -1)[real],
+                                             size=(rows, self.n_states), dtype=torch.float64)
+            return matrix.to_dense() if dense else matrix
 
     def successors(self) -> Successors:
         """The padded sparse form of the transitions, ``(index, prob)``, both ``[S, A, k]``.
