@@ -10,9 +10,12 @@ every state is decided and the iteration stops. That is typically well before
 the value residual reaches ``1e-10``; a reward whose gaps sit on the tie
 threshold falls back to that residual stop (see :func:`optimal_policies`).
 
-The sweeps are the ones of :func:`kdbirl.planning.value_iteration` (the
-model's backup operator, cache-sized blocks of rewards); rewards whose
-policy is certified leave the block, so each reward pays for its own sweeps.
+The sweeps are those of :func:`kdbirl.planning.value_iteration` (the same
+products on the successor lists, cache-sized blocks of rewards) with the rows
+in action-major order; a state whose set is decided is not looked at again,
+and a reward whose sets are all decided leaves its block, so each reward pays
+for its own sweeps. Results equal value iteration's greedy sets (tests in
+``tests/test_optimality.py``); measured sweeps and time in ``docs/scale.md``.
 """
 from __future__ import annotations
 
