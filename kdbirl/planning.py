@@ -73,7 +73,7 @@ def backup_operator(model: TabularMDP) -> Callable[[Tensor], Tensor]:
         def op(V: Tensor) -> Tensor:
             return V.index_select(0, rows)
     elif S <= 256:
-        dense = model.transitions.reshape(S * A, S).contiguous()
+        dense = model.transition_matrix(dense=True)
         if model.action_mask is not None:
             dense = dense * model.action_mask.reshape(S * A, 1)
 

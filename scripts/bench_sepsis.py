@@ -37,7 +37,6 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3, help="timings per row (the best is printed)")
     args = p.parse_args()
     use_single_thread()
-    import dataclasses
 
     from baselines.birl import PolicyWalk
     from kdbirl import planning
@@ -47,7 +46,7 @@ def main() -> None:
     from kdbirl.rewards import FeatureReward
 
     model = Sepsis({"inadmissible": "restrict", "gamma": 0.9}).model()
-    padded = dataclasses.replace(model)  # the same model with the padded route forced
+    padded = model.replace()  # the same model with the padded route forced
     object.__setattr__(padded, "_sparse_rows_pay", False)
     gen = torch.Generator().manual_seed(0)
     W = torch.rand(30, 4, dtype=torch.float64, generator=gen) * 2 - 1
@@ -70,7 +69,7 @@ def main() -> None:
     row("policy evaluation, 20 policies x 1 reward",
         _best(lambda: planning.policy_evaluation(model, policies, rewards[0]), args.repeats),
         _best(lambda: planning.policy_evaluation(padded, policies, rewards[0]), args.repeats))
-    unmasked_backup = dataclasses.replace(model, action_mask=None)
+    unmasked_backup = model.replace(action_mask=None)
     bias = model.action_bias()
 
     def every_pair() -> None:  # the same solve with every pair backed up, masked after

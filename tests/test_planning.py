@@ -151,7 +151,6 @@ def test_policy_evaluation_scales_without_dense_systems():
 def _scattered_model(S=40, A=6, width=3, seed=0, mask=False):
     """A random stochastic model whose pairs reach ``width`` scattered states each, so a
     state's union of successors is far wider than any row (the CSR route), as on ICU-Sepsis."""
-    import dataclasses
 
     from kdbirl.envs.mdp import TabularMDP
 
@@ -167,7 +166,7 @@ def _scattered_model(S=40, A=6, width=3, seed=0, mask=False):
     if mask:
         allowed = torch.rand(S, A, generator=gen) < 0.5
         allowed[torch.arange(S), torch.randint(A, (S,), generator=gen)] = True
-        model = dataclasses.replace(model, action_mask=allowed)
+        model = model.replace(action_mask=allowed)
     return model
 
 

@@ -34,7 +34,7 @@ def transitions_csr(model: TabularMDP) -> Tensor:
         S, A = model.n_states, model.n_actions
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            cached = model.transitions.to(torch.float64).reshape(S * A, S).to_sparse_csr()
+            cached = model.transition_matrix()  # from the successor lists: no dense [S, A, S]
         object.__setattr__(model, "_transitions_csr", cached)
     return cached
 
@@ -92,8 +92,8 @@ def _identical_rows(model: TabularMDP) -> Tensor:
     """``[S]`` bool: states where every action has the same transition row (cached)."""
     cached = getattr(model, "_identical_rows", None)
     if cached is None:
-        P = model.transitions
-        cached = (P == P[:, :1]).all(-1).all(-1)
+        index, prob = model.successors()  # canonical lists: equal rows have equal lists
+        cached = ((index == index[:, :1]) & (prob == prob[:, :1])).all(-1).all(-1)
         object.__setattr__(model, "_identical_rows", cached)
     return cached
 

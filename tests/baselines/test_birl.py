@@ -134,13 +134,12 @@ def test_tracked_and_naive_modes_give_the_identical_chain(family_name):
 def _masked_grid(size=3, slip=0.1):
     """A grid on which every state forbids one action (a different one by state), and
     state 0 all but ``stay`` and ``right``."""
-    import dataclasses
 
     model = gridworld_model(size, slip=slip)
     mask = torch.ones(model.n_states, model.n_actions, dtype=torch.bool)
     mask[torch.arange(model.n_states), (torch.arange(model.n_states) % 4) + 1] = False
     mask[0] = torch.tensor([True, False, True, False, False])
-    return dataclasses.replace(model, action_mask=mask)
+    return model.replace(action_mask=mask)
 
 
 @pytest.mark.parametrize("family_name", ["nonparametric", "linear"])
