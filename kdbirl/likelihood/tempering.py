@@ -257,7 +257,7 @@ def simulate_experts(model: TabularMDP, rewards: Tensor, n_pairs: int, *, horizo
 @torch.no_grad()
 def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, expert_pairs: int, horizon: int,
                         encoding: str = "coords_move", agent: Agent = "optimal", alpha: float = 1.0,
-                        prior: Prior = "uniform", prior_scale: float = 1.0, simulations: int = 500,
+                        prior: Prior = "uniform", prior_scale: float = 1.0, simulations: int = 200,
                         design_points: int = 4096, seed: int = 0, block: int = 1024,
                         marginals: bool = False, standardized: bool = True) -> Tempering:
     """Choose the power ``tau`` of a fitted CKDE likelihood by simulation on the prior.
