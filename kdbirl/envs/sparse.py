@@ -31,10 +31,7 @@ def transitions_csr(model: TabularMDP) -> Tensor:
     """``P`` as a CSR ``[S * A, S]`` float64 tensor (row ``s * A + a``), cached on the model."""
     cached = getattr(model, "_transitions_csr", None)
     if cached is None:
-        S, A = model.n_states, model.n_actions
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            cached = model.transition_matrix()  # from the successor lists: no dense [S, A, S]
+        cached = model.transition_matrix()  # from the successor lists: no dense [S, A, S]
         object.__setattr__(model, "_transitions_csr", cached)
     return cached
 

@@ -19,7 +19,6 @@ and the figures.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import time
@@ -273,12 +272,11 @@ def plan_sbc(cfg: ExperimentConfig, sims: int, methods: Iterable[str] | None = N
 
 def record_digest(cfg: ExperimentConfig, method_key: str) -> str:
     """What a simulation record of ``method_key`` depends on: the config with only
-    that method (and without ``show_progress``), hashed. Adding, removing or
+    that method (and ``show_progress`` at a fixed value), hashed as
+    :func:`kdbirl.harness.config_hash` hashes a config. Adding, removing or
     retuning another method keeps this method's records valid on a rerun."""
-    data = cfg.model_dump(mode="json")
-    data["methods"] = {method_key: data["methods"][method_key]}
-    data.pop("show_progress", None)
-    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+    only = cfg.model_copy(update={"methods": {method_key: cfg.methods[method_key]}, "show_progress": True})
+    return config_hash(only)
 
 
 def _load_record(path: Path, digest: str, num_draws: int) -> dict[str, Any] | None:
