@@ -120,7 +120,9 @@ def reward_kernel_share(family: RewardFamily, reward_bandwidth: float, metric: s
 
 
 def training_set_size(family: RewardFamily, model: TabularMDP, *, reward_bandwidth: float, state_bandwidth: float,
-                      metric: str, agent: Agent = "optimal") -> TrainingSetSize:
+                      metric: str, agent: Agent = "optimal",
+                      matches_per_state: float = MATCHES_PER_STATE,
+                      neighbour_rewards: float = NEIGHBOUR_REWARDS) -> TrainingSetSize:
     """The sizing rule for K and m that keeps the CKDE informed as the grid grows.
 
     The likelihood scores an expert pair ``(s, a)`` under a reward ``R`` by the
@@ -131,12 +133,17 @@ def training_set_size(family: RewardFamily, model: TabularMDP, *, reward_bandwid
     ``h'``) and ``c`` the states one state kernel spans
     (``max(1, (2 sqrt(h))^2)`` on unit-spaced 2-D coordinates):
 
-    - ``K = max(K_family, ceil(NEIGHBOUR_REWARDS / f))``: enough rewards that
-      about ten inform any one reward;
-    - ``m = max(m_family, ceil(MATCHES_PER_STATE * S * A_eff / (f * c)))``:
+    - ``K = max(K_family, ceil(N / f))``: enough rewards that about ``N``
+      inform any one reward; ``N = neighbour_rewards``, by default
+      :data:`NEIGHBOUR_REWARDS` (10);
+    - ``m = max(m_family, ceil(M * S * A_eff / (f * c)))``:
       enough pairs that each state (and, for Boltzmann agents, each of its
       ``A_eff = A`` actions; 1 for optimal agents, whose action a state and a
-      nearby reward fix) receives about two pairs from those rewards.
+      nearby reward fix) receives about ``M`` pairs from those rewards;
+      ``M = matches_per_state``, by default :data:`MATCHES_PER_STATE` (2).
+      A larger ``M`` (or ``N``) lowers the noise of the CKDE's estimate at
+      each expert pair; KD-BIRL's settings ``training_matches`` and
+      ``training_neighbours`` set them per config.
 
     ``K_family, m_family`` are the family's floors (:data:`FAMILY_DEFAULTS`,
     the paper's 100 and 1000 for feature families), so on the paper's 4 x 4 and
@@ -145,14 +152,17 @@ def training_set_size(family: RewardFamily, model: TabularMDP, *, reward_bandwid
     neighbours at any affordable K (``f`` is about 1e-6 on 8 x 8), so it keeps
     its floors. ``docs/scale.md`` has the measurements behind the constants.
     """
+    for name, value in (("training_matches", matches_per_state), ("training_neighbours", neighbour_rewards)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            raise ValueError(f"{name}: got {value!r}, expected a finite number > 0")
     K0, m0 = family_default(family, "training_rewards"), family_default(family, "training_pairs")
     cells = max(1.0, 4.0 * state_bandwidth)
     if family.name == "nonparametric":
         return TrainingSetSize(K0, m0, math.nan, cells)
     f = reward_kernel_share(family, reward_bandwidth, metric)
     actions = model.n_actions if agent == "boltzmann" else 1
-    K = max(K0, math.ceil(NEIGHBOUR_REWARDS / f))
-    m = max(m0, math.ceil(MATCHES_PER_STATE * model.n_states * actions / (f * cells)))
+    K = max(K0, math.ceil(neighbour_rewards / f))
+    m = max(m0, math.ceil(matches_per_state * model.n_states * actions / (f * cells)))
     return TrainingSetSize(K, m, f, cells)
 
 
@@ -219,6 +229,11 @@ class KDBIRLSettings(MethodSettings):
     svi_particles: pydantic.PositiveInt = 8
     grid_resolution: int = pydantic.Field(101, ge=2)
     memory_budget_mb: pydantic.PositiveInt = 512
+    training_matches: pydantic.PositiveFloat = MATCHES_PER_STATE
+    """The sizing rule's ``M`` (:func:`training_set_size`): training pairs from neighbouring
+    rewards that should land on each state; used only where ``K`` or ``m`` is ``auto``."""
+    training_neighbours: pydantic.PositiveFloat = NEIGHBOUR_REWARDS
+    """The sizing rule's ``N``: training rewards that should fall inside one reward kernel."""
     calibration: Literal["tempering", "none"] = "tempering"
     """``tempering`` (default): the likelihood is raised to a power ``tau``
     chosen by simulation on the prior so that credible regions have their
@@ -300,7 +315,8 @@ class KDBIRL:
                                                                                             "reward_bandwidth")
         h_s = s.state_bandwidth if isinstance(s.state_bandwidth, float) else 0.03
         return training_set_size(self.family, self.model, reward_bandwidth=h_r, state_bandwidth=h_s,
-                                 metric=s.reward_metric or self.family.reward_metric, agent=self.agent)
+                                 metric=s.reward_metric or self.family.reward_metric, agent=self.agent,
+                                 matches_per_state=s.training_matches, neighbour_rewards=s.training_neighbours)
 
     def _check_start(self) -> None:
         """Reject a sampler start where the reward distance is undefined (the box's centre
