@@ -3,13 +3,21 @@
 # states), w drawn from the prior box [-1, 1]^4 with each run's seed.
 # Inadmissible actions: restricted (planning and agents never take them).
 # Settings, each by a stated rule (none tuned on these seeds' nEVD):
-# - KD-BIRL: the family's cosine reward distance (the optimal policy depends only on w's
-#   direction), the published KD-BIRL code's sepsis bandwidths h = 0.4, h' = 0.5
-#   (METHODS.md section 4), the paper's untempered likelihood (calibration: none, as the
-#   main-job configs), and K, m by the project's sizing rule (auto: K = 100, m = 2107 here);
+# - KD-BIRL: chosen on HELD-OUT truths, seeds 100-109 (their `true: sample` draws), by
+#   the dev set's mean nEVD (docs/envs.md has the table). Round 1, bandwidth rules at the
+#   sizing rule's K, m: the published code's sepsis h = 0.4, h' = 0.5 gave 0.487, h = 0.4
+#   with the family's h' = 0.03 0.268, Silverman h (0.12) with h' = 0.03 0.176, Silverman
+#   both 0.174, the family's defaults h = h' = 0.03 (the paper's) 0.174 (BIRL: 0.162):
+#   the defaults kept (a tie, the simplest). Round 2, the sizing rule's targets
+#   M (`training_matches`, pairs per state from neighbouring rewards; default 2) and
+#   N (`training_neighbours`, rewards per reward kernel; default 10) over the grid
+#   M in {2, 6, 12} x N in {10, 30}; rule stated before the round: the lowest dev mean
+#   whose whole run stays under the time target, a tie within 0.01 going to the cheaper.
+#   M 2 / N 10: 0.174, M 6 / N 10: 0.061, M 2 / N 30: 0.142, M 6 / N 30: 0.039,
+#   M 12 / N 10: 0.041, M 12 / N 30: 0.049, so M = 12, N = 10 (K = 158, m = 135116).
+#   The paper's untempered likelihood (calibration: none, as the main-job configs);
 #   inference by tempered SMC (1000 particles), which samples the same posterior as NUTS
-#   (300 draws: nEVD 0.057 / 0.235 / 0.223 on seeds 0-2, SMC 0.060 / 0.246 / 0.233) in
-#   0.1-0.2 s instead of 6-60 s;
+#   in a fraction of the time;
 # - BIRL: lattice step 0.1 = 1/20 of the box side, 300 steps of which 100 warm-up;
 # - posterior EVD over 100 systematic posterior draws (its Monte Carlo standard error is
 #   at most a tenth of the EVD's posterior spread; each draw is one MDP solve).
@@ -31,7 +39,7 @@ demos:
   training_pairs: auto
   training_rewards: auto
 methods:
-  kdbirl: {inference: smc, state_bandwidth: 0.4, reward_bandwidth: 0.5, calibration: none}
+  kdbirl: {inference: smc, state_bandwidth: 0.03, reward_bandwidth: 0.03, calibration: none, training_matches: 12}
   birl: {num_samples: 200, warmup_steps: 100, step_size: 0.1}
   avril: {encoding: coords, steps: 2000}
 metrics: {posterior_evd_samples: 100}
