@@ -14,6 +14,7 @@ import hashlib
 import json
 import platform
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -29,9 +30,24 @@ from kdbirl.envs.registry import Environment, make_env
 from kdbirl.executors import Executor, SerialExecutor, Task, TaskOutcome, raise_failures
 from kdbirl.methods import Problem, get_method
 from kdbirl.posterior import Posterior
+from kdbirl.reuse import reusing
 from kdbirl.rewards import RewardFamily, make_reward_family
 
 RESULTS_FORMAT_VERSION = 1
+REUSED_TIMINGS = ("data_reused", "fit_reused")
+"""``runtime_s`` keys: seconds a method did not spend because it reused a result built
+before in the process (KD-BIRL's training set and calibration, :mod:`kdbirl.reuse`),
+as that result took to build. ``data + data_reused`` is what the phase costs alone."""
+
+
+def standalone_seconds(runtime: dict[str, float], phase: str) -> float:
+    """A method's ``runtime_s[phase]`` as it would be without reuse (``total``: with all of it).
+
+    Adds back what :data:`REUSED_TIMINGS` says the method reused (nothing for other methods).
+    """
+    if phase == "total":
+        return runtime["total"] + sum(runtime.get(k, 0.0) for k in REUSED_TIMINGS)
+    return runtime.get(phase, 0.0) + runtime.get(f"{phase}_reused", 0.0)
 
 
 def package_versions() -> dict[str, str]:
@@ -294,7 +310,8 @@ def _run_entry(cfg: ExperimentConfig, seed: int, show_progress: bool) -> dict[st
             "method": post.method,
             "metrics": m,
             "runtime_s": {"data": t.get("data", 0.0), "fit": t.get("fit", 0.0), "sample": t.get("sample", 0.0),
-                          "total": totals[key], "metrics": metrics_s},
+                          "total": totals[key], "metrics": metrics_s,
+                          **{k: t[k] for k in REUSED_TIMINGS if k in t}},
             "posterior_mean_reward": post.mean_reward.tolist(),
             "posterior_std_reward": post.std_reward.tolist(),
             "diagnostics": _scalars(post.diagnostics),
@@ -337,9 +354,18 @@ def _plan(cfg: ExperimentConfig) -> list[tuple[str, ExperimentConfig, Any, int]]
     return plan
 
 
-def run_task(cfg: ExperimentConfig, seed: int, sweep: dict[str, Any] | None, show_progress: bool) -> dict[str, Any]:
-    """One planned run as an executor task (module level, so workers can import it)."""
-    entry = run_one(cfg, seed, show_progress=show_progress)
+def run_task(cfg: ExperimentConfig, seed: int, sweep: dict[str, Any] | None, show_progress: bool,
+             reuse: bool = True) -> dict[str, Any]:
+    """One planned run as an executor task (module level, so workers can import it).
+
+    KD-BIRL's training sets and tempering powers are reused within the process
+    (:mod:`kdbirl.reuse`): a sweep value that leaves them unchanged, or a second
+    KD-BIRL variant of the run, takes the ones built before (same results; the
+    seconds saved are in ``runtime_s``'s ``data_reused`` and ``fit_reused``); ``reuse=False``
+    builds everything afresh.
+    """
+    with reusing() if reuse else nullcontext():
+        entry = run_one(cfg, seed, show_progress=show_progress)
     if sweep is not None:
         entry["sweep"] = sweep
     return entry
@@ -358,11 +384,13 @@ def _saved_run(path: Path, digest: str) -> dict[str, Any] | None:
 
 
 def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress: bool | None = None,
-                   executor: Executor | None = None) -> Path:
+                   executor: Executor | None = None, reuse: bool = True) -> Path:
     """Run every (sweep value, seed) of ``cfg`` and write ``out_dir/results.json``.
 
     Each run is one task of ``executor`` (default: serial, in this process).
     Finished runs are saved as they end; runs already saved are skipped.
+    ``reuse``: KD-BIRL's training sets and calibrations are reused across the runs
+    a process (or worker) does (:func:`run_task`); the results are the same either way.
 
     Returns:
         The path of ``results.json``.
@@ -389,7 +417,7 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
             continue
         sweep = None if value is None else {"key": cfg.sweep.key, "value": value}  # type: ignore[union-attr]
         # one bar over all runs: a run's own bars only when runs go one by one here
-        tasks.append(Task(rid, run_task, (c, seed, sweep, progress and isinstance(executor, SerialExecutor))))
+        tasks.append(Task(rid, run_task, (c, seed, sweep, progress and isinstance(executor, SerialExecutor), reuse)))
 
     def save(outcome: TaskOutcome) -> None:
         if outcome.ok:

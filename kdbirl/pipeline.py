@@ -49,6 +49,7 @@ from kdbirl.inference import grid_posterior, make_model, prior_distribution, run
 from kdbirl.likelihood import CKDELikelihood, cosine_distance, euclidean_distance, merge_training_pairs
 from kdbirl.methods import Method, MethodSettings, Problem
 from kdbirl.posterior import Posterior
+from kdbirl.reuse import memoised
 from kdbirl.rewards import RewardFamily
 from kdbirl.samplers import sample_chees, sample_smc
 from kdbirl.likelihood.tempering import Tempering, calibrate_tempering
@@ -289,6 +290,9 @@ class KDBIRL:
         self.likelihood: CKDELikelihood | None = None
         self.tempering: Tempering | None = None
         """The calibrated power of the likelihood (``None``: not calibrated, ``tau = 1``)."""
+        self.reused_s = {"data": 0.0, "fit": 0.0}
+        """Seconds that :mod:`kdbirl.reuse` saved in the last fit: building the training set
+        (``data``) and calibrating (``fit``), as they took when first done."""
         self._check_start()
 
     def _sizing_rule(self) -> TrainingSetSize:
@@ -325,24 +329,32 @@ class KDBIRL:
         With ``calibration: tempering`` and ``expert_pairs`` (``n``) given, also
         choose the likelihood's power for expert sets of that size
         (:meth:`calibrate`); :meth:`fit` does it for its expert's ``n``.
+        Inside :func:`kdbirl.reuse.reusing` a training set built before from the
+        same inputs (model or control task, family, ``K``, ``m``, horizon, agent,
+        ``alpha``, ``seed``) is reused instead of drawn again.
         """
         s = self.settings
         kernel = dict(encoding=s.encoding, state_bandwidth=s.state_bandwidth, reward_bandwidth=self.reward_bandwidth,
                       reward_metric=s.reward_metric or self.family.reward_metric,
                       memory_budget_bytes=s.memory_budget_mb * 2**20)
+        sizes = dict(horizon=self.horizon, agent=self.agent, alpha=self.alpha, seed=seed)
         if self.simulator is not None:
             self._check_continuous()
-            ts = self.simulator.training_set(self.family, self.training_rewards, self.training_pairs,
-                                             horizon=self.horizon, agent=self.agent, alpha=self.alpha, seed=seed,
-                                             show_progress=show_progress)
-            inputs = self.simulator.encode(ts.pairs.observations, ts.pairs.actions, s.encoding)
+            sim = self.simulator
+            key = ("control", sim, self.family, self.training_rewards, self.training_pairs, sizes)
+            built = memoised("training_set", key, lambda: sim.training_set(
+                self.family, self.training_rewards, self.training_pairs, **sizes, show_progress=show_progress))
+            ts = built.value
+            inputs = sim.encode(ts.pairs.observations, ts.pairs.actions, s.encoding)
             self.likelihood = CKDELikelihood.from_merged(
                 merge_training_pairs(inputs, ts.reward_params, ts.reward_index), **kernel)
         else:
-            ts = training_set(self.model, self.family, self.training_rewards, self.training_pairs,
-                              horizon=self.horizon, agent=self.agent, alpha=self.alpha, seed=seed,
-                              show_progress=show_progress)
-            self.likelihood = CKDELikelihood.from_training_set(ts, **kernel)
+            key = ("tabular", self.model, self.family, self.training_rewards, self.training_pairs, sizes)
+            built = memoised("training_set", key, lambda: training_set(
+                self.model, self.family, self.training_rewards, self.training_pairs, **sizes,
+                show_progress=show_progress))
+            self.likelihood = CKDELikelihood.from_training_set(built.value, **kernel)
+        self.reused_s = {"data": built.built_s if built.reused else 0.0, "fit": 0.0}
         self.tempering = None
         if expert_pairs is not None:
             self.calibrate(expert_pairs, seed=seed)
@@ -370,7 +382,10 @@ class KDBIRL:
         fitted likelihood (:func:`kdbirl.likelihood.tempering.calibrate_tempering`); the
         training set is reused. The result is cached in ``likelihood.tempering[n]``,
         which :meth:`CKDELikelihood.save` keeps, so a saved likelihood needs no
-        new simulation for an ``n`` it has seen. ``None`` with ``calibration: none``.
+        new simulation for an ``n`` it has seen. Inside :func:`kdbirl.reuse.reusing`
+        a power calibrated before for an equal likelihood (training data and
+        hyperparameters), model, family and these options is reused.
+        ``None`` with ``calibration: none``.
         """
         s = self.settings
         if s.calibration == "none":
@@ -378,11 +393,14 @@ class KDBIRL:
             return None
         if self.likelihood is None:
             raise ValueError("likelihood: not fitted yet, call fit_likelihood() first")
-        self.tempering = calibrate_tempering(
-            self.likelihood, self.model, self.family, expert_pairs=expert_pairs, horizon=self.horizon,
-            encoding=s.encoding, agent=self.agent, alpha=self.alpha, prior=s.prior, prior_scale=s.prior_scale,
-            simulations=s.calibration_sims, design_points=s.calibration_points, seed=seed,
-        )
+        options = dict(expert_pairs=expert_pairs, horizon=self.horizon, encoding=s.encoding, agent=self.agent,
+                       alpha=self.alpha, prior=s.prior, prior_scale=s.prior_scale, simulations=s.calibration_sims,
+                       design_points=s.calibration_points, seed=seed)
+        lik = self.likelihood
+        key = (lik.defining_state(), self.model, self.family, options)
+        built = memoised("tempering", key, lambda: calibrate_tempering(lik, self.model, self.family, **options))
+        self.tempering = built.value
+        self.reused_s["fit"] += built.built_s if built.reused else 0.0
         self.likelihood.tempering[expert_pairs] = self.tempering  # saved and loaded with the likelihood
         return self.tempering
 
@@ -404,6 +422,8 @@ class KDBIRL:
             self._check_continuous()
         if self.likelihood is None:
             self.fit_likelihood(seed=seed, show_progress=show_progress)
+        else:
+            self.reused_s = {"data": 0.0, "fit": 0.0}
         lik = self.likelihood
         t_data = time.perf_counter() - t0
         if s.calibration == "none":
@@ -425,7 +445,8 @@ class KDBIRL:
             diagnostics.update({f"tempering_{k}": v for k, v in self.tempering.to_dict().items() if k != "tau"})
         return Posterior(
             method=f"kdbirl-{s.inference}", param_samples=theta, **self._reward_samples(theta), weights=weights, num_chains=num_chains, diagnostics=diagnostics,
-            timings={"data": t_data, "fit": t_fit, "sample": t_sample}, extras=extras,
+            timings={"data": t_data, "fit": t_fit, "sample": t_sample,
+                     **{f"{k}_reused": v for k, v in self.reused_s.items()}}, extras=extras,
         )
 
     def log_likelihood(self) -> Callable[[torch.Tensor], torch.Tensor]:

@@ -264,6 +264,14 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         """``m``."""
         return int(self.pair_counts.sum())
 
+    def defining_state(self) -> tuple:
+        """What every value this module computes depends on, apart from the expert set:
+        the merged training data and the hyperparameters (a key for :mod:`kdbirl.reuse`)."""
+        data = tuple(getattr(self, name) for name in DATA_BUFFERS)
+        return data, (self._state_bandwidth, self._reward_bandwidth, self._state_metric, self._reward_metric,
+                      self._memory_budget_bytes, self._direct_max_elements, self.encoding,
+                      str(self.training_rewards.device))
+
     def extra_repr(self) -> str:
         return (
             f"m={self.num_training_pairs}, unique_inputs={self.train_unique_inputs.shape[0]}, "

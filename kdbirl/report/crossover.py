@@ -3,7 +3,11 @@
 Input: the ``results.json`` of a config that sweeps ``env.size``
 (``configs/scale-features.yaml``). For every method and state count ``S``
 the runs' wall time split (training data, fit, inference, metrics; the
-harness's ``runtime_s``) and accuracy (nEVD) are averaged over seeds;
+harness's ``runtime_s``) and accuracy (nEVD) are averaged over seeds. Each
+method is charged what it would cost alone: where a KD-BIRL variant reused
+another's training set or calibration (``kdbirl@paper`` after ``kdbirl``,
+:mod:`kdbirl.reuse`), their recorded build time is added back
+(:func:`kdbirl.harness.standalone_seconds`);
 :func:`crossover_statement` then says from which ``S`` on KD-BIRL's total
 wall time is below BIRL's at equal or better accuracy, and where it is not.
 
@@ -19,6 +23,7 @@ from typing import Any
 
 import matplotlib.pyplot as plt
 
+from kdbirl.harness import standalone_seconds
 from kdbirl.report.registry import ExperimentSection, ReportContext, register_section
 from kdbirl.report.results import Experiment
 from kdbirl.report.tables import md_table
@@ -64,9 +69,9 @@ def crossover_points(results: dict[str, Any]) -> list[CrossoverPoint]:
             groups.setdefault((key, size * size), []).append(rec)
     points = []
     for (key, S), recs in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0])):
-        seconds = {p: statistics.fmean(r["runtime_s"].get(p, 0.0) for r in recs) for p in PHASES}
-        seconds["total"] = statistics.fmean(r["runtime_s"]["total"] + r["runtime_s"].get("metrics", 0.0)
-                                            for r in recs)
+        seconds = {p: statistics.fmean(standalone_seconds(r["runtime_s"], p) for r in recs) for p in PHASES}
+        seconds["total"] = statistics.fmean(standalone_seconds(r["runtime_s"], "total")
+                                            + r["runtime_s"].get("metrics", 0.0) for r in recs)
         nevd = [r["metrics"]["nevd"] for r in recs]
         points.append(CrossoverPoint(key, S, len(recs), seconds, statistics.fmean(nevd),
                                      statistics.stdev(nevd) if len(nevd) > 1 else 0.0))

@@ -1,0 +1,261 @@
+"""A keyed, in-process memo of KD-BIRL's fixed costs: training sets and tempering powers.
+
+Why: KD-BIRL's training set (``K`` MDP solves and rollouts) and its tempering
+calibration (``J`` simulated experts) do not depend on the expert's data, so a sweep
+over, say, ``demos.expert_pairs`` or ``demos.expert_trajectories`` redrew the same set
+for every value of a seed (about 40 % of the MountainCar config's time), and two
+KD-BIRL variants of one run (``kdbirl`` and ``kdbirl@paper``) drew it twice.
+
+Never stale: a result is stored under a digest (:func:`digest`) of *every* input of
+the function that built it (the model or control task, the reward family, the sizes,
+the agent, the seed, ...), walked down to the bytes of its tensors. Two calls share
+a result only if those inputs are equal value for value, and then the function (a
+pure function of them, with its own seeded generator) would have returned the same
+result: reuse changes timings, nothing else. An input the walk cannot see through
+(an object without state it can read) makes the key ``None``: the value is built and
+not stored.
+
+Scope: one process. The memo is used only inside :func:`reusing` (the harness wraps
+each run in it), and its entries persist between such blocks, so the serial executor
+and each worker of the process and Ray executors reuse what they built before (a
+worker's runs of one seed share a set; two workers may each build it once). Sharing
+across processes would need the sets on disk; runs are the executors' unit of work,
+so a seed's sweep values are not bundled into one task (that would cap the
+parallelism at the number of seeds). The memo holds at most ``capacity`` results,
+least recently used first out; a training set at ``l = 64`` is a few MB.
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+import hashlib
+import threading
+import time
+import types
+from collections import OrderedDict
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import pydantic
+import torch
+
+DEFAULT_CAPACITY = 16
+"""Results the shared memo keeps (a sweep's seeds times what each run builds, with room)."""
+
+
+class NotDigestible(TypeError):
+    """An input whose value :func:`digest` cannot read (its result is not memoised)."""
+
+
+def digest(*parts: Any) -> str:
+    """A SHA-256 hex digest of ``parts`` by value.
+
+    Walks numbers, strings, ``None``, enums, dtypes, tuples and lists, dicts (by
+    sorted key), tensors and NumPy arrays (dtype, shape and bytes), dataclasses,
+    pydantic models (their dump), functions (module, name, code, defaults and
+    closure), bound methods and ``functools.partial`` (their parts), and other
+    objects by class and instance ``__dict__`` (leaving out ``functools.cached_property``
+    values, which are derived from the rest). Objects are walked once each (shared
+    references and cycles are written as back references).
+
+    Raises:
+        NotDigestible: a part (or something inside it) has no readable value.
+    """
+    h = hashlib.sha256()
+    _Walker(h).walk(parts)
+    return h.hexdigest()
+
+
+def try_digest(*parts: Any) -> str | None:
+    """:func:`digest`, or ``None`` when a part is not digestible."""
+    try:
+        return digest(*parts)
+    except NotDigestible:
+        return None
+
+
+class _Walker:
+    def __init__(self, h: Any) -> None:
+        self.h = h
+        self.seen: dict[int, int] = {}
+        self.keep: list[Any] = []  # holds walked objects so their ids stay unique during the walk
+
+    def put(self, tag: str, data: bytes = b"") -> None:
+        self.h.update(tag.encode() + len(data).to_bytes(8, "little") + data)
+
+    def walk(self, obj: Any) -> None:
+        if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)):
+            self.put(type(obj).__name__, repr(obj).encode())
+        elif isinstance(obj, (torch.dtype, torch.device, enum.Enum)):
+            self.put(type(obj).__qualname__, repr(obj).encode())
+        elif isinstance(obj, torch.Tensor):
+            t = obj.detach().cpu().contiguous()
+            self.put("tensor", f"{t.dtype}{tuple(t.shape)}".encode())
+            self.put("data", t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        elif isinstance(obj, np.ndarray):
+            a = np.ascontiguousarray(obj)
+            if a.dtype.hasobject:
+                raise NotDigestible(f"a NumPy array of Python objects ({a.dtype})")
+            self.put("ndarray", f"{a.dtype.str}{a.shape}".encode() + a.tobytes())
+        elif isinstance(obj, (tuple, list)):
+            self.put(type(obj).__name__, str(len(obj)).encode())
+            for item in obj:
+                self.walk(item)
+        elif isinstance(obj, dict):
+            self.put("dict", str(len(obj)).encode())
+            for key in sorted(obj, key=repr):
+                self.walk(key)
+                self.walk(obj[key])
+        elif self._back_reference(obj):
+            return
+        elif isinstance(obj, pydantic.BaseModel):
+            self.put("pydantic", type(obj).__qualname__.encode())
+            self.walk(obj.model_dump())
+        elif dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+            self.put("dataclass", _qualname(type(obj)))
+            self.walk({f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)})
+        elif isinstance(obj, types.MethodType):
+            self.put("method")
+            self.walk(obj.__self__)
+            self.walk(obj.__func__)
+        elif isinstance(obj, functools.partial):
+            self.put("partial")
+            self.walk((obj.func, obj.args, obj.keywords))
+        elif isinstance(obj, types.FunctionType):
+            code = obj.__code__
+            self.put("function", _qualname(obj) + code.co_code)
+            self.walk((code.co_consts, code.co_names, obj.__defaults__, obj.__kwdefaults__,
+                       [_cell(c) for c in obj.__closure__ or ()]))
+        elif isinstance(obj, (type, types.BuiltinFunctionType, types.ModuleType)):
+            self.put("named", _qualname(obj))
+        elif isinstance(obj, types.CodeType):
+            self.put("code", obj.co_code)
+            self.walk((obj.co_consts, obj.co_names))
+        elif hasattr(obj, "__dict__"):
+            cls = type(obj)
+            self.put("object", _qualname(cls))
+            self.walk({k: v for k, v in vars(obj).items()
+                       if not isinstance(getattr(cls, k, None), functools.cached_property)})
+        else:
+            raise NotDigestible(f"{type(obj).__qualname__} has no readable value")
+
+    def _back_reference(self, obj: Any) -> bool:
+        """Write a reference to an object walked before (and say so), or register it."""
+        index = self.seen.get(id(obj))
+        if index is not None:
+            self.put("ref", str(index).encode())
+            return True
+        self.seen[id(obj)] = len(self.seen)
+        self.keep.append(obj)
+        return False
+
+
+def _cell(cell: Any) -> Any:
+    try:
+        return cell.cell_contents
+    except ValueError:  # an empty cell (a closure variable not yet assigned)
+        return "<empty cell>"
+
+
+def _qualname(obj: Any) -> bytes:
+    return f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', repr(obj))}".encode()
+
+
+@dataclass(frozen=True)
+class Memoised:
+    """What :meth:`FixedCostMemo.get_or_build` returns."""
+
+    value: Any
+    built_s: float
+    """Seconds the value took to build (now, or when it was stored)."""
+    reused: bool
+    """Whether it came from the memo."""
+
+
+class FixedCostMemo:
+    """A least-recently-used store of built results by key (thread-safe).
+
+    Args:
+        capacity: results kept (``>= 1``).
+    """
+
+    def __init__(self, capacity: int = DEFAULT_CAPACITY) -> None:
+        if not isinstance(capacity, int) or isinstance(capacity, bool) or capacity < 1:
+            raise ValueError(f"capacity: got {capacity!r}, expected an integer >= 1")
+        self.capacity = capacity
+        self._entries: OrderedDict[tuple[str, str], tuple[Any, float]] = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = 0
+        self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries.clear()
+            self.hits = self.misses = 0
+
+    def get_or_build(self, kind: str, key: str | None, build: Callable[[], Any]) -> Memoised:
+        """The value stored under ``(kind, key)``, or ``build()`` (stored unless ``key`` is ``None``)."""
+        if key is not None:
+            with self._lock:
+                entry = self._entries.get((kind, key))
+                if entry is not None:
+                    self._entries.move_to_end((kind, key))
+                    self.hits += 1
+                    return Memoised(entry[0], entry[1], True)
+        t0 = time.perf_counter()
+        value = build()
+        seconds = time.perf_counter() - t0
+        if key is not None:
+            with self._lock:
+                self.misses += 1
+                self._entries[(kind, key)] = (value, seconds)
+                while len(self._entries) > self.capacity:
+                    self._entries.popitem(last=False)
+        return Memoised(value, seconds, False)
+
+
+SHARED = FixedCostMemo()
+"""The process's memo, used inside :func:`reusing`."""
+_active = threading.local()
+
+
+def active_memo() -> FixedCostMemo | None:
+    """The memo of the innermost :func:`reusing` block of this thread, or ``None``."""
+    return getattr(_active, "memo", None)
+
+
+@contextmanager
+def reusing(memo: FixedCostMemo | None = None) -> Iterator[FixedCostMemo]:
+    """Reuse KD-BIRL's training sets and tempering powers inside this block.
+
+    Args:
+        memo: where results are kept; default the process's :data:`SHARED` memo
+            (whose entries outlive the block, so later blocks reuse them).
+    """
+    previous = active_memo()
+    _active.memo = SHARED if memo is None else memo
+    try:
+        yield _active.memo
+    finally:
+        _active.memo = previous
+
+
+def memoised(kind: str, key_parts: tuple[Any, ...], build: Callable[[], Any]) -> Memoised:
+    """``build()`` through the active memo (keyed by :func:`digest` of ``key_parts``), or
+    directly outside :func:`reusing`. The key also holds torch's default dtype."""
+    memo = active_memo()
+    if memo is None:
+        t0 = time.perf_counter()
+        value = build()
+        return Memoised(value, time.perf_counter() - t0, False)
+    return memo.get_or_build(kind, try_digest(torch.get_default_dtype(), *key_parts), build)
+
+
+__all__ = ["DEFAULT_CAPACITY", "FixedCostMemo", "Memoised", "NotDigestible", "SHARED", "active_memo", "digest",
+           "memoised", "reusing", "try_digest"]
