@@ -38,6 +38,9 @@ DEFAULT_MEMORY_BUDGET_BYTES = 256 * 2**20
 """Bound on one call's temporaries (256 MiB)."""
 _EXPERT_BUFFERS = ("expert_inputs", "expert_inverse", "expert_weights", "expert_log_kernel")
 _CHUNK_CAP_BYTES = 64 * 2**20  # bigger chunks gain nothing and each allocation costs fresh pages
+_KERNEL_CHUNK_CAP_BYTES = 8 * 2**20
+"""The state kernel's chunks: its half-dozen passes over each chunk run from cache (measured 1.3-1.5x
+over 64 MiB chunks at l = 64)."""
 
 
 class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
@@ -322,7 +325,16 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
 
     def _state_log_kernel(self, expert_unique: Tensor) -> Tensor:
         """``[n_u + 1, K]`` float64: rows ``G_ik = logsumexp_{u in k}(-d_s(x_i, x_u)^2 / (2h) + log c_uk)``,
-        then the row ``log n_k``."""
+        then the row ``log n_k``.
+
+        Computed for chunks of expert rows as ``[U, r]`` kernel columns gathered into
+        slot-major ``[L, K_b, r]`` blocks (:func:`~kdbirl.likelihood.kernels._reward_blocks`)
+        and reduced over the slots, in chunks of at most :data:`_KERNEL_CHUNK_CAP_BYTES`
+        that stay in cache. This is most of a tempering calibration's time at large ``S``
+        (its ``J n`` simulated pairs against every training pair); the layout, the chunk size
+        and :func:`~kdbirl.likelihood.kernels._exp_` made it about 2x faster than row-major
+        64 MiB chunks, equal to rounding (``docs/calibration.md``).
+        """
         train = self.train_unique_inputs.double()
         center = train.mean(0) if self._state_metric == "euclidean" else None
         xs = _prepare(self._state_metric, expert_unique.double(), center)
@@ -330,28 +342,29 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         counts = self.pair_counts.double()
         pad_input, pad_log_count, block_reward = _reward_blocks(
             self.pair_input_index, self.pair_reward_index, counts.log())
-        flat_input = pad_input.reshape(-1)
-        flat_log_count = None if bool((pad_log_count == 0).all()) else pad_log_count.reshape(-1)
+        n_blocks, slots = pad_input.shape
+        slot_major = pad_input.T.reshape(-1)  # slot 0 of every block, then slot 1, ...
+        log_count = None if bool((pad_log_count == 0).all()) else pad_log_count.T.reshape(slots, n_blocks, 1)
         n_u, U, K = xs.shape[0], train.shape[0], self.num_training_rewards
         out = torch.empty(n_u + 1, K, dtype=torch.float64, device=xs.device)
-        rows = max(1, min(n_u, self._chunk_elements(8) // (U + 2 * flat_input.shape[0])))
+        rows = max(1, min(n_u, self._chunk_elements(8, _KERNEL_CHUNK_CAP_BYTES) // (U + 2 * slot_major.shape[0])))
         coef = -0.5 / self._state_bandwidth
         for r0 in range(0, n_u, rows):
-            log_state, row_term = _log_state_kernel(self._state_metric, xs[r0:r0 + rows], train, coef)
-            blocks = log_state[:, flat_input]
-            if flat_log_count is not None:
-                blocks.add_(flat_log_count)
-            G = _logsumexp_(blocks.view(-1, *pad_input.shape))
+            log_state, row_term = _log_state_kernel(self._state_metric, xs[r0:r0 + rows], train, coef)  # [U, r]
+            blocks = log_state.index_select(0, slot_major).view(slots, n_blocks, -1)
+            if log_count is not None:
+                blocks.add_(log_count)
+            G = _logsumexp_(blocks, dim=0).T  # [r, K_b]
             if block_reward is not None:
                 G = _segment_logsumexp(G, block_reward, K)
-            out[r0:r0 + G.shape[0]] = G if row_term is None else G.add_(row_term)
+            out[r0:r0 + G.shape[0]] = G if row_term is None else G.add_(row_term[:, None])
         out[n_u] = torch.zeros(K, dtype=torch.float64, device=xs.device).index_add_(
             0, self.pair_reward_index, counts).log_()
         return out
 
-    def _chunk_elements(self, itemsize: int) -> int:
-        """Elements of temporaries one chunk may use: the budget, capped at ``_CHUNK_CAP_BYTES``."""
-        return max(1, min(self._memory_budget_bytes, _CHUNK_CAP_BYTES) // itemsize)
+    def _chunk_elements(self, itemsize: int, cap: int = 0) -> int:
+        """Elements of temporaries one chunk may use: the budget, capped at ``cap`` (default ``_CHUNK_CAP_BYTES``)."""
+        return max(1, min(self._memory_budget_bytes, cap or _CHUNK_CAP_BYTES) // itemsize)
 
     def _use_expert(self, expert_inputs: Tensor | None) -> None:
         if expert_inputs is None:

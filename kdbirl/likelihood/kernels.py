@@ -57,32 +57,76 @@ def _scaled_kernel(log_kernel: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tens
     return row_max[:, 0].to(dtype), scaled.T.contiguous()
 
 
-def _logsumexp_(values: Tensor) -> Tensor:
-    """In-place logsumexp over the last dimension (``values`` is overwritten); rows need one finite entry."""
-    top = values.amax(-1, keepdim=True)
-    return values.sub_(top).exp_().sum(-1).log_().add_(top[..., 0])
+def _exp_(values: Tensor) -> Tensor:
+    """In-place ``exp``, equal bit for bit to ``torch.exp``, fast where many results underflow.
+
+    Why: torch's vectorised CPU ``exp`` leaves its fast path for every argument whose
+    result is below (or at the edge of) the normal range: measured 20-40 ns an element
+    for arguments of -708 and below (``-inf`` included) against 1.6 ns above -700
+    (float64, one thread). Most entries of the state kernel's logsumexps are such
+    arguments (training pairs far from the expert pair). Here arguments below
+    ``log(smallest subnormal) - 1`` are set to exactly the 0 ``exp`` gives them; the
+    rare ones between that and ``log(tiny) + 8`` (subnormal or barely normal results)
+    go through ``torch.exp`` itself, which gives each element the same result whatever
+    its neighbours (``tests/test_likelihood.py`` pins the equality).
+    """
+    info = torch.finfo(values.dtype)
+    fast_min = math.log(info.tiny) + 8.0
+    low = values < fast_min
+    if not bool(low.any()):
+        return values.exp_()
+    band = low & (values > math.log(info.tiny * info.eps) - 1.0)
+    band_values = values[band]
+    values.clamp_min_(fast_min).exp_().masked_fill_(low, 0.0)
+    if band_values.numel():
+        values[band] = band_values.exp_()
+    return values
+
+
+def _logsumexp_(values: Tensor, dim: int = -1) -> Tensor:
+    """In-place logsumexp over ``dim`` (``values`` is overwritten); each reduced slice needs one finite entry."""
+    top = values.amax(dim, keepdim=True)
+    return _exp_(values.sub_(top)).sum(dim).log_().add_(top.squeeze(dim))
 
 
 def _log_state_kernel(metric: MetricLike, x: Tensor, train: Tensor, coef: float) -> tuple[Tensor, Tensor | None]:
-    """``coef * d_s(x, u)^2`` ``[r, U]`` for prepared points, less a per-row term returned apart (``[r, 1]`` or None).
+    """``coef * d_s(u, x)^2`` ``[U, r]`` for prepared points, less a term per ``x`` returned apart (``[r]`` or None).
 
-    For the Euclidean metric the row term ``coef |x|^2`` is left out of the
-    ``[r, U]`` matrix (one ``addmm`` pass) and added after the reduction over
-    ``u``, which it does not depend on.
+    For the Euclidean metric the term ``coef |x|^2`` is left out of the
+    ``[U, r]`` matrix (one ``addmm`` pass) and added after the reduction over
+    ``u``, which it does not depend on. Training inputs run down the rows so that
+    gathering them by reward copies whole rows.
     """
     if metric == "euclidean":
-        log_state = torch.addmm((coef * train.square().sum(1))[None], x, train.T, alpha=-2.0 * coef)
-        return log_state, coef * x.square().sum(1, keepdim=True)
-    return _prepared_squared_distance(metric, x, train).mul_(coef), None
+        log_state = torch.addmm((coef * train.square().sum(1))[:, None], train, x.T, alpha=-2.0 * coef)
+        return log_state, coef * x.square().sum(1)
+    return _prepared_squared_distance(metric, x, train).mul_(coef).T.contiguous(), None
+
+
+BLOCK_COST = 8
+"""Slots one more block costs in :func:`_block_slots`'s choice (its share of the per-reward combination)."""
+
+
+def _block_slots(per_reward: Tensor) -> int:
+    """Slots per block for ``per_reward [K]`` combinations per reward: of ``ceil(P / K)`` and the
+    powers of two from 8 below it, the one with the fewest padded slots plus :data:`BLOCK_COST` per block."""
+    P, K = int(per_reward.sum()), per_reward.shape[0]
+    even = -(-P // K)
+    candidates = sorted({even} | {2**k for k in range(3, even.bit_length())})
+
+    def cost(slots: int) -> int:
+        return int((-(-per_reward // slots)).sum()) * (slots + BLOCK_COST)
+
+    return min(candidates, key=cost)
 
 
 def _reward_blocks(
-    pair_input_index: Tensor, pair_reward_index: Tensor, log_counts: Tensor
+    pair_input_index: Tensor, pair_reward_index: Tensor, log_counts: Tensor, slots: int | None = None
 ) -> tuple[Tensor, Tensor, Tensor | None]:
     """Group the ``P`` (input, reward) combinations by reward into padded blocks.
 
-    Blocks have ``L = ceil(P / K)`` slots; a reward with more combinations
-    spans several blocks, so there are at most ``2 K`` blocks and ``4 P`` slots.
+    Blocks have ``L = slots`` slots (default :func:`_block_slots`); a reward with more
+    combinations spans several blocks (combined afterwards by :func:`_segment_logsumexp`).
 
     Returns:
         ``pad_input [K_b, L]`` (input of each slot), ``pad_log_count [K_b, L]``
@@ -90,10 +134,10 @@ def _reward_blocks(
         ``None`` when block ``k`` is reward ``k``.
     """
     P, K = pair_reward_index.shape[0], int(pair_reward_index.max()) + 1
-    slots = -(-P // K)
     order = torch.argsort(pair_reward_index, stable=True)
     reward = pair_reward_index[order]
     per_reward = torch.bincount(reward, minlength=K)
+    slots = _block_slots(per_reward) if slots is None else slots
     blocks_per_reward = -(-per_reward // slots)
     first_pair = torch.cumsum(per_reward, 0) - per_reward
     first_block = torch.cumsum(blocks_per_reward, 0) - blocks_per_reward
@@ -118,5 +162,5 @@ def _segment_logsumexp(values: Tensor, segment: Tensor, n_segments: int) -> Tens
     seg_max = values.new_full((values.shape[0], n_segments), -math.inf)
     seg_max.scatter_reduce_(1, index, values, "amax")
     total = values.new_zeros(values.shape[0], n_segments)
-    total.scatter_add_(1, index, torch.exp(values - seg_max.gather(1, index)))
+    total.scatter_add_(1, index, _exp_(values - seg_max.gather(1, index)))
     return total.log_() + seg_max
