@@ -197,27 +197,24 @@ def choose_tau(design_loglik: Tensor, truth_loglik: Tensor, *, design_logprior: 
 class _FlatPriorLevels:
     """:func:`credible_levels` under a flat prior, for many ``tau``: ``levels(tau) -> (u [J], ess [J])``.
 
-    With a flat prior the density order is the likelihood's whatever ``tau``, so each row of
-    design log-likelihoods is sorted (descending) once, with the number of design points above
-    and level with each truth; each ``tau`` then costs one pass for the weights and one
-    cumulative sum, read at those two counts. Calibration was 95 % of KD-BIRL's time in the
-    size sweep, and these searches most of it (``docs/bench_inference.md``).
+    With a flat prior the density order is the likelihood's whatever ``tau``, so which design
+    points lie above and level with each truth is fixed: their masks are built once (``[J, P]``),
+    and each ``tau`` then costs one pass for the weights and three sums. (The weights are those of
+    :func:`_weights`; a cumulative sum over rows sorted once, read at the two counts, was
+    about 2x slower.) Calibration was 95 % of KD-BIRL's time in the size sweep, and these
+    searches most of it (``docs/bench_inference.md``).
     """
 
     def __init__(self, design_loglik: Tensor, truth_loglik: Tensor) -> None:
-        ordered = design_loglik.sort(1, descending=True).values
-        self.centered = ordered - ordered[:, :1]  # [J, P], as _weights centres
+        self.centered = design_loglik - design_loglik.max(1, keepdim=True).values  # [J, P], as _weights
         truth = truth_loglik[:, None]
-        above = (design_loglik > truth).sum(1)
-        level = above + (design_loglik == truth).sum(1)
-        self.above, self.level = above, level  # [J] counts
+        self.above = (design_loglik > truth).to(design_loglik.dtype)  # [J, P] masks
+        self.equal = (design_loglik == truth).to(design_loglik.dtype)
 
     def __call__(self, tau: float, with_ess: bool = False) -> tuple[Tensor, Tensor | None]:
-        w = (tau * self.centered).clamp_(min=-600.0).exp_()  # as _weights, in sorted order
-        cum = torch.nn.functional.pad(w.cumsum(1), (1, 0))  # cum[:, k] = sum of the k largest weights
-        above = cum.gather(1, self.above[:, None])[:, 0]
-        equal = cum.gather(1, self.level[:, None])[:, 0] - above
-        total = cum[:, -1]
+        w = (tau * self.centered).clamp_(min=-600.0).exp_()  # as _weights
+        total = w.sum(1)
+        above, equal = (w * self.above).sum(1), (w * self.equal).sum(1)
         ess = total.pow(2) / w.pow(2).sum(1) if with_ess else None
         return (above + 0.5 * equal) / total, ess
 
