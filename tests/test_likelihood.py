@@ -763,3 +763,67 @@ def test_direct_potential_uses_the_fast_path_and_matches_pyros_gradient(monkeypa
         assert float(energy) == pytest.approx(float(ref_energy), rel=1e-12, abs=1e-12)
         torch.testing.assert_close(grads["theta"], ref_grads["theta"], rtol=1e-12, atol=1e-12)
         general.clear()
+
+
+# ----------------------------------------------------------------------------- the state kernel's numerics
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fast_exp_equals_torch_exp_bit_for_bit(dtype) -> None:
+    from kdbirl.likelihood.kernels import _exp_
+
+    g = torch.Generator().manual_seed(0)
+    info = torch.finfo(dtype)
+    edge = math.log(info.tiny)  # around it torch's exp leaves its fast path
+    x = torch.cat([
+        -2000 * torch.rand(4000, generator=g, dtype=torch.float64),
+        edge + 60 * torch.rand(2000, generator=g, dtype=torch.float64) - 50,  # subnormal and barely normal results
+        torch.tensor([0.0, -0.0, 1.5, math.inf, -math.inf, math.nan, edge, edge + 8, edge - 40]),
+    ]).to(dtype)
+    assert torch.equal(_exp_(x.clone()).nan_to_num(nan=7.0), x.exp().nan_to_num(nan=7.0))
+    normal = x[:100].clamp_min(-5.0)
+    assert torch.equal(_exp_(normal.clone()), normal.exp())  # nothing below the edge: torch's own path
+
+
+def _direct_state_kernel(lik: CKDELikelihood, x: torch.Tensor) -> torch.Tensor:
+    """``[n_u, K]`` G from its definition: a logsumexp over each reward's (input, count) combinations."""
+    train = lik.train_unique_inputs
+    log_terms = -torch.cdist(x, train).pow(2)[:, lik.pair_input_index] / (2 * lik.state_bandwidth)
+    log_terms = log_terms + lik.pair_counts.double().log()
+    return torch.stack([torch.logsumexp(log_terms[:, lik.pair_reward_index == k], dim=1)
+                        for k in range(lik.num_training_rewards)], dim=1)
+
+
+@pytest.mark.parametrize("slots", [None, 1, 3, 64])
+def test_state_kernel_equals_its_definition_for_any_block_size(slots, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Rewards with 1 to 40 combinations, blocks of every size (one reward over many blocks, many padding slots)."""
+    import functools
+
+    from kdbirl.likelihood import ckde, kernels
+
+    g = torch.Generator().manual_seed(3)
+    sizes = [1, 40, 7, 2, 25, 13]
+    index = torch.repeat_interleave(torch.arange(len(sizes)), torch.tensor(sizes))
+    train = torch.randint(0, 6, (index.shape[0], 2), generator=g).double()
+    train = torch.cat([train, MOVES[torch.randint(0, 5, (index.shape[0],), generator=g)]], 1)
+    params = torch.randn(len(sizes), 2, generator=g, dtype=torch.float64)
+    lik = CKDELikelihood.from_merged(merge_training_pairs(torch.cat([train, train[:9]]), params,
+                                                          torch.cat([index, index[:9]])), state_bandwidth=0.3)
+    if slots is not None:
+        monkeypatch.setattr(ckde, "_reward_blocks", functools.partial(kernels._reward_blocks, slots=slots))
+    x = torch.cat([train[::3] + 0.1, torch.tensor([[40.0, -30.0, 0.0, 1.0]], dtype=torch.float64)])  # and a far pair
+    G = lik._state_log_kernel(x)
+    torch.testing.assert_close(G[:-1], _direct_state_kernel(lik, x), rtol=1e-12, atol=1e-9)
+    n_k = torch.bincount(lik.pair_reward_index, weights=lik.pair_counts.double())
+    assert sorted(n_k.tolist()) == sorted(torch.bincount(torch.cat([index, index[:9]])).double().tolist())
+    torch.testing.assert_close(G[-1], n_k.log(), rtol=1e-15, atol=0.0)
+
+
+def test_block_slots_minimise_padding_plus_a_cost_per_block() -> None:
+    from kdbirl.likelihood.kernels import BLOCK_COST, _block_slots
+
+    per_reward = torch.tensor([100, 3, 3, 3, 3, 3, 3, 3])  # ceil(P / K) = 16
+    best = _block_slots(per_reward)
+    cost = {L: int((-(-per_reward // L)).sum()) * (L + BLOCK_COST) for L in (8, 16)}
+    assert best == min(cost, key=cost.get) == 8
+    assert _block_slots(torch.tensor([5, 5, 5])) == 5  # one block per reward, no padding

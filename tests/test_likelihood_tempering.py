@@ -138,3 +138,42 @@ def test_tempering_is_saved_and_loaded_with_the_likelihood_and_reused(fig1_exper
 def test_malformed_tempering_record_in_a_file_is_a_value_error():
     with pytest.raises(ValueError, match="tempering"):
         Tempering.from_dict({"tau": 0.1})
+
+
+def test_the_flat_prior_search_gives_credible_levels_bit_for_bit():
+    from kdbirl.likelihood.tempering import _FlatPriorLevels
+
+    design_ll, truth_ll = gaussian_location(3.0, seed=5)
+    truth_ll[:5] = design_ll[:5, 0]  # truths level with a design point: half its mass counts
+    levels = _FlatPriorLevels(design_ll, truth_ll)
+    for tau in (0.01, 0.3, 1.0, 4.0):
+        u, ess = levels(tau, with_ess=True)
+        u_ref, ess_ref = credible_levels(tau, design_ll, truth_ll)
+        assert torch.equal(u, u_ref)
+        torch.testing.assert_close(ess, ess_ref, rtol=1e-12, atol=0.0)
+
+
+def test_tau_is_the_same_with_the_state_kernel_from_its_definition(fig1_expert):
+    """The state kernel's layout and chunking are a speedup: the calibrated power is unchanged."""
+    from kdbirl.likelihood.tempering import calibrate_tempering
+
+    model, family, expert = fig1_expert
+    kd = KDBIRL(model, family, horizon=8, inference="grid")
+    kd.fit_likelihood(seed=4, show_progress=False)
+    lik = kd.likelihood
+    options = dict(expert_pairs=30, horizon=8, simulations=60, design_points=1024, seed=4)
+    library = calibrate_tempering(lik, model, family, **options)
+    train, coef = lik.train_unique_inputs, -0.5 / lik.state_bandwidth
+
+    def direct(x):  # G from its definition, and the log n_k row
+        log_terms = coef * torch.cdist(x, train).pow(2)[:, lik.pair_input_index] + lik.pair_counts.double().log()
+        G = torch.stack([torch.logsumexp(log_terms[:, lik.pair_reward_index == k], dim=1)
+                         for k in range(lik.num_training_rewards)], dim=1)
+        n_k = torch.bincount(lik.pair_reward_index, weights=lik.pair_counts.double())
+        return torch.cat([G, n_k.log()[None]])
+
+    lik._state_log_kernel = direct  # this instance only
+    reference = calibrate_tempering(lik, model, family, **options)
+    assert reference.tau == library.tau
+    assert reference.coverage_90 == library.coverage_90
+    assert reference.min_design_ess == pytest.approx(library.min_design_ess, rel=1e-9)

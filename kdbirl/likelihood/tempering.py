@@ -214,9 +214,9 @@ class _FlatPriorLevels:
     def __call__(self, tau: float, with_ess: bool = False) -> tuple[Tensor, Tensor | None]:
         w = (tau * self.centered).clamp_(min=-600.0).exp_()  # as _weights
         total = w.sum(1)
-        above, equal = (w * self.above).sum(1), (w * self.equal).sum(1)
+        above, equal = (w * self.above).sum(1) / total, (w * self.equal).sum(1) / total
         ess = total.pow(2) / w.pow(2).sum(1) if with_ess else None
-        return (above + 0.5 * equal) / total, ess
+        return above + 0.5 * equal, ess
 
 
 def prior_design(family: RewardFamily, n: int, *, prior: Prior = "uniform", prior_scale: float = 1.0,
