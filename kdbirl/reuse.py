@@ -21,8 +21,9 @@ and each worker of the process and Ray executors reuse what they built before (a
 worker's runs of one seed share a set; two workers may each build it once). Sharing
 across processes would need the sets on disk; runs are the executors' unit of work,
 so a seed's sweep values are not bundled into one task (that would cap the
-parallelism at the number of seeds). The memo holds at most ``capacity`` results,
-least recently used first out; a training set at ``l = 64`` is a few MB.
+parallelism at the number of seeds). The memo holds at most ``capacity`` results and
+``max_bytes`` of their tensors, least recently used first out; a training set is a few MB at
+``l = 64`` and about 40 MB at ``l = 128``.
 """
 from __future__ import annotations
 
@@ -44,6 +45,8 @@ import torch
 
 DEFAULT_CAPACITY = 16
 """Results the shared memo keeps (a sweep's seeds times what each run builds, with room)."""
+DEFAULT_MAX_BYTES = 512 * 2**20
+"""Tensor bytes the shared memo keeps (a training set is about 40 MB at ``l = 128``)."""
 
 
 class NotDigestible(TypeError):
@@ -153,6 +156,19 @@ class _Walker:
         return False
 
 
+def tensor_bytes(value: Any) -> int:
+    """Bytes of the tensors in ``value`` (through dataclass fields, tuples, lists and dicts)."""
+    if isinstance(value, torch.Tensor):
+        return value.numel() * value.element_size()
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        value = [getattr(value, f.name) for f in dataclasses.fields(value)]
+    elif isinstance(value, dict):
+        value = list(value.values())
+    if isinstance(value, (tuple, list)):
+        return sum(tensor_bytes(v) for v in value)
+    return 0
+
+
 def _cell(cell: Any) -> Any:
     try:
         return cell.cell_contents
@@ -180,13 +196,17 @@ class FixedCostMemo:
 
     Args:
         capacity: results kept (``>= 1``).
+        max_bytes: tensor bytes kept (:func:`tensor_bytes`); the least recently used
+            results go first, and one larger than this is not kept at all.
     """
 
-    def __init__(self, capacity: int = DEFAULT_CAPACITY) -> None:
-        if not isinstance(capacity, int) or isinstance(capacity, bool) or capacity < 1:
-            raise ValueError(f"capacity: got {capacity!r}, expected an integer >= 1")
-        self.capacity = capacity
-        self._entries: OrderedDict[tuple[str, str], tuple[Any, float]] = OrderedDict()
+    def __init__(self, capacity: int = DEFAULT_CAPACITY, max_bytes: int = DEFAULT_MAX_BYTES) -> None:
+        for name, value in (("capacity", capacity), ("max_bytes", max_bytes)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name}: got {value!r}, expected an integer >= 1")
+        self.capacity, self.max_bytes = capacity, max_bytes
+        self._entries: OrderedDict[tuple[str, str], tuple[Any, float, int]] = OrderedDict()
+        self._bytes = 0
         self._lock = threading.Lock()
         self.hits = 0
         self.misses = 0
@@ -194,10 +214,15 @@ class FixedCostMemo:
     def __len__(self) -> int:
         return len(self._entries)
 
+    @property
+    def nbytes(self) -> int:
+        """Tensor bytes of the results kept."""
+        return self._bytes
+
     def clear(self) -> None:
         with self._lock:
             self._entries.clear()
-            self.hits = self.misses = 0
+            self._bytes = self.hits = self.misses = 0
 
     def get_or_build(self, kind: str, key: str | None, build: Callable[[], Any]) -> Memoised:
         """The value stored under ``(kind, key)``, or ``build()`` (stored unless ``key`` is ``None``)."""
@@ -212,11 +237,15 @@ class FixedCostMemo:
         value = build()
         seconds = time.perf_counter() - t0
         if key is not None:
+            size = tensor_bytes(value)
             with self._lock:
                 self.misses += 1
-                self._entries[(kind, key)] = (value, seconds)
-                while len(self._entries) > self.capacity:
-                    self._entries.popitem(last=False)
+                if size <= self.max_bytes:
+                    old = self._entries.pop((kind, key), None)
+                    self._bytes += size - (old[2] if old else 0)
+                    self._entries[(kind, key)] = (value, seconds, size)
+                while len(self._entries) > self.capacity or self._bytes > self.max_bytes:
+                    self._bytes -= self._entries.popitem(last=False)[1][2]
         return Memoised(value, seconds, False)
 
 
@@ -257,5 +286,5 @@ def memoised(kind: str, key_parts: tuple[Any, ...], build: Callable[[], Any]) ->
     return memo.get_or_build(kind, try_digest(torch.get_default_dtype(), *key_parts), build)
 
 
-__all__ = ["DEFAULT_CAPACITY", "FixedCostMemo", "Memoised", "NotDigestible", "SHARED", "active_memo", "digest",
-           "memoised", "reusing", "try_digest"]
+__all__ = ["DEFAULT_CAPACITY", "DEFAULT_MAX_BYTES", "FixedCostMemo", "Memoised", "NotDigestible", "SHARED", "active_memo", "digest",
+           "memoised", "reusing", "tensor_bytes", "try_digest"]

@@ -53,17 +53,27 @@ def parse_args() -> argparse.Namespace:
 
 
 def reference_state_log_kernel(lik, expert_unique: torch.Tensor) -> torch.Tensor:
-    """The state kernel as the library computed it before (row-major blocks of ``ceil(P / K)``
-    slots, 64 MiB chunks, torch's ``exp``), for the Euclidean state metric."""
-    from kdbirl.likelihood.kernels import _reward_blocks, _segment_logsumexp
-
+    """The state kernel as the library computed it before this benchmark's change, written out:
+    one row-major block of ``ceil(P / K)`` slots per reward (a reward with more combinations over
+    several blocks), 64 MiB chunks of expert rows, torch's ``exp`` (Euclidean state metric)."""
     train = lik.train_unique_inputs.double()
     center = train.mean(0)
     xs, train = expert_unique.double() - center, train - center
     counts = lik.pair_counts.double()
-    P, K = lik.pair_reward_index.shape[0], lik.num_training_rewards
-    pad_input, pad_log_count, block_reward = _reward_blocks(lik.pair_input_index, lik.pair_reward_index, counts.log(),
-                                                            slots=-(-P // K))
+    reward_of, input_of = lik.pair_reward_index, lik.pair_input_index
+    P, K = reward_of.shape[0], lik.num_training_rewards
+    slots = -(-P // K)
+    order = torch.argsort(reward_of, stable=True)
+    per_reward = torch.bincount(reward_of, minlength=K)
+    blocks_of = -(-per_reward // slots)
+    rank = torch.arange(P) - (torch.cumsum(per_reward, 0) - per_reward)[reward_of[order]]
+    block = (torch.cumsum(blocks_of, 0) - blocks_of)[reward_of[order]] + rank // slots
+    n_blocks = int(blocks_of.sum())
+    pad_input = torch.zeros(n_blocks, slots, dtype=torch.long)
+    pad_input[block, rank % slots] = input_of[order]
+    pad_log_count = torch.full((n_blocks, slots), -math.inf, dtype=torch.float64)
+    pad_log_count[block, rank % slots] = counts.log()[order]
+    block_reward = torch.repeat_interleave(torch.arange(K), blocks_of)
     flat_input, flat_log_count = pad_input.reshape(-1), pad_log_count.reshape(-1)
     n_u, U = xs.shape[0], train.shape[0]
     out = torch.empty(n_u + 1, K, dtype=torch.float64)
@@ -74,11 +84,13 @@ def reference_state_log_kernel(lik, expert_unique: torch.Tensor) -> torch.Tensor
         log_state = torch.addmm((coef * train.square().sum(1))[None], x, train.T, alpha=-2.0 * coef)
         blocks = log_state[:, flat_input].add_(flat_log_count).view(-1, *pad_input.shape)
         top = blocks.amax(-1, keepdim=True)
-        G = blocks.sub_(top).exp_().sum(-1).log_().add_(top[..., 0])
-        if block_reward is not None:
-            G = _segment_logsumexp(G, block_reward, K)
+        G = blocks.sub_(top).exp_().sum(-1).log_().add_(top[..., 0])  # [r, K_b]
+        if n_blocks != K:  # a logsumexp over each reward's blocks
+            index = block_reward.expand(G.shape[0], -1)
+            seg_max = G.new_full((G.shape[0], K), -math.inf).scatter_reduce_(1, index, G, "amax")
+            G = G.new_zeros(G.shape[0], K).scatter_add_(1, index, (G - seg_max.gather(1, index)).exp()).log_() + seg_max
         out[r0:r0 + G.shape[0]] = G.add_(coef * x.square().sum(1, keepdim=True))
-    out[n_u] = torch.zeros(K, dtype=torch.float64).index_add_(0, lik.pair_reward_index, counts).log_()
+    out[n_u] = torch.zeros(K, dtype=torch.float64).index_add_(0, reward_of, counts).log_()
     return out
 
 

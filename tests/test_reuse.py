@@ -86,6 +86,17 @@ def test_memo_is_least_recently_used_and_stores_nothing_without_a_key() -> None:
         FixedCostMemo(capacity=0)
 
 
+def test_memo_keeps_at_most_max_bytes_of_tensors() -> None:
+    memo = FixedCostMemo(capacity=10, max_bytes=100)
+    memo.get_or_build("x", "a", lambda: torch.zeros(8, dtype=torch.float64))  # 64 bytes
+    memo.get_or_build("x", "b", lambda: Box(torch.zeros(4, dtype=torch.float64), "b"))  # 32 more: 96
+    assert memo.nbytes == 96 and len(memo) == 2
+    memo.get_or_build("x", "c", lambda: [torch.zeros(2, dtype=torch.float64)])  # 112 > 100: a goes
+    assert memo.nbytes == 48 and memo.get_or_build("x", "a", lambda: "rebuilt").value == "rebuilt"
+    memo.get_or_build("x", "big", lambda: torch.zeros(20, dtype=torch.float64))  # 160 bytes: never kept
+    assert memo.get_or_build("x", "big", lambda: "again").value == "again"
+
+
 @pytest.fixture()
 def fig1():
     model = gridworld_model(4)

@@ -38,9 +38,7 @@ DEFAULT_MEMORY_BUDGET_BYTES = 256 * 2**20
 """Bound on one call's temporaries (256 MiB)."""
 _EXPERT_BUFFERS = ("expert_inputs", "expert_inverse", "expert_weights", "expert_log_kernel")
 _CHUNK_CAP_BYTES = 64 * 2**20  # bigger chunks gain nothing and each allocation costs fresh pages
-_KERNEL_CHUNK_CAP_BYTES = 8 * 2**20
-"""The state kernel's chunks: its half-dozen passes over each chunk run from cache (measured 1.3-1.5x
-over 64 MiB chunks at l = 64)."""
+_KERNEL_CHUNK_CAP_BYTES = 8 * 2**20  # the state kernel's half-dozen passes over a chunk run from cache
 
 
 class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
@@ -268,8 +266,7 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         return int(self.pair_counts.sum())
 
     def defining_state(self) -> tuple:
-        """What every value this module computes depends on, apart from the expert set:
-        the merged training data and the hyperparameters (a key for :mod:`kdbirl.reuse`)."""
+        """All its values depend on but the expert set: training data, hyperparameters (a :mod:`kdbirl.reuse` key)."""
         data = tuple(getattr(self, name) for name in DATA_BUFFERS)
         return data, (self._state_bandwidth, self._reward_bandwidth, self._state_metric, self._reward_metric,
                       self._memory_budget_bytes, self._direct_max_elements, self.encoding,
@@ -325,16 +322,9 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
 
     def _state_log_kernel(self, expert_unique: Tensor) -> Tensor:
         """``[n_u + 1, K]`` float64: rows ``G_ik = logsumexp_{u in k}(-d_s(x_i, x_u)^2 / (2h) + log c_uk)``,
-        then the row ``log n_k``.
-
-        Computed for chunks of expert rows as ``[U, r]`` kernel columns gathered into
-        slot-major ``[L, K_b, r]`` blocks (:func:`~kdbirl.likelihood.kernels._reward_blocks`)
-        and reduced over the slots, in chunks of at most :data:`_KERNEL_CHUNK_CAP_BYTES`
-        that stay in cache. This is most of a tempering calibration's time at large ``S``
-        (its ``J n`` simulated pairs against every training pair); the layout, the chunk size
-        and :func:`~kdbirl.likelihood.kernels._exp_` made it about 2x faster than row-major
-        64 MiB chunks, equal to rounding (``docs/calibration.md``).
-        """
+        then the row ``log n_k``. Most of a calibration's time at large ``S``: ``[U, r]`` kernel columns
+        are gathered into slot-major ``[L, K_b, r]`` blocks (:func:`~.kernels._reward_blocks`) in chunks
+        that stay in cache, about 2x faster than row-major 64 MiB chunks (``docs/calibration.md``)."""
         train = self.train_unique_inputs.double()
         center = train.mean(0) if self._state_metric == "euclidean" else None
         xs = _prepare(self._state_metric, expert_unique.double(), center)
