@@ -15,7 +15,9 @@ Printed:
    set) against ``reuse=True`` (:mod:`kdbirl.reuse`), serial, on a gridworld sweep over
    ``demos.expert_pairs`` (``kdbirl`` and ``kdbirl@paper``) and on ``configs/mountaincar.yaml``
    shortened (``--mc-values`` trajectories, one seed, KD-BIRL only); the results must be
-   equal (``harness.comparable_results``).
+   equal (``harness.comparable_results``). Best of ``--repeats`` alternating legs; each leg
+   starts from an empty memo (the runs of ``reuse=True`` store what they build, and the
+   next leg's first run of a seed must build it again).
 
     python scripts/bench_kdcost.py                     # all parts, l = 32 and 64
     python scripts/bench_kdcost.py --only sweep
@@ -46,7 +48,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--only", nargs="+", choices=["kernel", "calibration", "sweep"],
                    default=["kernel", "calibration", "sweep"])
     p.add_argument("--sizes", type=int, nargs="+", default=[32, 64], help="grid sides l (parts 1-2)")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=2, help="alternating repetitions of each comparison")
     p.add_argument("--mc-values", type=int, nargs="+", default=[1, 3, 7], help="MountainCar sweep values")
     p.add_argument("--grid-size", type=int, default=32, help="l of the gridworld sweep")
     return p.parse_args()
@@ -165,6 +167,7 @@ def part_calibration(args: argparse.Namespace) -> None:
 def part_sweep(args: argparse.Namespace) -> None:
     from kdbirl.config import ExperimentConfig, load_config
     from kdbirl.harness import comparable_results, load_results, run_experiment
+    from kdbirl.reuse import SHARED
 
     grid = ExperimentConfig(**{
         "name": "bench-reuse-grid", "seeds": [0, 1],
@@ -183,13 +186,15 @@ def part_sweep(args: argparse.Namespace) -> None:
     print("\n3. a sweep that leaves KD-BIRL's training set unchanged: reuse=False vs reuse=True (serial)")
     print(f"{'config':>26} {'runs':>5} {'no reuse s':>11} {'reuse s':>8} {'ratio':>6} {'data s saved':>13} {'equal':>6}")
     for cfg in (grid, ExperimentConfig(**mc)):
-        walls, results = {}, {}
-        for reuse in (False, True):
-            out = tempfile.mkdtemp(prefix="bench-kdcost-")
-            t0 = time.perf_counter()
-            run_experiment(cfg, out, reuse=reuse)
-            walls[reuse] = time.perf_counter() - t0
-            results[reuse] = load_results(out)
+        walls, results = {False: math.inf, True: math.inf}, {}
+        for _ in range(args.repeats):  # alternating; the first run of a process also pays its imports
+            for reuse in (False, True):
+                SHARED.clear()
+                out = tempfile.mkdtemp(prefix="bench-kdcost-")
+                t0 = time.perf_counter()
+                run_experiment(cfg, out, reuse=reuse)
+                walls[reuse] = min(walls[reuse], time.perf_counter() - t0)
+                results[reuse] = load_results(out)
         saved = sum(rec["runtime_s"].get("data_reused", 0.0) + rec["runtime_s"].get("fit_reused", 0.0)
                     for run in results[True]["runs"] for rec in run["methods"].values())
         equal = comparable_results(results[False]["runs"]) == comparable_results(results[True]["runs"])
