@@ -769,20 +769,19 @@ def test_direct_potential_uses_the_fast_path_and_matches_pyros_gradient(monkeypa
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_fast_exp_equals_torch_exp_bit_for_bit(dtype) -> None:
-    from kdbirl.likelihood.kernels import _exp_
+def test_in_place_logsumexp_equals_torch_over_any_range(dtype) -> None:
+    """Terms far below a slice's largest (floored for speed) change nothing at the dtype's resolution."""
+    from kdbirl.likelihood.kernels import _logsumexp_
 
     g = torch.Generator().manual_seed(0)
-    info = torch.finfo(dtype)
-    edge = math.log(info.tiny)  # around it torch's exp leaves its fast path
-    x = torch.cat([
-        -2000 * torch.rand(4000, generator=g, dtype=torch.float64),
-        edge + 60 * torch.rand(2000, generator=g, dtype=torch.float64) - 50,  # subnormal and barely normal results
-        torch.tensor([0.0, -0.0, 1.5, math.inf, -math.inf, math.nan, edge, edge + 8, edge - 40]),
-    ]).to(dtype)
-    assert torch.equal(_exp_(x.clone()).nan_to_num(nan=7.0), x.exp().nan_to_num(nan=7.0))
-    normal = x[:100].clamp_min(-5.0)
-    assert torch.equal(_exp_(normal.clone()), normal.exp())  # nothing below the edge: torch's own path
+    x = torch.cat([-3000 * torch.rand(50, 7, 1, generator=g, dtype=torch.float64) ** 3,  # far and near terms
+                   torch.full((50, 7, 1), -math.inf, dtype=torch.float64)], 2).reshape(50, 14).to(dtype)
+    x[:, 0] = torch.randn(50, generator=g).to(dtype) * 300  # one finite term per row, of any size
+    x[:3, 5] = x[:3, 0] - 1.0  # and rows where two terms are close
+    ref = torch.logsumexp(x.double(), dim=1)
+    torch.testing.assert_close(_logsumexp_(x.clone(), dim=1).double(), ref, rtol=0 if dtype == torch.float64 else 1e-6,
+                               atol=1e-12 if dtype == torch.float64 else 1e-4)
+    torch.testing.assert_close(_logsumexp_(x.T.clone(), dim=0).double(), ref, rtol=1e-6, atol=1e-4)
 
 
 def _direct_state_kernel(lik: CKDELikelihood, x: torch.Tensor) -> torch.Tensor:

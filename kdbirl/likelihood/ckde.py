@@ -324,7 +324,7 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         """``[n_u + 1, K]`` float64: rows ``G_ik = logsumexp_{u in k}(-d_s(x_i, x_u)^2 / (2h) + log c_uk)``,
         then the row ``log n_k``. Most of a calibration's time at large ``S``: ``[U, r]`` kernel columns
         are gathered into slot-major ``[L, K_b, r]`` blocks (:func:`~.kernels._reward_blocks`) in chunks
-        that stay in cache, about 2x faster than row-major 64 MiB chunks (``docs/calibration.md``)."""
+        that stay in cache, 5x faster than row-major 64 MiB chunks at l = 64 (``docs/calibration.md``)."""
         train = self.train_unique_inputs.double()
         center = train.mean(0) if self._state_metric == "euclidean" else None
         xs = _prepare(self._state_metric, expert_unique.double(), center)

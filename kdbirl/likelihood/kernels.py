@@ -57,36 +57,23 @@ def _scaled_kernel(log_kernel: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tens
     return row_max[:, 0].to(dtype), scaled.T.contiguous()
 
 
-def _exp_(values: Tensor) -> Tensor:
-    """In-place ``exp``, equal bit for bit to ``torch.exp``, fast where many results underflow.
-
-    Why: torch's vectorised CPU ``exp`` leaves its fast path for every argument whose
-    result is below (or at the edge of) the normal range: measured 20-40 ns an element
-    for arguments of -708 and below (``-inf`` included) against 1.6 ns above -700
-    (float64, one thread). Most entries of the state kernel's logsumexps are such
-    arguments (training pairs far from the expert pair). Here arguments below
-    ``log(smallest subnormal) - 1`` are set to exactly the 0 ``exp`` gives them; the
-    rare ones between that and ``log(tiny) + 8`` (subnormal or barely normal results)
-    go through ``torch.exp`` itself, which gives each element the same result whatever
-    its neighbours (``tests/test_likelihood.py`` pins the equality).
-    """
-    info = torch.finfo(values.dtype)
-    fast_min = math.log(info.tiny) + 8.0
-    low = values < fast_min
-    if not bool(low.any()):
-        return values.exp_()
-    band = low & (values > math.log(info.tiny * info.eps) - 1.0)
-    band_values = values[band]
-    values.clamp_min_(fast_min).exp_().masked_fill_(low, 0.0)
-    if band_values.numel():
-        values[band] = band_values.exp_()
-    return values
+def _exp_floor(dtype: torch.dtype) -> float:
+    """``log(tiny) + 8``: arguments at or above it keep torch's vectorised ``exp`` on its fast path."""
+    return math.log(torch.finfo(dtype).tiny) + 8.0
 
 
 def _logsumexp_(values: Tensor, dim: int = -1) -> Tensor:
-    """In-place logsumexp over ``dim`` (``values`` is overwritten); each reduced slice needs one finite entry."""
+    """In-place logsumexp over ``dim`` (``values`` is overwritten); each reduced slice needs one finite entry.
+
+    Terms more than ``-_exp_floor`` (about 700 in float64) below the slice's largest count as
+    ``exp(floor)`` instead of their own smaller value: they add at most ``L e^-700`` relative to a sum
+    of at least 1, far below float64's resolution. Why: torch's vectorised CPU ``exp`` leaves its
+    fast path for every result below the normal range (measured 20-40 ns an element against 1.6 ns),
+    and most terms of the state kernel's logsumexps are such (training pairs far from the expert pair).
+    """
     top = values.amax(dim, keepdim=True)
-    return _exp_(values.sub_(top)).sum(dim).log_().add_(top.squeeze(dim))
+    shifted = values.sub_(top).clamp_min_(_exp_floor(values.dtype))
+    return shifted.exp_().sum(dim).log_().add_(top.squeeze(dim))
 
 
 def _log_state_kernel(metric: MetricLike, x: Tensor, train: Tensor, coef: float) -> tuple[Tensor, Tensor | None]:
@@ -162,5 +149,6 @@ def _segment_logsumexp(values: Tensor, segment: Tensor, n_segments: int) -> Tens
     seg_max = values.new_full((values.shape[0], n_segments), -math.inf)
     seg_max.scatter_reduce_(1, index, values, "amax")
     total = values.new_zeros(values.shape[0], n_segments)
-    total.scatter_add_(1, index, _exp_(values - seg_max.gather(1, index)))
+    shifted = (values - seg_max.gather(1, index)).clamp_min_(_exp_floor(values.dtype))  # as _logsumexp_
+    total.scatter_add_(1, index, shifted.exp_())
     return total.log_() + seg_max
