@@ -117,13 +117,16 @@ def calibration_problem(size: int):
     return kd, inputs, x
 
 
-def best_of(fn, repeats: int) -> tuple[float, object]:
-    best, value = math.inf, None
+def alternating(reference, library, repeats: int) -> tuple[list[float], list[object]]:
+    """Best seconds and last values of ``reference()`` and ``library()``, called in turn ``repeats``
+    times so that the machine's load hits both alike."""
+    best, values = [math.inf, math.inf], [None, None]
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        value = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, value
+        for i, fn in enumerate((reference, library)):
+            t0 = time.perf_counter()
+            values[i] = fn()
+            best[i] = min(best[i], time.perf_counter() - t0)
+    return best, values
 
 
 def part_kernel(args: argparse.Namespace) -> None:
@@ -132,12 +135,8 @@ def part_kernel(args: argparse.Namespace) -> None:
     for size in args.sizes:
         kd, _, x = calibration_problem(size)
         lik = kd.likelihood
-        t_ref = t_new = math.inf
-        for _ in range(args.repeats):  # alternating, so that the machine's load hits both alike
-            t, G_ref = best_of(lambda: reference_state_log_kernel(lik, x), 1)
-            t_ref = min(t_ref, t)
-            t, G_new = best_of(lambda: lik._state_log_kernel(x), 1)
-            t_new = min(t_new, t)
+        (t_ref, t_new), (G_ref, G_new) = alternating(lambda: reference_state_log_kernel(lik, x),
+                                                     lambda: lik._state_log_kernel(x), args.repeats)
         diff = float(((G_new - G_ref).abs() / G_ref.abs().clamp_min(1.0)).max())
         print(f"{size:>4} {x.shape[0]:>6} {lik.train_unique_inputs.shape[0]:>6} {lik.pair_counts.shape[0]:>7} "
               f"{t_ref:>12.2f} {t_new:>10.2f} {t_ref / t_new:>6.2f} {diff:>13.1e}")
@@ -152,14 +151,18 @@ def part_calibration(args: argparse.Namespace) -> None:
         kd, inputs, _ = calibration_problem(size)
         lik = kd.likelihood
         options = dict(expert_pairs=len(inputs.expert), horizon=inputs.horizon, seed=0)
-        t_ref = t_new = math.inf
-        for _ in range(args.repeats):
-            lik._state_log_kernel = lambda x, lik=lik: reference_state_log_kernel(lik, x)  # instance patch
-            t, ref = best_of(lambda: calibrate_tempering(lik, inputs.model, inputs.family, **options), 1)
-            t_ref = min(t_ref, t)
-            del lik._state_log_kernel
-            t, new = best_of(lambda: calibrate_tempering(lik, inputs.model, inputs.family, **options), 1)
-            t_new = min(t_new, t)
+
+        def library():
+            return calibrate_tempering(lik, inputs.model, inputs.family, **options)
+
+        def reference():
+            lik._state_log_kernel = lambda x: reference_state_log_kernel(lik, x)  # this instance only
+            try:
+                return library()
+            finally:
+                del lik._state_log_kernel
+
+        (t_ref, t_new), (ref, new) = alternating(reference, library, args.repeats)
         print(f"{size:>4} {t_ref:>12.2f} {t_new:>10.2f} {t_ref / t_new:>6.2f} {ref.tau:>9.4g} {new.tau:>9.4g} "
               f"{str(ref.tau == new.tau):>6}")
 
@@ -186,15 +189,14 @@ def part_sweep(args: argparse.Namespace) -> None:
     print("\n3. a sweep that leaves KD-BIRL's training set unchanged: reuse=False vs reuse=True (serial)")
     print(f"{'config':>26} {'runs':>5} {'no reuse s':>11} {'reuse s':>8} {'ratio':>6} {'data s saved':>13} {'equal':>6}")
     for cfg in (grid, ExperimentConfig(**mc)):
-        walls, results = {False: math.inf, True: math.inf}, {}
-        for _ in range(args.repeats):  # alternating; the first run of a process also pays its imports
-            for reuse in (False, True):
-                SHARED.clear()
-                out = tempfile.mkdtemp(prefix="bench-kdcost-")
-                t0 = time.perf_counter()
-                run_experiment(cfg, out, reuse=reuse)
-                walls[reuse] = min(walls[reuse], time.perf_counter() - t0)
-                results[reuse] = load_results(out)
+        def leg(reuse: bool):
+            SHARED.clear()  # each leg's first run of a seed builds its set
+            out = tempfile.mkdtemp(prefix="bench-kdcost-")
+            run_experiment(cfg, out, reuse=reuse)
+            return load_results(out)
+
+        (wall_off, wall_on), (off, on) = alternating(lambda: leg(False), lambda: leg(True), args.repeats)
+        walls, results = {False: wall_off, True: wall_on}, {False: off, True: on}
         saved = sum(rec["runtime_s"].get("data_reused", 0.0) + rec["runtime_s"].get("fit_reused", 0.0)
                     for run in results[True]["runs"] for rec in run["methods"].values())
         equal = comparable_results(results[False]["runs"]) == comparable_results(results[True]["runs"])

@@ -1,5 +1,6 @@
 import pyro
 import pytest
+import torch
 
 
 from kdbirl.threads import use_single_thread
@@ -27,3 +28,16 @@ def _fresh_reuse_memo():
     SHARED.clear()
     yield
     SHARED.clear()
+
+
+@pytest.fixture(scope="module")
+def fig1_expert():
+    """The paper's Figure 1 problem: 4x4 linear reward, beta = (-1, 1), 30 optimal expert pairs."""
+    from kdbirl import LinearReward, expert_demonstrations
+    from kdbirl.envs import gridworld_model
+
+    model = gridworld_model(4)
+    family = LinearReward(model)
+    expert = expert_demonstrations(model, family.rewards(torch.tensor([-1.0, 1.0], dtype=torch.float64)), 30,
+                                   horizon=8, seed=0)
+    return model, family, expert

@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from kdbirl import LinearReward, expert_demonstrations
+from kdbirl import LinearReward
 from kdbirl.envs import gridworld_model
 from kdbirl.pipeline import KDBIRL
 from kdbirl.likelihood.tempering import TAU_GRID, Tempering, choose_tau, credible_levels, prior_design, simulate_experts
@@ -74,15 +74,6 @@ def test_simulated_experts_follow_the_expert_protocol():
     moves = model.action_moves[pairs.actions]
     assert (moves[:10] >= 0).all() and (moves[10:] <= 0).all()
     assert len(set(pairs.trajectory_ids[:10].tolist())) == 2  # ceil(10 / 8) trajectories per reward
-
-
-@pytest.fixture(scope="module")
-def fig1_expert():
-    model = gridworld_model(4)
-    family = LinearReward(model)
-    expert = expert_demonstrations(model, family.rewards(torch.tensor([-1.0, 1.0], dtype=torch.float64)), 30,
-                                   horizon=8, seed=0)
-    return model, family, expert
 
 
 def test_default_kdbirl_is_tempered_and_the_paper_setting_is_one_option_away(fig1_expert):

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import pytest
 import torch
 
-from kdbirl import LinearReward, expert_demonstrations
+from kdbirl import LinearReward
 from kdbirl.config import ExperimentConfig
 from kdbirl.envs import gridworld_model
 from kdbirl.harness import comparable_results, load_results, run_experiment, standalone_seconds
@@ -97,15 +97,6 @@ def test_memo_keeps_at_most_max_bytes_of_tensors() -> None:
     assert memo.get_or_build("x", "big", lambda: "again").value == "again"
 
 
-@pytest.fixture()
-def fig1():
-    model = gridworld_model(4)
-    family = LinearReward(model)
-    expert = expert_demonstrations(model, family.rewards(torch.tensor([-1.0, 1.0], dtype=torch.float64)), 30,
-                                   horizon=8, seed=0)
-    return model, family, expert
-
-
 def _counting(monkeypatch, module, name):
     calls = []
     original = getattr(module, name)
@@ -113,10 +104,10 @@ def _counting(monkeypatch, module, name):
     return calls
 
 
-def test_kdbirl_reuses_an_equal_training_set_and_tempering_only_inside_reusing(fig1, monkeypatch) -> None:
+def test_kdbirl_reuses_an_equal_training_set_and_tempering_only_inside_reusing(fig1_expert, monkeypatch) -> None:
     import kdbirl.pipeline as pipeline
 
-    model, family, expert = fig1
+    model, family, expert = fig1_expert
     built = _counting(monkeypatch, pipeline, "training_set")
     calibrated = _counting(monkeypatch, pipeline, "calibrate_tempering")
     settings = dict(horizon=8, inference="grid", grid_resolution=21, calibration_sims=30, calibration_points=256)
