@@ -56,8 +56,8 @@ class NotDigestible(TypeError):
 def digest(*parts: Any) -> str:
     """A SHA-256 hex digest of ``parts`` by value.
 
-    Walks numbers, strings, ``None``, enums, dtypes, tuples and lists, dicts (by
-    sorted key), tensors and NumPy arrays (dtype, shape and bytes), dataclasses,
+    Walks numbers, strings, ``None``, enums, dtypes, tuples and lists, sets and dicts
+    (by sorted ``repr``), tensors and NumPy arrays (dtype, shape and bytes), dataclasses,
     pydantic models (their dump), functions (module, name, code, defaults and
     closure), bound methods and ``functools.partial`` (their parts), and other
     objects by class and instance ``__dict__`` (leaving out ``functools.cached_property``
@@ -106,6 +106,10 @@ class _Walker:
         elif isinstance(obj, (tuple, list)):
             self.put(type(obj).__name__, str(len(obj)).encode())
             for item in obj:
+                self.walk(item)
+        elif isinstance(obj, (set, frozenset)):
+            self.put(type(obj).__name__, str(len(obj)).encode())
+            for item in sorted(obj, key=repr):
                 self.walk(item)
         elif isinstance(obj, dict):
             self.put("dict", str(len(obj)).encode())

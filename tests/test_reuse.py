@@ -42,6 +42,8 @@ def test_digest_is_by_value_down_to_tensor_bytes_and_dtype() -> None:
     assert digest(a) != digest(Box(f64([[1.0, 2.0]]), "a"))  # shape
     assert digest(1) != digest(1.0) != digest(True)
     assert digest({"a": 1, "b": 2}) == digest({"b": 2, "a": 1})
+    assert digest({3, 1, 2}) == digest({1, 2, 3}) != digest({1, 2})
+    assert digest(lambda v: v in {1, 2}) != digest(lambda v: v in {1, 3})  # a frozenset among the constants
 
 
 def test_digest_walks_objects_and_methods_but_not_cached_values() -> None:
