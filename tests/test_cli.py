@@ -95,12 +95,13 @@ def test_tiny_end_to_end_run_of_every_method(tiny_config, tmp_path):
     for run in results["runs"]:
         assert len(run["expert_pairs"]) == 20
         assert set(run["methods"]) == {"kdbirl@grid", "kdbirl", "kdbirl@svi", "avril", "birl"}
-        for rec in run["methods"].values():
+        for key, rec in run["methods"].items():
             m = rec["metrics"]
-            for key in ("evd", "evd_posterior", "nevd", "action_loss", "pearson", "epic", "coverage_90"):
-                assert isinstance(m[key], float)
+            for name in ("evd", "evd_posterior", "nevd", "action_loss", "pearson", "epic", "coverage_90"):
+                assert isinstance(m[name], float)
             assert m["evd"] >= 0 and 0 <= m["action_loss"] <= 1 and 0 <= m["coverage_90"] <= 1
-            assert set(rec["runtime_s"]) == {"data", "fit", "sample", "total", "metrics"}
+            reused = {"data_reused", "fit_reused"} if key.startswith("kdbirl") else set()  # kdbirl/reuse.py
+            assert set(rec["runtime_s"]) == {"data", "fit", "sample", "total", "metrics"} | reused
             assert len(rec["posterior_mean_reward"]) == 9 and len(rec["posterior_std_reward"]) == 9
         assert "grid" in run["methods"]["kdbirl@grid"]
         assert "w1_reference" in run["methods"]["kdbirl"]["metrics"]
