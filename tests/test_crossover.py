@@ -67,3 +67,14 @@ def test_section_states_the_crossover_for_every_kdbirl_variant(tmp_path):
     assert lines[2].startswith("`kdbirl`: From S = 64 on, KD-BIRL is cheaper than BIRL")
     assert lines[4].startswith("`kdbirl@paper`: KD-BIRL is not cheaper than BIRL at equal accuracy at the largest")
     assert (tmp_path / "crossover_toy.png").is_file()
+
+
+def test_a_variant_that_reused_a_training_set_is_charged_for_it():
+    """kdbirl@paper beside kdbirl reuses its training set (kdbirl/reuse.py): the table shows its cost alone."""
+    res = _results({"kdbirl@paper": [2.0, 2.0, 2.0], "birl": [1.0, 4.0, 16.0]},
+                   {"kdbirl@paper": [0.0, 0.0, 0.0], "birl": [0.0, 0.0, 0.0]})
+    for run in res["runs"]:
+        run["methods"]["kdbirl@paper"]["runtime_s"].update(data_reused=1.5, fit_reused=0.5)
+    p = next(p for p in crossover_points(res) if p.method == "kdbirl@paper" and p.n_states == 64)
+    assert p.seconds["data"] == pytest.approx(0.2 + 1.5) and p.seconds["fit"] == pytest.approx(0.5)
+    assert p.seconds["total"] == pytest.approx(2.0 + 2.0)
