@@ -57,32 +57,63 @@ def _scaled_kernel(log_kernel: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tens
     return row_max[:, 0].to(dtype), scaled.T.contiguous()
 
 
-def _logsumexp_(values: Tensor) -> Tensor:
-    """In-place logsumexp over the last dimension (``values`` is overwritten); rows need one finite entry."""
-    top = values.amax(-1, keepdim=True)
-    return values.sub_(top).exp_().sum(-1).log_().add_(top[..., 0])
+def _exp_floor(dtype: torch.dtype) -> float:
+    """``log(tiny) + 8``: arguments at or above it keep torch's vectorised ``exp`` on its fast path."""
+    return math.log(torch.finfo(dtype).tiny) + 8.0
+
+
+def _logsumexp_(values: Tensor, dim: int = -1) -> Tensor:
+    """In-place logsumexp over ``dim`` (``values`` is overwritten); each reduced slice needs one finite entry.
+
+    Terms more than ``-_exp_floor`` (about 700 in float64) below the slice's largest count as
+    ``exp(floor)`` instead of their own smaller value: they add at most ``L e^-700`` relative to a sum
+    of at least 1, far below float64's resolution. Why: torch's vectorised CPU ``exp`` leaves its
+    fast path for every result below the normal range (measured 20-40 ns an element against 1.6 ns),
+    and most terms of the state kernel's logsumexps are such (training pairs far from the expert pair).
+    """
+    top = values.amax(dim, keepdim=True)
+    shifted = values.sub_(top).clamp_min_(_exp_floor(values.dtype))
+    return shifted.exp_().sum(dim).log_().add_(top.squeeze(dim))
 
 
 def _log_state_kernel(metric: MetricLike, x: Tensor, train: Tensor, coef: float) -> tuple[Tensor, Tensor | None]:
-    """``coef * d_s(x, u)^2`` ``[r, U]`` for prepared points, less a per-row term returned apart (``[r, 1]`` or None).
+    """``coef * d_s(u, x)^2`` ``[U, r]`` for prepared points, less a term per ``x`` returned apart (``[r]`` or None).
 
-    For the Euclidean metric the row term ``coef |x|^2`` is left out of the
-    ``[r, U]`` matrix (one ``addmm`` pass) and added after the reduction over
-    ``u``, which it does not depend on.
+    For the Euclidean metric the term ``coef |x|^2`` is left out of the
+    ``[U, r]`` matrix (one ``addmm`` pass) and added after the reduction over
+    ``u``, which it does not depend on. Training inputs run down the rows so that
+    gathering them by reward copies whole rows.
     """
     if metric == "euclidean":
-        log_state = torch.addmm((coef * train.square().sum(1))[None], x, train.T, alpha=-2.0 * coef)
-        return log_state, coef * x.square().sum(1, keepdim=True)
-    return _prepared_squared_distance(metric, x, train).mul_(coef), None
+        log_state = torch.addmm((coef * train.square().sum(1))[:, None], train, x.T, alpha=-2.0 * coef)
+        return log_state, coef * x.square().sum(1)
+    return _prepared_squared_distance(metric, x, train).mul_(coef).T.contiguous(), None
+
+
+BLOCK_COST = 8
+"""Slots one more block costs in :func:`_block_slots`'s choice (its share of the per-reward combination)."""
+
+
+def _block_slots(per_reward: Tensor) -> int:
+    """Slots per block for ``per_reward [K]`` combinations per reward: of ``ceil(P / K)`` and the
+    powers of two from 8 below it, the one with the fewest padded slots plus :data:`BLOCK_COST` per block."""
+    P, K = int(per_reward.sum()), per_reward.shape[0]
+    even = -(-P // K)
+    candidates = sorted({even} | {2**k for k in range(3, even.bit_length())})
+
+    def cost(slots: int) -> int:
+        return int((-(-per_reward // slots)).sum()) * (slots + BLOCK_COST)
+
+    return min(candidates, key=cost)
 
 
 def _reward_blocks(
-    pair_input_index: Tensor, pair_reward_index: Tensor, log_counts: Tensor
+    pair_input_index: Tensor, pair_reward_index: Tensor, log_counts: Tensor, slots: int | None = None
 ) -> tuple[Tensor, Tensor, Tensor | None]:
     """Group the ``P`` (input, reward) combinations by reward into padded blocks.
 
-    Blocks have ``L = ceil(P / K)`` slots; a reward with more combinations
-    spans several blocks, so there are at most ``2 K`` blocks and ``4 P`` slots.
+    Blocks have ``L = slots`` slots (default :func:`_block_slots`); a reward with more
+    combinations spans several blocks (combined afterwards by :func:`_segment_logsumexp`).
 
     Returns:
         ``pad_input [K_b, L]`` (input of each slot), ``pad_log_count [K_b, L]``
@@ -90,10 +121,10 @@ def _reward_blocks(
         ``None`` when block ``k`` is reward ``k``.
     """
     P, K = pair_reward_index.shape[0], int(pair_reward_index.max()) + 1
-    slots = -(-P // K)
     order = torch.argsort(pair_reward_index, stable=True)
     reward = pair_reward_index[order]
     per_reward = torch.bincount(reward, minlength=K)
+    slots = _block_slots(per_reward) if slots is None else slots
     blocks_per_reward = -(-per_reward // slots)
     first_pair = torch.cumsum(per_reward, 0) - per_reward
     first_block = torch.cumsum(blocks_per_reward, 0) - blocks_per_reward
@@ -118,5 +149,6 @@ def _segment_logsumexp(values: Tensor, segment: Tensor, n_segments: int) -> Tens
     seg_max = values.new_full((values.shape[0], n_segments), -math.inf)
     seg_max.scatter_reduce_(1, index, values, "amax")
     total = values.new_zeros(values.shape[0], n_segments)
-    total.scatter_add_(1, index, torch.exp(values - seg_max.gather(1, index)))
+    shifted = (values - seg_max.gather(1, index)).clamp_min_(_exp_floor(values.dtype))  # as _logsumexp_
+    total.scatter_add_(1, index, shifted.exp_())
     return total.log_() + seg_max
