@@ -24,6 +24,13 @@ so a seed's sweep values are not bundled into one task (that would cap the
 parallelism at the number of seeds). The memo holds at most ``capacity`` results and
 ``max_bytes`` of their tensors, least recently used first out; a training set is a few MB at
 ``l = 64`` and about 40 MB at ``l = 128``.
+
+Why the digest is written here: ``functools.lru_cache`` needs hashable arguments
+(tensors hash by identity, models and configs not at all), and ``joblib.hash``
+pickles its input, which writes functions and classes by name only (a changed
+agent or reward function would hit a stale entry) and puts a tensor's storage
+layout, not just its values, into the key. Walking the values ourselves keeps the
+key exactly "equal inputs", which is what makes reuse safe.
 """
 from __future__ import annotations
 
