@@ -26,9 +26,15 @@ import torch
 from torch import Tensor
 
 from kdbirl.envs.mdp import TabularMDP
-from kdbirl.planning import _CACHE_BYTES, PlanningError, optimal_action_mask, q_from_values
+from kdbirl.planning import PlanningError, _evaluate_paths, optimal_action_mask, q_from_values
 from kdbirl.rewards import check_reward
 from kdbirl.validate import check_float, check_int
+
+_BLOCK_BYTES = 2 * 2**20
+"""Rewards are certified in blocks whose ``[A, S, n]`` backups take at most this many bytes
+(the per-core L2 cache of the CI machine): measured on Gridworld (``docs/scale.md``), smaller
+blocks pay Python's per-sweep overhead, larger ones wait on memory. The sets do not depend on
+the block (each column's decisions are its own)."""
 
 _FIRST_CHECK = 8
 """Sweep of the first certification check. Later checks are scheduled from its margins (a
@@ -64,6 +70,9 @@ class OptimalPolicies:
     certified: Tensor
     """``[K]`` bool: the action sets are exact (else decided at the residual stop,
     because some gap lies within the value error of ``tie_tol``)."""
+    evaluations: Tensor
+    """``[K]`` long exact evaluations of a greedy policy that replaced the iterate
+    (deterministic models; 0 on stochastic ones)."""
 
     @property
     def policy(self) -> Tensor:
@@ -124,115 +133,232 @@ def _action_major_backup(model: TabularMDP):
     return op
 
 
-def _decide_states(raw: Tensor, bias: Tensor | None, classes: Tensor, gamma: float, slack: Tensor,
-                   tie_tol: float) -> tuple[Tensor, Tensor, Tensor]:
-    """``(optimal [U, A, n], decided [U, n], distance [n])`` for ``U`` states from one sweep's backups.
+@dataclass(frozen=True)
+class _ClassTables:
+    """Per-model tables of :func:`_decide_pairs`, action-major (cached on the model)."""
+
+    representative: Tensor | None
+    """``[A, S]`` long :func:`action_classes` (``None`` when every action is its own class)."""
+    class_bias: Tensor
+    """``[A, S]`` float64: 0 at the first action of each class with an allowed member, ``-inf``
+    elsewhere, so a maximum over ``B + class_bias`` sees every allowed class once."""
+    allowed: Tensor | None
+    """``[A, S]`` bool the model's action mask (``None``: all allowed)."""
+
+
+def _class_tables(model: TabularMDP) -> _ClassTables:
+    cached = getattr(model, "_class_tables", None)
+    if cached is not None:
+        return cached
+    classes = action_classes(model)  # [S, A]
+    S, A = classes.shape
+    own = torch.arange(A)
+    mask = model.action_mask
+    allowed_class = torch.zeros(S, A, dtype=torch.bool)  # [s, c]: class c has an allowed member
+    allowed_class.scatter_(1, classes, torch.ones(S, A, dtype=torch.bool) if mask is None else mask.bool())
+    first = (classes == own) & allowed_class
+    bias = torch.zeros(S, A, dtype=torch.float64).masked_fill_(~first, float("-inf"))
+    identity = bool((classes == own).all())
+    tables = _ClassTables(None if identity else classes.T.contiguous(), bias.T.contiguous(),
+                          None if mask is None else mask.bool().T.contiguous())
+    object.__setattr__(model, "_class_tables", tables)
+    return tables
+
+
+_BIG = 1e300
+"""A finite stand-in for infinity where a product with a 0/1 mask must stay a number."""
+
+
+def _decide_pairs(raw: Tensor, states: Tensor, tables: _ClassTables, gamma: float, slack: Tensor,
+                  tie_tol: float) -> tuple[Tensor, Tensor, Tensor]:
+    """``(optimal [A, P], decided [P], distance [P])`` for ``P`` (state, column) pairs.
 
     ``Q(s, b) - Q(s, a) = gamma (B(s, b) - B(s, a))`` with ``B = P V`` (the
     rewards are state-only); against ``Q*`` each such gap is off by at most
     ``slack``, and by nothing between actions of one class. ``a`` is optimal
     iff the largest gap to an action outside its class is at most
     ``tie_tol``: certain when even the gap plus the slack is, impossible when
-    the gap minus the slack exceeds it. A state is decided when all its
-    actions are; ``distance`` is the slack below which a column's closest
-    undecided action would be decided (``inf`` where all are).
+    the gap minus the slack exceeds it. With ``best`` and ``second`` the two
+    largest class values (a tie between classes makes them equal), that gap is
+    ``gamma (best - B(a))`` for an action below the best and ``-gamma (best -
+    second)`` for one of the best class. A pair is decided when all its
+    actions are; ``distance`` is the slack below which its closest undecided
+    action would be decided (huge where all are).
+
+    Only element-wise arithmetic and maxima on contiguous rows: ``torch.where``
+    and ``topk`` are several times slower per element on CPU, and checks are
+    most of the certification's cost (``docs/scale.md``).
 
     Args:
-        raw: ``[U, A, n]`` ``B`` of the states.
-        bias: ``[U, A]`` 0 or ``-inf`` (masked actions), or ``None``.
-        classes: ``[U, A]`` :func:`action_classes` of the states.
-        slack: ``[n]``.
+        raw: ``[A, P]`` ``B`` of the pairs.
+        states: ``[P]`` long the pairs' states.
+        slack: ``[P]`` the bound of each pair's column.
     """
-    U, A, n = raw.shape
-    backed = raw if bias is None else raw + bias[:, :, None]
-    best, best_action = backed.max(1)  # [U, n]
-    cls = classes[:, :, None].expand(U, A, n)
-    in_best = cls == classes.gather(1, best_action)[:, None, :]  # a is in the argmax's class
-    second = torch.where(in_best, float("-inf"), backed).amax(1)  # best outside the argmax's class
-    rival = torch.where(in_best, second[:, None, :], best[:, None, :])  # best outside a's own class
-    own = raw.gather(1, cls)  # one value per class, so a class is decided as one
-    margin = gamma * (rival - own)
-    optimal = margin + slack <= tie_tol
-    decided = optimal | (margin - slack > tie_tol)
-    if bias is not None:
-        allowed = torch.isfinite(bias)[:, :, None]
+    A = raw.shape[0]
+    x = raw + tables.class_bias.index_select(1, states)  # every allowed class once, others -inf
+    best, second = x[0], torch.full_like(x[0], float("-inf"))
+    for a in range(1, A):  # the two largest, with multiplicity
+        second = torch.maximum(second, torch.minimum(best, x[a]))
+        best = torch.maximum(best, x[a])
+    own = raw if tables.representative is None else raw.gather(0, tables.representative.index_select(1, states))
+    gap = (best - own).mul_(gamma)  # >= 0 for allowed actions; 0 exactly for the best class
+    lead = (best - second).clamp_(max=_BIG).mul_(gamma)  # the best class's lead over the next
+    top_optimal = slack - lead <= tie_tol  # the best class is optimal (and then decided)
+    top = gap == 0
+    optimal = (gap + slack <= tie_tol) | (top & top_optimal)
+    decided = optimal | (gap - slack > tie_tol)
+    if tables.allowed is not None:
+        allowed = tables.allowed.index_select(1, states)
         optimal, decided = optimal & allowed, decided | ~allowed
-    distance = torch.where(decided, float("inf"), (margin - tie_tol).abs()).amin(1).amin(0)
-    return optimal, decided.all(1), distance
+    far = (decided | top).to(gap.dtype).mul_(_BIG)  # (a bool times a float is float32: 1e300 -> inf)
+    distance = torch.minimum((gap - tie_tol).abs_().add_(far).amin(0),
+                             top_optimal.to(gap.dtype).mul_(_BIG).add_(lead + tie_tol))
+    return optimal, decided.all(0), distance
+
+
+def _greedy_successors(model: TabularMDP) -> Tensor | None:
+    """``[S, A]`` long the one successor of every pair on a deterministic model, else ``None``."""
+    index = model.successors().index
+    return index[..., 0] if index.shape[-1] == 1 else None
+
+
+_PROBE_EVERY = 8
+"""Sweeps between two looks at the greedy policies on a deterministic model (a look costs
+about two sweeps; a jump, about ten)."""
 
 
 def _certify_block(model: TabularMDP, R: Tensor, V: Tensor, tie_tol: float, tol: float,
-                   max_iter: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+                   max_iter: int, jumps: bool = True) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Certified value iteration on ``[S, n]`` columns; returns per column
-    ``(optimal [n, S, A], V [S, n], error [n], sweeps [n], certified [n])``.
+    ``(optimal [n, S, A], V [S, n], error [n], sweeps [n], certified [n], evaluations [n])``.
 
     A state's action set, once decided at a check, is a fact about ``Q*`` and
-    is kept; later checks look only at the states still undecided.
+    is kept; later checks look only at the states still undecided. Checks
+    follow a schedule from the margins, or, on a deterministic model with
+    ``jumps``, the greedy policies (see :func:`optimal_policies`).
     """
     S, A = model.n_states, model.n_actions
     n = R.shape[1]
     op, gamma = _action_major_backup(model), model.gamma
     c = gamma / (1 - gamma)
-    classes = action_classes(model)
+    tables = _class_tables(model)
     bias = model.action_bias(R.dtype)
     bias3 = None if bias is None else bias.T[:, :, None].contiguous()  # [A, S, 1]
+    succ = _greedy_successors(model) if jumps else None
     out_opt = torch.zeros(n, S, A, dtype=torch.bool)
     out_V, out_err = torch.empty(S, n, dtype=R.dtype), torch.empty(n, dtype=R.dtype)
     out_sweeps, out_cert = torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.bool)
+    out_evals = torch.zeros(n, dtype=torch.long)
+    evals = torch.zeros(n, dtype=torch.long)  # jumps of the active columns
     active = torch.arange(n)
     R, V = R.contiguous(), V.contiguous()
     decided = torch.zeros(S, n, dtype=torch.bool)  # states whose sets are in out_opt
-    bound = None  # (span, sup, scale) of the last sweep's change, when this sweep is checked
-    next_check, last = _FIRST_CHECK, None  # last: (sweep, slack) of the previous check
+    previous = jumped_to = None  # [S, n] the greedy actions at the last look, and at each column's last jump
+    has_jumped = torch.zeros(n, dtype=torch.bool)
+    bound = None  # (span, sup, scale) of the last sweep's change, when this sweep may be checked
+    next_check, last = (_PROBE_EVERY if succ is not None else _FIRST_CHECK), None  # last: (sweep, slack)
+    pending = None  # [n] columns whose residual fell below tol: checked once more, then decided by it
     residual = float("inf")
     for it in range(1, max_iter + 1):
         raw = op(V)  # [A, S, n]
-        V_new = torch.add(R, (raw if bias3 is None else raw + bias3).amax(0), alpha=gamma)
-        done = converged = None
-        if bound is not None:  # V* - V lies in c [min, max] of the previous change: certify V's policy
+        backed = raw if bias3 is None else raw + bias3
+        greedy = confirmed = None
+        look = succ is not None and it == next_check
+        if look:  # the greedy actions, for jumps
+            best, greedy = backed.max(0)  # the first best action
+            confirmed = has_jumped & (greedy == jumped_to).all(0) if jumped_to is not None else has_jumped
+        else:
+            best = backed.amax(0)  # (about 10x faster than max with indices)
+        V_new = torch.add(R, best, alpha=gamma)
+        finished = None  # [n] columns whose sets are final after this sweep
+        check = bound is not None and (succ is None or pending is not None or bool(confirmed.any()))
+        if check:  # V* - V lies in c [min, max] of the previous change: certify V's policy
             span, sup, scale = bound
             slack = gamma * c * span + _ROUNDING * scale
-            rows = (~decided).any(1).nonzero().squeeze(1)
-            opt_u, dec_u, distance = _decide_states(raw.index_select(1, rows).transpose(0, 1),
-                                                    None if bias is None else bias[rows],
-                                                    classes[rows], gamma, slack, tie_tol)
-            u, j = dec_u.nonzero(as_tuple=True)  # (state, column) pairs decided now
-            out_opt[active[j], rows[u]] = opt_u[u, :, j]
-            decided[rows[u], j] = True
-            done = decided.all(0)
-            if bool(done.any()):
-                cols = active[done]
-                out_V[:, cols], out_err[cols] = V[:, done], c * sup[done]
-                out_sweeps[cols], out_cert[cols] = it, True
-            next_check = it + _sweeps_to_next_check(slack[~done], distance[~done], gamma, it, last)
-            last = (it, slack.max())
+            cols_n = decided.shape[1]
+            flat = (~decided).view(-1).nonzero().squeeze(1)  # the undecided (state, column) pairs
+            s_u, j_u = flat.div(cols_n, rounding_mode="floor"), flat.remainder(cols_n)
+            opt_u, dec_u, dist_u = _decide_pairs(raw.view(A, -1).index_select(1, flat), s_u, tables, gamma,
+                                                 slack.index_select(0, j_u), tie_tol)
+            now = dec_u.nonzero().squeeze(1)  # the pairs decided now
+            out_opt[active[j_u[now]], s_u[now]] = opt_u[:, now].T
+            decided.view(-1)[flat[now]] = True
+            finished = decided.all(0)
+            if bool(finished.any()):
+                cols = active[finished]
+                out_V[:, cols], out_err[cols] = V[:, finished], c * sup[finished]
+                out_sweeps[cols], out_cert[cols], out_evals[cols] = it, True, evals[finished]
+            if pending is not None:  # converged, and still undecided with the residual's bound: decide as
+                fallback = pending & ~finished  # value iteration does, from the converged iterate
+                if bool(fallback.any()):
+                    cols = active[fallback]
+                    q = q_from_values(model, R[:, fallback].T, V[:, fallback].T)
+                    out_opt[cols] = optimal_action_mask(q, tol=tie_tol)
+                    out_V[:, cols], out_err[cols] = V[:, fallback], c * sup[fallback]
+                    out_sweeps[cols], out_evals[cols] = it - 1, evals[fallback]
+                    finished |= fallback
+                pending = None
+            if succ is None:
+                distance = torch.full((cols_n,), _BIG, dtype=R.dtype).scatter_reduce_(0, j_u, dist_u, "amin")
+                unfinished = ~finished
+                next_check = it + _sweeps_to_next_check(slack[unfinished], distance[unfinished], gamma, it, last)
+                last = (it, slack.max())
+        if look:
+            next_check = it + _PROBE_EVERY
         check_next = it + 1 == next_check
         change = V_new - V if check_next or it % _RESIDUAL_EVERY == 0 else None
-        if it % _RESIDUAL_EVERY == 0:  # the residual stop of value_iteration: decide as it does
+        if it % _RESIDUAL_EVERY == 0:  # value iteration's residual stop, for gaps too close to tie_tol
             col_residual = change.abs().amax(0)
             residual = float(col_residual.max())
             converged = col_residual < tol
-            if done is not None:
-                converged &= ~done
+            if finished is not None:
+                converged &= ~finished
             if bool(converged.any()):
-                cols = active[converged]
-                q = q_from_values(model, R[:, converged].T, V_new[:, converged].T)
-                out_opt[cols] = optimal_action_mask(q, tol=tie_tol)
-                out_V[:, cols], out_err[cols] = V_new[:, converged], c * col_residual[converged]
-                out_sweeps[cols] = it
-        if done is not None or converged is not None:
-            keep = ~(done if converged is None else converged if done is None else done | converged)
+                pending, next_check, check_next = converged, it + 1, True  # check V_new once first
+        if finished is not None:
+            keep = ~finished
             if not bool(keep.any()):
-                return out_opt, out_V, out_err, out_sweeps, out_cert
+                return out_opt, out_V, out_err, out_sweeps, out_cert, out_evals
             if not bool(keep.all()):
                 active, R, V_new, decided = active[keep], R[:, keep].contiguous(), V_new[:, keep].contiguous(), decided[:, keep]
+                evals, has_jumped = evals[keep], has_jumped[keep]
                 change = None if change is None else change[:, keep]
+                pending = None if pending is None else pending[keep]
+                greedy, confirmed = (None, None) if greedy is None else (greedy[:, keep], confirmed[keep])
+                previous = None if previous is None else previous[:, keep]
+                jumped_to = None if jumped_to is None else jumped_to[:, keep]
         V = V_new
         bound = None
+        if look:
+            # a column whose greedy policy held since the last look, and is not the one of its
+            # last jump, jumps to that policy's exact values
+            jump = ~confirmed if previous is None else ~confirmed & (greedy == previous).all(0)
+            if pending is None and bool(jump.any()):
+                V = _jump(gamma, succ, greedy, R, V, jump)
+                jumped_to = greedy if jumped_to is None else torch.where(jump, greedy, jumped_to)
+                has_jumped = has_jumped | jump
+                evals = evals + jump
+                next_check, check_next = it + 2, False  # bound the next sweep's change, look after it
+            previous = greedy
         if check_next:
-            bound = (change.amax(0) - change.amin(0), change.abs().amax(0), V_new.abs().amax(0))
+            bound = (change.amax(0) - change.amin(0), change.abs().amax(0), V.abs().amax(0))
     raise PlanningError(f"value iteration did not converge in max_iter={max_iter} sweeps "
                         f"(residual {residual:.3e} >= tol {tol:.1e})")
+
+
+def _jump(gamma: float, succ: Tensor, greedy: Tensor, R: Tensor, V: Tensor, jump: Tensor) -> Tensor:
+    """``V [S, n]`` with the columns ``jump`` replaced by the exact values of their greedy policies.
+
+    Args:
+        succ: ``[S, A]`` the model's one successor per pair.
+        greedy: ``[S, n]`` long each column's greedy action per state.
+        jump: ``[n]`` bool.
+    """
+    cols = jump.nonzero().squeeze(1)
+    nxt = succ.gather(1, greedy.index_select(1, cols))  # [S, j] the policies' maps
+    V = V.clone()
+    V[:, cols] = _evaluate_paths(gamma, nxt, R.index_select(1, cols), 0.0, dim=0)
+    return V
 
 
 def _sweeps_to_next_check(slack: Tensor, distance: Tensor, gamma: float, it: int,
@@ -246,10 +372,10 @@ def _sweeps_to_next_check(slack: Tensor, distance: Tensor, gamma: float, it: int
     if slack.numel() == 0:
         return _MIN_CHECK_GAP
     rate = gamma
-    if last is not None and it > last[0]:
+    if last is not None and it > last[0] and float(last[1]) > 0:
         ratio = float((slack.max() / last[1]).clamp(min=1e-300))
         rate = min(gamma, max(ratio ** (1.0 / (it - last[0])), 1e-3))
-    needed = (distance / slack).clamp(min=1e-300, max=1.0)
+    needed = (distance / slack.clamp(min=1e-300)).clamp(min=1e-300, max=1.0)
     # when about a quarter of the columns should be decidable (checking at the earliest
     # column's time checks a block of columns about once per sweep near the end)
     sweeps = float((needed.log() / math.log(rate)).quantile(_CHECK_QUANTILE))
@@ -264,6 +390,7 @@ def optimal_policies(
     tol: float = 1e-10,
     max_iter: int = 10_000,
     initial_values: Tensor | None = None,
+    policy_jumps: bool = True,
 ) -> OptimalPolicies:
     """The optimal agent's action sets for ``K`` rewards, by certified value iteration.
 
@@ -306,8 +433,9 @@ def optimal_policies(
         Vt = Rt.clone()
     else:
         Vt = check_reward("initial_values", initial_values, S).reshape(-1, S).expand(K, S).T.contiguous()
-    block = max(1, _CACHE_BYTES // (S * A * Rt.element_size()))
-    parts = [_certify_block(model, Rt[:, i : i + block], Vt[:, i : i + block], tie_tol, tol, max_iter)
+    block = max(1, _BLOCK_BYTES // (S * A * Rt.element_size()))
+    parts = [_certify_block(model, Rt[:, i : i + block], Vt[:, i : i + block], tie_tol, tol, max_iter,
+                            jumps=bool(policy_jumps))
              for i in range(0, K, block)]
-    optimal, V, err, sweeps, cert = (torch.cat(p, dim=1 if j == 1 else 0) for j, p in enumerate(zip(*parts)))
-    return OptimalPolicies(optimal, V.T.contiguous(), err, sweeps, cert)
+    optimal, V, err, sweeps, cert, evals = (torch.cat(p, dim=1 if j == 1 else 0) for j, p in enumerate(zip(*parts)))
+    return OptimalPolicies(optimal, V.T.contiguous(), err, sweeps, cert, evals)

@@ -148,7 +148,8 @@ def value_iteration(
     single = R.ndim == 1
     S, A = model.n_states, model.n_actions
     Rt = R.reshape(-1, S).T.contiguous()  # [S, K]: rows of V are contiguous, which the gathers like
-    Vt = Rt.clone() if initial_values is None else initial_values.reshape(-1, S).T.to(R.dtype).contiguous()
+    # (a copy: the blocks are solved in place, and the caller's start must not change)
+    Vt = Rt.clone() if initial_values is None else initial_values.reshape(-1, S).T.to(R.dtype, copy=True).contiguous()
     # Solve the rewards in column blocks whose sweep fits in cache: on large grids a
     # whole-batch sweep is memory-bound (l = 32: 5120 x K doubles per sweep).
     block = max(1, _CACHE_BYTES // (S * A * Rt.element_size()))
@@ -408,23 +409,26 @@ def _evaluate_sparse(model: TabularMDP, policy: Tensor, R: Tensor, V: Tensor, to
     return out
 
 
-def _evaluate_paths(gamma: float, nxt: Tensor, R: Tensor, tol: float) -> Tensor:
+def _evaluate_paths(gamma: float, nxt: Tensor, R: Tensor, tol: float, dim: int = 1) -> Tensor:
     """Exact values of deterministic dynamics, ``V = sum_t gamma^t R(f^t(s))``, by doubling.
 
     With one successor per state (a deterministic policy on a deterministic
     model) ``P_pi`` is a map ``f``; after ``n`` doublings ``acc`` holds the first
     ``2^n`` terms of the series and ``f`` is ``f^(2^n)``, so ``log2`` of the
-    sweep count suffices. The remainder is at most ``gamma^(2^n) ||R|| / (1 - gamma)``.
+    sweep count suffices. The remainder is at most ``gamma^(2^n) ||R|| / (1 - gamma)``;
+    ``tol = 0`` doubles until ``gamma^(2^n)`` is rounding (64 eps).
 
     Args:
-        nxt: ``[K, S]`` the successor of each state under each policy.
-        R: ``[K, S]`` rewards.
+        nxt: ``[K, S]`` the successor of each state under each policy
+            (``[S, K]`` with ``dim = 0``).
+        R: ``[K, S]`` rewards (``[S, K]`` with ``dim = 0``).
+        dim: the states' axis.
     """
     acc, f, g = R.clone(), nxt, gamma
     scale = float(R.abs().max()) / (1 - gamma)
     while g * scale > tol and g > _ROUNDING:
-        acc = torch.add(acc, acc.gather(1, f), alpha=g)
-        f = f.gather(1, f)
+        acc = torch.add(acc, acc.gather(dim, f), alpha=g)
+        f = f.gather(dim, f)
         g = g * g
     return acc
 

@@ -5,7 +5,7 @@ import torch
 from kdbirl.envs import gridworld_model
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.optimality import action_classes, optimal_policies
-from kdbirl.planning import optimal_action_mask, value_iteration
+from kdbirl.planning import optimal_action_mask, q_from_values, value_iteration
 from kdbirl.rewards import FeatureSpec, make_reward_family
 
 
@@ -72,11 +72,19 @@ def test_a_gap_the_bounds_cannot_separate_from_the_threshold_falls_back_to_the_r
     # bound shrinks, so neither side is ever certain
     model, R = _two_exits(1e-8)
     start = torch.tensor([1.0 + 1e-8, 2.0 + 2e-8 + 1e-3, 2.0], dtype=torch.float64)
-    res = optimal_policies(model, R, tie_tol=1e-8, initial_values=start)
+    res = optimal_policies(model, R, tie_tol=1e-8, initial_values=start, policy_jumps=False)
     assert not bool(res.certified[0])
     ref = value_iteration(model, R, initial_values=start[None])
+    assert start[1] == 2.0 + 2e-8 + 1e-3  # value iteration solves a copy of its start
     assert torch.equal(res.optimal_actions[0], optimal_action_mask(ref.q_values))
     assert ref.iterations <= int(res.sweeps[0]) < ref.iterations + 4  # residual tested every 4 sweeps
+    # with jumps the iterate is the greedy policy's exact value: still on the threshold, so the
+    # sets come from that converged iterate's Q (here both exits: the gap is tie_tol to rounding)
+    jumped = optimal_policies(model, R, tie_tol=1e-8, initial_values=start)
+    assert not bool(jumped.certified[0]) and int(jumped.evaluations[0]) >= 1
+    assert int(jumped.sweeps[0]) < ref.iterations
+    assert torch.equal(jumped.optimal_actions[0], optimal_action_mask(q_from_values(model, R[None], jumped.values)[0]))
+    assert jumped.optimal_actions[0, 0].tolist() == [True, True]
 
 
 def test_actions_with_identical_rows_share_a_class_and_options_are_checked():
