@@ -10,7 +10,7 @@ reward:
   true: [1.0, -1.0, 0.5, -0.5]
 demos: {expert_pairs: 30, agent: optimal}
 sweep: {key: env.size, values: [64, 128]}
-metrics: {posterior_evd_samples: 100}   # each posterior-EVD sample is one MDP solve
+metrics: {posterior_evd_samples: 100, posterior_evd_rel_se: 0.05}   # each sample one MDP solve; stop at 5 % s.e.
 methods:
   kdbirl: {inference: smc, smc_kernel: rwm, num_samples: 1000}
   kdbirl@paper: {inference: smc, smc_kernel: rwm, num_samples: 1000, calibration: none}

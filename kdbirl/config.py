@@ -14,7 +14,7 @@ from typing import Any, Literal
 
 import pydantic
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PositiveInt, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, model_validator
 
 from kdbirl.envs.registry import get_env
 from kdbirl.methods import MethodSettings, get_method
@@ -173,6 +173,10 @@ class MetricsConfig(_Strict):
     posterior_evd_samples: PositiveInt = 1000
     """Posterior samples the posterior EVD averages over (a deterministic systematic
     subsample; each is one MDP solve, so at large S this sets the metrics' cost)."""
+    posterior_evd_rel_se: PositiveFloat | None = None
+    """Stop the posterior EVD once its Monte Carlo standard error is at most this times its
+    value (samples taken 16 at a time, spread over the subsample; results then also record
+    ``evd_posterior_se`` and ``evd_posterior_samples``); ``None``: every subsample sample."""
 
 
 class SweepConfig(_Strict):

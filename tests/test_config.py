@@ -55,6 +55,7 @@ def test_labelled_method_keys_share_a_method():
         ({"reward": {"family": "linear"}}, "reward.true", None),
         ({"seeds": [0, 0]}, "seeds", None),
         ({"demos": {"expert_pairs": 0}}, "demos.expert_pairs", "0"),
+        ({"metrics": {"posterior_evd_rel_se": 0.0}}, "metrics.posterior_evd_rel_se", "0.0"),
     ],
 )
 def test_invalid_configs_name_key_value_and_expectation(changes, key, value):

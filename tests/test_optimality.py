@@ -96,3 +96,31 @@ def test_actions_with_identical_rows_share_a_class_and_options_are_checked():
         optimal_policies(model, torch.zeros(9, dtype=torch.float64), tie_tol=-1)
     with pytest.raises(ValueError, match="rewards: got shape"):
         optimal_policies(model, torch.zeros(8, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("case", ["deterministic", "slip", "masked"])
+def test_sets_do_not_depend_on_the_block_or_on_jumps(case, monkeypatch):
+    import kdbirl.optimality as optimality
+
+    model = _random_masked_mdp() if case == "masked" else gridworld_model(12, slip=0.2 if case == "slip" else 0.0)
+    family = make_reward_family("features", model, features=FeatureSpec(kind="rbf", count=4, width=0.25)) \
+        if case != "masked" else None
+    g = torch.Generator().manual_seed(5)
+    R = family.rewards(family.sample_prior(30, generator=g)) if family is not None else \
+        torch.randn(30, model.n_states, generator=g, dtype=torch.float64)
+    plain = optimal_policies(model, R, policy_jumps=False)
+    assert int(plain.evaluations.sum()) == 0
+    results = []
+    for columns in (1, 7, 30):  # blocks of 1, 7 and all 30 rewards
+        monkeypatch.setattr(optimality, "_BLOCK_BYTES", columns * model.n_states * model.n_actions * 8)
+        results.append(optimal_policies(model, R))
+    for res in results:
+        assert torch.equal(res.optimal_actions, plain.optimal_actions)
+        assert bool(res.certified.all())
+        assert ((res.values - plain.values).abs().amax(-1) <= res.value_error + plain.value_error + 1e-12).all()
+    if case == "deterministic":  # exact greedy evaluations replace most sweeps
+        assert int(results[0].evaluations.min()) >= 1
+        assert float(results[0].sweeps.double().mean()) < 0.6 * float(plain.sweeps.double().mean())
+    else:  # no map to double on a stochastic model: plain certified value iteration
+        assert int(results[0].evaluations.sum()) == 0
+        assert torch.equal(results[-1].sweeps, plain.sweeps)  # the same blocks: the same run

@@ -8,6 +8,7 @@ from kdbirl import metrics
 from kdbirl.demos import expert_demonstrations
 from kdbirl.envs import gridworld_model
 from kdbirl.pipeline import KDBIRL, training_set_size
+from kdbirl.posterior import Posterior
 from kdbirl.rewards import FeatureSpec, LinearReward, NonparametricReward, make_reward_family
 
 
@@ -98,3 +99,52 @@ def test_iterative_evd_equals_dense_evd(size, slip):
     uniform = torch.full((model.n_states, model.n_actions), 1 / model.n_actions, dtype=torch.float64)
     gap = best - _dense_return(model, uniform, truth)
     torch.testing.assert_close(metrics.normalized_evd(model, truth, estimates), dense / gap, rtol=0, atol=1e-8)
+
+
+def test_spread_order_prefixes_cover_the_whole_array():
+    from kdbirl.metrics.policy import _spread_order
+
+    order = _spread_order(16)
+    assert sorted(order.tolist()) == list(range(16))
+    assert order[:4].tolist() == [0, 8, 4, 12]
+    assert sorted(_spread_order(100).tolist()) == list(range(100))
+
+
+def test_adaptive_posterior_evd_stops_at_its_standard_error_and_records_it():
+    model = gridworld_model(6)
+    family = make_reward_family("features", model, features=FeatureSpec(kind="rbf", count=4, width=0.25))
+    gen = torch.Generator().manual_seed(0)
+    truth = family.rewards(torch.tensor([1.0, -1.0, 0.5, -0.5], dtype=torch.float64))
+    # a spread posterior: many distinct EVDs, so the error shrinks with the samples
+    theta = torch.tensor([1.0, -1.0, 0.5, -0.5], dtype=torch.float64) + 0.6 * torch.randn(400, 4, generator=gen)
+    samples = family.rewards(theta)
+    exact = metrics.posterior_evd_estimate(model, truth, samples, max_samples=400)
+    assert exact.samples == 400 and exact.value == pytest.approx(metrics.posterior_evd(model, truth, samples, max_samples=400))
+    est = metrics.posterior_evd_estimate(model, truth, samples, max_samples=400, rel_se=0.2)
+    assert est.samples % 16 == 0 and 16 <= est.samples < 400
+    assert est.solves <= est.samples
+    assert est.standard_error <= 0.2 * est.value  # the stopping rule
+    assert abs(est.value - exact.value) <= 4 * est.standard_error  # and the error it states is honest
+    again = metrics.posterior_evd_estimate(model, truth, samples, max_samples=400, rel_se=0.2)
+    assert again == est  # same input, same number
+    # a posterior on the truth itself: every EVD 0, the first block settles it
+    flat = metrics.posterior_evd_estimate(model, truth, truth.expand(50, -1), rel_se=0.01)
+    assert (flat.value, flat.standard_error, flat.samples, flat.solves) == (0.0, 0.0, 16, 1)
+    with pytest.raises(ValueError, match="rel_se: got 0"):
+        metrics.posterior_evd_estimate(model, truth, samples, rel_se=0.0)
+
+
+def test_summarize_records_the_adaptive_posterior_evd():
+    model = gridworld_model(5)
+    family = make_reward_family("features", model, features=FeatureSpec(kind="rbf", count=4, width=0.25))
+    gen = torch.Generator().manual_seed(1)
+    theta = torch.tensor([1.0, -1.0, 0.5, -0.5], dtype=torch.float64) + 0.5 * torch.randn(200, 4, generator=gen)
+    truth = family.rewards(torch.tensor([1.0, -1.0, 0.5, -0.5], dtype=torch.float64))
+    post = Posterior("t", param_samples=theta, reward_basis=family.basis)
+    plain = metrics.summarize(model, truth, post)
+    assert "evd_posterior_se" not in plain
+    adaptive = metrics.summarize(model, truth, post, posterior_evd_rel_se=0.1)
+    assert adaptive["evd_posterior_samples"] <= 200
+    assert adaptive["evd_posterior_se"] <= 0.1 * adaptive["evd_posterior"] or adaptive["evd_posterior_samples"] == 200
+    assert {k: v for k, v in adaptive.items() if not k.startswith("evd_posterior")} == \
+        {k: v for k, v in plain.items() if not k.startswith("evd_posterior")}

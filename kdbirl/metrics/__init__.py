@@ -30,12 +30,12 @@ from kdbirl.metrics.calibration import (
     wasserstein1,
 )
 from kdbirl.metrics.distances import canonicalize, cosine_similarity, epic_distance, pearson
-from kdbirl.metrics.policy import action_loss, evd, normalized_evd, posterior_evd
+from kdbirl.metrics.policy import PosteriorEVD, action_loss, evd, normalized_evd, posterior_evd, posterior_evd_estimate
 from kdbirl.posterior import Posterior
 
 __all__ = [
-    "action_loss", "canonicalize", "cosine_similarity", "coverage", "epic_distance", "evd", "normalized_evd",
-    "pearson", "posterior_coverage", "posterior_evd", "posterior_wasserstein1", "sbc_histogram", "sbc_ranks",
+    "PosteriorEVD", "action_loss", "canonicalize", "cosine_similarity", "coverage", "epic_distance", "evd", "normalized_evd",
+    "pearson", "posterior_coverage", "posterior_evd", "posterior_evd_estimate", "posterior_wasserstein1", "sbc_histogram", "sbc_ranks",
     "seconds_per_effective_sample", "summarize", "wasserstein1",
 ]
 
@@ -49,6 +49,7 @@ def summarize(
     level: float = 0.9,
     reference: Posterior | None = None,
     max_samples: int = 1000,
+    posterior_evd_rel_se: float | None = None,
 ) -> dict[str, float]:
     """The standard metric set of one posterior, as the harness records it.
 
@@ -57,7 +58,10 @@ def summarize(
     - ``evd``, ``nevd``, ``action_loss``, ``pearson``, ``epic``: of ``R_hat``
       against the true reward (:func:`evd`, :func:`normalized_evd`,
       :func:`action_loss`, :func:`pearson`, :func:`epic_distance`).
-    - ``evd_posterior``: :func:`posterior_evd` of the reward samples.
+    - ``evd_posterior``: :func:`posterior_evd` of the reward samples (at most
+      ``max_samples``); with ``posterior_evd_rel_se`` the adaptive estimate of
+      :func:`posterior_evd_estimate`, and then also ``evd_posterior_se`` (its
+      Monte Carlo standard error) and ``evd_posterior_samples`` (the samples used).
     - ``coverage_<round(100 level)>`` (``coverage_90`` by default):
       :func:`posterior_coverage`.
     - ``cosine``, only when ``true_params`` is given and the posterior has
@@ -73,15 +77,18 @@ def summarize(
     if posterior.n_states != model.n_states:
         raise ValueError(f"posterior: has {posterior.n_states} states, expected the model's {model.n_states}")
     r_hat = posterior.mean_reward
+    post_evd = posterior_evd_estimate(model, r_true, posterior, max_samples=max_samples, rel_se=posterior_evd_rel_se)
     out = {
         "evd": evd(model, r_true, r_hat),
-        "evd_posterior": posterior_evd(model, r_true, posterior, max_samples=max_samples),
+        "evd_posterior": post_evd.value,
         "nevd": normalized_evd(model, r_true, r_hat),
         "action_loss": action_loss(model, r_true, r_hat),
         "pearson": pearson(r_true, r_hat),
         "epic": epic_distance(model, r_true, r_hat),
         f"coverage_{round(level * 100)}": posterior_coverage(posterior, r_true, level),
     }
+    if posterior_evd_rel_se is not None:
+        out["evd_posterior_se"], out["evd_posterior_samples"] = post_evd.standard_error, post_evd.samples
     if true_params is not None and posterior.mean_params is not None:
         out["cosine"] = cosine_similarity(posterior.mean_params, true_params)
     if reference is not None:

@@ -7,6 +7,8 @@ start from the values of their mean); returns from
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor
 
@@ -151,23 +153,74 @@ def _evd_subsample(weights: Tensor, max_samples: int) -> tuple[Tensor, Tensor]:
     return keep, weights[keep]
 
 
-def posterior_evd(
+@dataclass(frozen=True)
+class PosteriorEVD:
+    """A posterior EVD and its Monte Carlo error (:func:`posterior_evd_estimate`)."""
+
+    value: float
+    """The weighted mean EVD over the samples used (>= 0)."""
+    standard_error: float
+    """Monte Carlo standard error of ``value`` (the samples used as a draw from the posterior)."""
+    samples: int
+    """Samples (positions of the subsample) the mean is over."""
+    solves: int
+    """Distinct rewards solved for them."""
+
+
+_EVD_BLOCK = 16
+"""Samples added per step of the adaptive posterior EVD."""
+
+
+def _spread_order(n: int) -> Tensor:
+    """``[n]`` a permutation whose every prefix is spread evenly over ``range(n)``
+    (the base-2 radical inverse of each index, sorted; ties cannot occur)."""
+    i = torch.arange(n, dtype=torch.long)
+    radical = torch.zeros(n, dtype=torch.float64)
+    scale, rest = 0.5, i.clone()
+    while bool((rest > 0).any()):
+        radical += (rest & 1).to(torch.float64) * scale
+        rest, scale = rest >> 1, scale / 2
+    return torch.argsort(radical)
+
+
+def _weighted_standard_error(w: Tensor, x: Tensor) -> float:
+    """Standard error of the self-normalised weighted mean of ``x [k]`` under weights ``w [k]``
+    (``s / sqrt(k)`` for equal weights; ``inf`` for one sample)."""
+    k = x.shape[0]
+    if k < 2:
+        return float("inf")
+    p = w / w.sum()
+    mean = p @ x
+    return float(((p.square() @ (x - mean).square()) * k / (k - 1)).sqrt())
+
+
+def posterior_evd_estimate(
     model: TabularMDP,
     true_reward: Tensor,
     reward_samples: Tensor | Posterior,
     weights: Tensor | None = None,
     *,
     max_samples: int = 1000,
+    rel_se: float | None = None,
     tie_tol: float = 1e-8,
-) -> float:
-    """Posterior average of the per-sample EVD, ``E_post[EVD(R*, R)]``.
+) -> PosteriorEVD:
+    """Posterior average of the per-sample EVD, ``E_post[EVD(R*, R)]``, with its Monte Carlo error.
 
-    All samples are solved in one batched value iteration. When there are
-    more than ``max_samples`` samples with positive weight, the average is
-    taken over a deterministic systematic subsample (the samples at the
-    weight-CDF midpoints ``(i + 1/2) / max_samples``, repeats merged), which
-    thins unweighted chains evenly and keeps the mass of weighted (grid)
-    posteriors; the same input always gives the same number.
+    When there are more than ``max_samples`` samples with positive weight,
+    the average is taken over a deterministic systematic subsample (the
+    samples at the weight-CDF midpoints ``(i + 1/2) / max_samples``, repeats
+    merged), which thins unweighted chains evenly and keeps the mass of
+    weighted (grid) posteriors; the same input always gives the same number.
+    Identical samples (MCMC rejections, SMC duplicates) are solved once.
+
+    With ``rel_se`` the subsample is taken in blocks of 16 in an order whose
+    every prefix is spread over the whole (chain-major) array (base-2
+    radical inverse), and the average stops once its standard error is at
+    most ``rel_se`` times its value (both 0 when the samples used agree
+    exactly), or when the subsample is used up. Each sample costs an MDP
+    solve, so a concentrated posterior at large S needs a few blocks
+    instead of ``max_samples`` solves. Without it every sample of the
+    subsample is used, in one batched solve.
 
     Args:
         model: the tabular model.
@@ -177,13 +230,13 @@ def posterior_evd(
             subsample's rewards are formed).
         weights: ``[N]`` non-negative sample weights (normalised here), or
             ``None`` for equal weights; not with a :class:`Posterior`.
-        max_samples: the most samples solved.
+        max_samples: the most samples used.
+        rel_se: the relative standard error to stop at (``> 0``), or ``None``.
         tie_tol: see :func:`evd`.
-
-    Returns:
-        The weighted mean EVD (a float >= 0).
     """
     max_samples = check_int("max_samples", max_samples, minimum=1)
+    if rel_se is not None:
+        rel_se = check_float("rel_se", rel_se, low=0.0, low_open=True)
     if isinstance(reward_samples, Posterior):
         if weights is not None:
             raise ValueError("weights: got weights and a Posterior, expected the Posterior's own")
@@ -200,18 +253,52 @@ def posterior_evd(
         w = torch.full((N,), 1.0 / N, dtype=torch.float64) if weights is None else _probabilities("weights", weights, N)
         keep, w_keep = _evd_subsample(w, max_samples)
         rows = samples[keep]
-    # identical samples (an MCMC chain's rejections) are solved once, with their weights summed
-    rows, inverse = torch.unique(rows, dim=0, return_inverse=True)
-    w_keep = torch.zeros(rows.shape[0], dtype=torch.float64).index_add_(0, inverse, w_keep)
+    unique, inverse = torch.unique(rows, dim=0, return_inverse=True)
+    w_unique = torch.zeros(unique.shape[0], dtype=torch.float64).index_add_(0, inverse, w_keep)
     r_true = _state_reward("true_reward", true_reward, model)
     # the samples start from the values of their mean: a concentrated posterior's samples
     # then need only the sweeps that certify their own action sets
-    mean_reward = (w_keep / w_keep.sum()) @ rows
+    mean_reward = (w_unique / w_unique.sum()) @ unique
     start = _solve(model, mean_reward[None], tie_tol).values
     best = _optimal_return(model, r_true, tie_tol)
-    achieved = _returns(model, _solve(model, rows, tie_tol, initial_values=start).policy, r_true)
-    per_sample = (best - achieved).clamp_min(0.0)
-    return float(w_keep @ per_sample / w_keep.sum())
+    M = keep.shape[0]
+    order = _spread_order(M) if rel_se is not None else torch.arange(M)
+    per_unique = torch.full((unique.shape[0],), float("nan"), dtype=torch.float64)
+    used = 0
+    while used < M:
+        used = M if rel_se is None else min(M, used + _EVD_BLOCK)
+        need = torch.unique(inverse[order[:used]])
+        need = need[per_unique[need].isnan()]
+        if need.numel():
+            # (not through the solve cache: these are used once, and would evict the point estimates)
+            policies = optimal_policies(model, unique[need], tie_tol=tie_tol, initial_values=start).policy
+            per_unique[need] = (best - _returns(model, policies, r_true)).clamp_min(0.0)
+        taken = order[:used]
+        values, wt = per_unique[inverse[taken]], w_keep[taken]
+        value = float(wt @ values / wt.sum())
+        se = _weighted_standard_error(wt, values)
+        if rel_se is not None and se <= rel_se * value:
+            break
+    if used == M:  # the whole subsample: the mean over distinct samples, as before the adaptive estimate
+        solved = ~per_unique.isnan()
+        value = float(w_unique[solved] @ per_unique[solved] / w_unique[solved].sum())
+    return PosteriorEVD(value, se, used, int((~per_unique.isnan()).sum()))
+
+
+def posterior_evd(
+    model: TabularMDP,
+    true_reward: Tensor,
+    reward_samples: Tensor | Posterior,
+    weights: Tensor | None = None,
+    *,
+    max_samples: int = 1000,
+    rel_se: float | None = None,
+    tie_tol: float = 1e-8,
+) -> float:
+    """Posterior average of the per-sample EVD, ``E_post[EVD(R*, R)]`` (a float >= 0):
+    :attr:`PosteriorEVD.value` of :func:`posterior_evd_estimate` (same arguments)."""
+    return posterior_evd_estimate(model, true_reward, reward_samples, weights, max_samples=max_samples,
+                                  rel_se=rel_se, tie_tol=tie_tol).value
 
 
 def normalized_evd(

@@ -12,9 +12,10 @@ from kdbirl.report.results import Experiment, per_method
 METRIC_LABELS = {
     "evd": "EVD ↓", "evd_posterior": "posterior EVD ↓", "nevd": "nEVD ↓", "action_loss": "0-1 action loss ↓",
     "pearson": "Pearson r ↑", "epic": "EPIC distance ↓", "cosine": "cosine(β̂, β) ↑",
-    "w1_reference": "W1 to reference ↓",
+    "w1_reference": "W1 to reference ↓", "evd_posterior_se": "posterior EVD s.e.",
+    "evd_posterior_samples": "posterior EVD samples",
 }
-METRIC_ORDER = ("evd", "evd_posterior", "nevd", "action_loss", "pearson", "epic", "cosine", "coverage",
+METRIC_ORDER = ("evd", "evd_posterior", "evd_posterior_se", "evd_posterior_samples", "nevd", "action_loss", "pearson", "epic", "cosine", "coverage",
                 "w1_reference")
 TIMINGS = ("data", "fit", "sample", "total")
 

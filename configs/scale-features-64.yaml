@@ -1,0 +1,18 @@
+# The l = 64 part of configs/scale-features.yaml (same settings, 3 seeds, all methods): the run
+# docs/scale.md takes the metrics' share and the KD-BIRL / BIRL ratio at S = 4096 from.
+name: scale-features-64
+seeds: [0, 1, 2]
+env: {size: 8, slip: 0.0, gamma: 0.9}
+reward:
+  family: features
+  features: {kind: rbf, count: 4, width: 0.25}
+  true: [1.0, -1.0, 0.5, -0.5]
+demos: {expert_pairs: 30, agent: optimal}
+sweep: {key: env.size, values: [64]}
+metrics: {posterior_evd_samples: 100, posterior_evd_rel_se: 0.05}   # each sample one MDP solve; stop at 5 % s.e.
+methods:
+  kdbirl: {inference: smc, smc_kernel: rwm, num_samples: 1000}
+  kdbirl@paper: {inference: smc, smc_kernel: rwm, num_samples: 1000, calibration: none}
+  birl: {alpha: 10.0, step_size: 0.1, num_samples: 1500, warmup_steps: 500, mode: auto}
+  avril: {steps: 2000}
+show_progress: false
