@@ -14,7 +14,12 @@ The sweeps are those of :func:`kdbirl.planning.value_iteration` (the same
 products on the successor lists, cache-sized blocks of rewards) with the rows
 in action-major order; a state whose set is decided is not looked at again,
 and a reward whose sets are all decided leaves its block, so each reward pays
-for its own sweeps. Results equal value iteration's greedy sets (tests in
+for its own sweeps. On a deterministic model (one successor per pair) the
+iterate also jumps, every few sweeps, to the exact value of its greedy
+policy (doubling, :func:`kdbirl.planning.policy_evaluation`'s route), as in
+policy iteration: value iteration needs about as many sweeps as the reward's
+information takes to cross the state space, the jumps cut that to a few
+dozen. Results equal value iteration's greedy sets (tests in
 ``tests/test_optimality.py``); measured sweeps and time in ``docs/scale.md``.
 """
 from __future__ import annotations
@@ -276,8 +281,8 @@ def _certify_block(model: TabularMDP, R: Tensor, V: Tensor, tie_tol: float, tol:
             span, sup, scale = bound
             slack = gamma * c * span + _ROUNDING * scale
             cols_n = decided.shape[1]
-            flat = (~decided).view(-1).nonzero().squeeze(1)  # the undecided (state, column) pairs
-            s_u, j_u = flat.div(cols_n, rounding_mode="floor"), flat.remainder(cols_n)
+            s_u, j_u = (~decided).nonzero(as_tuple=True)  # the undecided (state, column) pairs
+            flat = s_u * cols_n + j_u
             opt_u, dec_u, dist_u = _decide_pairs(raw.view(A, -1).index_select(1, flat), s_u, tables, gamma,
                                                  slack.index_select(0, j_u), tie_tol)
             now = dec_u.nonzero().squeeze(1)  # the pairs decided now
@@ -403,9 +408,23 @@ def optimal_policies(
     provably inside or outside its state's tie set (gap to the best at most
     ``tie_tol``), its sets are final: exactly those of ``Q*``. A reward with a
     gap within the bound of ``tie_tol`` keeps sweeping until its residual is
-    below ``tol`` (value iteration's stop), and its sets are then taken from
-    that iterate's ``Q``, as :func:`kdbirl.planning.greedy_policy` of
-    :func:`~kdbirl.planning.value_iteration` does (``certified`` is False).
+    below ``tol`` (value iteration's stop) and one more check fails, and its
+    sets are then taken from that iterate's ``Q``, as
+    :func:`kdbirl.planning.greedy_policy` of :func:`~kdbirl.planning.value_iteration`
+    does (``certified`` is False).
+
+    Jumps (``policy_jumps``, deterministic models only): every 8 sweeps each
+    reward's greedy policy is looked at; if it held since the last look and
+    is not the policy of the reward's last jump, the iterate is replaced by
+    that policy's exact value (doubling). The bounds hold from any iterate,
+    so certified sets are unchanged; after a jump the next sweep's change
+    bounds the error, and when the jumped policy is still greedy two sweeps
+    later it is checked (if the policy is optimal its value is ``V*`` to
+    rounding and nearly every state is decided at once). From the first jump
+    on each jump is an improvement (``T V >= V`` holds for a policy's value
+    and is kept by sweeps, so the greedy policy's value is at least ``T V``).
+    Only uncertified rewards can differ from ``policy_jumps=False``: their
+    sets come from a different converged iterate.
 
     Args:
         model: the tabular model.
@@ -414,6 +433,7 @@ def optimal_policies(
         tol: residual stop for rewards that cannot be certified.
         max_iter: sweep cap.
         initial_values: optional ``[K, S]`` (or ``[S]``) start; the bounds hold from any start.
+        policy_jumps: jump to greedy policies' exact values on deterministic models.
 
     Returns:
         :class:`OptimalPolicies` (batched even for one ``[S]`` reward: ``K = 1``).

@@ -13,7 +13,8 @@ n = 30 expert pairs, single-threaded, fixed seeds. Printed:
    with the settings of ``configs/scale-features.yaml`` (KD-BIRL: the sizing
    rule's K and m), each in a fresh subprocess: wall time
    split (training data, fit, inference, metrics), nEVD, and the peak resident
-   memory of the process; targets: metrics <= 10 % of the run, KD-BIRL total
+   memory of the process, and the posterior-EVD samples the config's adaptive
+   estimate used; targets: metrics <= 10 % of the run, KD-BIRL total
    <= 0.1 x BIRL's at equal or better nEVD.
 4. Peak resident memory of one harness run per method at ``--memory-size``
    (default 128, S = 16384), each in a fresh subprocess (``ru_maxrss``);
@@ -108,7 +109,8 @@ def inference_and_training(sizes: list[int], seed: int) -> None:
         print(f"   gradient time max/min {max(g) / min(g):.2f}; SMC inference time max/min {max(n) / min(n):.2f} "
               "(target <= 2; SMC's tempering steps vary with the posterior's shape)")
         print(f"   training time per state and reward, largest l / smallest l: {tr[-1] / tr[0]:.2f} "
-              "(target <= 1: no faster than S * K)")
+              "(target <= 1: no faster than S * K); each l / smallest: "
+              + ", ".join(f"l = {r[0]}: {r[3] / tr[0]:.2f}" for r in rows))
 
 
 def run_one(method: str, size: int, seed: int, settings: dict | None = None) -> dict:
@@ -126,6 +128,7 @@ def run_one(method: str, size: int, seed: int, settings: dict | None = None) -> 
     rec = harness.run_one(cfg, seed, show_progress=False)["methods"][method]
     wall = time.perf_counter() - t0
     return {"wall": wall, "runtime": rec["runtime_s"], "nevd": rec["metrics"]["nevd"],
+            "evd_samples": rec["metrics"].get("evd_posterior_samples", data["metrics"]["posterior_evd_samples"]),
             "training_pairs": rec["diagnostics"].get("training_pairs"),
             "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
@@ -140,12 +143,15 @@ def crossover(size: int, seed: int) -> None:
     print(f"3. one harness run at l = {size} (S = {size * size}), seed {seed}, each method in its own process")
     out = {method: _subprocess_run(method, size, seed) for method in ("kdbirl", "birl")}
     print(f"{'method':>7} {'data s':>7} {'fit s':>6} {'infer s':>8} {'metrics s':>9} {'total s':>8} {'metrics %':>9} "
-          f"{'nEVD':>6} {'peak MB':>8}")
+          f"{'nEVD':>6} {'EVD samples':>11} {'peak MB':>8}")
     for method, r in out.items():
         t = r["runtime"]
         share = 100 * t["metrics"] / (t["total"] + t["metrics"])
         print(f"{method:>7} {t['data']:>7.2f} {t['fit']:>6.2f} {t['sample']:>8.2f} {t['metrics']:>9.2f} "
-              f"{t['total']:>8.2f} {share:>9.1f} {r['nevd']:>6.3f} {r['rss_mb']:>8.0f}")
+              f"{t['total']:>8.2f} {share:>9.1f} {r['nevd']:>6.3f} {r['evd_samples']:>11.0f} {r['rss_mb']:>8.0f}")
+    spent = [(r["runtime"]["total"], r["runtime"]["metrics"]) for r in out.values()]
+    print(f"   metrics' share of the two runs together: {100 * sum(m for _, m in spent) / sum(a + m for a, m in spent):.1f} % "
+          "(target <= 10 %)")
     kd, birl = out["kdbirl"], out["birl"]
     ratio = kd["runtime"]["total"] / birl["runtime"]["total"]
     verdict = "equal or better" if kd["nevd"] <= birl["nevd"] + 1e-9 else "worse"
