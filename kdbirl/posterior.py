@@ -40,11 +40,18 @@ def _weighted_quantile(x: Tensor, w: Tensor | None, q: float) -> Tensor:
     smallest sample whose cumulative weight reaches ``q``.
 
     ``w = None`` means equal weights: the ``ceil(q N)``-th smallest sample (up
-    to a ``1e-9`` slack for rounding in ``q N``), found by selection, not a sort.
+    to a ``1e-9`` slack for rounding in ``q N``), found by selection, not a
+    sort: the largest of the ``k`` smallest (or the smallest of the ``N - k + 1``
+    largest), which ``topk`` finds about twice as fast as ``kthvalue`` for the
+    tails a credible interval asks for (measured, ``docs/scale.md``).
     """
     if w is None:
-        k = min(x.shape[0], max(1, math.ceil(q * x.shape[0] - 1e-9)))
-        return torch.kthvalue(x.T.contiguous(), k, dim=-1).values
+        N = x.shape[0]
+        k = min(N, max(1, math.ceil(q * N - 1e-9)))
+        rows = x.T.contiguous()
+        if k <= N - k + 1:
+            return torch.topk(rows, k, dim=-1, largest=False, sorted=False).values.amax(-1)
+        return torch.topk(rows, N - k + 1, dim=-1, largest=True, sorted=False).values.amin(-1)
     xs, order = torch.sort(x.T.contiguous(), dim=-1)  # [S, N]: sorting contiguous rows is the fast layout
     cw = torch.cumsum(w[order], dim=-1)
     idx = (cw < q).sum(-1).clamp(max=x.shape[0] - 1)

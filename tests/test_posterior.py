@@ -1,4 +1,6 @@
 """Lazy posteriors (parameters and a reward basis) summarise exactly as materialised ones."""
+import math
+
 import pytest
 import torch
 
@@ -77,3 +79,14 @@ def test_lazy_posterior_rejects_inconsistent_inputs():
         Posterior("t", reward_samples=torch.ones(3, 5), param_samples=torch.ones(3, 2), reward_basis=basis)
     with pytest.raises(ValueError, match="reward_samples"):
         Posterior("t")
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 1000])
+def test_equal_weight_quantiles_are_the_kth_smallest(n):
+    from kdbirl.posterior import _weighted_quantile
+
+    gen = torch.Generator().manual_seed(n)
+    x = torch.randint(0, 5, (n, 33), generator=gen).to(torch.float64)  # many ties
+    for q in (0.0, 0.05, 0.5, 0.95, 1.0):
+        k = min(n, max(1, math.ceil(q * n - 1e-9)))
+        assert torch.equal(_weighted_quantile(x, None, q), torch.kthvalue(x.T, k, dim=-1).values)

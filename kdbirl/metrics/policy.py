@@ -256,10 +256,17 @@ def posterior_evd_estimate(
     unique, inverse = torch.unique(rows, dim=0, return_inverse=True)
     w_unique = torch.zeros(unique.shape[0], dtype=torch.float64).index_add_(0, inverse, w_keep)
     r_true = _state_reward("true_reward", true_reward, model)
-    # the samples start from the values of their mean: a concentrated posterior's samples
-    # then need only the sweeps that certify their own action sets
+    # the samples start near their own values: from the value of their mean's optimal policy
+    # under each sample's reward where that is cheap (doubling, on a deterministic model; 40 %
+    # fewer sweeps than the next option on Gridworld at l = 64), else from the mean's values
     mean_reward = (w_unique / w_unique.sum()) @ unique
-    start = _solve(model, mean_reward[None], tie_tol).values
+    mean_solve = _solve(model, mean_reward[None], tie_tol)
+    by_doubling = model.successors().index.shape[-1] == 1
+
+    def start(rewards: Tensor) -> Tensor:
+        if by_doubling:
+            return policy_evaluation(model, mean_solve.first_action, rewards)
+        return mean_solve.values
     best = _optimal_return(model, r_true, tie_tol)
     M = keep.shape[0]
     order = _spread_order(M) if rel_se is not None else torch.arange(M)
@@ -271,7 +278,7 @@ def posterior_evd_estimate(
         need = need[per_unique[need].isnan()]
         if need.numel():
             # (not through the solve cache: these are used once, and would evict the point estimates)
-            policies = optimal_policies(model, unique[need], tie_tol=tie_tol, initial_values=start).policy
+            policies = optimal_policies(model, unique[need], tie_tol=tie_tol, initial_values=start(unique[need])).policy
             per_unique[need] = (best - _returns(model, policies, r_true)).clamp_min(0.0)
         taken = order[:used]
         values, wt = per_unique[inverse[taken]], w_keep[taken]
