@@ -35,27 +35,31 @@ _BLOCK_ELEMENTS = 1 << 22
 """Reward values materialised at once by the lazy summaries (32 MiB of float64)."""
 
 
-def _weighted_quantile(x: Tensor, w: Tensor | None, q: float) -> Tensor:
-    """Column-wise quantile of ``x [N, S]`` under weights ``w [N]`` (sum one): the
-    smallest sample whose cumulative weight reaches ``q``.
+def _weighted_quantiles(x: Tensor, w: Tensor | None, qs: tuple[float, ...]) -> list[Tensor]:
+    """Column-wise quantiles of ``x [N, S]`` under weights ``w [N]`` (sum one), one ``[S]``
+    per level in ``qs``: the smallest sample whose cumulative weight reaches ``q``.
 
     ``w = None`` means equal weights: the ``ceil(q N)``-th smallest sample (up
     to a ``1e-9`` slack for rounding in ``q N``), found by selection, not a
     sort: the largest of the ``k`` smallest (or the smallest of the ``N - k + 1``
     largest), which ``topk`` finds about twice as fast as ``kthvalue`` for the
-    tails a credible interval asks for (measured, ``docs/scale.md``).
+    tails a credible interval asks for (measured, ``docs/scale.md``). Weighted
+    samples are sorted once for all levels.
     """
+    N = x.shape[0]
+    rows = x.T.contiguous()  # [S, N]: selecting in and sorting contiguous rows is the fast layout
     if w is None:
-        N = x.shape[0]
-        k = min(N, max(1, math.ceil(q * N - 1e-9)))
-        rows = x.T.contiguous()
-        if k <= N - k + 1:
-            return torch.topk(rows, k, dim=-1, largest=False, sorted=False).values.amax(-1)
-        return torch.topk(rows, N - k + 1, dim=-1, largest=True, sorted=False).values.amin(-1)
-    xs, order = torch.sort(x.T.contiguous(), dim=-1)  # [S, N]: sorting contiguous rows is the fast layout
+        out = []
+        for q in qs:
+            k = min(N, max(1, math.ceil(q * N - 1e-9)))
+            if k <= N - k + 1:
+                out.append(torch.topk(rows, k, dim=-1, largest=False, sorted=False).values.amax(-1))
+            else:
+                out.append(torch.topk(rows, N - k + 1, dim=-1, largest=True, sorted=False).values.amin(-1))
+        return out
+    xs, order = torch.sort(rows, dim=-1)
     cw = torch.cumsum(w[order], dim=-1)
-    idx = (cw < q).sum(-1).clamp(max=x.shape[0] - 1)
-    return xs.gather(-1, idx[:, None]).squeeze(-1)
+    return [xs.gather(-1, (cw < q).sum(-1).clamp(max=N - 1)[:, None]).squeeze(-1) for q in qs]
 
 
 class Posterior:
@@ -217,8 +221,9 @@ class Posterior:
         lower, upper = [], []
         for states in self.state_blocks(keep.shape[0]):
             R = self.reward_columns(states, keep)
-            lower.append(_weighted_quantile(R, w, lo))
-            upper.append(_weighted_quantile(R, w, hi))
+            low, high = _weighted_quantiles(R, w, (lo, hi))
+            lower.append(low)
+            upper.append(high)
         return torch.cat(lower), torch.cat(upper)
 
     def param_interval(self, level: float = 0.9) -> tuple[Tensor, Tensor] | None:
@@ -228,8 +233,8 @@ class Posterior:
         if self.param_samples is None:
             return None
         w = self.weights
-        return (_weighted_quantile(self.param_samples, w, (1 - level) / 2),
-                _weighted_quantile(self.param_samples, w, (1 + level) / 2))
+        low, high = _weighted_quantiles(self.param_samples, w, ((1 - level) / 2, (1 + level) / 2))
+        return low, high
 
     def chains(self, params: bool = True) -> Tensor:
         """Samples as ``[C, N / C, d]`` (parameters, else rewards)."""

@@ -83,10 +83,13 @@ def test_lazy_posterior_rejects_inconsistent_inputs():
 
 @pytest.mark.parametrize("n", [1, 2, 7, 1000])
 def test_equal_weight_quantiles_are_the_kth_smallest(n):
-    from kdbirl.posterior import _weighted_quantile
+    from kdbirl.posterior import _weighted_quantiles
 
     gen = torch.Generator().manual_seed(n)
     x = torch.randint(0, 5, (n, 33), generator=gen).to(torch.float64)  # many ties
     for q in (0.0, 0.05, 0.5, 0.95, 1.0):
         k = min(n, max(1, math.ceil(q * n - 1e-9)))
-        assert torch.equal(_weighted_quantile(x, None, q), torch.kthvalue(x.T, k, dim=-1).values)
+        assert torch.equal(_weighted_quantiles(x, None, (q,))[0], torch.kthvalue(x.T, k, dim=-1).values)
+    w = torch.rand(n, generator=gen, dtype=torch.float64)
+    lo, hi = _weighted_quantiles(x, w / w.sum(), (0.05, 0.95))  # one sort for both levels
+    assert torch.equal(lo, _weighted_quantiles(x, w / w.sum(), (0.05,))[0]) and bool((lo <= hi).all())
