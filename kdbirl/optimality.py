@@ -174,9 +174,10 @@ _BIG = 1e300
 """A finite stand-in for infinity where a product with a 0/1 mask must stay a number."""
 
 
-def _decide_pairs(raw: Tensor, states: Tensor, tables: _ClassTables, gamma: float, slack: Tensor,
-                  tie_tol: float) -> tuple[Tensor, Tensor, Tensor]:
-    """``(optimal [A, P], decided [P], distance [P])`` for ``P`` (state, column) pairs.
+def _decide_pairs(raw: Tensor, class_bias: Tensor, representative: Tensor | None, allowed: Tensor | None,
+                  gamma: float, slack: Tensor, tie_tol: float) -> tuple[Tensor, Tensor, Tensor]:
+    """``(optimal [A, *P], decided [*P], distance [*P])`` for (state, column) pairs ``P``: a list
+    ``[P]``, or every pair ``[S, n]``, with the tables broadcasting against ``raw``.
 
     ``Q(s, b) - Q(s, a) = gamma (B(s, b) - B(s, a))`` with ``B = P V`` (the
     rewards are state-only); against ``Q*`` each such gap is off by at most
@@ -195,30 +196,55 @@ def _decide_pairs(raw: Tensor, states: Tensor, tables: _ClassTables, gamma: floa
     most of the certification's cost (``docs/scale.md``).
 
     Args:
-        raw: ``[A, P]`` ``B`` of the pairs.
-        states: ``[P]`` long the pairs' states.
-        slack: ``[P]`` the bound of each pair's column.
+        raw: ``[A, *P]`` ``B`` of the pairs.
+        class_bias, representative, allowed: the pairs' :class:`_ClassTables` entries.
+        slack: the bound of each pair's column.
     """
     A = raw.shape[0]
-    x = raw + tables.class_bias.index_select(1, states)  # every allowed class once, others -inf
+    x = raw + class_bias  # every allowed class once, others -inf
     best, second = x[0], torch.full_like(x[0], float("-inf"))
     for a in range(1, A):  # the two largest, with multiplicity
         second = torch.maximum(second, torch.minimum(best, x[a]))
         best = torch.maximum(best, x[a])
-    own = raw if tables.representative is None else raw.gather(0, tables.representative.index_select(1, states))
+    own = raw if representative is None else raw.gather(0, representative)
     gap = (best - own).mul_(gamma)  # >= 0 for allowed actions; 0 exactly for the best class
     lead = (best - second).clamp_(max=_BIG).mul_(gamma)  # the best class's lead over the next
     top_optimal = slack - lead <= tie_tol  # the best class is optimal (and then decided)
     top = gap == 0
     optimal = (gap + slack <= tie_tol) | (top & top_optimal)
     decided = optimal | (gap - slack > tie_tol)
-    if tables.allowed is not None:
-        allowed = tables.allowed.index_select(1, states)
+    if allowed is not None:
         optimal, decided = optimal & allowed, decided | ~allowed
     far = (decided | top).to(gap.dtype).mul_(_BIG)  # (a bool times a float is float32: 1e300 -> inf)
     distance = torch.minimum((gap - tie_tol).abs_().add_(far).amin(0),
                              top_optimal.to(gap.dtype).mul_(_BIG).add_(lead + tie_tol))
     return optimal, decided.all(0), distance
+
+
+def _check(raw: Tensor, decided: Tensor, tables: _ClassTables, gamma: float, slack: Tensor,
+           tie_tol: float, columns: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """:func:`_decide_pairs` on the undecided pairs of ``raw [A, S, n]`` (of the ``columns [n]``
+    bool only, if given): ``(optimal [A, P], decided [P], distance [P], state [P], column [P])``.
+
+    While most pairs are undecided the whole array is checked in place
+    (gathering pairs along a later axis costs several times an add per
+    element); later only the undecided pairs are gathered.
+    """
+    A, S, n = raw.shape
+    undecided = ~decided if columns is None else ~decided & columns
+    s_u, j_u = undecided.nonzero(as_tuple=True)
+    rep, allowed = tables.representative, tables.allowed
+    if 2 * s_u.shape[0] > S * n:
+        opt, dec, dist = _decide_pairs(raw, tables.class_bias[:, :, None],
+                                       None if rep is None else rep[:, :, None].expand(A, S, n),
+                                       None if allowed is None else allowed[:, :, None], gamma, slack, tie_tol)
+        return opt[:, s_u, j_u], dec[s_u, j_u], dist[s_u, j_u], s_u, j_u
+    flat = s_u * n + j_u
+    opt, dec, dist = _decide_pairs(raw.view(A, -1).index_select(1, flat), tables.class_bias.index_select(1, s_u),
+                                   None if rep is None else rep.index_select(1, s_u),
+                                   None if allowed is None else allowed.index_select(1, s_u), gamma,
+                                   slack.index_select(0, j_u), tie_tol)
+    return opt, dec, dist, s_u, j_u
 
 
 def _greedy_successors(model: TabularMDP) -> Tensor | None:
@@ -280,14 +306,12 @@ def _certify_block(model: TabularMDP, R: Tensor, V: Tensor, tie_tol: float, tol:
         if check:  # V* - V lies in c [min, max] of the previous change: certify V's policy
             span, sup, scale = bound
             slack = gamma * c * span + _ROUNDING * scale
-            cols_n = decided.shape[1]
-            s_u, j_u = (~decided).nonzero(as_tuple=True)  # the undecided (state, column) pairs
-            flat = s_u * cols_n + j_u
-            opt_u, dec_u, dist_u = _decide_pairs(raw.view(A, -1).index_select(1, flat), s_u, tables, gamma,
-                                                 slack.index_select(0, j_u), tie_tol)
+            wanted = None if succ is None else (confirmed if pending is None else
+                                                 pending if confirmed is None else confirmed | pending)
+            opt_u, dec_u, dist_u, s_u, j_u = _check(raw, decided, tables, gamma, slack, tie_tol, wanted)
             now = dec_u.nonzero().squeeze(1)  # the pairs decided now
             out_opt[active[j_u[now]], s_u[now]] = opt_u[:, now].T
-            decided.view(-1)[flat[now]] = True
+            decided[s_u[now], j_u[now]] = True
             finished = decided.all(0)
             if bool(finished.any()):
                 cols = active[finished]
@@ -304,7 +328,7 @@ def _certify_block(model: TabularMDP, R: Tensor, V: Tensor, tie_tol: float, tol:
                     finished |= fallback
                 pending = None
             if succ is None:
-                distance = torch.full((cols_n,), _BIG, dtype=R.dtype).scatter_reduce_(0, j_u, dist_u, "amin")
+                distance = torch.full((decided.shape[1],), _BIG, dtype=R.dtype).scatter_reduce_(0, j_u, dist_u, "amin")
                 unfinished = ~finished
                 next_check = it + _sweeps_to_next_check(slack[unfinished], distance[unfinished], gamma, it, last)
                 last = (it, slack.max())
