@@ -152,6 +152,7 @@ class _ClassTables:
 
 
 def _class_tables(model: TabularMDP) -> _ClassTables:
+    """The model's :class:`_ClassTables` (built once, cached on the model)."""
     cached = getattr(model, "_class_tables", None)
     if cached is not None:
         return cached
@@ -159,8 +160,8 @@ def _class_tables(model: TabularMDP) -> _ClassTables:
     S, A = classes.shape
     own = torch.arange(A)
     mask = model.action_mask
-    allowed_class = torch.zeros(S, A, dtype=torch.bool)  # [s, c]: class c has an allowed member
-    allowed_class.scatter_(1, classes, torch.ones(S, A, dtype=torch.bool) if mask is None else mask.bool())
+    members = torch.ones(S, A, dtype=torch.long) if mask is None else mask.long()
+    allowed_class = torch.zeros(S, A, dtype=torch.long).scatter_add_(1, classes, members) > 0  # [s, c]: c has one
     first = (classes == own) & allowed_class
     bias = torch.zeros(S, A, dtype=torch.float64).masked_fill_(~first, float("-inf"))
     identity = bool((classes == own).all())

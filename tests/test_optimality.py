@@ -124,3 +124,20 @@ def test_sets_do_not_depend_on_the_block_or_on_jumps(case, monkeypatch):
     else:  # no map to double on a stochastic model: plain certified value iteration
         assert int(results[0].evaluations.sum()) == 0
         assert torch.equal(results[-1].sweeps, plain.sweeps)  # the same blocks: the same run
+
+
+@pytest.mark.parametrize("masked", [0, 1])
+def test_a_class_whose_first_action_is_masked_still_counts(masked):
+    # actions 0 and 1 of state 0 share a row (one class); one of them is masked
+    P = torch.zeros(3, 3, 3, dtype=torch.float64)
+    P[0, 0, 1] = P[0, 1, 1] = P[0, 2, 2] = 1.0
+    P[1, :, 1] = P[2, :, 2] = 1.0
+    mask = torch.ones(3, 3, dtype=torch.bool)
+    mask[0, masked] = False
+    coords = torch.arange(3, dtype=torch.float64)[:, None]
+    model = TabularMDP(P, 0.9, torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64), coords, coords, action_mask=mask)
+    R = torch.tensor([[0.0, 1.0, 0.5], [0.0, 0.5, 1.0]], dtype=torch.float64)
+    res = optimal_policies(model, R)
+    assert torch.equal(res.optimal_actions, optimal_action_mask(value_iteration(model, R, tol=1e-13).q_values))
+    assert res.optimal_actions[0, 0].tolist() == [masked == 1, masked == 0, False]
+    assert res.optimal_actions[1, 0].tolist() == [False, False, True]
