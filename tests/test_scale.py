@@ -130,6 +130,8 @@ def test_adaptive_posterior_evd_stops_at_its_standard_error_and_records_it():
     # a posterior on the truth itself: every EVD 0, the first block settles it
     flat = metrics.posterior_evd_estimate(model, truth, truth.expand(50, -1), rel_se=0.01)
     assert (flat.value, flat.standard_error, flat.samples, flat.solves) == (0.0, 0.0, 16, 1)
+    single = metrics.posterior_evd_estimate(model, truth, samples[:1], rel_se=0.1)  # no spread to estimate
+    assert (single.samples, single.standard_error) == (1, 0.0)
     with pytest.raises(ValueError, match="rel_se: got 0"):
         metrics.posterior_evd_estimate(model, truth, samples, rel_se=0.0)
 

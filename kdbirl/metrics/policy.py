@@ -283,7 +283,7 @@ def posterior_evd_estimate(
         taken = order[:used]
         values, wt = per_unique[inverse[taken]], w_keep[taken]
         value = float(wt @ values / wt.sum())
-        se = _weighted_standard_error(wt, values)
+        se = _weighted_standard_error(wt, values) if M > 1 else 0.0  # one sample: the subsample itself
         if rel_se is not None and se <= rel_se * value:
             break
     if used == M:  # the whole subsample: the mean over distinct samples, as before the adaptive estimate
