@@ -91,6 +91,8 @@ def inference_and_training(sizes: list[int], seed: int) -> None:
         train_s = time.perf_counter() - t0
         lik.set_expert(encode_pairs(model, expert.states, expert.actions, "coords_move"))
         theta = torch.tensor([0.5, -0.5, 0.2, -0.1], dtype=torch.float64, requires_grad=True)
+        for _ in range(50):  # warm-up, not timed: the first size's first calls pay one-off set-up costs
+            torch.autograd.grad(lik(None, theta), theta)
         times = []
         for _ in range(200):
             t = time.perf_counter()
