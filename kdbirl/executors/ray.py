@@ -2,12 +2,29 @@
 
 Ray is the optional extra ``kdbirl[ray]``. Each task is one Ray task with
 ``num_cpus=1`` and no automatic retries (a failure is reported, and the
-caller's rerun redoes it). Every Ray worker process runs
-:func:`~kdbirl.executors.base.worker_setup` once at start through the job's
-``worker_process_setup_hook``. Tasks and results travel through Ray's object
-store; the workers must be able to import ``kdbirl`` and the task functions
-(a local instance gets this process's ``sys.path``; on a cluster, install the
-package on every node).
+caller's rerun redoes it). Before its first task every Ray worker process runs
+:func:`~kdbirl.executors.base.worker_setup` (one torch thread; the task wrapper
+:func:`run_on_worker` does it, so this holds on a cluster and on a Ray instance
+the caller started too). Tasks and results travel through Ray's object store;
+the workers must be able to import ``kdbirl`` and the task functions (a local
+instance gets this process's ``sys.path``; on a cluster, install the package on
+every node).
+
+A local instance is started lean, because on a small machine its start-up and
+shutdown are a visible share of a run (measured in ``docs/scaling.md``):
+
+- no ``runtime_env``: a job with a runtime environment cannot use the workers
+  the raylet prestarts while ``ray.init`` runs (they have the default one), so
+  it started two more and waited for them; ``PYTHONPATH`` reaches the workers
+  through the raylet's environment instead;
+- the prestarted workers import torch and kdbirl's task modules as they start
+  (Ray's ``preload_python_modules``), i.e. while ``ray.init`` still waits for
+  Ray's agents, not during the first task;
+- the autoscaler monitor and the log monitor are stopped right after start-up:
+  a fixed local instance never autoscales, and ``log_to_driver=False`` leaves
+  the log monitor nothing to do; the autoscaler's SIGTERM handler also waits
+  on the (by then stopped) GCS, which made every ``ray.shutdown`` take a
+  second longer.
 """
 from __future__ import annotations
 
@@ -15,12 +32,15 @@ import os
 import re
 import socket
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
-from kdbirl.executors.base import Task, TaskOutcome, WindowedExecutor, available_cores, call_task
+from kdbirl.executors.base import Task, TaskOutcome, WindowedExecutor, available_cores, call_task, worker_setup
 
-RUNTIME_ENV = {"worker_process_setup_hook": "kdbirl.executors.base.worker_setup"}
-"""Pass this to your own ``ray.init(runtime_env=...)`` to get the same worker setup."""
+WORKER_PRELOAD = ("kdbirl.harness", "kdbirl.studies.sbc")
+"""Modules a local instance's workers import as they start: those of kdbirl's own task functions
+(runs, SBC simulations, training-set chunks in ``kdbirl.demos``, which the harness imports) and torch."""
 
 _ADDRESS = re.compile(r"^(ray://)?(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>\d{1,5})$")
 _PROBE_TIMEOUT_S = 5.0
@@ -56,6 +76,42 @@ def check_ray_address(address: str | None) -> str | None:
     return address
 
 
+def run_on_worker(task: Task) -> TaskOutcome:
+    """The Ray task: the worker's one-time setup (a no-op after the first task), then the task."""
+    worker_setup()
+    return call_task(task)
+
+
+@contextmanager
+def _environment(**values: str) -> Iterator[None]:
+    """Set environment variables for the processes started inside the block, then restore them."""
+    old = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in old.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+def start_local_instance(ray: Any, num_cpus: int) -> None:
+    """``ray.init`` of a lean local instance with ``num_cpus`` CPUs (see the module docstring)."""
+    # the raylet inherits this process's environment and its workers the raylet's, so the workers
+    # (prestarted ones included) import what this process imports, as spawned processes do
+    with _environment(PYTHONPATH=os.pathsep.join(p for p in sys.path if p)):
+        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
+                 _system_config={"preload_python_modules": list(WORKER_PRELOAD)})
+    # ray.init has no switch for these two daemons; Node.kill_* is the API Ray's own tests use
+    node = getattr(sys.modules.get("ray._private.worker"), "_global_node", None)
+    for name in ("kill_monitor", "kill_log_monitor"):
+        kill = getattr(node, name, None)
+        if kill is not None:  # another Ray version without it: the daemon just keeps running
+            kill(check_alive=False)
+
+
 class RayExecutor(WindowedExecutor):
     """Tasks on Ray, at most ``workers`` in flight.
 
@@ -77,20 +133,18 @@ class RayExecutor(WindowedExecutor):
         address = check_ray_address(address)
         self._ray, self._owned = ray, False
         if not ray.is_initialized():
-            kwargs: dict[str, Any] = {"runtime_env": dict(RUNTIME_ENV), "log_to_driver": False}
             if address is None:
-                kwargs.update(num_cpus=available_cores() if workers is None else workers, include_dashboard=False)
-                # a local instance imports what this process imports, as spawned processes do
-                kwargs["runtime_env"]["env_vars"] = {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
-            try:
-                ray.init(address=address, **kwargs)
-            except ConnectionError as exc:  # "auto" with no cluster running
-                first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-                raise ValueError(f"ray_address: got {address!r}, expected a running Ray cluster ({first})") from None
+                start_local_instance(ray, available_cores() if workers is None else workers)
+            else:
+                try:
+                    ray.init(address=address, log_to_driver=False)
+                except ConnectionError as exc:  # "auto" with no cluster running
+                    first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                    raise ValueError(f"ray_address: got {address!r}, expected a running Ray cluster ({first})") from None
             self._owned = True
         if workers is None:
             self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
-        self._remote = ray.remote(num_cpus=1, max_retries=0)(call_task)
+        self._remote = ray.remote(num_cpus=1, max_retries=0)(run_on_worker)
 
     def _submit(self, task: Task) -> Any:
         return self._remote.remote(task)
