@@ -44,6 +44,14 @@ def empty() -> None:
     """The empty task of the overhead measurement."""
 
 
+def first_imports() -> None:
+    """What the first SBC task of a worker imports before it computes anything."""
+    from kdbirl.methods import get_method
+    from kdbirl.studies import sbc  # noqa: F401
+
+    get_method("kdbirl"), get_method("birl")
+
+
 def _sweep(executor, out: Path) -> dict:
     cfg = load_config(ROOT / "configs/default/sweep-size-small.yaml")
     return load_results(run_experiment(cfg, out, show_progress=False, executor=executor))
@@ -80,7 +88,20 @@ def _compare(name: str, workload, workers: int) -> list[tuple[str, float, bool]]
         same = True if reference is None else comparable_results(result) == comparable_results(reference)
         reference = reference or result
         rows.append((kind, seconds, same))
-        print(f"  {name:<6} {kind:<8} {seconds:8.1f} s", flush=True)
+        print(f"  {name:<6} {kind:<8} {seconds:8.1f} s  (load average {os.getloadavg()[0]:.1f})", flush=True)
+    return rows
+
+
+def _fixed_costs(workers: int) -> list[tuple[str, float, float]]:
+    """Per parallel executor: seconds from creating it until each worker has done the first SBC
+    task's imports, and seconds to close it (the costs that do not shrink with more workers)."""
+    rows = []
+    for kind in KINDS[1:]:
+        t0 = time.perf_counter()
+        with make_executor(kind, workers) as ex:
+            ex.run([Task(f"f{i}", first_imports) for i in range(workers)], show_progress=False)
+            t1 = time.perf_counter()
+        rows.append((kind, t1 - t0, time.perf_counter() - t1))
     return rows
 
 
@@ -164,6 +185,7 @@ def main() -> None:
 
         label = f"SBC ({len(methods) * sims} simulations)"
         table.append((label, _compare("sbc", sbc, args.workers)))
+    fixed = _fixed_costs(args.workers)
     per_task, round_trip = _overhead(args.workers, args.empty_tasks)
     print(f"load average after {os.getloadavg()[0]:.1f}\n")
     print(f"{'workload':<28}{'executor':<10}{'seconds':>9}{'speed-up':>10}{'target':>9}{'same':>6}{'status':>8}")
@@ -175,6 +197,9 @@ def main() -> None:
             target = "" if kind == "serial" else f">= {SPEEDUP_TARGET}x"
             print(f"{name:<28}{kind:<10}{seconds:9.1f}{speedup:9.2f}x{target:>9}{'yes' if same else 'NO':>6}"
                   f"{'' if kind == 'serial' else ('ok' if ok and same else 'MISS'):>8}")
+    for kind, start, close in fixed:
+        print(f"{'fixed cost':<28}{kind:<10}{start + close:9.1f} s: start to first results {start:.1f} s, "
+              f"close {close:.1f} s")
     print(f"{'Ray, empty task':<28}{'ray':<10}{per_task:7.2f} ms per task ({args.workers} in flight), "
           f"{round_trip:.2f} ms round trip alone; target < {OVERHEAD_TARGET_MS:.0f} ms: "
           f"{'ok' if max(per_task, round_trip) < OVERHEAD_TARGET_MS else 'MISS'}")

@@ -120,8 +120,8 @@ class Progress:
     def finished(self, outcome: TaskOutcome) -> None:
         self.running -= 1
         self.failed += not outcome.ok
+        self._show()  # before the update, whose redraw shows these counts
         self._bar.update(1)
-        self._show()
 
     def close(self) -> None:
         self._bar.close()
@@ -227,12 +227,17 @@ class WindowedExecutor(Executor):
     def _run(self, tasks: list[Task], progress: Progress, done: Callable[[int, TaskOutcome], None]) -> None:
         pending = deque(range(len(tasks)))
         inflight: dict[Any, int] = {}
+
+        def fill() -> None:
+            while pending and len(inflight) < self._window():
+                i = pending.popleft()
+                inflight[self._submit(tasks[i])] = i
+                progress.started()
+
         try:
             while pending or inflight:
-                while pending and len(inflight) < self._window():
-                    i = pending.popleft()
-                    inflight[self._submit(tasks[i])] = i
-                    progress.started()
+                fill()
+                ended: list[tuple[int, TaskOutcome]] = []
                 for handle in self._wait(list(inflight)):
                     i = inflight.pop(handle)
                     outcome = self._outcome(handle, tasks[i], alone=not inflight)
@@ -240,7 +245,12 @@ class WindowedExecutor(Executor):
                         pending.appendleft(i)
                         progress.running -= 1
                     else:
-                        done(i, outcome)
+                        ended.append((i, outcome))
+                # the freed workers get their next tasks before `done` saves these results (the harness
+                # writes and fsyncs a file per task: milliseconds a worker would otherwise sit idle)
+                fill()
+                for i, outcome in ended:
+                    done(i, outcome)
         except BaseException:  # Ctrl-C included: stop the workers, then let it propagate
             self._abort(list(inflight))
             raise
