@@ -15,7 +15,11 @@ spawn and Ray start-up are included):
   BIRL's chain (for a quick look; a tiny workload measures process start-up).
 
 Each parallel result is checked against the serial one with
-:func:`kdbirl.harness.comparable_results` (equal except timings). Last, the
+:func:`kdbirl.harness.comparable_results` (equal except timings). Then the
+fixed costs: from creating each parallel executor until every worker has done
+a first SBC task's imports, and its close; for Ray also the reference of a
+local instance as a plain ``ray.init`` starts it (the lean start of
+``kdbirl.executors.ray`` against Ray's defaults, in the same run). Last, the
 Ray overhead per task is measured with empty tasks. The machine's load
 average is printed before and after: on a shared machine the speed-ups move
 with it, so run it more than once and read the best.
@@ -25,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -92,15 +97,31 @@ def _compare(name: str, workload, workers: int) -> list[tuple[str, float, bool]]
     return rows
 
 
+def _plain_ray_init(workers: int):
+    """The reference for the lean local instance: a local instance as plain ``ray.init`` starts it,
+    with the worker setup and ``PYTHONPATH`` in a ``runtime_env`` (all daemons kept; how
+    ``RayExecutor`` started Ray before it was made lean). Returns the function that shuts it down."""
+    import ray
+
+    runtime_env = {"worker_process_setup_hook": "kdbirl.executors.base.worker_setup",
+                   "env_vars": {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}}
+    ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, runtime_env=runtime_env)
+    return ray.shutdown
+
+
 def _fixed_costs(workers: int) -> list[tuple[str, float, float]]:
     """Per parallel executor: seconds from creating it until each worker has done the first SBC
-    task's imports, and seconds to close it (the costs that do not shrink with more workers)."""
+    task's imports, and seconds to close it (the costs that do not shrink with more workers);
+    last, the same for a plain ``ray.init`` instance (see :func:`_plain_ray_init`)."""
     rows = []
-    for kind in KINDS[1:]:
+    for kind in (*KINDS[1:], "plain ray.init"):
         t0 = time.perf_counter()
-        with make_executor(kind, workers) as ex:
+        stop = _plain_ray_init(workers) if kind == "plain ray.init" else None
+        with make_executor("ray" if stop else kind, workers) as ex:  # on a running Ray: uses it, leaves it up
             ex.run([Task(f"f{i}", first_imports) for i in range(workers)], show_progress=False)
             t1 = time.perf_counter()
+        if stop:
+            stop()
         rows.append((kind, t1 - t0, time.perf_counter() - t1))
     return rows
 
@@ -198,7 +219,7 @@ def main() -> None:
             print(f"{name:<28}{kind:<10}{seconds:9.1f}{speedup:9.2f}x{target:>9}{'yes' if same else 'NO':>6}"
                   f"{'' if kind == 'serial' else ('ok' if ok and same else 'MISS'):>8}")
     for kind, start, close in fixed:
-        print(f"{'fixed cost':<28}{kind:<10}{start + close:9.1f} s: start to first results {start:.1f} s, "
+        print(f"{'fixed cost':<28}{kind:<16}{start + close:5.1f} s: start to first results {start:.1f} s, "
               f"close {close:.1f} s")
     print(f"{'Ray, empty task':<28}{'ray':<10}{per_task:7.2f} ms per task ({args.workers} in flight), "
           f"{round_trip:.2f} ms round trip alone; target < {OVERHEAD_TARGET_MS:.0f} ms: "
