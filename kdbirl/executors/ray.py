@@ -20,6 +20,8 @@ shutdown are a visible share of a run (measured in ``docs/scaling.md``):
 - the prestarted workers import torch and kdbirl's task modules as they start
   (Ray's ``preload_python_modules``), i.e. while ``ray.init`` still waits for
   Ray's agents, not during the first task;
+- the workers run at this process's priority (Ray's default puts them at
+  niceness +15, behind every other process on the machine);
 - the autoscaler monitor and the log monitor are stopped right after start-up:
   a fixed local instance never autoscales, and ``log_to_driver=False`` leaves
   the log monitor nothing to do; the autoscaler's SIGTERM handler also waits
@@ -41,6 +43,15 @@ from kdbirl.executors.base import Task, TaskOutcome, WindowedExecutor, available
 WORKER_PRELOAD = ("kdbirl.harness", "kdbirl.studies.sbc")
 """Modules a local instance's workers import as they start: those of kdbirl's own task functions
 (runs, SBC simulations, training-set chunks in ``kdbirl.demos``, which the harness imports) and torch."""
+
+LOCAL_SYSTEM_CONFIG: dict[str, Any] = {
+    "preload_python_modules": list(WORKER_PRELOAD),
+    # Ray starts workers at niceness +15 so that they yield to its control plane and to every other
+    # process on the machine (ray-project/ray#24928); a local executor's workers, one per core, run
+    # at the caller's priority instead, as the process pool's do
+    "worker_niceness": 0,
+}
+"""Ray's ``_system_config`` of a local instance (see the module docstring)."""
 
 _ADDRESS = re.compile(r"^(ray://)?(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>\d{1,5})$")
 _PROBE_TIMEOUT_S = 5.0
@@ -103,7 +114,7 @@ def start_local_instance(ray: Any, num_cpus: int) -> None:
     # (prestarted ones included) import what this process imports, as spawned processes do
     with _environment(PYTHONPATH=os.pathsep.join(p for p in sys.path if p)):
         ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
-                 _system_config={"preload_python_modules": list(WORKER_PRELOAD)})
+                 _system_config=dict(LOCAL_SYSTEM_CONFIG))
     # ray.init has no switch for these two daemons; Node.kill_* is the API Ray's own tests use
     node = getattr(sys.modules.get("ray._private.worker"), "_global_node", None)
     for name in ("kill_monitor", "kill_log_monitor"):

@@ -1,6 +1,6 @@
 """The lean local Ray instance (kdbirl.executors.ray.start_local_instance): its workers have
-imported kdbirl's task modules before their first task, the autoscaler and log monitors are
-stopped, and the caller's environment is left as it was."""
+imported kdbirl's task modules before their first task and run at the caller's niceness, the
+autoscaler and log monitors are stopped, and the caller's environment is left as it was."""
 from __future__ import annotations
 
 import json
@@ -18,21 +18,23 @@ CHILD = """
 import json, os, sys
 import ray
 from kdbirl.executors import Task, make_executor
-from test_ray_start import loaded
+from test_ray_start import worker_state
 
 before = os.environ.get("PYTHONPATH")
 with make_executor("ray", workers=2) as ex:
-    outcomes = ex.run([Task(f"t{i}", loaded, ()) for i in range(2)], show_progress=False)
+    outcomes = ex.run([Task(f"t{i}", worker_state, ()) for i in range(2)], show_progress=False)
     node = ray._private.worker._global_node
     daemons = sorted({kind for kind, _ in node.live_processes()})
-print(json.dumps({"loaded": [o.value for o in outcomes], "errors": [o.error for o in outcomes],
+print(json.dumps({"workers": [o.value for o in outcomes], "errors": [o.error for o in outcomes],
+                  "nice": os.nice(0),
                   "daemons": daemons, "same_env": os.environ.get("PYTHONPATH") == before}))
 """
 
 
-def loaded() -> dict[str, bool]:
-    """In a worker: which of the preloaded modules it has (this task and its module import none of them)."""
-    return {name: name in sys.modules for name in WORKER_PRELOAD}
+def worker_state() -> dict[str, bool | int]:
+    """In a worker: its niceness, and which of the preloaded modules it has (this task and its
+    module import none of them)."""
+    return {"nice": os.nice(0), **{name: name in sys.modules for name in WORKER_PRELOAD}}
 
 
 def test_a_fresh_local_instance_preloads_the_task_modules_and_stops_the_monitors():
@@ -42,9 +44,10 @@ def test_a_fresh_local_instance_preloads_the_task_modules_and_stops_the_monitors
     assert proc.returncode == 0, proc.stderr[-2000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result["errors"] == [None, None]
-    for got in result["loaded"]:
-        # nothing these workers ran imports these modules: each worker did, as it started
-        assert got == {name: True for name in WORKER_PRELOAD}
+    for got in result["workers"]:
+        # nothing these workers ran imports these modules: each worker did, as it started;
+        # and they run at the caller's priority (Ray's default would be +15)
+        assert got == {"nice": result["nice"], **{name: True for name in WORKER_PRELOAD}}
     assert "raylet" in result["daemons"] and "gcs_server" in result["daemons"]
     assert "monitor" not in result["daemons"] and "log_monitor" not in result["daemons"]
     assert result["same_env"]
