@@ -37,7 +37,7 @@ def worker_state() -> dict[str, bool | int]:
     return {"nice": os.nice(0), **{name: name in sys.modules for name in WORKER_PRELOAD}}
 
 
-def test_a_fresh_local_instance_preloads_the_task_modules_and_stops_the_monitors():
+def test_a_fresh_local_instance_is_lean():
     # a fresh process, so that the workers are new ones (the session's instance has run other tasks)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([os.path.dirname(__file__), *sys.path])}
     proc = subprocess.run([sys.executable, "-c", CHILD], env=env, capture_output=True, text=True, timeout=300)
