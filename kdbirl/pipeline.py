@@ -51,6 +51,7 @@ from kdbirl.methods import Method, MethodSettings, Problem
 from kdbirl.posterior import Posterior
 from kdbirl.reuse import memoised
 from kdbirl.rewards import RewardFamily
+from kdbirl.validate import check_float
 from kdbirl.samplers import sample_chees, sample_smc
 from kdbirl.likelihood.tempering import Tempering, calibrate_tempering
 
@@ -153,9 +154,8 @@ def training_set_size(family: RewardFamily, model: TabularMDP, *, reward_bandwid
     neighbours at any affordable K (``f`` is about 1e-6 on 8 x 8), so it keeps
     its floors. ``docs/scale.md`` has the measurements behind the constants.
     """
-    for name, value in (("training_matches", matches_per_state), ("training_neighbours", neighbour_rewards)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-            raise ValueError(f"{name}: got {value!r}, expected a finite number > 0")
+    matches_per_state = check_float("training_matches", matches_per_state, low=0.0, low_open=True)
+    neighbour_rewards = check_float("training_neighbours", neighbour_rewards, low=0.0, low_open=True)
     K0, m0 = family_default(family, "training_rewards"), family_default(family, "training_pairs")
     cells = max(1.0, 4.0 * state_bandwidth)
     if family.name == "nonparametric":

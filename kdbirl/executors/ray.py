@@ -95,7 +95,10 @@ def run_on_worker(task: Task) -> TaskOutcome:
 
 @contextmanager
 def _environment(**values: str) -> Iterator[None]:
-    """Set environment variables for the processes started inside the block, then restore them."""
+    """Set environment variables for the processes started inside the block, then restore them.
+
+    Only these keys are restored (``unittest.mock.patch.dict`` would restore the whole
+    ``os.environ``, dropping what ``ray.init`` itself sets in this process)."""
     old = {key: os.environ.get(key) for key in values}
     os.environ.update(values)
     try:
