@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from torch import Tensor
@@ -26,6 +26,9 @@ from kdbirl.optimality import optimal_policies
 from kdbirl.planning import boltzmann_policy, value_iteration
 from kdbirl.rewards import RewardFamily, check_reward
 from kdbirl.validate import check_float, check_int, check_seed
+
+_POLICY_ATOL = 1e-6
+"""How far a policy row's sum may be from one (float32 policies included)."""
 
 Agent = Literal["optimal", "boltzmann"]
 Encoding = Literal["coords_move", "onehot"]
@@ -250,6 +253,10 @@ def rollout(
     if (S, A) != (model.n_states, model.n_actions):
         raise ValueError(f"policies: got shape {tuple(policies.shape)}, expected [K, {model.n_states}, {model.n_actions}]")
     pol = pol.to(torch.float64)
+    if (not bool(torch.isfinite(pol).all()) or bool((pol < 0).any())
+            or not torch.allclose(pol.sum(-1), torch.ones((), dtype=torch.float64), rtol=0.0, atol=_POLICY_ATOL)):
+        raise ValueError("policies: got rows that are not probability distributions over actions, expected "
+                         f"finite non-negative values summing to one (within {_POLICY_ATOL:g}) per state")
     owner = torch.arange(K).repeat_interleave(n_trajectories)
     N = owner.shape[0]
     states = torch.empty(N, horizon + 1, dtype=torch.long)
@@ -391,7 +398,10 @@ def encode_pairs(model: TabularMDP, states: Tensor, actions: Tensor, encoding: E
     - ``coords_move``: ``(coords(s), move(a))``, e.g. ``(x, y, dx, dy)`` on Gridworld.
     - ``onehot``: one-hot state (``S``) then one-hot action (``A``).
     """
-    states, actions = torch.as_tensor(states).long(), torch.as_tensor(actions).long()
+    states = _check_index("states", states, model.n_states)
+    actions = _check_index("actions", actions, model.n_actions)
+    if states.shape != actions.shape:
+        raise ValueError(f"actions: got shape {tuple(actions.shape)}, expected the shape of states, {tuple(states.shape)}")
     if encoding == "coords_move":
         if model.action_moves is None:
             raise ValueError("encoding: 'coords_move' needs a model with action_moves; use 'onehot'")
@@ -402,6 +412,18 @@ def encode_pairs(model: TabularMDP, states: Tensor, actions: Tensor, encoding: E
             torch.nn.functional.one_hot(actions, model.n_actions),
         ], dim=-1).to(torch.float64)
     raise ValueError(f"encoding: got {encoding!r}, expected 'coords_move' or 'onehot'")
+
+
+def _check_index(name: str, value: Any, n: int) -> Tensor:
+    """Integer indices in ``[0, n)`` as a long tensor (a negative index would silently wrap around)."""
+    t = torch.as_tensor(value)
+    if t.is_floating_point() or t.is_complex() or t.dtype == torch.bool:
+        raise ValueError(f"{name}: got dtype {t.dtype}, expected integer indices")
+    t = t.long()
+    if t.numel() and (int(t.min()) < 0 or int(t.max()) >= n):
+        bad = t[(t < 0) | (t >= n)][0]
+        raise ValueError(f"{name}: got index {int(bad)}, expected integers in [0, {n})")
+    return t
 
 
 def state_occupancy(pairs: Demonstrations, n_states: int) -> Tensor:

@@ -209,13 +209,20 @@ def _run_chain(model: Callable[[], Tensor], kernel: str, *, direct: bool, init_s
         model, init_strategy=INIT_STRATEGIES[init_strategy], jit_compile=jit_compile, skip_jit_warnings=True)
     potential = _CountedPotential(direct_potential(model, transforms[SITE]) if direct else pyro_potential)
     k = _mcmc_kernel(kernel, potential, transforms, **kernel_kwargs)
+    # the kernel's own counts, read after each kept draw: MCMC.diagnostics() would also compute
+    # Pyro's split R-hat, which asserts at least 4 draws (ours come from chain_diagnostics)
+    last: dict[str, Any] = {}
+
+    def record(kernel: Any, params: Any, stage: str, i: int) -> None:
+        if stage.startswith("Sample"):
+            last.update(kernel.diagnostics())
+
     mcmc = MCMC(k, num_samples=num_samples, warmup_steps=warmup_steps, initial_params=init, num_chains=1,
-                disable_progbar=not show_progress)
+                disable_progbar=not show_progress, hook_fn=record)
     mcmc.run()
-    diag = mcmc.diagnostics()
     return dict(samples=mcmc.get_samples()[SITE].detach(), gradients=potential.calls, step_size=float(k.step_size),
-                divergences=len(diag.get("divergences", {}).get("chain 0", [])),
-                accept=float(diag.get("acceptance rate", {}).get("chain 0", float("nan"))))
+                divergences=len(last.get("divergences", [])),
+                accept=float(last.get("acceptance rate", float("nan"))))
 
 
 def run_mcmc(

@@ -19,7 +19,7 @@ from gymnasium import spaces
 from torch import Tensor
 
 from kdbirl.envs.mdp import Successors, TabularMDP, canonical_successors
-from kdbirl.validate import check_float, check_int
+from kdbirl.validate import as_tensor, check_float, check_int
 
 ACTION_MOVES = ((0, 0), (0, 1), (1, 0), (-1, 0), (0, -1))
 ACTION_NAMES = ("stay", "up", "right", "left", "down")
@@ -74,7 +74,7 @@ def gridworld_model(
     if start_distribution is None:
         rho0 = torch.full((S,), 1.0 / S, dtype=torch.float64)
     else:
-        rho0 = torch.as_tensor(start_distribution, dtype=torch.float64)
+        rho0 = as_tensor("start_distribution", start_distribution, dtype=torch.float64)
         if rho0.shape != (S,) or (rho0 < 0).any() or abs(float(rho0.sum()) - 1) > 1e-8:
             raise ValueError(
                 f"start_distribution: got shape {tuple(rho0.shape)}, expected {S} non-negative values summing to one"
@@ -121,7 +121,7 @@ class GridworldEnv(gym.Env):
             r = torch.zeros(S, dtype=torch.float64)
             r[state_index(size - 1, size - 1, size)] = 1.0
         else:
-            r = torch.as_tensor(reward, dtype=torch.float64)
+            r = as_tensor("reward", reward, dtype=torch.float64)
             if r.shape != (S,):
                 raise ValueError(f"reward: got shape {tuple(r.shape)}, expected ({S},), one value per state")
         self.reward = r

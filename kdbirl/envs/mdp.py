@@ -174,8 +174,11 @@ class TabularMDP:
             if t.ndim == 0 or t.shape[0] != S:
                 raise ValueError(f"{name}: got leading size {t.shape[0] if t.ndim else None}, expected S = {S}")
             set_(self, name, t)
-        if abs(float(start_distribution.sum()) - 1.0) > 1e-8:
-            raise ValueError("start_distribution: must sum to one")
+        rho0 = start_distribution
+        if (not bool(torch.isfinite(rho0).all()) or bool((rho0 < 0).any())
+                or abs(float(rho0.sum()) - 1.0) > 1e-8):
+            raise ValueError(f"start_distribution: got {rho0.tolist() if S <= 8 else 'values'} (sum "
+                             f"{float(rho0.sum()):g}), expected {S} non-negative finite values that sum to one")
         if action_mask is not None:
             m = action_mask
             if m.shape != (S, A) or m.dtype != torch.bool:
