@@ -21,7 +21,7 @@ from torch import Tensor, nn
 from kdbirl.likelihood.bandwidth import DEFAULT_BANDWIDTH, _check_bandwidth, rule_of_thumb_bandwidth
 from kdbirl.likelihood.distances import Metric, MetricLike, _metric_name, _prepare, _resolve_metric
 from kdbirl.likelihood.fast_path import _FastPath
-from kdbirl.likelihood.general_path import _GeneralPath
+from kdbirl.likelihood.general_path import _GeneralPath, second_order_exact
 from kdbirl.likelihood.kernels import (
     _log_state_kernel,
     _logsumexp_,
@@ -399,10 +399,7 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
             value = self._many_rewards(rewards)
             if value is not None:
                 return value
-        R, single = self._check_rewards(rewards)
-        parts = [chunk @ self.expert_weights for chunk in self._log_numerators(R)]
-        out = parts[0] if len(parts) == 1 else torch.cat(parts)
-        return out[0] if single else out
+        return self._general_forward(rewards)
 
     def per_pair(self, expert_inputs: Tensor | None, rewards: Tensor) -> Tensor:
         """Per expert pair ``log p_hat(x_i | R)``; sums over pairs to :meth:`forward`.
@@ -418,7 +415,7 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         R, single = self._check_rewards(rewards)
         parts = [(c[:, :-1] - c[:, -1:])[:, self.expert_inverse] for c in self._log_numerators(R)]
         out = parts[0] if len(parts) == 1 else torch.cat(parts)
-        return out[0] if single else out
+        return second_order_exact(out[0] if single else out, rewards, self._exact_per_pair)
 
     def _check_rewards(self, rewards: Tensor) -> tuple[Tensor, bool]:
         R = rewards if isinstance(rewards, Tensor) else as_tensor("rewards", rewards)

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -115,7 +115,7 @@ class _FastPath:
         if rewards.dtype != self.training_rewards.dtype or rewards.device.type != "cpu":
             return None
         arrays = self._fast_arrays()
-        return None if arrays is None else single_reward_loglik(arrays, rewards)
+        return None if arrays is None else single_reward_loglik(arrays, rewards, exact=self._exact_forward)
 
     def _many_rewards(self, rewards: Tensor) -> Tensor | None:
         """``log L [B]`` for rewards ``[B, d_r]`` that require a gradient, the gradient in closed form; or ``None``.
@@ -156,7 +156,7 @@ class _FastPath:
             grad = torch.where(norm < COSINE_NORM_EPS, g_unit, tangent) / norm.clamp_min(COSINE_NORM_EPS)
         else:  # lk_k = coef |Rp - R_k|^2 up to a per-reward constant, which log L does not see
             grad = (g.sum(1, keepdim=True) * Rp - g @ train) * (2.0 * coef)
-        return _ClosedFormLogLik.apply(rewards, value, grad)
+        return _ClosedFormLogLik.apply(rewards, value, grad, self._exact_forward)
 
     def _fast_arrays(self) -> SingleRewardArrays | None:
         """The fast path's arrays, cached while the buffers and settings they depend on stay."""
@@ -177,11 +177,14 @@ class _FastPath:
             reward_bandwidth=self._reward_bandwidth)
 
 
-def single_reward_loglik(arrays: SingleRewardArrays, rewards: Tensor) -> Tensor | None:
+def single_reward_loglik(arrays: SingleRewardArrays, rewards: Tensor,
+                         exact: Callable[[Tensor], Tensor] | None = None) -> Tensor | None:
     """``log L(R)`` for one reward ``[d_r]`` (CPU, the buffers' dtype), or ``None``.
 
     ``None`` when a product entry is below ``arrays.threshold`` (the general path then
     recomputes it exactly) or the reward is not finite (the general path raises).
+    ``exact``: the same value, twice differentiable, for derivatives of the gradient
+    (see :class:`_ClosedFormLogLik`); without it they raise.
 
     Returns:
         A scalar tensor; differentiable in ``rewards`` when it requires grad.
@@ -225,20 +228,33 @@ def single_reward_loglik(arrays: SingleRewardArrays, rewards: Tensor) -> Tensor 
         grad = g_unit / nc if norm < COSINE_NORM_EPS else (g_unit - (g_unit @ unit) * unit) / nc
     else:
         grad = (g @ diff) * (2.0 * coef)
-    return _ClosedFormLogLik.apply(rewards, value, torch.from_numpy(np.asarray(grad, dtype=R.dtype)))
+    return _ClosedFormLogLik.apply(rewards, value, torch.from_numpy(np.asarray(grad, dtype=R.dtype)), exact)
 
 
 class _ClosedFormLogLik(torch.autograd.Function):
-    """A value with a precomputed gradient: ``apply(R, value, grad)`` is ``value`` with ``d value / dR = grad``.
+    """A value with a precomputed gradient: ``apply(R, value, grad, exact)`` is ``value`` with ``d value / dR = grad``.
 
     ``R [d_r]`` with a scalar value, or ``R [B, d_r]`` with ``value [B]`` (one reward per row).
+    The precomputed gradient is a constant: a backward pass that builds a graph
+    (``create_graph=True``: Hessians, Hessian-vector products) instead differentiates
+    ``exact(R)``, the same value through autograd, so second derivatives are right
+    rather than silently zero.
     """
 
     @staticmethod
-    def forward(ctx: Any, R: Tensor, value: Tensor, grad: Tensor) -> Tensor:
+    def forward(ctx: Any, R: Tensor, value: Tensor, grad: Tensor, exact: Callable[[Tensor], Tensor] | None) -> Tensor:
         ctx.grad = grad  # not an input or output of this node: no need for save_for_backward
+        ctx.exact = exact
+        ctx.save_for_backward(R)
         return value
 
     @staticmethod
-    def backward(ctx: Any, grad_output: Tensor) -> tuple[Tensor, None, None]:
-        return grad_output.unsqueeze(-1) * ctx.grad, None, None
+    def backward(ctx: Any, grad_output: Tensor) -> tuple[Tensor, None, None, None]:
+        if not torch.is_grad_enabled():  # a plain backward (what the samplers run)
+            return grad_output.unsqueeze(-1) * ctx.grad, None, None, None
+        if ctx.exact is None:
+            raise RuntimeError("the CKDE fast path's gradient is not differentiable here; "
+                               "evaluate the likelihood on the general path for second derivatives")
+        (R,) = ctx.saved_tensors
+        (grad,) = torch.autograd.grad(ctx.exact(R), R, grad_output, create_graph=True)
+        return grad, None, None, None

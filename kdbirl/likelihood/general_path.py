@@ -14,7 +14,7 @@ own file as a mixin without state of its own: they read the module's buffers
 """
 from __future__ import annotations
 
-from typing import Iterator
+from typing import Any, Callable, Iterator
 
 import torch
 from torch import Tensor
@@ -25,6 +25,47 @@ from kdbirl.likelihood.kernels import _KernelChunk, _scaled_kernel, _scales
 
 class _GeneralPath:
     """Batched ``log L`` numerators for :class:`~kdbirl.likelihood.CKDELikelihood` (a mixin)."""
+
+    def _general_forward(self, rewards: Tensor) -> Tensor:
+        """:meth:`forward` on the general path, the expert set in place (its second derivatives exact)."""
+        R, single = self._check_rewards(rewards)
+        parts = [chunk @ self.expert_weights for chunk in self._log_numerators(R)]
+        out = parts[0] if len(parts) == 1 else torch.cat(parts)
+        return second_order_exact(out[0] if single else out, rewards, self._exact_forward)
+
+    def _exact_forward(self, rewards: Tensor) -> Tensor:
+        """:meth:`forward` by broadcast logsumexps (:meth:`_exact_log_numerators`): twice differentiable."""
+        R, single = self._check_rewards(rewards)
+        out = self._exact_log_numerators(R) @ self.expert_weights
+        return out[0] if single else out
+
+    def _exact_per_pair(self, rewards: Tensor) -> Tensor:
+        """:meth:`per_pair` by broadcast logsumexps: twice differentiable."""
+        R, single = self._check_rewards(rewards)
+        L = self._exact_log_numerators(R)
+        out = (L[:, :-1] - L[:, -1:])[:, self.expert_inverse]
+        return out[0] if single else out
+
+    def _exact_log_numerators(self, R: Tensor) -> Tensor:
+        """``L [B, n_u + 1]``, ``L_bi = logsumexp_k(G_ik + lk_k(R_b))``, without the shifted product.
+
+        The product's entries sit near the float maximum (``e^{2 s}``, :func:`~.kernels._scales`),
+        so a double backward through it, which squares them, overflows: second derivatives
+        come from here instead. Broadcast sums of ``B_c x rows x K`` within the memory budget
+        (one reward's rows split further when even that does not fit).
+        """
+        G = self.expert_log_kernel
+        B, (rows, K) = R.shape[0], G.shape
+        lk = self._log_reward_kernel(_prepare(self._reward_metric, R, self._reward_center), 0, K)  # [B, K]
+        budget = self._chunk_elements(G.element_size())
+        if B == 0:
+            return lk.new_zeros(0, rows)
+        if 3 * rows * K <= budget:  # the sum, its exp and its gradient
+            step = budget // (3 * rows * K)
+            return torch.cat([torch.logsumexp(lk[b0:b0 + step, None, :] + G, dim=-1) for b0 in range(0, B, step)])
+        step = max(1, budget // (3 * K))
+        return torch.stack([torch.cat([torch.logsumexp(lk[b, None, :] + G[i0:i0 + step], dim=-1)
+                                       for i0 in range(0, rows, step)]) for b in range(B)])
 
     def _plan(self, B: int) -> tuple[int, int]:
         """Chunk sizes ``(B_chunk, K_chunk)`` keeping one step's temporaries within budget.
@@ -145,3 +186,32 @@ class _GeneralPath:
         if shift is not None:
             exact = exact - shift[b, 0]
         return L.index_put((b, i), exact)
+
+
+def second_order_exact(value: Tensor, rewards: Any, exact: Callable[[Tensor], Tensor]) -> Tensor:
+    """``value`` (computed from ``rewards`` with autograd), whose derivatives of the gradient
+    come from ``exact(rewards)`` (the same value, twice differentiable); ``value`` itself where
+    ``rewards`` needs no gradient."""
+    if not (isinstance(rewards, Tensor) and rewards.requires_grad and torch.is_grad_enabled()):
+        return value
+    return _ExactSecondOrder.apply(value, rewards, exact)
+
+
+class _ExactSecondOrder(torch.autograd.Function):
+    """Identity on ``value``; a backward pass that builds a graph (``create_graph=True``:
+    Hessians, Hessian-vector products) differentiates ``exact(rewards)`` instead of the
+    graph behind ``value``, which a plain backward (the samplers') follows as before."""
+
+    @staticmethod
+    def forward(ctx: Any, value: Tensor, rewards: Tensor, exact: Callable[[Tensor], Tensor]) -> Tensor:
+        ctx.exact = exact
+        ctx.save_for_backward(rewards)
+        return value.view_as(value)
+
+    @staticmethod
+    def backward(ctx: Any, grad_output: Tensor) -> tuple[Tensor | None, Tensor | None, None]:
+        if not torch.is_grad_enabled():
+            return grad_output, None, None
+        (rewards,) = ctx.saved_tensors
+        (grad,) = torch.autograd.grad(ctx.exact(rewards), rewards, grad_output, create_graph=True)
+        return None, grad, None

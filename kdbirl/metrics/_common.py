@@ -36,9 +36,13 @@ def _as_output(values: Tensor, single: bool) -> float | Tensor:
 
 def _is_constant(x: Tensor, w: Tensor, scale: float) -> bool:
     """True when ``x`` has (numerically) zero spread under weights ``w``."""
+    magnitude = float(x.abs().max()) if x.numel() else 0.0
+    if magnitude == 0.0:
+        return True
+    x = x / magnitude  # squares of entries near 1e-160 or 1e160 would under- or overflow
     mean = w @ x
     spread = float((w @ (x - mean).pow(2)).sqrt())
-    return spread <= _DEGENERATE_RTOL * max(scale, float(x.abs().max()), 1e-300)
+    return spread <= _DEGENERATE_RTOL * max(scale / magnitude, 1.0)
 
 
 def _weighted_pearson(x: Tensor, y: Tensor, w: Tensor, scale_x: float = 0.0, scale_y: float = 0.0) -> float | None:
@@ -50,6 +54,7 @@ def _weighted_pearson(x: Tensor, y: Tensor, w: Tensor, scale_x: float = 0.0, sca
     """
     if _is_constant(x, w, scale_x) or _is_constant(y, w, scale_y):
         return None
+    x, y = x / x.abs().max(), y / y.abs().max()  # the correlation is scale-free; the squares stay in range
     dx, dy = x - w @ x, y - w @ y
     rho = (w @ (dx * dy)) / ((w @ dx.pow(2)).sqrt() * (w @ dy.pow(2)).sqrt())
     return float(rho.clamp(-1.0, 1.0))

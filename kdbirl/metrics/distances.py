@@ -21,6 +21,8 @@ def pearson(a: Tensor, b: Tensor) -> float:
     y = as_tensor("b", b, dtype=torch.float64, ndim=1)
     if x.shape != y.shape:
         raise ValueError(f"b: got shape {tuple(y.shape)}, expected the shape of a, {tuple(x.shape)}")
+    if x.shape[0] == 0:
+        raise ValueError("a: got an empty vector, expected at least one value")
     w = torch.full_like(x, 1.0 / x.shape[0])
     rho = _weighted_pearson(x, y, w)
     return 0.0 if rho is None else rho
@@ -133,7 +135,8 @@ def cosine_similarity(a: Tensor, b: Tensor) -> float:
     y = as_tensor("b", b, dtype=torch.float64, ndim=1)
     if x.shape != y.shape:
         raise ValueError(f"b: got shape {tuple(y.shape)}, expected the shape of a, {tuple(x.shape)}")
-    norm = float(x.norm() * y.norm())
-    if norm == 0.0:
+    scale_x, scale_y = (float(t.abs().max()) if t.numel() else 0.0 for t in (x, y))
+    if scale_x == 0.0 or scale_y == 0.0:
         return 0.0
-    return max(-1.0, min(1.0, float(x @ y) / norm))
+    x, y = x / scale_x, y / scale_y  # scale-free; the norms of entries near 1e-160 or 1e160 stay in range
+    return max(-1.0, min(1.0, float(x @ y) / float(x.norm() * y.norm())))

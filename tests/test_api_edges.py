@@ -1,0 +1,162 @@
+"""The public API on inputs the shipped configs never use: tiny runs, extreme scales, bad values,
+second derivatives. Each test pins a defect that was found and fixed (numbers or the exact error)."""
+from __future__ import annotations
+
+import math
+
+import pyro.distributions as dist
+import pytest
+import torch
+
+from kdbirl import CKDELikelihood, GridworldEnv, TabularMDP, encode_pairs, gridworld_model
+from kdbirl.demos import rollout
+from kdbirl.inference import make_model, run_mcmc
+from kdbirl.metrics import cosine_similarity, epic_distance, pearson
+
+F64 = torch.float64
+
+
+# -- inference ------------------------------------------------------------------------------
+
+
+@pytest.mark.filterwarnings("ignore:MCMC chain:RuntimeWarning")  # two warm-up steps may leave a chain stuck
+@pytest.mark.parametrize("kernel", ["nuts", "hmc"])
+@pytest.mark.parametrize("num_samples", [1, 3])
+def test_run_mcmc_with_fewer_than_four_draws(kernel: str, num_samples: int) -> None:
+    """Pyro's own R-hat (which run_mcmc never used) asserted at least 4 draws: a bare AssertionError."""
+    mu = torch.tensor([0.3, -0.2], dtype=F64)
+    prior = dist.Uniform(-torch.ones(2, dtype=F64), torch.ones(2, dtype=F64)).to_event(1)
+    model = make_model(lambda th: -0.5 * ((th - mu) / 0.2).pow(2).sum(-1), prior)
+    result = run_mcmc(model, kernel=kernel, num_samples=num_samples, warmup_steps=2, num_chains=2,
+                      show_progress=False)
+    assert result.samples.shape == (2, num_samples, 2)
+    assert result.diagnostics["num_samples"] == num_samples
+    assert result.diagnostics["divergences"] == 0
+    assert 0.0 <= result.diagnostics["accept_prob"] <= 1.0
+
+
+def test_run_mcmc_counts_match_pyro_diagnostics_on_a_long_chain() -> None:
+    """Divergences and acceptance now come from the kernel itself: same figures as MCMC.diagnostics()."""
+    prior = dist.Uniform(-torch.ones(1, dtype=F64), torch.ones(1, dtype=F64)).to_event(1)
+    model = make_model(lambda th: -0.5 * ((th - 0.3) / 0.2).pow(2).sum(-1), prior)
+    result = run_mcmc(model, num_samples=200, warmup_steps=100, seed=0, show_progress=False)
+    assert result.diagnostics["divergences"] == 0
+    assert result.diagnostics["accept_prob"] == pytest.approx(0.965, abs=1e-12)
+
+
+# -- environments and demonstrations ----------------------------------------------------------
+
+
+def test_gridworld_rejects_non_finite_start_distribution_and_reward() -> None:
+    with pytest.raises(ValueError, match="start_distribution: contains NaN or inf"):
+        gridworld_model(2, start_distribution=[math.nan] * 4)
+    with pytest.raises(ValueError, match="reward: contains NaN or inf"):
+        GridworldEnv(2, reward=[math.inf, 0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="reward: contains NaN or inf"):
+        GridworldEnv(2, reward=[math.nan, 0.0, 0.0, 0.0])
+
+
+def test_tabular_mdp_rejects_a_start_distribution_that_is_not_one() -> None:
+    base = gridworld_model(2)
+    for rho in ([1.5, -0.5, 0.0, 0.0], [math.nan] * 4):
+        with pytest.raises(ValueError, match="start_distribution: got .* expected 4 non-negative finite values"):
+            TabularMDP(base.transitions, base.gamma, torch.tensor(rho, dtype=F64), base.state_coords, base.features)
+
+
+def test_encode_pairs_rejects_indices_out_of_range() -> None:
+    """A negative state used to wrap around to the last state's coordinates silently."""
+    model = gridworld_model(3)
+    with pytest.raises(ValueError, match=r"states: got index -1, expected integers in \[0, 9\)"):
+        encode_pairs(model, torch.tensor([0, -1]), torch.tensor([0, 1]))
+    with pytest.raises(ValueError, match=r"actions: got index 9, expected integers in \[0, 5\)"):
+        encode_pairs(model, torch.tensor([0, 1]), torch.tensor([0, 9]), "onehot")
+    with pytest.raises(ValueError, match="states: got dtype torch.float32, expected integer indices"):
+        encode_pairs(model, torch.tensor([0.0, 1.7]), torch.tensor([0, 1]))
+    expected = torch.tensor([[0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, -1.0]], dtype=F64)
+    torch.testing.assert_close(encode_pairs(model, torch.tensor([0, 1]), torch.tensor([0, 4])), expected)
+
+
+@pytest.mark.parametrize("value", [-1.0, math.nan, 3.0])
+def test_rollout_rejects_rows_that_are_not_distributions(value: float) -> None:
+    """Negative, NaN or unnormalised policies used to give trajectories of action 0 or the last action."""
+    model = gridworld_model(3)
+    with pytest.raises(ValueError, match="policies: got rows that are not probability distributions"):
+        rollout(model, torch.full((9, 5), value, dtype=F64), 2, 2)
+    trajs, _ = rollout(model, torch.full((9, 5), 0.2, dtype=torch.float32), 2, 2)  # float32 rows are fine
+    assert trajs.states.shape == (2, 3)
+
+
+# -- metrics ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("scale", [1e-200, 1e-160, 1.0, 1e160, 1e300])
+def test_correlations_do_not_depend_on_the_scale(scale: float) -> None:
+    """Squares of entries near 1e-160 underflowed (counted constant: 0.0), near 1e160 overflowed (0.0)."""
+    a = torch.tensor([1.0, 2.0, 4.0], dtype=F64) * scale
+    b = torch.tensor([1.0, 2.0, 3.0], dtype=F64)
+    assert pearson(a, b) == pytest.approx(0.9819805060619657, rel=1e-12)
+    assert cosine_similarity(a, b) == pytest.approx(0.9914601339836673, rel=1e-12)
+    assert pearson(a, torch.full((3,), 5.0, dtype=F64)) == 0.0
+    model = gridworld_model(2)
+    r = torch.tensor([0.0, 0.0, 1.0, 3.0], dtype=F64)
+    assert epic_distance(model, r * scale, r) == pytest.approx(0.0, abs=1e-7)
+    assert epic_distance(model, r * scale, -r) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_pearson_of_empty_vectors_is_a_value_error() -> None:
+    with pytest.raises(ValueError, match="a: got an empty vector, expected at least one value"):
+        pearson(torch.zeros(0), torch.zeros(0))
+
+
+# -- the CKDE's second derivatives -----------------------------------------------------------------
+
+
+def _ckde(metric: str) -> tuple[CKDELikelihood, torch.Tensor]:
+    gen = torch.Generator().manual_seed(0)
+    X = torch.randn(50, 3, dtype=F64, generator=gen)
+    R = torch.randn(50, 2, dtype=F64, generator=gen)
+    E = torch.randn(10, 3, dtype=F64, generator=gen)
+    lik = CKDELikelihood(X, R, state_bandwidth=0.5, reward_bandwidth=0.5, reward_metric=metric)
+    lik.set_expert(E)
+    return lik, E
+
+
+def _hessian_by_differences(lik: CKDELikelihood, r: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
+    def grad(x: torch.Tensor) -> torch.Tensor:
+        x = x.clone().requires_grad_()
+        return torch.autograd.grad(lik(None, x), x)[0]
+
+    return torch.stack([(grad(r + eps * e) - grad(r - eps * e)) / (2 * eps) for e in torch.eye(r.shape[0], dtype=F64)])
+
+
+@pytest.mark.parametrize("metric", ["cosine", "euclidean"])
+def test_hessian_of_the_ckde_is_exact(metric: str) -> None:
+    """The one-reward fast path's gradient was a constant (Hessian 0); the general path's scaled
+    product (entries near the float maximum) made a double backward overflow (Hessian off by 25-300 %)."""
+    lik, E = _ckde(metric)
+    r = torch.tensor([0.4, -0.7], dtype=F64)
+    assert lik._single_reward(r.clone().requires_grad_()) is not None  # the fast path is the one taken
+    reference = _hessian_by_differences(lik, r)
+    assert reference.abs().max() > 0.5
+    torch.testing.assert_close(torch.autograd.functional.hessian(lambda z: lik(None, z), r), reference,
+                               rtol=1e-6, atol=1e-6)
+    # a batch (the closed-form batched path) and the general path (forward with no fast path) agree
+    rb = torch.stack([r, -r]).requires_grad_()
+    assert lik._many_rewards(rb) is not None
+    assert torch.autograd.gradgradcheck(lambda z: lik(None, z), (rb,))
+    assert torch.autograd.gradgradcheck(lambda z: lik._general_forward(z), (rb,))
+    assert torch.autograd.gradgradcheck(lambda z: lik.per_pair(None, z), (rb,))
+    lik.memory_budget_bytes = 200  # the exact path's chunking
+    torch.testing.assert_close(torch.autograd.functional.hessian(lambda z: lik(None, z), r), reference,
+                               rtol=1e-6, atol=1e-6)
+
+
+def test_first_order_gradient_is_unchanged_by_the_second_order_guard() -> None:
+    lik, _ = _ckde("cosine")
+    r = torch.tensor([0.4, -0.7], dtype=F64, requires_grad=True)
+    value = lik(None, r)
+    (grad,) = torch.autograd.grad(value, r)
+    assert torch.autograd.gradcheck(lambda z: lik(None, z), (r,))
+    rb = torch.stack([r.detach(), -r.detach()]).requires_grad_()
+    (batch_grad,) = torch.autograd.grad(lik._general_forward(rb).sum(), rb)
+    torch.testing.assert_close(batch_grad[0], grad, rtol=1e-9, atol=1e-12)
