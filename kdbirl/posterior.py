@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 
 from kdbirl import io
+from kdbirl.validate import check_int
 
 FORMAT_VERSION = 2
 """Posterior files: 2 adds ``reward_basis`` (lazy rewards); version 1 files still load."""
@@ -86,7 +87,7 @@ class Posterior:
                  timings: dict[str, float] | None = None, extras: dict[str, Tensor] | None = None,
                  reward_basis: Tensor | None = None) -> None:
         self.method = method
-        self.num_chains = num_chains
+        self.num_chains = check_int("num_chains", num_chains, minimum=1)
         self.mean_override, self.std_override = mean_override, std_override
         self.diagnostics = dict(diagnostics or {})
         self.timings = dict(timings or {})

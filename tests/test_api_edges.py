@@ -160,3 +160,30 @@ def test_first_order_gradient_is_unchanged_by_the_second_order_guard() -> None:
     rb = torch.stack([r.detach(), -r.detach()]).requires_grad_()
     (batch_grad,) = torch.autograd.grad(lik._general_forward(rb).sum(), rb)
     torch.testing.assert_close(batch_grad[0], grad, rtol=1e-9, atol=1e-12)
+
+
+# -- samplers and posteriors -------------------------------------------------------------------------
+
+
+def test_chees_rejects_one_superchain_before_sampling() -> None:
+    """One superchain ran the whole sampler, then failed in the diagnostics ("superchains: got [0, 0, 0, 0]")."""
+    from kdbirl.samplers import sample_chees
+
+    prior = dist.Uniform(-torch.ones(1, dtype=F64), torch.ones(1, dtype=F64)).to_event(1)
+    calls = []
+
+    def log_density(theta: torch.Tensor) -> torch.Tensor:
+        calls.append(theta.shape[0])
+        return -theta.square().sum(-1)
+
+    with pytest.raises(ValueError, match="num_superchains: got 1, expected an integer >= 2"):
+        sample_chees(log_density, prior, num_chains=4, num_samples=3, warmup_steps=3, num_superchains=1,
+                     show_progress=False)
+    assert calls == []
+
+
+def test_posterior_rejects_zero_chains() -> None:
+    from kdbirl import Posterior
+
+    with pytest.raises(ValueError, match="num_chains: got 0, expected an integer >= 1"):
+        Posterior("x", torch.zeros(4, 2, dtype=F64), num_chains=0)

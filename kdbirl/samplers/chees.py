@@ -166,7 +166,7 @@ def sample_chees(
             left out of the step size's harmonic mean, as divergent ones are
             (see :data:`MAX_EXCLUDED_ENERGY_ERROR`; 1000, Stan's divergence
             threshold, leaves out divergent chains only).
-        num_superchains: groups of consecutive chains for nested R-hat (must divide ``C``).
+        num_superchains: groups of consecutive chains for nested R-hat (at least 2, dividing ``C``).
         seed: seeds the start, momenta, Metropolis tests (same seed, same samples).
         show_progress: a tqdm bar over iterations.
 
@@ -193,7 +193,7 @@ def sample_chees(
     max_leapfrog_steps = check_int("max_leapfrog_steps", max_leapfrog_steps, minimum=1)
     check_float("init_radius", init_radius, low=0.0, low_open=True)
     check_float("max_energy_error", max_energy_error, low=0.0, low_open=True)
-    num_superchains = check_int("num_superchains", num_superchains, minimum=1)
+    num_superchains = check_int("num_superchains", num_superchains, minimum=2)  # nested R-hat compares superchains
     if num_chains % num_superchains:
         raise ValueError(f"num_superchains: got {num_superchains}, expected a divisor of num_chains = {num_chains}")
     generator = torch.Generator().manual_seed(check_seed("seed", seed))
