@@ -187,3 +187,12 @@ def test_posterior_rejects_zero_chains() -> None:
 
     with pytest.raises(ValueError, match="num_chains: got 0, expected an integer >= 1"):
         Posterior("x", torch.zeros(4, 2, dtype=F64), num_chains=0)
+
+
+def test_a_rule_bandwidth_that_cannot_be_computed_names_its_argument() -> None:
+    X = torch.randn(6, 2, dtype=F64, generator=torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match=r"reward_bandwidth: got 'silverman', which cannot be computed on the "
+                                         r"distinct training rewards \(points: got a sample of size 1"):
+        CKDELikelihood(X, torch.ones(6, 2, dtype=F64), reward_bandwidth="silverman")
+    with pytest.raises(ValueError, match="state_bandwidth: got 'scott', which cannot be computed on the training inputs"):
+        CKDELikelihood(torch.ones(6, 2, dtype=F64), X, state_bandwidth="scott")

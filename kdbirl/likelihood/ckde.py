@@ -195,10 +195,14 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         if isinstance(value, float):
             return value
         merged = merged if merged is not None else self.merged_pairs()
-        if name == "state_bandwidth":
-            return rule_of_thumb_bandwidth(
-                merged.unique_inputs, value, metric=self._state_metric, counts=merged.input_counts())
-        return rule_of_thumb_bandwidth(merged.rewards, value, metric=self._reward_metric)
+        state = name == "state_bandwidth"
+        points, what = (merged.unique_inputs, "training inputs") if state else (merged.rewards, "distinct training rewards")
+        try:
+            return rule_of_thumb_bandwidth(points, value, metric=self._state_metric if state else self._reward_metric,
+                                           counts=merged.input_counts() if state else None)
+        except ValueError as exc:  # name the argument, not the rule's own "points"
+            raise ValueError(f"{name}: got {value!r}, which cannot be computed on the {what} ({exc}); "
+                             "pass a positive number") from None
 
     def merged_pairs(self) -> MergedPairs:
         """The merged training pairs (float64, on the CPU)."""
