@@ -196,3 +196,17 @@ def test_a_rule_bandwidth_that_cannot_be_computed_names_its_argument() -> None:
         CKDELikelihood(X, torch.ones(6, 2, dtype=F64), reward_bandwidth="silverman")
     with pytest.raises(ValueError, match="state_bandwidth: got 'scott', which cannot be computed on the training inputs"):
         CKDELikelihood(torch.ones(6, 2, dtype=F64), X, state_bandwidth="scott")
+
+
+def test_environment_demonstrations_need_exactly_one_count() -> None:
+    """Neither count was a TypeError from ``None / horizon``; zero pairs a torch.cat error."""
+    from kdbirl.envs.registry import make_env
+
+    env = make_env("gridworld", {"size": 3})
+    policy = torch.full((9, 5), 0.2, dtype=F64)
+    with pytest.raises(ValueError, match="n_pairs: expected exactly one of n_pairs and n_trajectories"):
+        env.agent_demonstrations(torch.zeros(9, dtype=F64))
+    with pytest.raises(ValueError, match="n_pairs: got 0, expected an integer >= 1"):
+        env.expert_demonstrations(policy, 0)
+    assert len(env.expert_demonstrations(policy, 5)) == 5
+    assert len(env.expert_demonstrations(policy, None, n_trajectories=2)) == 2 * env.horizon

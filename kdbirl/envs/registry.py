@@ -39,6 +39,7 @@ from torch import Tensor
 from kdbirl.plugins import PluginRegistry, settings_of
 from kdbirl.envs.gridworld import gridworld_model, state_index
 from kdbirl.envs.mdp import TabularMDP
+from kdbirl.validate import check_int
 
 if TYPE_CHECKING:
     from kdbirl.envs.control import ControlTask
@@ -143,12 +144,13 @@ class Environment:
         """
         from kdbirl.demos import as_generator, concat_demonstrations, rollout  # demos imports the envs package
 
+        if (n_pairs is None) == (n_trajectories is None):
+            raise ValueError("n_pairs: expected exactly one of n_pairs and n_trajectories")
         gen = as_generator(seed)
         if n_trajectories is not None:
-            if n_pairs is not None:
-                raise ValueError("n_pairs: expected exactly one of n_pairs and n_trajectories")
             pairs = rollout(self.model(), policy, n_trajectories, self.horizon, seed=gen)[0].to_pairs()
             return pairs.subset(self.keep_pair(pairs.states))
+        n_pairs = check_int("n_pairs", n_pairs, minimum=1)
         parts, have, batch, tries = [], 0, math.ceil(n_pairs / self.horizon), 0
         while have < n_pairs:
             pairs = rollout(self.model(), policy, batch, self.horizon, seed=gen)[0].to_pairs()
