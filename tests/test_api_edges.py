@@ -210,3 +210,23 @@ def test_environment_demonstrations_need_exactly_one_count() -> None:
         env.expert_demonstrations(policy, 0)
     assert len(env.expert_demonstrations(policy, 5)) == 5
     assert len(env.expert_demonstrations(policy, None, n_trajectories=2)) == 2 * env.horizon
+
+
+def test_a_point_whose_transform_leaves_the_prior_support_is_rejected_not_raised() -> None:
+    """``exp(u)`` underflows to 0 below u = -745, outside a LogNormal's support: Pyro's argument
+    validation raised there and ended the run (ChEES in warm-up, HMC-moved SMC)."""
+    from kdbirl.samplers import UnconstrainedTarget, sample_smc
+
+    prior = dist.LogNormal(torch.zeros(2, dtype=F64), torch.ones(2, dtype=F64)).to_event(1)
+
+    def log_density(theta: torch.Tensor) -> torch.Tensor:
+        return -0.5 * ((theta - 0.3) / 0.2).pow(2).sum(-1)
+
+    target = UnconstrainedTarget(log_density, prior)
+    e = target.evaluate(torch.tensor([[-800.0, 0.0], [0.1, 0.2]], dtype=F64), grad=True)
+    assert e.log_prior[0] == -math.inf and e.log_likelihood[0] == -math.inf
+    assert e.log_prior[1] == pytest.approx(float(prior.log_prob(torch.tensor([0.1, 0.2], dtype=F64).exp()) + 0.3))
+    result = sample_smc(log_density, prior, num_particles=500, kernel="hmc", seed=0, show_progress=False)
+    # exact posterior mean per coordinate by quadrature: 0.3599
+    torch.testing.assert_close(result.samples.reshape(-1, 2).mean(0), torch.full((2,), 0.3599, dtype=F64),
+                               atol=0.02, rtol=0.0)

@@ -190,7 +190,7 @@ class UnconstrainedTarget:
         with torch.enable_grad() if grad else torch.no_grad():
             u = u.requires_grad_(grad)
             theta = self.transform(u)
-            log_prior = self.prior.log_prob(theta) + self.transform.log_abs_det_jacobian(u, theta)
+            log_prior = self._log_prior(u, theta)
             log_lik, g_theta = self._call(theta, grad)
             if not grad:
                 return log_prior, None, log_lik, None
@@ -198,6 +198,19 @@ class UnconstrainedTarget:
             # chain rule through the transform (a vector-Jacobian product, so any bijection works)
             g_lik, = torch.autograd.grad(theta, u, grad_outputs=g_theta.nan_to_num(0.0))
         return log_prior.detach(), g_prior, log_lik, g_lik
+
+    def _log_prior(self, u: Tensor, theta: Tensor) -> Tensor:
+        """``log prior(theta) + log |d theta / d u|`` ``[B]``; ``-inf`` where ``theta = T(u)`` rounds out of
+        the support (``exp(u)`` underflows to 0 below ``u = -745``), which the prior's own argument
+        validation would raise for: such a point is rejected like any other of density zero."""
+        inside = self.prior.support.check(theta)
+        if inside.ndim > 1:  # a support without an event dimension of its own
+            inside = inside.all(-1)
+        if bool(inside.all()):
+            return self.prior.log_prob(theta) + self.transform.log_abs_det_jacobian(u, theta)
+        safe = torch.where(inside[:, None], theta, self.transform(torch.zeros_like(u)))  # any inside point
+        value = self.prior.log_prob(safe) + self.transform.log_abs_det_jacobian(u, safe)
+        return torch.where(inside, value, -math.inf)
 
     def check_start(self, u: Tensor, name: str = "log_density") -> Evaluation:
         """Evaluate at the starting points; a NaN or ``+inf`` there is the caller's error.
