@@ -31,9 +31,9 @@ import torch
 from torch import Tensor
 
 from kdbirl.envs.mdp import TabularMDP
-from kdbirl.planning import PlanningError, _evaluate_paths, optimal_action_mask, q_from_values
+from kdbirl.planning import PlanningError, _evaluate_paths, optimal_action_mask, q_from_values, sweep_cap
 from kdbirl.rewards import check_reward
-from kdbirl.validate import check_float, check_int
+from kdbirl.validate import check_float
 
 _BLOCK_BYTES = 2 * 2**20
 """Rewards are certified in blocks whose ``[A, S, n]`` backups take at most this many bytes
@@ -418,7 +418,7 @@ def optimal_policies(
     *,
     tie_tol: float = 1e-8,
     tol: float = 1e-10,
-    max_iter: int = 10_000,
+    max_iter: int | None = None,
     initial_values: Tensor | None = None,
     policy_jumps: bool = True,
 ) -> OptimalPolicies:
@@ -456,7 +456,8 @@ def optimal_policies(
         rewards: ``[K, S]`` or ``[S]`` state rewards.
         tie_tol: actions within this of the best ``Q*`` are optimal (ties).
         tol: residual stop for rewards that cannot be certified.
-        max_iter: sweep cap.
+        max_iter: sweep cap; default 10000, or enough for ``gamma`` near 1
+            (:func:`kdbirl.planning.sweep_cap`).
         initial_values: optional ``[K, S]`` (or ``[S]``) start; the bounds hold from any start.
         policy_jumps: jump to greedy policies' exact values on deterministic models.
 
@@ -469,9 +470,10 @@ def optimal_policies(
     """
     tie_tol = check_float("tie_tol", tie_tol, low=0.0)
     tol = check_float("tol", tol, low=0.0, low_open=True)
-    max_iter = check_int("max_iter", max_iter, minimum=1)
     S, A = model.n_states, model.n_actions
     R = check_reward("rewards", rewards, S).reshape(-1, S)
+    max_iter = sweep_cap(max_iter, model.gamma, tol, R, *(() if initial_values is None else (initial_values,)),
+                         minimum=10_000)
     K = R.shape[0]
     Rt = R.T.contiguous()
     if initial_values is None:

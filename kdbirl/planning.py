@@ -100,6 +100,19 @@ def q_from_values(model: TabularMDP, rewards: Tensor, values: Tensor) -> Tensor:
 _CACHE_BYTES = 4 * 2**20
 
 
+def sweep_cap(max_iter: int | None, gamma: float, tol: float, *values: Tensor, minimum: int) -> int:
+    """The sweep cap of an iteration that contracts by ``gamma``: ``max_iter`` if given, else
+    ``minimum`` or, where more are needed (``gamma`` near 1), half again the sweeps that shrink
+    the largest possible change, ``2 max |values| / (1 - gamma)``, below ``tol``
+    (``gamma = 0.999``: about 46000 sweeps for unit rewards and ``tol = 1e-10``)."""
+    if max_iter is not None:
+        return check_int("max_iter", max_iter, minimum=1)
+    scale = 2.0 * max((float(v.abs().max()) for v in values if v.numel()), default=0.0) / (1.0 - gamma)
+    if scale <= tol:
+        return minimum
+    return max(minimum, math.ceil(1.5 * math.log(tol / scale) / math.log(gamma)))
+
+
 def _sweeps(model: TabularMDP, Rt: Tensor, Vt: Tensor, tol: float, max_iter: int) -> tuple[Tensor, int, float]:
     """Value iteration on ``[S, k]`` columns until the sup-norm change is below ``tol``."""
     S, A = model.n_states, model.n_actions
@@ -126,7 +139,7 @@ def value_iteration(
     rewards: Tensor,
     *,
     tol: float = 1e-10,
-    max_iter: int = 10_000,
+    max_iter: int | None = None,
     initial_values: Tensor | None = None,
 ) -> PlanningResult:
     """Solve ``K`` MDPs that differ only in their rewards, at once.
@@ -136,15 +149,16 @@ def value_iteration(
         rewards: ``[K, S]`` or ``[S]`` state rewards.
         tol: stop when the sup-norm change of ``V`` in one sweep is below
             ``tol``; the value error is then below ``tol * gamma / (1 - gamma)``.
-        max_iter: iteration cap.
+        max_iter: iteration cap; default 10000, or enough for ``gamma`` near 1 (:func:`sweep_cap`).
         initial_values: optional ``[K, S]`` warm start.
 
     Raises:
         PlanningError: not converged after ``max_iter`` sweeps.
     """
     tol = check_float("tol", tol, low=0.0, low_open=True)
-    max_iter = check_int("max_iter", max_iter, minimum=1)
     R = check_reward("rewards", rewards, model.n_states)
+    max_iter = sweep_cap(max_iter, model.gamma, tol, R, *(() if initial_values is None else (initial_values,)),
+                         minimum=10_000)
     single = R.ndim == 1
     S, A = model.n_states, model.n_actions
     Rt = R.reshape(-1, S).T.contiguous()  # [S, K]: rows of V are contiguous, which the gathers like
@@ -439,7 +453,7 @@ def policy_evaluation(
     rewards: Tensor,
     *,
     tol: float = 1e-10,
-    max_iter: int = 100_000,
+    max_iter: int | None = None,
     initial_values: Tensor | None = None,
 ) -> Tensor:
     """Values ``V^pi = (I - gamma P_pi)^{-1} R`` on the successor structure, to ``tol``.
@@ -471,6 +485,7 @@ def policy_evaluation(
         tol: absolute bound on the error of every value.
         max_iter: sweep cap; about ``log(tol (1 - gamma) / ||R||) / log(gamma)``
             sweeps suffice (240 for ``gamma = 0.9``, ``tol = 1e-10``, ``||R|| = 1``).
+            Default 100000, or enough for ``gamma`` near 1 (:func:`sweep_cap`).
         initial_values: optional ``[K, S]`` start of the sweeps (policy
             iteration passes the previous policy's values).
 
@@ -482,10 +497,11 @@ def policy_evaluation(
         ValueError: bad policy, rewards or option.
     """
     tol = check_float("tol", tol, low=0.0, low_open=True)
-    max_iter = check_int("max_iter", max_iter, minimum=1)
     single = policy.ndim == (2 if policy.is_floating_point() else 1)
     batch = policy[None] if single else policy
     R = check_reward("rewards", rewards, model.n_states)
+    max_iter = sweep_cap(max_iter, model.gamma, tol, R, *(() if initial_values is None else (initial_values,)),
+                         minimum=100_000)
     single = single and R.ndim == 1
     S, Kp = model.n_states, batch.shape[0]
     Kr = 1 if R.ndim == 1 else R.shape[0]

@@ -230,3 +230,28 @@ def test_a_point_whose_transform_leaves_the_prior_support_is_rejected_not_raised
     # exact posterior mean per coordinate by quadrature: 0.3599
     torch.testing.assert_close(result.samples.reshape(-1, 2).mean(0), torch.full((2,), 0.3599, dtype=F64),
                                atol=0.02, rtol=0.0)
+
+
+# -- planning near gamma = 1 -------------------------------------------------------------------------
+
+
+def test_planning_caps_follow_gamma() -> None:
+    """At gamma = 0.999 value iteration needs about 23000 sweeps to tol 1e-10: the fixed cap of 10000
+    made the Boltzmann agent (no max_iter to pass through training_set) fail with PlanningError."""
+    from kdbirl import LinearReward, training_set
+    from kdbirl.planning import PlanningError, policy_evaluation, sweep_cap, value_iteration
+
+    model = gridworld_model(3, slip=0.2, gamma=0.999)
+    family = LinearReward(model)
+    R = family.rewards(torch.tensor([1.0, 0.5], dtype=F64))
+    assert sweep_cap(None, 0.9, 1e-10, R, minimum=10_000) == 10_000  # the paper's gamma: unchanged
+    assert sweep_cap(None, 0.999, 1e-10, torch.ones(1, dtype=F64), minimum=10_000) == 45_918
+    assert sweep_cap(7, 0.999, 1e-10, R, minimum=10_000) == 7
+    with pytest.raises(PlanningError, match="max_iter=10000"):
+        value_iteration(model, R, max_iter=10_000)
+    result = value_iteration(model, R)
+    assert result.residual < 1e-10
+    greedy = result.q_values.argmax(-1)
+    torch.testing.assert_close(policy_evaluation(model, greedy, R), result.values, rtol=0.0, atol=1e-6)
+    pairs = training_set(model, family, 2, 8, horizon=4, agent="boltzmann", show_progress=False).pairs
+    assert len(pairs) == 8
