@@ -43,8 +43,8 @@ def check_float(
     lo_bad = low is not None and (value <= low if low_open else value < low)
     hi_bad = high is not None and (value >= high if high_open else value > high)
     if not np.isfinite(value) or lo_bad or hi_bad:
-        lb = "(" if low_open else "["
-        rb = ")" if high_open else "]"
+        lb = "(" if low_open or low is None else "["  # an infinite end is never in the range
+        rb = ")" if high_open or high is None else "]"
         rng = f"{lb}{'-inf' if low is None else low}, {'inf' if high is None else high}{rb}"
         raise ValueError(f"{name}: got {value}, expected a finite number in {rng}")
     return value

@@ -255,3 +255,13 @@ def test_planning_caps_follow_gamma() -> None:
     torch.testing.assert_close(policy_evaluation(model, greedy, R), result.values, rtol=0.0, atol=1e-6)
     pairs = training_set(model, family, 2, 8, horizon=4, agent="boltzmann", show_progress=False).pairs
     assert len(pairs) == 8
+
+
+def test_an_open_ended_range_is_written_open() -> None:
+    """``got inf, expected a finite number in (0.0, inf]`` contradicted itself."""
+    from kdbirl.validate import check_float
+
+    with pytest.raises(ValueError, match=r"^state_bandwidth: got inf, expected a finite number in \(0.0, inf\)$"):
+        CKDELikelihood(torch.zeros(2, 1, dtype=F64), torch.ones(2, 1, dtype=F64), state_bandwidth=math.inf)
+    with pytest.raises(ValueError, match=r"^x: got nan, expected a finite number in \(-inf, 1.0\]$"):
+        check_float("x", math.nan, high=1.0)
