@@ -265,3 +265,17 @@ def test_an_open_ended_range_is_written_open() -> None:
         CKDELikelihood(torch.zeros(2, 1, dtype=F64), torch.ones(2, 1, dtype=F64), state_bandwidth=math.inf)
     with pytest.raises(ValueError, match=r"^x: got nan, expected a finite number in \(-inf, 1.0\]$"):
         check_float("x", math.nan, high=1.0)
+
+
+def test_torch_func_grad_still_works_on_the_general_path() -> None:
+    """The second-order guard is an autograd.Function: in the torch.func form (setup_context) so that
+    torch.func.grad of the general path (a callable metric) keeps working as before it."""
+    gen = torch.Generator().manual_seed(0)
+    X, R, E = (torch.randn(n, w, dtype=F64, generator=gen) for n, w in ((50, 3), (50, 2), (10, 3)))
+    lik = CKDELikelihood(X, R, state_bandwidth=0.5, reward_bandwidth=0.5, reward_metric=lambda a, b: torch.cdist(a, b))
+    lik.set_expert(E)
+    r = torch.tensor([0.4, -0.7], dtype=F64)
+    x = r.clone().requires_grad_()
+    (expected,) = torch.autograd.grad(lik(None, x), x)
+    torch.testing.assert_close(torch.func.grad(lambda z: lik(None, z))(r), expected, rtol=1e-9, atol=1e-12)
+    assert torch.autograd.gradgradcheck(lambda z: lik(None, z), (x,))

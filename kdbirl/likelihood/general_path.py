@@ -203,10 +203,14 @@ class _ExactSecondOrder(torch.autograd.Function):
     graph behind ``value``, which a plain backward (the samplers') follows as before."""
 
     @staticmethod
-    def forward(ctx: Any, value: Tensor, rewards: Tensor, exact: Callable[[Tensor], Tensor]) -> Tensor:
+    def forward(value: Tensor, rewards: Tensor, exact: Callable[[Tensor], Tensor]) -> Tensor:
+        return value.view_as(value)
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple, output: Tensor) -> None:  # this form also works under torch.func
+        _, rewards, exact = inputs
         ctx.exact = exact
         ctx.save_for_backward(rewards)
-        return value.view_as(value)
 
     @staticmethod
     def backward(ctx: Any, grad_output: Tensor) -> tuple[Tensor | None, Tensor | None, None]:
