@@ -58,9 +58,31 @@ def test_gridworld_rejects_non_finite_start_distribution_and_reward() -> None:
 
 def test_tabular_mdp_rejects_a_start_distribution_that_is_not_one() -> None:
     base = gridworld_model(2)
-    for rho in ([1.5, -0.5, 0.0, 0.0], [math.nan] * 4):
-        with pytest.raises(ValueError, match="start_distribution: got .* expected 4 non-negative finite values"):
-            TabularMDP(base.transitions, base.gamma, torch.tensor(rho, dtype=F64), base.state_coords, base.features)
+    with pytest.raises(ValueError, match="start_distribution: got .* expected 4 non-negative finite values"):
+        TabularMDP(base.transitions, base.gamma, torch.tensor([1.5, -0.5, 0.0, 0.0], dtype=F64), base.state_coords,
+                   base.features)
+    with pytest.raises(ValueError, match="start_distribution: contains NaN or inf"):
+        TabularMDP(base.transitions, base.gamma, torch.full((4,), math.nan, dtype=F64), base.state_coords,
+                   base.features)
+
+
+def test_tabular_mdp_stores_its_documented_float64_fields() -> None:
+    """A float32 start distribution was kept as given and broke EVD (addmv of Float and Double);
+    its float64 sum is 1 + 4e-8 (1/7 in float32), which the float32 tolerance accepts."""
+    from kdbirl.metrics import evd
+
+    gen = torch.Generator().manual_seed(0)
+    P = torch.rand(7, 2, 7, generator=gen, dtype=F64)
+    P = P / P.sum(-1, keepdim=True)
+    coords = torch.randn(7, 2, generator=gen)
+    model = TabularMDP(P, 0.9, torch.full((7,), 1 / 7), coords, coords.clone())
+    assert model.start_distribution.dtype == model.state_coords.dtype == model.features.dtype == F64
+    reference = TabularMDP(P, 0.9, torch.full((7,), 1 / 7, dtype=F64), coords.double(), coords.double())
+    R = torch.randn(7, dtype=F64, generator=gen)
+    assert evd(model, R, -R) == pytest.approx(evd(reference, R, -R), rel=1e-6)
+    assert evd(model, R, -R) > 0.1
+    with pytest.raises(ValueError, match="start_distribution: got .* expected 7 non-negative finite values"):
+        TabularMDP(P, 0.9, torch.full((7,), 1 / 7, dtype=F64) * (1 + 1e-7), coords, coords)
 
 
 def test_encode_pairs_rejects_indices_out_of_range() -> None:

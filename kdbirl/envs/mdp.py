@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor
 
-from kdbirl.validate import check_float
+from kdbirl.validate import as_tensor, check_float
 
 _ROW_ATOL = 1e-8
 """How far a transition row's sum may be from one."""
@@ -155,6 +155,16 @@ class TabularMDP:
         action_mask: Tensor | None = None,
         terminal_mask: Tensor | None = None,
     ) -> None:
+        # the documented float64 fields (a float32 start distribution broke the metrics' matrix products)
+        given = torch.as_tensor(start_distribution)
+        sum_tol = max(1e-8, 8 * given.numel() * torch.finfo(given.dtype).eps) if given.is_floating_point() else 1e-8
+        start_distribution = as_tensor("start_distribution", given, dtype=torch.float64)
+        state_coords = as_tensor("state_coords", state_coords, dtype=torch.float64)
+        features = as_tensor("features", features, dtype=torch.float64)
+        if action_moves is not None:
+            action_moves = as_tensor("action_moves", action_moves, dtype=torch.float64)
+        if not isinstance(transitions, Successors):
+            transitions = as_tensor("transitions", transitions, dtype=torch.float64)
         S = start_distribution.shape[0] if start_distribution.ndim == 1 else -1
         if isinstance(transitions, Successors):
             dense = None
@@ -176,9 +186,9 @@ class TabularMDP:
             set_(self, name, t)
         rho0 = start_distribution
         if (not bool(torch.isfinite(rho0).all()) or bool((rho0 < 0).any())
-                or abs(float(rho0.sum()) - 1.0) > 1e-8):
+                or abs(float(rho0.sum()) - 1.0) > sum_tol):
             raise ValueError(f"start_distribution: got {rho0.tolist() if S <= 8 else 'values'} (sum "
-                             f"{float(rho0.sum()):g}), expected {S} non-negative finite values that sum to one")
+                             f"{float(rho0.sum()):.12g}), expected {S} non-negative finite values that sum to one")
         if action_mask is not None:
             m = action_mask
             if m.shape != (S, A) or m.dtype != torch.bool:
