@@ -533,6 +533,7 @@ def grid_posterior(
 
 def resample_grid(grid: GridPosterior, n: int, seed: int = 0) -> Tensor:
     """``n`` draws ``[n, d]`` from the grid posterior (multinomial over points)."""
+    n = check_int("n", n, minimum=1)
     gen = torch.Generator().manual_seed(check_seed("seed", seed))
     idx = torch.multinomial(grid.probs, n, replacement=True, generator=gen)
     return grid.points[idx]

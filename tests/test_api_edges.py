@@ -301,3 +301,14 @@ def test_torch_func_grad_still_works_on_the_general_path() -> None:
     (expected,) = torch.autograd.grad(lik(None, x), x)
     torch.testing.assert_close(torch.func.grad(lambda z: lik(None, z))(r), expected, rtol=1e-9, atol=1e-12)
     assert torch.autograd.gradgradcheck(lambda z: lik(None, z), (x,))
+
+
+def test_resample_grid_validates_its_count() -> None:
+    """n = 0 was torch's "cannot sample n_sample <= 0 samples"."""
+    from kdbirl import NonparametricReward
+    from kdbirl.inference import grid_posterior, resample_grid
+
+    grid = grid_posterior(lambda th: -th.square().sum(-1), NonparametricReward(1, low=-1.0, high=1.0), resolution=5)
+    with pytest.raises(ValueError, match="n: got 0, expected an integer >= 1"):
+        resample_grid(grid, 0)
+    assert resample_grid(grid, 3, seed=1).shape == (3, 1)
