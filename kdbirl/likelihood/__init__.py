@@ -52,6 +52,13 @@ gradients are recorded, each chunk's saved intermediates (about
 Devices: the training data are merged on the CPU; move the module with
 ``.to(device)`` (and ``.to(dtype)``) like any other.
 
+Second derivatives (``create_graph=True``: Hessians, Hessian-vector products, a Laplace
+approximation) are exact on every path: a backward pass that builds a graph differentiates
+broadcast logsumexps instead of the shifted product, whose entries near the float maximum
+would overflow when squared (``general_path._exact_log_numerators``); a plain backward is
+unchanged. ``torch.func.grad`` works on the general path; the NumPy fast path does not run
+under ``torch.func`` transforms (use ``torch.autograd`` there).
+
 The package, one concept per module (each imports only those above it):
 
 - :mod:`~kdbirl.likelihood.distances`: the metrics ``d_s``, ``d_r`` and prepared points;
