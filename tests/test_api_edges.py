@@ -312,3 +312,15 @@ def test_resample_grid_validates_its_count() -> None:
     with pytest.raises(ValueError, match="n: got 0, expected an integer >= 1"):
         resample_grid(grid, 0)
     assert resample_grid(grid, 3, seed=1).shape == (3, 1)
+
+
+def test_torch_func_grad_and_hessian_of_the_default_likelihood() -> None:
+    """torch.func.grad of one reward failed in the NumPy fast path ("Cannot access data pointer of
+    Tensor that doesn't have storage"); under torch.func the general path now runs instead."""
+    lik, _ = _ckde("cosine")
+    r = torch.tensor([0.4, -0.7], dtype=F64)
+    x = r.clone().requires_grad_()
+    (expected,) = torch.autograd.grad(lik(None, x), x)
+    torch.testing.assert_close(torch.func.grad(lambda z: lik(None, z))(r), expected, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(torch.func.hessian(lambda z: lik(None, z))(r), _hessian_by_differences(lik, r),
+                               rtol=1e-6, atol=1e-6)

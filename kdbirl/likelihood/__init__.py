@@ -56,8 +56,9 @@ Second derivatives (``create_graph=True``: Hessians, Hessian-vector products, a 
 approximation) are exact on every path: a backward pass that builds a graph differentiates
 broadcast logsumexps instead of the shifted product, whose entries near the float maximum
 would overflow when squared (``general_path._exact_log_numerators``); a plain backward is
-unchanged. ``torch.func.grad`` works on the general path; the NumPy fast path does not run
-under ``torch.func`` transforms (use ``torch.autograd`` there).
+unchanged. ``torch.func.grad`` works (under it the NumPy fast path steps aside for the general
+path); the transforms that vmap (``vmap``, ``jacrev``, ``torch.func.hessian``) do not: use
+``torch.autograd.functional.hessian`` or ``create_graph=True``.
 
 The package, one concept per module (each imports only those above it):
 

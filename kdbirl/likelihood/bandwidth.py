@@ -99,3 +99,13 @@ def rule_of_thumb_bandwidth(
         return sigma2 * (4.0 / ((d + 2.0) * n)) ** (2.0 / (d + 4.0))
     return sigma2 * n ** (-2.0 / (d + 4.0))
 
+
+def _rule_bandwidth(name: str, rule: str, points: Tensor, what: str, *, metric: MetricLike,
+                    counts: Tensor | None = None) -> float:
+    """:func:`rule_of_thumb_bandwidth` for the argument ``name``, whose error names the argument
+    (not the rule's own ``points``) and the data, ``what``, it was computed on."""
+    try:
+        return rule_of_thumb_bandwidth(points, rule, metric=metric, counts=counts)
+    except ValueError as exc:
+        raise ValueError(f"{name}: got {rule!r}, which cannot be computed on the {what} ({exc}); "
+                         "pass a positive number") from None

@@ -18,7 +18,7 @@ from typing import Any, Callable
 import torch
 from torch import Tensor, nn
 
-from kdbirl.likelihood.bandwidth import DEFAULT_BANDWIDTH, _check_bandwidth, rule_of_thumb_bandwidth
+from kdbirl.likelihood.bandwidth import DEFAULT_BANDWIDTH, _check_bandwidth, _rule_bandwidth
 from kdbirl.likelihood.distances import Metric, MetricLike, _metric_name, _prepare, _resolve_metric
 from kdbirl.likelihood.fast_path import _FastPath
 from kdbirl.likelihood.general_path import _GeneralPath, second_order_exact
@@ -195,14 +195,10 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         if isinstance(value, float):
             return value
         merged = merged if merged is not None else self.merged_pairs()
-        state = name == "state_bandwidth"
-        points, what = (merged.unique_inputs, "training inputs") if state else (merged.rewards, "distinct training rewards")
-        try:
-            return rule_of_thumb_bandwidth(points, value, metric=self._state_metric if state else self._reward_metric,
-                                           counts=merged.input_counts() if state else None)
-        except ValueError as exc:  # name the argument, not the rule's own "points"
-            raise ValueError(f"{name}: got {value!r}, which cannot be computed on the {what} ({exc}); "
-                             "pass a positive number") from None
+        if name == "state_bandwidth":
+            return _rule_bandwidth(name, value, merged.unique_inputs, "training inputs", metric=self._state_metric,
+                                   counts=merged.input_counts())
+        return _rule_bandwidth(name, value, merged.rewards, "distinct training rewards", metric=self._reward_metric)
 
     def merged_pairs(self) -> MergedPairs:
         """The merged training pairs (float64, on the CPU)."""

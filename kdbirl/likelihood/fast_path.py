@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from kdbirl.likelihood.distances import _DIRECT_MAX_ELEMENTS, COSINE_NORM_EPS, METRICS, MetricLike, _prepare
-from kdbirl.likelihood.kernels import _KernelChunk
+from kdbirl.likelihood.kernels import _has_storage, _KernelChunk
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,7 +112,7 @@ class _FastPath:
         broadcast test hook is off; ``None`` also when a product entry needs the exact
         recomputation.
         """
-        if rewards.dtype != self.training_rewards.dtype or rewards.device.type != "cpu":
+        if rewards.dtype != self.training_rewards.dtype or rewards.device.type != "cpu" or not _has_storage(rewards):
             return None
         arrays = self._fast_arrays()
         return None if arrays is None else single_reward_loglik(arrays, rewards, exact=self._exact_forward)
@@ -134,7 +134,7 @@ class _FastPath:
                 or self._plan(B) != (B, K)):
             return None
         R = rewards.detach()
-        if not bool(torch.isfinite(R).all()):
+        if not _has_storage(R) or not bool(torch.isfinite(R).all()):
             return None
         chunk = self._cached_chunk()
         Rp = _prepare(self._reward_metric, R, self._reward_center)
@@ -243,7 +243,9 @@ class _ClosedFormLogLik(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, R: Tensor, value: Tensor, grad: Tensor, exact: Callable[[Tensor], Tensor] | None) -> Tensor:
-        ctx.grad = grad  # not an input or output of this node: no need for save_for_backward
+        # the classic form: a setup_context one (which torch.func needs) costs 35-50 us more per call,
+        # half the NUTS path's time; under torch.func transforms the general path runs instead (_has_storage)
+        ctx.grad = grad  # not differentiated: no need for save_for_backward
         ctx.exact = exact
         ctx.save_for_backward(R)
         return value

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from kdbirl.likelihood.distances import _DIRECT_MAX_ELEMENTS, _prepare, _prepared_squared_distance
-from kdbirl.likelihood.kernels import _KernelChunk, _scaled_kernel, _scales
+from kdbirl.likelihood.kernels import _has_storage, _KernelChunk, _scaled_kernel, _scales
 
 
 class _GeneralPath:
@@ -192,7 +192,8 @@ def second_order_exact(value: Tensor, rewards: Any, exact: Callable[[Tensor], Te
     """``value`` (computed from ``rewards`` with autograd), whose derivatives of the gradient
     come from ``exact(rewards)`` (the same value, twice differentiable); ``value`` itself where
     ``rewards`` needs no gradient."""
-    if not (isinstance(rewards, Tensor) and rewards.requires_grad and torch.is_grad_enabled()):
+    if not (isinstance(rewards, Tensor) and rewards.requires_grad and torch.is_grad_enabled()) \
+            or not _has_storage(rewards):
         return value
     return _ExactSecondOrder.apply(value, rewards, exact)
 
@@ -203,14 +204,10 @@ class _ExactSecondOrder(torch.autograd.Function):
     graph behind ``value``, which a plain backward (the samplers') follows as before."""
 
     @staticmethod
-    def forward(value: Tensor, rewards: Tensor, exact: Callable[[Tensor], Tensor]) -> Tensor:
-        return value.view_as(value)
-
-    @staticmethod
-    def setup_context(ctx: Any, inputs: tuple, output: Tensor) -> None:  # this form also works under torch.func
-        _, rewards, exact = inputs
-        ctx.exact = exact
+    def forward(ctx: Any, value: Tensor, rewards: Tensor, exact: Callable[[Tensor], Tensor]) -> Tensor:
+        ctx.exact = exact  # the classic form: 50 us a call cheaper than setup_context's (torch.func skips it)
         ctx.save_for_backward(rewards)
+        return value.view_as(value)
 
     @staticmethod
     def backward(ctx: Any, grad_output: Tensor) -> tuple[Tensor | None, Tensor | None, None]:

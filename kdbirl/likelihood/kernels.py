@@ -28,6 +28,17 @@ class _KernelChunk(NamedTuple):
     threshold: float
 
 
+def _has_storage(t: Tensor) -> bool:
+    """False for a tensor NumPy cannot see: a ``torch.func`` transform's wrapper, for which the
+    likelihood takes its general path with plain autograd (the fast path and the second-order
+    guard are classic autograd Functions, which ``torch.func`` refuses)."""
+    try:
+        t.detach().numpy()
+    except RuntimeError:
+        return False
+    return True
+
+
 def _scales(dtype: torch.dtype, k: int) -> tuple[float, float, float]:
     """Scale ``s``, floor and threshold of the shifted product over ``k`` training rewards.
 
