@@ -314,6 +314,7 @@ def test_resample_grid_validates_its_count() -> None:
     assert resample_grid(grid, 3, seed=1).shape == (3, 1)
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")  # torch.func's own
 def test_torch_func_grad_and_hessian_of_the_default_likelihood() -> None:
     """torch.func.grad of one reward failed in the NumPy fast path ("Cannot access data pointer of
     Tensor that doesn't have storage"); under torch.func the general path now runs instead."""
