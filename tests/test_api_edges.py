@@ -325,3 +325,17 @@ def test_torch_func_grad_and_hessian_of_the_default_likelihood() -> None:
     torch.testing.assert_close(torch.func.grad(lambda z: lik(None, z))(r), expected, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(torch.func.hessian(lambda z: lik(None, z))(r), _hessian_by_differences(lik, r),
                                rtol=1e-6, atol=1e-6)
+
+
+def test_identical_rewards_are_at_distance_exactly_zero() -> None:
+    """1 - rho rounded to 1e-16 made the EPIC distance of a reward to itself about 1e-8 (12 of 50 here)."""
+    model = gridworld_model(3, slip=0.1)
+    R = torch.randn(50, 9, dtype=F64, generator=torch.Generator().manual_seed(0))
+    assert all(epic_distance(model, r, r) == 0.0 for r in R)
+    assert all(pearson(r, r) == 1.0 and cosine_similarity(r, r) == 1.0 for r in R)
+    assert all(pearson(r, -r) == pytest.approx(-1.0, abs=1e-15) for r in R)
+    assert all(epic_distance(model, r, -r) == pytest.approx(1.0, abs=1e-12) for r in R)
+    a, b = R[0], R[1]
+    expected = float(torch.corrcoef(torch.stack([a, b]))[0, 1])
+    assert pearson(a, b) == pytest.approx(expected, abs=1e-14)
+    assert cosine_similarity(a, b) == pytest.approx(float(a @ b / (a.norm() * b.norm())), abs=1e-14)

@@ -56,5 +56,8 @@ def _weighted_pearson(x: Tensor, y: Tensor, w: Tensor, scale_x: float = 0.0, sca
         return None
     x, y = x / x.abs().max(), y / y.abs().max()  # the correlation is scale-free; the squares stay in range
     dx, dy = x - w @ x, y - w @ y
-    rho = (w @ (dx * dy)) / ((w @ dx.pow(2)).sqrt() * (w @ dy.pow(2)).sqrt())
+    zx, zy = dx / (w @ dx.pow(2)).sqrt(), dy / (w @ dy.pow(2)).sqrt()
+    # rho = 1 - |zx - zy|^2 / 2 for standardised vectors: exactly 1 for equal ones (so an EPIC
+    # distance sqrt((1 - rho) / 2) of identical rewards is 0, not the 1e-8 that 1 - eps gives)
+    rho = 1.0 - 0.5 * (w @ (zx - zy).pow(2))
     return float(rho.clamp(-1.0, 1.0))

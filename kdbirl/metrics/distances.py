@@ -139,4 +139,5 @@ def cosine_similarity(a: Tensor, b: Tensor) -> float:
     if scale_x == 0.0 or scale_y == 0.0:
         return 0.0
     x, y = x / scale_x, y / scale_y  # scale-free; the norms of entries near 1e-160 or 1e160 stay in range
-    return max(-1.0, min(1.0, float(x @ y) / float(x.norm() * y.norm())))
+    ux, uy = x / x.norm(), y / y.norm()
+    return max(-1.0, min(1.0, 1.0 - 0.5 * float((ux - uy).square().sum())))  # exactly 1 for equal directions
