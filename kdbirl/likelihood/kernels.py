@@ -29,11 +29,12 @@ class _KernelChunk(NamedTuple):
 
 
 def _has_storage(t: Tensor) -> bool:
-    """False for a tensor NumPy cannot see: a ``torch.func`` transform's wrapper, for which the
-    likelihood takes its general path with plain autograd (the fast path and the second-order
-    guard are classic autograd Functions, which ``torch.func`` refuses)."""
+    """False for a tensor without storage of its own: a ``torch.func`` transform's wrapper, for
+    which the likelihood takes its general path with plain autograd (the fast path's NumPy cannot
+    read it, and its and the second-order guard's classic autograd Functions ``torch.func`` refuses).
+    True on every device."""
     try:
-        t.detach().numpy()
+        t.data_ptr()
     except RuntimeError:
         return False
     return True
