@@ -28,6 +28,18 @@ class _KernelChunk(NamedTuple):
     threshold: float
 
 
+def _has_storage(t: Tensor) -> bool:
+    """False for a tensor without storage of its own: a ``torch.func`` transform's wrapper, for
+    which the likelihood takes its general path with plain autograd (the fast path's NumPy cannot
+    read it, and its and the second-order guard's classic autograd Functions ``torch.func`` refuses).
+    True on every device."""
+    try:
+        t.data_ptr()
+    except RuntimeError:
+        return False
+    return True
+
+
 def _scales(dtype: torch.dtype, k: int) -> tuple[float, float, float]:
     """Scale ``s``, floor and threshold of the shifted product over ``k`` training rewards.
 
