@@ -94,14 +94,17 @@ def main(argv: list[str] | None = None) -> int:
 
     use_single_thread()  # small tensors: one thread is faster, and see kdbirl.threads for MKL
     from kdbirl.config import load_config
+    from kdbirl.io import check_out_dir
 
     if args.command == "run":
         from kdbirl.harness import check_inputs, run_experiment
 
         try:  # validate everything before writing anything
             cfgs = [load_config(path) for path in args.configs]
+            _distinct_names(cfgs, args.configs)
             for cfg in cfgs:
                 check_inputs(cfg)
+            check_out_dir("--out", args.out)
         except ValueError as exc:
             return _fail(str(exc))
 
@@ -119,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         results = [_with_calibration(load_results(d), d) for d in args.dirs]
+        if args.out is not None:
+            check_out_dir("--out", args.out)
     except ValueError as exc:
         return _fail(str(exc))
     from kdbirl.report import write_report
@@ -129,6 +134,17 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(exc))
     print(f"wrote {path}")
     return 0
+
+
+def _distinct_names(cfgs: list, paths: list[Path]) -> None:
+    """Several configs go to one subfolder each, named by ``name``: two with one name would share it,
+    and the second would replace the first's results."""
+    first: dict[str, Path] = {}
+    for cfg, path in zip(cfgs, paths):
+        if len(cfgs) > 1 and cfg.name in first:
+            raise ValueError(f"name: got {cfg.name!r} in both {str(first[cfg.name])!r} and {str(path)!r}, expected "
+                             f"distinct experiment names (each config writes to --out/<name>)")
+        first.setdefault(cfg.name, path)
 
 
 def _with_calibration(results: dict, path: Path) -> dict:
@@ -153,6 +169,7 @@ def _parse_caps(items: list[str]) -> dict[str, int]:
 
 
 def _sbc(args: argparse.Namespace, load_config) -> int:
+    from kdbirl.io import check_out_dir
     from kdbirl.studies.sbc import DEFAULT_DRAWS, plan_sbc, run_sbc
 
     try:  # validate everything before writing anything
@@ -165,6 +182,7 @@ def _sbc(args: argparse.Namespace, load_config) -> int:
         if args.sims < 1:
             raise ValueError(f"--sims: got {args.sims}, expected an integer >= 1")
         plan_sbc(cfg, args.sims, methods, caps)
+        check_out_dir("--out", args.out)
     except ValueError as exc:
         return _fail(str(exc))
 

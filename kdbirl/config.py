@@ -42,7 +42,7 @@ class EnvConfig(BaseModel):
         data = dict(data)
         name = data.pop("name", "gridworld")
         try:
-            settings = get_env(str(name)).Settings(**data)
+            settings = get_env(str(name)).Settings.model_validate(data)  # (not **data: keys may not be text)
         except pydantic.ValidationError as exc:
             raise ValueError(str(ConfigError.from_pydantic(exc, prefix="env"))) from None
         return {"name": name, **settings.model_dump()}
@@ -183,6 +183,13 @@ class SweepConfig(_Strict):
     key: Literal["env.size", "demos.expert_pairs", "demos.expert_trajectories", "demos.training_pairs", "env.slip"]
     values: list[float | int] = Field(min_length=1)
 
+    @model_validator(mode="after")
+    def _distinct(self) -> SweepConfig:
+        # each value is one run per seed, named by the value: a repeated value (4 and 4.0 too) is one run twice
+        if len(set(self.values)) != len(self.values):
+            raise ValueError(f"sweep.values: got {self.values}, expected distinct values")
+        return self
+
 
 class ExperimentConfig(_Strict):
     name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
@@ -290,6 +297,23 @@ class _KeyLoader(yaml.SafeLoader):
                 key_node.tag = "tag:yaml.org,2002:str"
         return super().construct_mapping(node, deep)
 
+    def flatten_mapping(self, node):
+        # PyYAML keeps the last of two equal keys; a method (or any key) written twice would vanish
+        # without a word. Checked on the mapping as written, before merges (``<<: *base``) add the
+        # keys it may override, and once per node (merging flattens a node more than once).
+        checked = self.__dict__.setdefault("_checked", set())
+        if id(node) not in checked:
+            checked.add(id(node))
+            seen = set()
+            for key_node, _ in node.value:
+                if isinstance(key_node, yaml.ScalarNode) and key_node.tag != "tag:yaml.org,2002:merge":
+                    if key_node.value in seen:
+                        line = key_node.start_mark.line + 1
+                        raise yaml.constructor.ConstructorError(
+                            None, None, f"duplicate key {key_node.value!r} (line {line})", key_node.start_mark)
+                    seen.add(key_node.value)
+        super().flatten_mapping(node)
+
 
 def load_config(path: str | Path) -> ExperimentConfig:
     """Read and validate a YAML experiment file (``yaml.safe_load``).
@@ -301,7 +325,9 @@ def load_config(path: str | Path) -> ExperimentConfig:
     if not path.is_file():
         raise ConfigError("config", str(path), "an existing YAML file")
     try:
-        data = yaml.load(path.read_text(), Loader=_KeyLoader)  # a SafeLoader: see _KeyLoader
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_KeyLoader)  # a SafeLoader: see _KeyLoader
+    except UnicodeDecodeError as exc:
+        raise ConfigError("config", str(path), f"a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
     except yaml.YAMLError as exc:
         raise ConfigError("config", str(path), f"valid YAML ({str(exc).splitlines()[0]})") from None
     demos = data.get("demos") if isinstance(data, dict) else None
@@ -313,10 +339,12 @@ def load_config(path: str | Path) -> ExperimentConfig:
 
 def parse_config(data: Any) -> ExperimentConfig:
     """Validate a config mapping (experiment and every method's settings)."""
+    if data is None:
+        raise ConfigError("config", _Raw("an empty file"), "a mapping at the top level")
     if not isinstance(data, dict):
         raise ConfigError("config", type(data).__name__, "a mapping at the top level")
     try:
-        cfg = ExperimentConfig(**data)
+        cfg = ExperimentConfig.model_validate(data)  # (not **data: YAML keys may be numbers)
     except pydantic.ValidationError as exc:
         raise ConfigError.from_pydantic(exc) from None
     except ValueError as exc:  # a method name unknown to the registry

@@ -373,20 +373,35 @@ def run_task(cfg: ExperimentConfig, seed: int, sweep: dict[str, Any] | None, sho
 
 
 def _saved_run(path: Path, digest: str) -> dict[str, Any] | None:
-    """The run stored at ``path`` if it was written for this config hash."""
-    if path.is_file():
-        try:
-            saved = json.loads(path.read_text())
-            if saved.get("config_hash") == digest:
-                return saved["run"]
-        except (json.JSONDecodeError, KeyError):
-            pass  # rewritten when the run is redone
-    return None
+    """The run stored at ``path`` if it was written for this config hash (a torn or
+    foreign file is ``None``: the run is redone and the file rewritten)."""
+    saved = io.read_json_object(path)
+    if saved is None or saved.get("config_hash") != digest or not isinstance(saved.get("run"), dict):
+        return None
+    return saved["run"]
 
 
-def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress: bool | None = None,
-                   executor: Executor | None = None, reuse: bool = True) -> Path:
+def as_config(cfg: ExperimentConfig | dict[str, Any] | str | Path) -> ExperimentConfig:
+    """A validated config from a config, a mapping (as YAML gives it) or the path of a YAML file.
+
+    Raises:
+        ConfigError: the mapping or file does not validate.
+    """
+    from kdbirl.config import load_config, parse_config
+
+    if isinstance(cfg, ExperimentConfig):
+        return cfg
+    if isinstance(cfg, (str, Path)):
+        return load_config(cfg)
+    return parse_config(cfg)
+
+
+def run_experiment(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | Path, *,
+                   show_progress: bool | None = None, executor: Executor | None = None,
+                   reuse: bool = True) -> Path:
     """Run every (sweep value, seed) of ``cfg`` and write ``out_dir/results.json``.
+
+    ``cfg`` is a validated config, a config mapping or a YAML file's path (:func:`as_config`).
 
     Each run is one task of ``executor`` (default: serial, in this process).
     Finished runs are saved as they end; runs already saved are skipped.
@@ -397,12 +412,15 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
         The path of ``results.json``.
 
     Raises:
+        ValueError: the config does not validate, its inputs are invalid, or ``out_dir``
+            is a file (nothing is run then).
         TaskFailures: some runs failed (each with its run id and error); the
             others are saved and ``results.json`` is not written, so a rerun
             redoes only the failed runs.
     """
     started = time.perf_counter()
-    out = Path(out_dir)
+    cfg = as_config(cfg)
+    out = io.check_out_dir("out_dir", out_dir)
     progress = cfg.show_progress if show_progress is None else show_progress
     executor = executor or SerialExecutor()
     digest = config_hash(cfg)

@@ -127,6 +127,31 @@ def load_tensors(
     return tensors, header["metadata"]
 
 
+def read_json_object(path: str | os.PathLike) -> dict | None:
+    """The JSON object stored at ``path``, or ``None`` for a missing, torn or foreign file
+    (not UTF-8, not JSON, not an object), which the caller then writes anew."""
+    try:
+        data = json.loads(Path(path).read_bytes().decode("utf-8"))
+    except (OSError, ValueError):  # ValueError: UnicodeDecodeError and json.JSONDecodeError
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def check_out_dir(name: str, path: str | os.PathLike) -> Path:
+    """``path`` as a folder to write results into (it may not exist yet).
+
+    Raises:
+        ValueError: naming ``name``: ``path`` (or a folder above it) is an existing file.
+    """
+    path = Path(path)
+    for part in (path, *path.parents):
+        if part.exists():
+            if not part.is_dir():
+                raise ValueError(f"{name}: got {str(path)!r}, expected a folder ({str(part)!r} is a file)")
+            break
+    return path
+
+
 def load_versioned_json(path: str | os.PathLike, *, filename: str, kind: str, version: int, hint: str) -> dict:
     """Read a JSON result file (or ``path/filename`` for a folder) whose ``format_version`` is ``version``.
 
@@ -142,7 +167,9 @@ def load_versioned_json(path: str | os.PathLike, *, filename: str, kind: str, ve
     if not path.is_file():
         raise ValueError(f"{kind}: {str(path)!r} does not exist ({hint})")
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{kind}: {str(path)!r} is not UTF-8 JSON ({exc.reason} at byte {exc.start})") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"{kind}: {str(path)!r} is not valid JSON ({exc})") from None
     if not isinstance(data, dict) or data.get("format_version") != version:

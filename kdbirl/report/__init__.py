@@ -64,7 +64,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from kdbirl.io import atomic_write_text
+from kdbirl.io import atomic_write_text, check_out_dir
 from kdbirl.report import (  # noqa: F401 (register)
     calibration, comparison, control, crossover, grid_posterior, reward_maps, scaling, summary, tables,
 )
@@ -159,7 +159,7 @@ def write_report(
         ValueError: ``results`` is empty, or a results dict lacks a required
             key (the message names it) or has inconsistent lengths, or a section
             rejects its part of the results, or ``sections`` names an unknown
-            section. Nothing is written then.
+            section, or ``out_dir`` is a file. Nothing is written then.
     """
     validate_results(results)
     overviews, chosen = _chosen(sections)
@@ -168,7 +168,7 @@ def write_report(
         for section in chosen:
             if section.applies(exp):
                 section.check(exp)
-    out = Path(out_dir)
+    out = check_out_dir("out_dir", out_dir)
     out.mkdir(parents=True, exist_ok=True)
     staging = _fresh_dir(out, f".{FIGURE_DIR}-new")
     try:

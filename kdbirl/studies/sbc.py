@@ -35,7 +35,7 @@ from kdbirl.validate import check_int
 from kdbirl.config import ExperimentConfig
 from kdbirl.diagnostics import ess_bulk
 from kdbirl.executors import Executor, SerialExecutor, Task, TaskOutcome, raise_failures
-from kdbirl.harness import config_hash, environment, make_problem, package_versions
+from kdbirl.harness import as_config, config_hash, environment, make_problem, package_versions
 from kdbirl.methods import get_method
 from kdbirl.metrics import sbc_ranks
 from kdbirl.posterior import Posterior
@@ -280,34 +280,34 @@ def record_digest(cfg: ExperimentConfig, method_key: str) -> str:
 
 
 def _load_record(path: Path, digest: str, num_draws: int) -> dict[str, Any] | None:
-    if not path.is_file():
+    saved = io.read_json_object(path)  # None for a torn or foreign file: simulated again
+    record = None if saved is None else saved.get("record")
+    if not isinstance(record, dict) or saved.get("config_hash") != digest:
         return None
-    try:
-        saved = json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return None  # a torn or foreign file: simulated again
-    if saved.get("config_hash") != digest or saved.get("record", {}).get("draws", {}).get("L") != num_draws:
-        return None
-    return saved["record"]
+    draws = record.get("draws")
+    return record if isinstance(draws, dict) and draws.get("L") == num_draws else None
 
 
-def run_sbc(cfg: ExperimentConfig, out_dir: str | Path, sims: int, *, methods: Iterable[str] | None = None,
-            max_sims: dict[str, int] | None = None, num_draws: int = DEFAULT_DRAWS,
+def run_sbc(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | Path, sims: int, *,
+            methods: Iterable[str] | None = None, max_sims: dict[str, int] | None = None, num_draws: int = DEFAULT_DRAWS,
             show_progress: bool | None = None, figures: bool = True, executor: Executor | None = None) -> Path:
     """Run (or resume) the SBC plan of ``cfg`` and write ``out_dir/sbc.json``.
 
-    Each simulation is one task of ``executor`` (default: serial, here); its
-    record is written as it ends, so an interrupted or partly failed study
-    resumes with only the missing simulations.
+    ``cfg`` is a validated config, a config mapping or a YAML file's path
+    (:func:`kdbirl.harness.as_config`). Each simulation is one task of ``executor``
+    (default: serial, here); its record is written as it ends, so an interrupted
+    or partly failed study resumes with only the missing simulations.
 
     Returns:
         The path of ``sbc.json``.
 
     Raises:
+        ValueError: the config or the arguments are invalid, or ``out_dir`` is a file.
         TaskFailures: some simulations failed (each named ``KEY/sim-NNNNN``
             with its error); the others are saved and ``sbc.json`` is not written.
     """
-    out = Path(out_dir)
+    cfg = as_config(cfg)
+    out = io.check_out_dir("out_dir", out_dir)
     plan = plan_sbc(cfg, sims, methods, max_sims)
     L = check_int("num_draws", num_draws, minimum=1)
     progress = cfg.show_progress if show_progress is None else show_progress
