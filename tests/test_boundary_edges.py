@@ -1,0 +1,126 @@
+"""Configs, files and commands a researcher writes that the other tests do not: odd YAML,
+damaged saved runs, an output path that is a file, the Python API given a mapping or a path."""
+import json
+
+import pytest
+
+from kdbirl import harness
+from kdbirl.cli import main
+from kdbirl.config import ConfigError, load_config, parse_config
+from kdbirl.harness import comparable_results, load_results, run_experiment
+from kdbirl.studies.sbc import record_path, run_sbc
+
+TINY = """\
+# a tiny experiment: one seed, the exact grid posterior only
+name: edge
+seeds: [0, 1]
+env: {size: 3, gamma: 0.9, horizon: 6}
+reward: {family: linear, true: [-1.0, 1.0]}
+demos: {expert_pairs: 12, training_pairs: 100, training_rewards: 10}
+methods:
+  kdbirl@grid: {inference: grid, grid_resolution: 11, calibration: none}
+show_progress: false
+"""
+
+
+@pytest.fixture
+def tiny(tmp_path):
+    path = tmp_path / "edge.yaml"
+    path.write_text(TINY)
+    return path
+
+
+def test_non_text_keys_are_one_config_error(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text(TINY + "5: five\n")
+    with pytest.raises(ConfigError, match=r"^5: got 5, expected keys should be strings$"):
+        load_config(path)
+    path.write_text(TINY.replace("env: {size: 3,", "env: {3: size,"))
+    with pytest.raises(ConfigError, match=r"^env\.3: got 3, expected keys should be strings$"):
+        load_config(path)
+
+
+def test_a_key_written_twice_is_an_error_and_merges_still_override(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text(TINY.replace("show_progress", "  kdbirl@grid: {inference: grid}\nshow_progress"))  # again
+    with pytest.raises(ConfigError, match=r"expected valid YAML \(duplicate key 'kdbirl@grid' \(line 9\)\)$"):
+        load_config(path)
+    path.write_text(TINY.replace("grid_resolution: 11, calibration: none}",
+                                 "grid_resolution: 11, calibration: none}\n  kdbirl@b: {<<: *kd, grid_resolution: 5}")
+                    .replace("kdbirl@grid: {", "kdbirl@grid: &kd {"))
+    settings = load_config(path).method_settings()
+    assert (settings["kdbirl@grid"].grid_resolution, settings["kdbirl@b"].grid_resolution) == (11, 5)
+    assert settings["kdbirl@b"].calibration == "none"
+
+
+def test_empty_and_non_utf8_files(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("# nothing yet\n")
+    with pytest.raises(ConfigError, match=r"^config: got an empty file, expected a mapping"):
+        load_config(path)
+    path.write_bytes(b"name: \xff\xfe\n")
+    with pytest.raises(ConfigError, match=r"^config: got '.*c\.yaml', expected a UTF-8 text file \(invalid start byte"):
+        load_config(path)
+    (tmp_path / "results.json").write_bytes(b"\xff{}")
+    with pytest.raises(ValueError, match=r"^results: '.*results\.json' is not UTF-8 JSON"):
+        load_results(tmp_path)
+
+
+@pytest.mark.parametrize("values", [[3, 3], [3, 3.0], [0.0, 0.1, 0.0]])
+def test_a_repeated_sweep_value_is_rejected(values, tiny):
+    data = load_config(tiny).model_dump()
+    data["sweep"] = {"key": "env.size" if values[0] == 3 else "env.slip", "values": values}
+    with pytest.raises(ConfigError, match=r"^sweep\.values: got \[.*\], expected distinct values$"):
+        parse_config(data)
+
+
+def test_damaged_saved_runs_are_redone_and_the_api_takes_a_path_or_mapping(tiny, tmp_path):
+    first = run_experiment(tiny, tmp_path / "a")  # a path
+    runs = tmp_path / "a" / "runs"
+    whole = (runs / "seed-0.json").read_bytes()
+    (runs / "seed-0.json").write_bytes(whole[:40])  # torn
+    (runs / "seed-1.json").write_bytes(b"\xff\xfe garbage")  # not UTF-8
+    again = run_experiment(str(tiny), tmp_path / "a")
+    assert comparable_results(json.loads(again.read_text())) == comparable_results(json.loads(first.read_text()))
+    assert json.loads((runs / "seed-0.json").read_text())["run"]["seed"] == 0
+
+    for damaged in ("[1, 2]", '{"config_hash": null}', json.dumps({"config_hash": harness.config_hash(
+            load_config(tiny)), "run": 7})):  # JSON that is not a saved run: redone, not a crash
+        (runs / "seed-1.json").write_text(damaged)
+        run_experiment(load_config(tiny).model_dump(mode="json"), tmp_path / "a")  # a mapping
+        assert json.loads((runs / "seed-1.json").read_text())["run"]["seed"] == 1
+
+
+def test_damaged_sbc_records_are_simulated_again(tiny, tmp_path):
+    cfg = load_config(tiny)
+    run_sbc(cfg, tmp_path, 2, num_draws=9, figures=False, show_progress=False)
+    path = record_path(tmp_path, "kdbirl@grid", 1)
+    kept = json.loads(path.read_text())["record"]
+    for damaged in (b"\xff", b"[]", b'{"record": 3}', b'{"record": {"draws": 1}}'):
+        path.write_bytes(damaged)
+        sbc = json.loads(run_sbc(cfg, tmp_path, 2, num_draws=9, figures=False, show_progress=False).read_text())
+        assert json.loads(path.read_text())["record"]["ranks"] == kept["ranks"]
+        assert sbc["methods"]["kdbirl@grid"]["sims"] == 2
+
+
+def test_an_out_path_that_is_a_file_exits_2_before_running(tiny, tmp_path, capsys):
+    taken = tmp_path / "taken.txt"
+    taken.write_text("keep me")
+    for argv in (["run", str(tiny), "--out", str(taken / "sub")], ["sbc", str(tiny), "--sims", "1", "--out", str(taken)]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"kdbirl: error: --out: got {str(argv[-1])!r}, expected a folder ({str(taken)!r} is a file)"]
+    assert main(["run", str(tiny), "--out", str(tmp_path / "ok"), "--no-progress"]) == 0
+    assert main(["report", str(tmp_path / "ok"), "--out", str(taken)]) == 2
+    assert "--out: got" in capsys.readouterr().err
+    assert taken.read_text() == "keep me"
+
+
+def test_two_configs_with_one_name_exit_2_and_write_nothing(tiny, tmp_path, capsys):
+    other = tmp_path / "other.yaml"
+    other.write_text(TINY.replace("expert_pairs: 12", "expert_pairs: 8"))
+    out = tmp_path / "out"
+    assert main(["run", str(tiny), str(other), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "name: got 'edge' in both" in err[0] and "expected distinct experiment names" in err[0]
+    assert not out.exists()
