@@ -22,7 +22,7 @@ from kdbirl.rewards import FeatureSpec, feature_kinds
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)  # .inf / .nan: no number we take
 
 
 class EnvConfig(BaseModel):
@@ -255,6 +255,10 @@ class _Raw(str):
         return str(self)
 
 
+_UNION_TAGS = {"float", "int", "str", "bool"}
+"""Names pydantic puts in an error's location for the branch of a union (``float | list[float]``)."""
+
+
 class ConfigError(ValueError):
     """A config that does not validate: ``key``, the bad ``value`` and what was expected."""
 
@@ -265,8 +269,9 @@ class ConfigError(ValueError):
     @classmethod
     def from_pydantic(cls, exc: pydantic.ValidationError, prefix: str = "") -> ConfigError:
         err = exc.errors()[0]
-        # drop pydantic's union-branch tags ("constrained-float", "literal['a']") from the location
-        loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and ("-" in p or "[" in p)))
+        # drop pydantic's union-branch tags ("constrained-float", "literal['a']", "float") from the location
+        loc = ".".join(str(p) for p in err["loc"]
+                       if not (isinstance(p, str) and ("-" in p or "[" in p or p in _UNION_TAGS)))
         key = ".".join(p for p in (prefix, loc) if p) or "config"
         msg = err["msg"].removeprefix("Value error, ")
         value = err.get("input")

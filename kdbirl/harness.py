@@ -82,8 +82,13 @@ def reward_family(cfg: ExperimentConfig, model) -> RewardFamily:
         ValueError: a setting the feature kind or the prior box rejects, naming its key.
     """
     prior = cfg.reward.prior
-    return make_reward_family(cfg.reward.family, model, prior.low if prior else None,
-                              prior.high if prior else None, features=cfg.reward.feature_spec())
+    try:
+        return make_reward_family(cfg.reward.family, model, prior.low if prior else None,
+                                  prior.high if prior else None, features=cfg.reward.feature_spec())
+    except ValueError as exc:  # the family names its own argument ``prior``; in a config it is ``reward.prior``
+        if str(exc).startswith("prior"):
+            raise ValueError(f"reward.{exc}") from None
+        raise
 
 
 def true_reward(cfg: ExperimentConfig, model, family: RewardFamily, *, seed: int = 0,

@@ -52,7 +52,7 @@ class Problem:
 
 
 class MethodSettings(pydantic.BaseModel):
-    """Base of every method's settings: strict, unknown keys rejected.
+    """Base of every method's settings: strict, unknown keys and non-finite numbers rejected.
 
     Every method names the same things the same way: ``num_chains``,
     ``num_samples`` (draws per chain after warm-up), ``warmup_steps``,
@@ -60,7 +60,8 @@ class MethodSettings(pydantic.BaseModel):
     (old -> new); they are accepted, with a DeprecationWarning, for one release.
     """
 
-    model_config = pydantic.ConfigDict(extra="forbid", frozen=True)
+    # no setting is meaningful at .inf / .nan: rejected here, before any run starts, not when a run uses it
+    model_config = pydantic.ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
     renamed: ClassVar[dict[str, str]] = {}
     """Deprecated setting names of this method and what they are called now."""
 

@@ -124,3 +124,24 @@ def test_two_configs_with_one_name_exit_2_and_write_nothing(tiny, tmp_path, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "name: got 'edge' in both" in err[0] and "expected distinct experiment names" in err[0]
     assert not out.exists()
+
+
+@pytest.mark.parametrize("old, new, message", [
+    ("true: [-1.0, 1.0]", "true: [.nan, 1.0]", "reward.true.0: got nan, expected input should be a finite number"),
+    ("true: [-1.0, 1.0]}", "true: [-1.0, 1.0], prior: {low: -.inf}}",
+     "reward.prior.low: got -inf, expected input should be a finite number"),
+    ("true: [-1.0, 1.0]}", "true: [-1.0, 1.0], prior: {low: 1.0, high: -1.0}}",
+     "reward.prior: got low [1.0, 1.0] and high [-1.0, -1.0], expected low < high"),
+    ("expert_pairs: 12,", "expert_pairs: 12, alpha: .inf,", "demos.alpha: got inf, expected input should be a finite number"),
+    ("grid_resolution: 11,", "grid_resolution: 11, state_bandwidth: .inf,",
+     "methods.kdbirl@grid.state_bandwidth: got inf, expected input should be a finite number"),
+    ("show_progress: false", "  birl: {step_size: .nan}\nshow_progress: false",
+     "methods.birl.step_size: got nan, expected input should be a finite number"),
+])
+def test_non_finite_numbers_and_a_reversed_box_exit_2_naming_the_key(tmp_path, capsys, old, new, message):
+    path = tmp_path / "c.yaml"
+    assert old in TINY
+    path.write_text(TINY.replace(old, new))
+    assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [f"kdbirl: error: {message}"]
+    assert not (tmp_path / "out").exists()
