@@ -469,9 +469,19 @@ def run_experiment(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir:
 
 
 def load_results(path: str | Path) -> dict[str, Any]:
-    """Read a ``results.json`` (or the folder holding one), checking its format."""
+    """Read a ``results.json`` (or the folder holding one), checking its format.
+
+    Raises:
+        ValueError: the file is missing (the message says how many runs an unfinished
+            ``kdbirl run`` saved there), not JSON, or of another format version.
+    """
+    path = Path(path)
+    folder = path if path.is_dir() else path.parent if path.name == "results.json" else None
+    saved = sorted((folder / "runs").glob("*.json")) if folder is not None and (folder / "runs").is_dir() else []
+    hint = (f"{len(saved)} finished run(s) in {str(folder / 'runs')!r} but no results yet: run `kdbirl run` "
+            f"with the same config and --out {str(folder)!r} again to finish" if saved else "run `kdbirl run` first")
     return io.load_versioned_json(path, filename="results.json", kind="results", version=RESULTS_FORMAT_VERSION,
-                                  hint="run `kdbirl run` first")
+                                  hint=hint)
 
 
 HOST_FIELDS = ("versions", "executor")

@@ -145,3 +145,14 @@ def test_non_finite_numbers_and_a_reversed_box_exit_2_naming_the_key(tmp_path, c
     assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2
     assert capsys.readouterr().err.strip().splitlines() == [f"kdbirl: error: {message}"]
     assert not (tmp_path / "out").exists()
+
+
+def test_report_on_an_unfinished_run_says_how_to_finish_it(tiny, tmp_path, capsys):
+    out = tmp_path / "out"
+    run_experiment(tiny, out)
+    (out / "results.json").unlink()  # as a killed `kdbirl run` leaves it
+    assert main(["report", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "does not exist (2 finished run(s) in" in err[0] and "again to finish" in err[0]
+    assert main(["report", str(tmp_path / "nothing")]) == 2
+    assert capsys.readouterr().err.strip().endswith("does not exist (run `kdbirl run` first)")
