@@ -386,6 +386,19 @@ def _saved_run(path: Path, digest: str) -> dict[str, Any] | None:
     return saved["run"]
 
 
+def set_aside_stale(path: Path, digest: str) -> Path | None:
+    """Rename a result file written for another config (``config_hash`` other than ``digest``)
+    to ``<stem>-<its hash>.json`` beside it, so that a run of a changed config into an old
+    folder never leaves the old results looking like the new ones (a killed or failed run
+    then leaves no results file) and loses nothing. Returns the new path, or ``None``."""
+    old = io.read_json_object(path)
+    if old is None or old.get("config_hash") == digest:
+        return None
+    aside = path.with_name(f"{path.stem}-{old.get('config_hash') or 'unknown'}{path.suffix}")
+    path.replace(aside)
+    return aside
+
+
 def as_config(cfg: ExperimentConfig | dict[str, Any] | str | Path) -> ExperimentConfig:
     """A validated config from a config, a mapping (as YAML gives it) or the path of a YAML file.
 
@@ -434,6 +447,7 @@ def run_experiment(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir:
     tasks = []
     plan = _plan(cfg)
     check_inputs(cfg)
+    set_aside_stale(out / "results.json", digest)
     for rid, c, value, seed in plan:
         saved = _saved_run(runs_dir / f"{rid}.json", digest)
         if saved is not None:

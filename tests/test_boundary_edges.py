@@ -156,3 +156,27 @@ def test_report_on_an_unfinished_run_says_how_to_finish_it(tiny, tmp_path, capsy
     assert len(err) == 1 and "does not exist (2 finished run(s) in" in err[0] and "again to finish" in err[0]
     assert main(["report", str(tmp_path / "nothing")]) == 2
     assert capsys.readouterr().err.strip().endswith("does not exist (run `kdbirl run` first)")
+
+
+def test_a_changed_config_into_an_old_folder_sets_the_old_results_aside(tiny, tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    old = json.loads(run_experiment(tiny, out).read_text())
+    changed = load_config(tiny).model_dump(mode="json")
+    changed["demos"]["expert_pairs"] = 8
+    real = harness.run_one
+
+    def killed_on_seed_1(c, seed, **kw):
+        if seed == 1:
+            raise KeyboardInterrupt
+        return real(c, seed, **kw)
+
+    monkeypatch.setattr(harness, "run_one", killed_on_seed_1)
+    with pytest.raises(KeyboardInterrupt):
+        run_experiment(changed, out)
+    assert not (out / "results.json").exists()  # the old config's results do not pass for the new one's
+    aside = out / f"results-{old['config_hash']}.json"
+    assert json.loads(aside.read_text())["config"]["demos"]["expert_pairs"] == 12
+    monkeypatch.setattr(harness, "run_one", real)
+    new = json.loads(run_experiment(changed, out).read_text())
+    assert [len(r["expert_pairs"]) for r in new["runs"]] == [8, 8]
+    assert aside.is_file()

@@ -35,7 +35,9 @@ from kdbirl.validate import check_int
 from kdbirl.config import ExperimentConfig
 from kdbirl.diagnostics import ess_bulk
 from kdbirl.executors import Executor, SerialExecutor, Task, TaskOutcome, raise_failures
-from kdbirl.harness import as_config, config_hash, environment, make_problem, package_versions
+from kdbirl.harness import (
+    as_config, config_hash, environment, make_problem, package_versions, set_aside_stale,
+)
 from kdbirl.methods import get_method
 from kdbirl.metrics import sbc_ranks
 from kdbirl.posterior import Posterior
@@ -313,6 +315,7 @@ def run_sbc(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | 
     progress = cfg.show_progress if show_progress is None else show_progress
     digest = config_hash(cfg)
     digests = {key: record_digest(cfg, key) for key in {key for key, _ in plan}}
+    set_aside_stale(out / "sbc.json", digest)
     done: dict[tuple[str, int], dict[str, Any]] = {}
     tasks, where = [], {}
     for key, i in plan:
