@@ -180,3 +180,18 @@ def test_a_changed_config_into_an_old_folder_sets_the_old_results_aside(tiny, tm
     new = json.loads(run_experiment(changed, out).read_text())
     assert [len(r["expert_pairs"]) for r in new["runs"]] == [8, 8]
     assert aside.is_file()
+
+
+def test_the_calibration_of_another_experiment_is_labelled_as_such(tiny, tmp_path):
+    out = tmp_path / "out"
+    run_experiment(tiny, out)
+    other = load_config(tiny).model_dump(mode="json")
+    other["name"] = "other"
+    run_sbc(other, out, 2, num_draws=9, figures=False, show_progress=False)
+    assert main(["report", str(out)]) == 0
+    text = (out / "report.md").read_text()
+    assert "calibration of experiment `other`, not of `edge`" in text
+    run_sbc(load_config(tiny), out, 2, num_draws=9, figures=False, show_progress=False)
+    assert main(["report", str(out)]) == 0
+    text = (out / "report.md").read_text()
+    assert "### Calibration (SBC)" in text and "not of `edge`" not in text

@@ -62,6 +62,10 @@ class CalibrationSection(StudySection):
                  "not small, coverage near the nominal level. Contraction: mean resultant length of the "
                  "direction draws (0 for the prior, 1 for a point), else 1 - posterior / prior variance.", "",
                  calibration_table(summary), ""]
+        sbc_name = (summary.get("config") or {}).get("name")
+        if sbc_name is not None and sbc_name != exp.name:  # the folder's sbc.json is another experiment's
+            lines[2:2] = [f"**This `sbc.json` is the calibration of experiment `{sbc_name}`, not of `{exp.name}`** "
+                          "(both files are in the folder reported).", ""]
         for name, draw in SBC_FIGURES.items():
             lines += [ctx.image(draw(summary), f"{exp.slug}_{name}", name.removesuffix(".png")), ""]
         return lines
