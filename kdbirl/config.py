@@ -191,6 +191,10 @@ class SweepConfig(_Strict):
         return self
 
 
+_LABEL = r"[A-Za-z0-9_.+-]+"
+"""What may follow ``@`` in a methods key (``kdbirl@grid``)."""
+
+
 class ExperimentConfig(_Strict):
     name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
     seeds: list[int] = Field([0], min_length=1)
@@ -208,6 +212,11 @@ class ExperimentConfig(_Strict):
             raise ValueError(f"seeds: got {self.seeds}, expected non-negative integers")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds: got {self.seeds}, expected distinct values")
+        for key in self.methods:  # a label names files (sbc's DIR/sims/<key>/) and columns
+            name, at, label = key.partition("@")
+            if not name or (at and not re.fullmatch(_LABEL, label)):
+                raise ValueError(f"methods: got key {key!r}, expected name@label with a label of "
+                                 "letters, digits, '_', '-', '.', '+'")
         simulated = not self.demos.logged and self.demos.expert is None
         if simulated and self.reward.true is None and self.reward.target is None:
             raise ValueError("reward.true: got None, expected exactly one of 'true' and 'target' "

@@ -1,6 +1,7 @@
 """Configs, files and commands a researcher writes that the other tests do not: odd YAML,
 damaged saved runs, an output path that is a file, the Python API given a mapping or a path."""
 import json
+import re
 
 import pytest
 
@@ -195,3 +196,11 @@ def test_the_calibration_of_another_experiment_is_labelled_as_such(tiny, tmp_pat
     assert main(["report", str(out)]) == 0
     text = (out / "report.md").read_text()
     assert "### Calibration (SBC)" in text and "not of `edge`" not in text
+
+
+@pytest.mark.parametrize("key", ["kdbirl@../../elsewhere", "kdbirl@", "@grid", "kdbirl@a b"])
+def test_a_method_label_that_is_not_a_plain_name_is_rejected(key, tiny):
+    data = load_config(tiny).model_dump(mode="json")
+    data["methods"] = {key: {}}
+    with pytest.raises(ConfigError, match=rf"^methods: got key {re.escape(repr(key))}, expected name@label"):
+        parse_config(data)
