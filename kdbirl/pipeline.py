@@ -48,10 +48,11 @@ from kdbirl.envs.mdp import TabularMDP
 from kdbirl.inference import grid_posterior, make_model, prior_distribution, run_mcmc, run_svi
 from kdbirl.likelihood import CKDELikelihood, cosine_distance, euclidean_distance, merge_training_pairs
 from kdbirl.methods import Method, MethodSettings, Problem
+from kdbirl.plugins import settings_of
 from kdbirl.posterior import Posterior
 from kdbirl.reuse import memoised
 from kdbirl.rewards import RewardFamily
-from kdbirl.validate import check_float
+from kdbirl.validate import check_float, check_int
 from kdbirl.samplers import sample_chees, sample_smc
 from kdbirl.likelihood.tempering import Tempering, calibrate_tempering
 
@@ -277,8 +278,11 @@ class KDBIRL:
             nonparametric, about ``2 S / f`` beyond).
         horizon: trajectory length of the training agents.
         agent, alpha: the training agents (``optimal`` by default).
-        settings: a :class:`KDBIRLSettings`, or
+        settings: a :class:`KDBIRLSettings` (or a mapping of its fields), or
         **kwargs: its fields (not both).
+
+    Raises:
+        ValueError: one line naming the first argument or setting that is invalid.
 
     Example:
         >>> kd = KDBIRL(model, LinearReward(model), horizon=8, inference="grid")
@@ -291,17 +295,22 @@ class KDBIRL:
                  **kwargs: Any) -> None:
         if settings is not None and kwargs:
             raise ValueError(f"settings: got a KDBIRLSettings and the fields {sorted(kwargs)}, expected one or the other")
+        if agent not in ("optimal", "boltzmann"):
+            raise ValueError(f"agent: got {agent!r}, expected 'optimal' or 'boltzmann'")
         self.model, self.family = model, family
         self.simulator = simulator
         """A control task (:mod:`kdbirl.envs.control`): training agents act in it and the CKDE is on
         continuous ``(observation, action)`` pairs (observations scaled to its unit box)."""
-        self.horizon, self.agent, self.alpha = horizon, agent, alpha
-        self.settings = settings if settings is not None else KDBIRLSettings(**kwargs)
+        self.horizon = check_int("horizon", horizon, minimum=1)
+        self.agent, self.alpha = agent, check_float("alpha", alpha, low=0.0, low_open=True)
+        self.settings = settings_of(KDBIRLSettings, settings if settings is not None else kwargs)
         self.sizing: TrainingSetSize | None = None
         if training_rewards is None or training_pairs is None:
             self.sizing = self._sizing_rule()
-        self.training_rewards = self.sizing.training_rewards if training_rewards is None else training_rewards
-        self.training_pairs = self.sizing.training_pairs if training_pairs is None else training_pairs
+        self.training_rewards = (self.sizing.training_rewards if training_rewards is None
+                                 else check_int("training_rewards", training_rewards, minimum=1))
+        self.training_pairs = (self.sizing.training_pairs if training_pairs is None
+                               else check_int("training_pairs", training_pairs, minimum=1))
         self.likelihood: CKDELikelihood | None = None
         self.tempering: Tempering | None = None
         """The calibrated power of the likelihood (``None``: not calibrated, ``tau = 1``)."""

@@ -204,3 +204,31 @@ def test_a_method_label_that_is_not_a_plain_name_is_rejected(key, tiny):
     data["methods"] = {key: {}}
     with pytest.raises(ConfigError, match=rf"^methods: got key {re.escape(repr(key))}, expected name@label"):
         parse_config(data)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"agent": "boltz"}, "agent: got 'boltz', expected 'optimal' or 'boltzmann'"),
+    ({"alpha": -1.0}, "alpha: got -1.0, expected a finite number in (0.0, inf]"),
+    ({"training_pairs": 0}, "training_pairs: got 0, expected an integer >= 1"),
+    ({"training_rewards": 2.5}, "training_rewards: got 2.5, expected an integer"),
+    ({"horizon": 0}, "horizon: got 0, expected an integer >= 1"),
+])
+def test_kdbirl_constructor_names_a_bad_argument(change, message):
+    from kdbirl.envs.gridworld import gridworld_model
+    from kdbirl.pipeline import KDBIRL
+    from kdbirl.rewards import LinearReward
+
+    model = gridworld_model(3)
+    with pytest.raises(ValueError) as info:
+        KDBIRL(model, LinearReward(model), **{"training_rewards": 10, "training_pairs": 100, **change})
+    assert str(info.value) == message
+
+
+def test_kdbirl_takes_its_settings_as_a_mapping():
+    from kdbirl.envs.gridworld import gridworld_model
+    from kdbirl.pipeline import KDBIRL, KDBIRLSettings
+    from kdbirl.rewards import LinearReward
+
+    model = gridworld_model(3)
+    kd = KDBIRL(model, LinearReward(model), training_rewards=10, training_pairs=100, settings={"inference": "grid"})
+    assert kd.settings == KDBIRLSettings(inference="grid")
