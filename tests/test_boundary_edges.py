@@ -232,3 +232,11 @@ def test_kdbirl_takes_its_settings_as_a_mapping():
     model = gridworld_model(3)
     kd = KDBIRL(model, LinearReward(model), training_rewards=10, training_pairs=100, settings={"inference": "grid"})
     assert kd.settings == KDBIRLSettings(inference="grid")
+
+
+def test_report_of_a_linear_run_whose_truth_is_sampled(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text(TINY.replace("true: [-1.0, 1.0]", "true: sample"))
+    run_experiment(path, tmp_path / "out")
+    assert main(["report", str(tmp_path / "out")]) == 0  # was: TypeError formatting 'sample' as β
+    assert "| `edge` | linear, truth drawn from the prior per seed |" in (tmp_path / "out" / "report.md").read_text()

@@ -164,6 +164,8 @@ class Experiment:
         reward = self.config["reward"]
         if reward.get("target") is not None:
             return f"{self.family}, target cell {tuple(reward['target'])}"
+        if reward.get("true") == "sample":  # a truth per seed (each run's true_params)
+            return f"{self.family}, truth drawn from the prior per seed"
         if self.family == "linear" and reward.get("true") is not None:
             return f"linear, β = [{', '.join(fmt(b) for b in reward['true'])}]"
         return self.family
