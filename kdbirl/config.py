@@ -196,7 +196,8 @@ _LABEL = r"[A-Za-z0-9_.+-]+"
 
 
 class ExperimentConfig(_Strict):
-    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+    """Names the experiment's subfolder of ``kdbirl run A B --out DIR``, so not ``.`` or ``..``."""
     seeds: list[int] = Field([0], min_length=1)
     env: EnvConfig = EnvConfig()
     reward: RewardConfig

@@ -240,3 +240,12 @@ def test_report_of_a_linear_run_whose_truth_is_sampled(tmp_path):
     run_experiment(path, tmp_path / "out")
     assert main(["report", str(tmp_path / "out")]) == 0  # was: TypeError formatting 'sample' as β
     assert "| `edge` | linear, truth drawn from the prior per seed |" in (tmp_path / "out" / "report.md").read_text()
+
+
+@pytest.mark.parametrize("name", ["..", ".", "-x", ".hidden"])
+def test_an_experiment_name_cannot_leave_the_output_folder(name, tiny, tmp_path, capsys):
+    path = tmp_path / "c.yaml"
+    path.write_text(TINY.replace("name: edge", f"name: '{name}'"))
+    assert main(["run", str(path), str(tiny), "--out", str(tmp_path / "out" / "deep")]) == 2
+    assert capsys.readouterr().err.startswith(f"kdbirl: error: name: got {name!r}, expected string should match")
+    assert not (tmp_path / "out").exists()
