@@ -249,3 +249,22 @@ def test_an_experiment_name_cannot_leave_the_output_folder(name, tiny, tmp_path,
     assert main(["run", str(path), str(tiny), "--out", str(tmp_path / "out" / "deep")]) == 2
     assert capsys.readouterr().err.startswith(f"kdbirl: error: name: got {name!r}, expected string should match")
     assert not (tmp_path / "out").exists()
+
+
+def test_report_of_results_without_the_optional_metrics_skips_the_crossover(tmp_path):
+    from kdbirl.report import write_report
+
+    path = tmp_path / "c.yaml"
+    path.write_text(TINY.replace("seeds: [0, 1]", "seeds: [0]\nsweep: {key: env.size, values: [3, 4]}"))
+    results = load_results(run_experiment(path, tmp_path / "out"))
+    results["config"]["methods"] = {"kdbirl": {}, "birl": {}}
+    for run in results["runs"]:  # the crossover section wants KD-BIRL and BIRL over an env.size sweep
+        rec = run["methods"].pop("kdbirl@grid")
+        run["methods"] = {"kdbirl": rec, "birl": json.loads(json.dumps(rec))}
+    text = write_report([results], tmp_path / "full").read_text()
+    assert "### Crossover with BIRL" in text
+    for run in results["runs"]:
+        for rec in run["methods"].values():
+            rec["metrics"] = {"evd": rec["metrics"]["evd"]}  # only what the format requires
+    text = write_report([results], tmp_path / "minimal").read_text()  # was: KeyError 'nevd'
+    assert "### Crossover with BIRL" not in text and "## Experiment `edge`" in text

@@ -175,7 +175,8 @@ class Crossover(ExperimentSection):
 
     def applies(self, exp: Experiment) -> bool:
         return (exp.sweep is not None and exp.sweep.get("key") == "env.size" and len(exp.groups) > 1
-                and {"kdbirl", "birl"} <= set(exp.methods))
+                and {"kdbirl", "birl"} <= set(exp.methods)  # and results that have its accuracy (not the oldest)
+                and all("nevd" in rec["metrics"] for run in exp.results["runs"] for rec in run["methods"].values()))
 
     def render(self, exp: Experiment, ctx: ReportContext) -> list[str]:
         points = crossover_points(exp.results)
