@@ -375,3 +375,16 @@ def parse_config(data: Any) -> ExperimentConfig:
         key = str(exc).split(":", 1)[0]
         raise ConfigError(key, key.rsplit(".", 1)[-1], f"a registered method ({str(exc).split(', ', 1)[-1]})") from None
     return cfg
+
+
+def as_config(cfg: ExperimentConfig | dict[str, Any] | str | Path) -> ExperimentConfig:
+    """A validated config from a config, a mapping (as YAML gives it) or the path of a YAML file.
+
+    Raises:
+        ConfigError: the mapping or file does not validate.
+    """
+    if isinstance(cfg, ExperimentConfig):
+        return cfg
+    if isinstance(cfg, (str, Path)):
+        return load_config(cfg)
+    return parse_config(cfg)

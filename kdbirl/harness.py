@@ -23,7 +23,7 @@ from typing import Any
 import torch
 
 from kdbirl import io, metrics
-from kdbirl.config import ConfigError, ExperimentConfig
+from kdbirl.config import ConfigError, ExperimentConfig, as_config
 from kdbirl.demos import Demonstrations, agent_policy
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.envs.registry import Environment, make_env
@@ -386,40 +386,12 @@ def _saved_run(path: Path, digest: str) -> dict[str, Any] | None:
     return saved["run"]
 
 
-def set_aside_stale(path: Path, digest: str) -> Path | None:
-    """Rename a result file written for another config (``config_hash`` other than ``digest``)
-    to ``<stem>-<its hash>.json`` beside it, so that a run of a changed config into an old
-    folder never leaves the old results looking like the new ones (a killed or failed run
-    then leaves no results file) and loses nothing. Returns the new path, or ``None``."""
-    old = io.read_json_object(path)
-    if old is None or old.get("config_hash") == digest:
-        return None
-    aside = path.with_name(f"{path.stem}-{old.get('config_hash') or 'unknown'}{path.suffix}")
-    path.replace(aside)
-    return aside
-
-
-def as_config(cfg: ExperimentConfig | dict[str, Any] | str | Path) -> ExperimentConfig:
-    """A validated config from a config, a mapping (as YAML gives it) or the path of a YAML file.
-
-    Raises:
-        ConfigError: the mapping or file does not validate.
-    """
-    from kdbirl.config import load_config, parse_config
-
-    if isinstance(cfg, ExperimentConfig):
-        return cfg
-    if isinstance(cfg, (str, Path)):
-        return load_config(cfg)
-    return parse_config(cfg)
-
-
 def run_experiment(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | Path, *,
                    show_progress: bool | None = None, executor: Executor | None = None,
                    reuse: bool = True) -> Path:
     """Run every (sweep value, seed) of ``cfg`` and write ``out_dir/results.json``.
 
-    ``cfg`` is a validated config, a config mapping or a YAML file's path (:func:`as_config`).
+    ``cfg`` is a validated config, a config mapping or a YAML file's path (:func:`kdbirl.config.as_config`).
 
     Each run is one task of ``executor`` (default: serial, in this process).
     Finished runs are saved as they end; runs already saved are skipped.
@@ -447,7 +419,7 @@ def run_experiment(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir:
     tasks = []
     plan = _plan(cfg)
     check_inputs(cfg)
-    set_aside_stale(out / "results.json", digest)
+    io.set_aside_stale(out / "results.json", digest)
     for rid, c, value, seed in plan:
         saved = _saved_run(runs_dir / f"{rid}.json", digest)
         if saved is not None:

@@ -32,12 +32,10 @@ from torch import Tensor
 
 from kdbirl import io
 from kdbirl.validate import check_int
-from kdbirl.config import ExperimentConfig
+from kdbirl.config import ExperimentConfig, as_config
 from kdbirl.diagnostics import ess_bulk
 from kdbirl.executors import Executor, SerialExecutor, Task, TaskOutcome, raise_failures
-from kdbirl.harness import (
-    as_config, config_hash, environment, make_problem, package_versions, set_aside_stale,
-)
+from kdbirl.harness import config_hash, environment, make_problem, package_versions
 from kdbirl.methods import get_method
 from kdbirl.metrics import sbc_ranks
 from kdbirl.posterior import Posterior
@@ -296,7 +294,7 @@ def run_sbc(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | 
     """Run (or resume) the SBC plan of ``cfg`` and write ``out_dir/sbc.json``.
 
     ``cfg`` is a validated config, a config mapping or a YAML file's path
-    (:func:`kdbirl.harness.as_config`). Each simulation is one task of ``executor``
+    (:func:`kdbirl.config.as_config`). Each simulation is one task of ``executor``
     (default: serial, here); its record is written as it ends, so an interrupted
     or partly failed study resumes with only the missing simulations.
 
@@ -315,7 +313,7 @@ def run_sbc(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | 
     progress = cfg.show_progress if show_progress is None else show_progress
     digest = config_hash(cfg)
     digests = {key: record_digest(cfg, key) for key in {key for key, _ in plan}}
-    set_aside_stale(out / "sbc.json", digest)
+    io.set_aside_stale(out / "sbc.json", digest)
     done: dict[tuple[str, int], dict[str, Any]] = {}
     tasks, where = [], {}
     for key, i in plan:
