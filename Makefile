@@ -1,5 +1,6 @@
 # Two commands for a newcomer: `make report` (the main job) and `make test`.
-# Each creates the virtual environment when it is missing.
+# Each creates the virtual environment when it is missing. `make report CONFIGS=FILE` runs and reports
+# one config (written straight into $(OUT); several go to one subfolder each).
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -20,7 +21,7 @@ venv: $(VENV)/.installed
 
 report: venv
 	$(PY) -m kdbirl.cli run $(CONFIGS) --out $(OUT)
-	$(PY) -m kdbirl.cli report $(OUT)/*/results.json --out $(OUT)
+	$(PY) -m kdbirl.cli report $(if $(word 2,$(CONFIGS)),$(OUT)/*/results.json,$(OUT)) --out $(OUT)
 
 test: venv
 	$(PY) -m pytest -q
