@@ -209,8 +209,8 @@ class ExperimentConfig(_Strict):
 
     @model_validator(mode="after")
     def _check(self) -> ExperimentConfig:
-        if any(s < 0 for s in self.seeds):
-            raise ValueError(f"seeds: got {self.seeds}, expected non-negative integers")
+        if any(s < 0 or s >= 2**63 for s in self.seeds):  # torch's generators take 64 bits; runs add offsets
+            raise ValueError(f"seeds: got {self.seeds}, expected non-negative integers below 2**63")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds: got {self.seeds}, expected distinct values")
         for key in self.methods:  # a label names files (sbc's DIR/sims/<key>/) and columns

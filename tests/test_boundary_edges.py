@@ -268,3 +268,13 @@ def test_report_of_results_without_the_optional_metrics_skips_the_crossover(tmp_
             rec["metrics"] = {"evd": rec["metrics"]["evd"]}  # only what the format requires
     text = write_report([results], tmp_path / "minimal").read_text()  # was: KeyError 'nevd'
     assert "### Crossover with BIRL" not in text and "## Experiment `edge`" in text
+
+
+def test_a_seed_too_large_for_the_generators_is_a_config_error(tiny, tmp_path, capsys):
+    path = tmp_path / "c.yaml"
+    path.write_text(TINY.replace("seeds: [0, 1]", f"seeds: [{2**70}]"))
+    assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2  # was: "Overflow when unpacking long long"
+    assert capsys.readouterr().err.strip() == (f"kdbirl: error: seeds: got [{2**70}], expected non-negative integers "
+                                               "below 2**63")
+    path.write_text(TINY.replace("seeds: [0, 1]", f"seeds: [{2**63 - 1}]"))
+    assert load_config(path).seeds == [2**63 - 1]
