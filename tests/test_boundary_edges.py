@@ -278,3 +278,11 @@ def test_a_seed_too_large_for_the_generators_is_a_config_error(tiny, tmp_path, c
                                                "below 2**63")
     path.write_text(TINY.replace("seeds: [0, 1]", f"seeds: [{2**63 - 1}]"))
     assert load_config(path).seeds == [2**63 - 1]
+
+
+def test_sbc_of_a_method_named_twice_exits_2(tiny, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["sbc", str(tiny), "--sims", "1", "--methods", "kdbirl@grid,kdbirl@grid", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == ("kdbirl: error: methods: got 'kdbirl@grid' twice, expected distinct "
+                                               "method keys")  # was: a traceback from the executor
+    assert not out.exists()

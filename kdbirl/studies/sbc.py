@@ -80,7 +80,9 @@ def check_sbc_config(cfg: ExperimentConfig, sims: int, methods: Iterable[str] | 
         raise ValueError(f"sweep: got key {cfg.sweep.key!r}, expected no sweep in an SBC config (one problem per file)")
     settings = cfg.method_settings()
     keys = list(settings) if methods is None else list(methods)
-    for key in keys:
+    for i, key in enumerate(keys):
+        if key in keys[:i]:
+            raise ValueError(f"methods: got {key!r} twice, expected distinct method keys")
         if key not in settings:
             raise ValueError(f"methods: got {key!r}, expected one of the config's {sorted(settings)}")
         method_prior = getattr(settings[key], "prior", "uniform")
