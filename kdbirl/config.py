@@ -299,7 +299,8 @@ class ConfigError(ValueError):
 
 
 class _KeyLoader(yaml.SafeLoader):
-    """``yaml.SafeLoader`` that keeps mapping keys such as ``true`` as text.
+    """``yaml.SafeLoader`` that keeps mapping keys such as ``true`` as text and rejects a key
+    written twice in one mapping.
 
     YAML 1.1 reads an unquoted ``true`` as a boolean, and the schema's
     ``reward.true`` key would otherwise arrive as ``True``. Values are loaded
@@ -312,13 +313,16 @@ class _KeyLoader(yaml.SafeLoader):
                 key_node.tag = "tag:yaml.org,2002:str"
         return super().construct_mapping(node, deep)
 
+    def __init__(self, stream) -> None:
+        super().__init__(stream)
+        self._checked: set[int] = set()
+
     def flatten_mapping(self, node):
         # PyYAML keeps the last of two equal keys; a method (or any key) written twice would vanish
         # without a word. Checked on the mapping as written, before merges (``<<: *base``) add the
         # keys it may override, and once per node (merging flattens a node more than once).
-        checked = self.__dict__.setdefault("_checked", set())
-        if id(node) not in checked:
-            checked.add(id(node))
+        if id(node) not in self._checked:
+            self._checked.add(id(node))
             seen = set()
             for key_node, _ in node.value:
                 if isinstance(key_node, yaml.ScalarNode) and key_node.tag != "tag:yaml.org,2002:merge":
@@ -355,7 +359,7 @@ def load_config(path: str | Path) -> ExperimentConfig:
 def parse_config(data: Any) -> ExperimentConfig:
     """Validate a config mapping (experiment and every method's settings)."""
     if data is None:
-        raise ConfigError("config", _Raw("an empty file"), "a mapping at the top level")
+        raise ConfigError("config", _Raw("an empty document"), "a mapping at the top level")
     if not isinstance(data, dict):
         raise ConfigError("config", type(data).__name__, "a mapping at the top level")
     try:

@@ -57,7 +57,7 @@ def test_a_key_written_twice_is_an_error_and_merges_still_override(tmp_path):
 def test_empty_and_non_utf8_files(tmp_path):
     path = tmp_path / "c.yaml"
     path.write_text("# nothing yet\n")
-    with pytest.raises(ConfigError, match=r"^config: got an empty file, expected a mapping"):
+    with pytest.raises(ConfigError, match=r"^config: got an empty document, expected a mapping"):
         load_config(path)
     path.write_bytes(b"name: \xff\xfe\n")
     with pytest.raises(ConfigError, match=r"^config: got '.*c\.yaml', expected a UTF-8 text file \(invalid start byte"):
