@@ -286,3 +286,19 @@ def test_sbc_of_a_method_named_twice_exits_2(tiny, tmp_path, capsys):
     assert capsys.readouterr().err.strip() == ("kdbirl: error: methods: got 'kdbirl@grid' twice, expected distinct "
                                                "method keys")  # was: a traceback from the executor
     assert not out.exists()
+
+
+def test_report_into_a_folder_with_someone_elses_figures_refuses_and_keeps_them(tiny, tmp_path, capsys):
+    run_experiment(tiny, tmp_path / "run")
+    paper = tmp_path / "paper"
+    (paper / "figures").mkdir(parents=True)
+    (paper / "figures" / "photo.png").write_bytes(b"mine")
+    assert main(["report", str(tmp_path / "run"), "--out", str(paper)]) == 2  # was: figures/ deleted
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "there is no report.md beside it" in err[0]
+    (paper / "report.md").write_text("notes")
+    (paper / "figures" / "draft.svg").write_text("<svg/>")
+    assert main(["report", str(tmp_path / "run"), "--out", str(paper)]) == 2
+    assert "it holds ['draft.svg']" in capsys.readouterr().err
+    assert (paper / "figures" / "photo.png").read_bytes() == b"mine" and (paper / "report.md").read_text() == "notes"
+    assert main(["report", str(tmp_path / "run")]) == 0 and main(["report", str(tmp_path / "run")]) == 0  # its own

@@ -53,7 +53,9 @@ A new section registers itself; it decides from the results' content whether it 
 Files: every figure is drawn into a fresh temporary folder beside ``figures/``, which
 replaces ``figures/`` only once every figure and the text are ready (then
 ``report.md`` is replaced atomically); a crash leaves the previous report intact, and a
-reused folder keeps no stale PNGs. The same content gets the same file names.
+reused folder keeps no stale PNGs. The same content gets the same file names. A ``figures/``
+that no report wrote (no ``report.md`` beside it, or files other than PNGs in it) is never
+replaced: the report stops with a ``ValueError`` instead.
 """
 from __future__ import annotations
 
@@ -139,6 +141,19 @@ def _swap_in(new_dir: Path, target: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def _check_own_figures(out: Path) -> None:
+    """Refuse to replace a ``figures/`` folder that is not an earlier report's (no ``report.md``
+    beside it, or files other than PNGs in it): replacing it whole would delete someone's files."""
+    figures = out / FIGURE_DIR
+    if not figures.exists():
+        return
+    foreign = [p.name for p in figures.iterdir() if not (p.is_file() and p.suffix == ".png")]
+    if foreign or not (out / "report.md").is_file():
+        why = f"it holds {foreign[:3]}" if foreign else "there is no report.md beside it"
+        raise ValueError(f"out_dir: got {str(out)!r}, expected a new or earlier report folder ({str(figures)!r} "
+                         f"is replaced whole by the report's figures, and {why}); choose another --out")
+
+
 def write_report(
     results: list[dict[str, Any]], out_dir: str | Path, *, sections: Sequence[str] | None = None
 ) -> Path:
@@ -159,7 +174,8 @@ def write_report(
         ValueError: ``results`` is empty, or a results dict lacks a required
             key (the message names it) or has inconsistent lengths, or a section
             rejects its part of the results, or ``sections`` names an unknown
-            section, or ``out_dir`` is a file. Nothing is written then.
+            section, or ``out_dir`` is a file or has a ``figures/`` folder that no
+            report wrote. Nothing is written then.
     """
     validate_results(results)
     overviews, chosen = _chosen(sections)
@@ -169,6 +185,7 @@ def write_report(
             if section.applies(exp):
                 section.check(exp)
     out = check_out_dir("out_dir", out_dir)
+    _check_own_figures(out)
     out.mkdir(parents=True, exist_ok=True)
     staging = _fresh_dir(out, f".{FIGURE_DIR}-new")
     try:
