@@ -67,11 +67,17 @@ runs saved before them still match their configs."""
 
 
 def config_hash(cfg: ExperimentConfig) -> str:
+    """What the results of ``cfg`` depend on, hashed: the validated config and, with
+    ``demos.file``, the file's bytes (an edited demonstrations file is new input, not a
+    reason to reuse the runs saved from the old one)."""
     data = cfg.model_dump(mode="json")
     for section, defaults in _UNHASHED_DEFAULTS.items():
         for key, value in defaults.items():
             if data[section].get(key, value) == value:
                 data[section].pop(key, None)
+    file = data["demos"].get("file")
+    if file is not None and Path(file).is_file():
+        data["demos"]["file_sha256"] = hashlib.sha256(Path(file).read_bytes()).hexdigest()
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 

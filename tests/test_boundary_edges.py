@@ -302,3 +302,23 @@ def test_report_into_a_folder_with_someone_elses_figures_refuses_and_keeps_them(
     assert "it holds ['draft.svg']" in capsys.readouterr().err
     assert (paper / "figures" / "photo.png").read_bytes() == b"mine" and (paper / "report.md").read_text() == "notes"
     assert main(["report", str(tmp_path / "run")]) == 0 and main(["report", str(tmp_path / "run")]) == 0  # its own
+
+
+def test_an_edited_demonstrations_file_is_not_answered_with_the_old_runs(tmp_path):
+    import torch
+
+    from kdbirl.demos import expert_demonstrations
+    from kdbirl.demos_io import save_demonstrations
+    from kdbirl.envs import gridworld_model
+
+    model = gridworld_model(3)
+    reward = model.features @ torch.tensor([1.0, -1.0], dtype=torch.float64)
+    path = tmp_path / "c.yaml"
+    path.write_text(TINY.replace("demos: {", "demos: {file: logged.npz, ").replace("seeds: [0, 1]", "seeds: [0]"))
+    runs = []
+    for seed in (3, 4):  # the same file name, new contents (the researcher fixed their data)
+        pairs = expert_demonstrations(model, reward, 10, horizon=6, seed=seed)
+        save_demonstrations(tmp_path / "logged.npz", pairs)
+        runs.append(json.loads(run_experiment(path, tmp_path / "out").read_text())["runs"][0])
+        assert runs[-1]["expert_pairs"] == torch.stack([pairs.states, pairs.actions], 1).tolist()
+    assert runs[0]["expert_pairs"] != runs[1]["expert_pairs"]
