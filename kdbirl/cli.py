@@ -104,13 +104,14 @@ def main(argv: list[str] | None = None) -> int:
             _distinct_names(cfgs, args.configs)
             for cfg in cfgs:
                 check_inputs(cfg)
-            check_out_dir("--out", args.out)
+            outs = [args.out if len(cfgs) == 1 else args.out / cfg.name for cfg in cfgs]
+            for out in outs:
+                check_out_dir("--out", out)
         except ValueError as exc:
             return _fail(str(exc))
 
         def run_all(executor) -> None:
-            for cfg in cfgs:
-                out = args.out if len(cfgs) == 1 else args.out / cfg.name
+            for cfg, out in zip(cfgs, outs):
                 path = run_experiment(cfg, out, show_progress=False if args.no_progress else None,
                                       executor=executor)
                 print(f"wrote {path}")

@@ -111,6 +111,11 @@ def test_an_out_path_that_is_a_file_exits_2_before_running(tiny, tmp_path, capsy
         assert main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert err == [f"kdbirl: error: --out: got {str(argv[-1])!r}, expected a folder ({str(taken)!r} is a file)"]
+    other = tmp_path / "other.yaml"
+    other.write_text(TINY.replace("name: edge", "name: taken.txt"))
+    assert main(["run", str(tiny), str(other), "--out", str(tmp_path)]) == 2  # a subfolder that is a file
+    assert capsys.readouterr().err.strip().endswith(f"expected a folder ({str(taken)!r} is a file)")
+    assert not (tmp_path / "edge").exists()
     assert main(["run", str(tiny), "--out", str(tmp_path / "ok"), "--no-progress"]) == 0
     assert main(["report", str(tmp_path / "ok"), "--out", str(taken)]) == 2
     assert "--out: got" in capsys.readouterr().err
