@@ -203,12 +203,19 @@ def run_inputs(cfg: ExperimentConfig, seed: int) -> RunInputs:
 
 
 def check_inputs(cfg: ExperimentConfig) -> None:
-    """Build every variant's inputs once (seed of the first run) so that bad
-    input - a reward of the wrong length, a demonstrations file with a bad row -
-    fails with one ``ValueError`` before anything runs or is written."""
+    """Build every variant's inputs once (seed of the first run) and check every method's
+    settings against them (:meth:`kdbirl.methods.Method.check`), so that bad input - a reward
+    of the wrong length, a demonstrations file with a bad row, a grid posterior over too many
+    parameters - fails with one ``ValueError`` before anything runs or is written."""
     variants = [cfg] if cfg.sweep is None else [cfg.with_sweep_value(v) for v in cfg.sweep.values]
     for c in variants:
-        run_inputs(c, cfg.seeds[0])
+        inputs = run_inputs(c, cfg.seeds[0])
+        problem = _problem(c, inputs.model, inputs.family, inputs.expert, inputs.horizon, inputs.environment)
+        for key, settings in c.method_settings().items():
+            try:
+                get_method(key.split("@", 1)[0])(settings).check(problem)
+            except ValueError as exc:
+                raise ValueError(f"methods.{key}.{exc}") from None
 
 
 check_reward_config = check_inputs

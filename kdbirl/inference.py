@@ -471,6 +471,10 @@ class GridPosterior:
         return self.probs.reshape([len(a) for a in self.axes])
 
 
+GRID_MAX_DIM = 3
+"""The most parameters :func:`grid_posterior` enumerates (``resolution ** d`` points)."""
+
+
 def grid_posterior(
     log_likelihood: Callable[[Tensor], Tensor],
     family: RewardFamily,
@@ -498,8 +502,8 @@ def grid_posterior(
     Returns:
         :class:`GridPosterior` over ``resolution ** d`` points.
     """
-    if family.dim > 3:
-        raise ValueError(f"family.dim: got {family.dim}, expected at most 3 for a grid posterior")
+    if family.dim > GRID_MAX_DIM:
+        raise ValueError(f"family.dim: got {family.dim}, expected at most {GRID_MAX_DIM} for a grid posterior")
     resolution = check_int("resolution", resolution, minimum=2)
     batch_size = check_int("batch_size", batch_size, minimum=1)
     prior_d = prior_distribution(family, prior, prior_scale)

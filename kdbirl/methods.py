@@ -100,6 +100,14 @@ class Method:
     def __init__(self, settings: MethodSettings | dict[str, Any] | None = None) -> None:
         self.settings = settings_of(self.Settings, settings)
 
+    def check(self, problem: Problem) -> None:
+        """Raise one ``ValueError`` naming the setting if these settings cannot run on ``problem``.
+
+        The harness calls it for every variant of a config before any run starts, so that a
+        setting that only fails on the problem (KD-BIRL's grid posterior on a family of many
+        parameters) stops with one line instead of failing every run. Default: nothing to check.
+        """
+
     def fit(self, problem: Problem, *, seed: int = 0, show_progress: bool = True) -> Posterior:
         """Infer a posterior over rewards from ``problem.expert``."""
         raise NotImplementedError

@@ -45,7 +45,7 @@ import torch
 
 from kdbirl.demos import Agent, Demonstrations, encode_pairs, training_set
 from kdbirl.envs.mdp import TabularMDP
-from kdbirl.inference import grid_posterior, make_model, prior_distribution, run_mcmc, run_svi
+from kdbirl.inference import GRID_MAX_DIM, grid_posterior, make_model, prior_distribution, run_mcmc, run_svi
 from kdbirl.likelihood import CKDELikelihood, cosine_distance, euclidean_distance, merge_training_pairs
 from kdbirl.methods import Method, MethodSettings, Problem
 from kdbirl.plugins import settings_of
@@ -332,9 +332,13 @@ class KDBIRL:
                                  matches_per_state=s.training_matches, neighbour_rewards=s.training_neighbours)
 
     def _check_start(self) -> None:
-        """Reject a sampler start where the reward distance is undefined (the box's centre
-        is the zero vector for the usual symmetric box under the cosine)."""
+        """Reject a grid posterior over more parameters than it can enumerate, and a sampler
+        start where the reward distance is undefined (the box's centre is the zero vector for
+        the usual symmetric box under the cosine)."""
         s = self.settings
+        if s.inference == "grid" and self.family.dim > GRID_MAX_DIM:
+            raise ValueError(f"inference: got 'grid', expected another inference for the {self.family.name} "
+                             f"family's {self.family.dim} parameters (the grid takes at most {GRID_MAX_DIM})")
         if s.inference in ("nuts", "hmc") and s.init_strategy == "median":
             centre = (self.family.low + self.family.high) / 2
             if not bool(self.family.distance_defined(centre[None], s.reward_metric or self.family.reward_metric)[0]):
@@ -548,9 +552,14 @@ class KDBIRLMethod(Method):
     name = "kdbirl"
     Settings = KDBIRLSettings
 
+    def _kdbirl(self, problem: Problem) -> KDBIRL:
+        return KDBIRL(problem.model, problem.family, training_rewards=problem.training_rewards,
+                      training_pairs=problem.training_pairs, horizon=problem.horizon, agent=problem.agent,
+                      alpha=problem.alpha, settings=self.settings,
+                      simulator=problem.simulator if problem.expert.observations is not None else None)
+
+    def check(self, problem: Problem) -> None:
+        self._kdbirl(problem)  # the constructor checks the settings against the family
+
     def fit(self, problem: Problem, *, seed: int = 0, show_progress: bool = True) -> Posterior:
-        kd = KDBIRL(problem.model, problem.family, training_rewards=problem.training_rewards,
-                    training_pairs=problem.training_pairs, horizon=problem.horizon, agent=problem.agent,
-                    alpha=problem.alpha, settings=self.settings,
-                    simulator=problem.simulator if problem.expert.observations is not None else None)
-        return kd.fit(problem.expert, seed=seed, show_progress=show_progress)
+        return self._kdbirl(problem).fit(problem.expert, seed=seed, show_progress=show_progress)

@@ -327,3 +327,17 @@ def test_an_edited_demonstrations_file_is_not_answered_with_the_old_runs(tmp_pat
         runs.append(json.loads(run_experiment(path, tmp_path / "out").read_text())["runs"][0])
         assert runs[-1]["expert_pairs"] == torch.stack([pairs.states, pairs.actions], 1).tolist()
     assert runs[0]["expert_pairs"] != runs[1]["expert_pairs"]
+
+
+@pytest.mark.parametrize("reward, dim", [("{family: nonparametric, target: [2, 2]}", 9),
+                                         ("{family: features, features: {kind: rbf, count: 5, width: 0.3}, "
+                                          "true: [1, 0, 0, 0, 1]}", 5)])
+def test_a_grid_posterior_over_too_many_parameters_exits_2_before_running(reward, dim, tmp_path, capsys):
+    path = tmp_path / "c.yaml"
+    path.write_text(TINY.replace("reward: {family: linear, true: [-1.0, 1.0]}", f"reward: {reward}"))
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out)]) == 2  # was: every run failed, exit 1
+    assert capsys.readouterr().err.strip() == (
+        f"kdbirl: error: methods.kdbirl@grid.inference: got 'grid', expected another inference for the "
+        f"{reward.split(',')[0].split()[-1]} family's {dim} parameters (the grid takes at most 3)")
+    assert not out.exists()
