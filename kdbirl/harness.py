@@ -67,9 +67,8 @@ runs saved before them still match their configs."""
 
 
 def config_hash(cfg: ExperimentConfig) -> str:
-    """What the results of ``cfg`` depend on, hashed: the validated config and, with
-    ``demos.file``, the file's bytes (an edited demonstrations file is new input, not a
-    reason to reuse the runs saved from the old one)."""
+    """What the results of ``cfg`` depend on, hashed: the validated config and ``demos.file``'s
+    bytes (an edited demonstrations file is new input: the runs of the old one are not reused)."""
     data = cfg.model_dump(mode="json")
     for section, defaults in _UNHASHED_DEFAULTS.items():
         for key, value in defaults.items():
@@ -203,10 +202,9 @@ def run_inputs(cfg: ExperimentConfig, seed: int) -> RunInputs:
 
 
 def check_inputs(cfg: ExperimentConfig) -> None:
-    """Build every variant's inputs once (seed of the first run) and check every method's
-    settings against them (:meth:`kdbirl.methods.Method.check`), so that bad input - a reward
-    of the wrong length, a demonstrations file with a bad row, a grid posterior over too many
-    parameters - fails with one ``ValueError`` before anything runs or is written."""
+    """Build every variant's inputs once (seed of the first run) and check every method against
+    them (:meth:`kdbirl.methods.Method.check`): bad input (a reward of the wrong length, a bad row of
+    a demonstrations file, a grid over too many parameters) is one ``ValueError`` before any run."""
     variants = [cfg] if cfg.sweep is None else [cfg.with_sweep_value(v) for v in cfg.sweep.values]
     for c in variants:
         inputs = run_inputs(c, cfg.seeds[0])
@@ -391,8 +389,7 @@ def run_task(cfg: ExperimentConfig, seed: int, sweep: dict[str, Any] | None, sho
 
 
 def _saved_run(path: Path, digest: str) -> dict[str, Any] | None:
-    """The run stored at ``path`` if it was written for this config hash (a torn or
-    foreign file is ``None``: the run is redone and the file rewritten)."""
+    """The run stored at ``path`` if written for this config hash (torn or foreign: ``None``, redone)."""
     saved = io.read_json_object(path)
     if saved is None or saved.get("config_hash") != digest or not isinstance(saved.get("run"), dict):
         return None
@@ -405,7 +402,6 @@ def run_experiment(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir:
     """Run every (sweep value, seed) of ``cfg`` and write ``out_dir/results.json``.
 
     ``cfg`` is a validated config, a config mapping or a YAML file's path (:func:`kdbirl.config.as_config`).
-
     Each run is one task of ``executor`` (default: serial, in this process).
     Finished runs are saved as they end; runs already saved are skipped.
     ``reuse``: KD-BIRL's training sets and calibrations are reused across the runs
@@ -468,12 +464,8 @@ def run_experiment(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir:
 
 
 def load_results(path: str | Path) -> dict[str, Any]:
-    """Read a ``results.json`` (or the folder holding one), checking its format.
-
-    Raises:
-        ValueError: the file is missing (the message says how many runs an unfinished
-            ``kdbirl run`` saved there), not JSON, or of another format version.
-    """
+    """Read a ``results.json`` (or the folder holding one), checking its format (``ValueError``: missing,
+    saying how many runs an unfinished ``kdbirl run`` saved there; not JSON; another format version)."""
     path = Path(path)
     folder = path if path.is_dir() else path.parent if path.name == "results.json" else None
     saved = sorted((folder / "runs").glob("*.json")) if folder is not None and (folder / "runs").is_dir() else []
