@@ -208,12 +208,17 @@ def check_inputs(cfg: ExperimentConfig) -> None:
     variants = [cfg] if cfg.sweep is None else [cfg.with_sweep_value(v) for v in cfg.sweep.values]
     for c in variants:
         inputs = run_inputs(c, cfg.seeds[0])
-        problem = _problem(c, inputs.model, inputs.family, inputs.expert, inputs.horizon, inputs.environment)
-        for key, settings in c.method_settings().items():
-            try:
+        check_methods(c, _problem(c, inputs.model, inputs.family, inputs.expert, inputs.horizon, inputs.environment))
+
+
+def check_methods(cfg: ExperimentConfig, problem: Problem, keys: list[str] | None = None) -> None:
+    """:meth:`~kdbirl.methods.Method.check` of every methods key (or ``keys``) on ``problem`` (``methods.<key>...``)."""
+    for key, settings in cfg.method_settings().items():
+        try:
+            if keys is None or key in keys:
                 get_method(key.split("@", 1)[0])(settings).check(problem)
-            except ValueError as exc:
-                raise ValueError(f"methods.{key}.{exc}") from None
+        except ValueError as exc:
+            raise ValueError(f"methods.{key}.{exc}") from None
 
 
 check_reward_config = check_inputs
@@ -390,10 +395,8 @@ def run_task(cfg: ExperimentConfig, seed: int, sweep: dict[str, Any] | None, sho
 
 def _saved_run(path: Path, digest: str) -> dict[str, Any] | None:
     """The run stored at ``path`` if written for this config hash (torn or foreign: ``None``, redone)."""
-    saved = io.read_json_object(path)
-    if saved is None or saved.get("config_hash") != digest or not isinstance(saved.get("run"), dict):
-        return None
-    return saved["run"]
+    saved = io.read_json_object(path) or {}
+    return saved["run"] if saved.get("config_hash") == digest and isinstance(saved.get("run"), dict) else None
 
 
 def run_experiment(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | Path, *,
@@ -464,10 +467,8 @@ def run_experiment(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir:
 
 
 def load_results(path: str | Path) -> dict[str, Any]:
-    """Read a ``results.json`` (or the folder holding one), checking its format (``ValueError``: missing,
-    saying how many runs an unfinished ``kdbirl run`` saved there; not JSON; another format version)."""
-    path = Path(path)
-    folder = path if path.is_dir() else path.parent if path.name == "results.json" else None
+    """Read a ``results.json`` (or its folder), checking its format; a missing one's error counts the saved runs."""
+    folder = Path(path) if Path(path).is_dir() else Path(path).parent if Path(path).name == "results.json" else None
     saved = sorted((folder / "runs").glob("*.json")) if folder is not None and (folder / "runs").is_dir() else []
     hint = (f"{len(saved)} finished run(s) in {str(folder / 'runs')!r} but no results yet: run `kdbirl run` "
             f"with the same config and --out {str(folder)!r} again to finish" if saved else "run `kdbirl run` first")

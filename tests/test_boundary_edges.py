@@ -341,3 +341,15 @@ def test_a_grid_posterior_over_too_many_parameters_exits_2_before_running(reward
         f"kdbirl: error: methods.kdbirl@grid.inference: got 'grid', expected another inference for the "
         f"{reward.split(',')[0].split()[-1]} family's {dim} parameters (the grid takes at most 3)")
     assert not out.exists()
+
+
+def test_sbc_of_a_grid_over_too_many_parameters_exits_2_before_simulating(tmp_path, capsys):
+    path = tmp_path / "c.yaml"
+    path.write_text(TINY.replace("reward: {family: linear, true: [-1.0, 1.0]}",
+                                 "reward: {family: nonparametric, target: [2, 2]}")
+                    .replace("show_progress", "  birl: {num_samples: 20, warmup_steps: 5}\nshow_progress"))
+    assert main(["sbc", str(path), "--sims", "1", "--out", str(tmp_path / "out")]) == 2
+    assert "methods.kdbirl@grid.inference: got 'grid'" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    assert main(["sbc", str(path), "--sims", "1", "--draws", "9", "--methods", "birl", "--out",
+                 str(tmp_path / "out"), "--no-progress"]) == 0  # the methods it can simulate still run

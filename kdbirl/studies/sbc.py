@@ -35,7 +35,7 @@ from kdbirl.validate import check_int
 from kdbirl.config import ExperimentConfig, as_config
 from kdbirl.diagnostics import ess_bulk
 from kdbirl.executors import Executor, SerialExecutor, Task, TaskOutcome, raise_failures
-from kdbirl.harness import config_hash, environment, make_problem, package_versions
+from kdbirl.harness import check_methods, config_hash, environment, make_problem, package_versions
 from kdbirl.methods import get_method
 from kdbirl.metrics import sbc_ranks
 from kdbirl.posterior import Posterior
@@ -91,6 +91,9 @@ def check_sbc_config(cfg: ExperimentConfig, sims: int, methods: Iterable[str] | 
                              "SBC truths are drawn from)")
     if not keys:
         raise ValueError("methods: got none, expected at least one method to simulate")
+    model, family = environment(cfg)  # each method on a problem like the simulations' (a truth from the prior)
+    truth = family.rewards(family.sample_prior(1, generator=torch.Generator().manual_seed(0))[0])
+    check_methods(cfg, make_problem(cfg, model, family, truth, cfg.seeds[0])[0], keys)
     return keys
 
 
@@ -291,8 +294,9 @@ def _load_record(path: Path, digest: str, num_draws: int) -> dict[str, Any] | No
 
 
 def run_sbc(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | Path, sims: int, *,
-            methods: Iterable[str] | None = None, max_sims: dict[str, int] | None = None, num_draws: int = DEFAULT_DRAWS,
-            show_progress: bool | None = None, figures: bool = True, executor: Executor | None = None) -> Path:
+            methods: Iterable[str] | None = None, max_sims: dict[str, int] | None = None,
+            num_draws: int = DEFAULT_DRAWS, show_progress: bool | None = None, figures: bool = True,
+            executor: Executor | None = None) -> Path:
     """Run (or resume) the SBC plan of ``cfg`` and write ``out_dir/sbc.json``.
 
     ``cfg`` is a validated config, a config mapping or a YAML file's path
