@@ -12,7 +12,7 @@ from kdbirl.harness import comparable_results, load_results, run_experiment
 from kdbirl.studies.sbc import record_path, run_sbc
 
 TINY = """\
-# a tiny experiment: one seed, the exact grid posterior only
+# a tiny experiment: two seeds, the exact grid posterior only
 name: edge
 seeds: [0, 1]
 env: {size: 3, gamma: 0.9, horizon: 6}
