@@ -376,6 +376,8 @@ def parse_config(data: Any) -> ExperimentConfig:
     except ConfigError:
         raise
     except ValueError as exc:
+        if not str(exc).startswith("methods."):  # a method's plug-in failed to load: its own line
+            raise
         key = str(exc).split(":", 1)[0]
         raise ConfigError(key, key.rsplit(".", 1)[-1], f"a registered method ({str(exc).split(', ', 1)[-1]})") from None
     return cfg

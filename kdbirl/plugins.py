@@ -39,12 +39,20 @@ class PluginRegistry(Generic[T]):
         return sorted(set(self._items) | set(self._entry_points()))
 
     def get(self, name: str) -> T:
-        """The item registered as ``name`` (an entry point is imported on first use)."""
+        """The item registered as ``name`` (an entry point is imported on first use).
+
+        Raises:
+            ValueError: ``name`` is unknown, or its entry point fails to import (naming it).
+        """
         if name not in self._items:
             eps = self._entry_points()
             if name not in eps:
                 raise ValueError(self._unknown(name, self.available()))
-            self._items[name] = eps[name].load()
+            try:
+                self._items[name] = eps[name].load()
+            except Exception as exc:  # a broken plug-in is named in one line (as report sections are)
+                raise ValueError(f"{self.group}: entry point {name!r} ({eps[name].value}) failed to load: "
+                                 f"{type(exc).__name__}: {exc}") from exc
         return self._items[name]
 
 

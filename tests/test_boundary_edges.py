@@ -353,3 +353,22 @@ def test_sbc_of_a_grid_over_too_many_parameters_exits_2_before_simulating(tmp_pa
     assert not (tmp_path / "out").exists()
     assert main(["sbc", str(path), "--sims", "1", "--draws", "9", "--methods", "birl", "--out",
                  str(tmp_path / "out"), "--no-progress"]) == 0  # the methods it can simulate still run
+
+
+def test_a_plug_in_that_fails_to_import_is_one_line_naming_it(tiny, tmp_path, monkeypatch, capsys):
+    from kdbirl import methods
+
+    class Broken:  # an entry point of a user's package whose module does not import
+        name, value = "maxent", "mypkg.maxent:MaxEntMethod"
+
+        def load(self):
+            raise ModuleNotFoundError("No module named 'mypkg'")
+
+    real = methods._REGISTRY._entry_points
+    monkeypatch.setattr(methods._REGISTRY, "_entry_points", lambda: {**real(), "maxent": Broken()})
+    path = tmp_path / "c.yaml"
+    path.write_text(TINY.replace("show_progress", "  maxent: {}\nshow_progress"))
+    assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2  # was: a ModuleNotFoundError traceback
+    assert capsys.readouterr().err.strip() == (
+        "kdbirl: error: kdbirl.methods: entry point 'maxent' (mypkg.maxent:MaxEntMethod) failed to load: "
+        "ModuleNotFoundError: No module named 'mypkg'")
