@@ -202,9 +202,8 @@ def run_inputs(cfg: ExperimentConfig, seed: int) -> RunInputs:
 
 
 def check_inputs(cfg: ExperimentConfig) -> None:
-    """Build every variant's inputs once (seed of the first run) and check every method against
-    them (:meth:`kdbirl.methods.Method.check`): bad input (a reward of the wrong length, a bad row of
-    a demonstrations file, a grid over too many parameters) is one ``ValueError`` before any run."""
+    """Build every variant's inputs (first seed) and check every method on them (``Method.check``): bad input
+    (a reward of the wrong length, a bad demonstrations row, a grid too large) is one ``ValueError`` first."""
     variants = [cfg] if cfg.sweep is None else [cfg.with_sweep_value(v) for v in cfg.sweep.values]
     for c in variants:
         inputs = run_inputs(c, cfg.seeds[0])
@@ -393,10 +392,10 @@ def run_task(cfg: ExperimentConfig, seed: int, sweep: dict[str, Any] | None, sho
     return entry
 
 
-def _saved_run(path: Path, digest: str) -> dict[str, Any] | None:
-    """The run stored at ``path`` if written for this config hash (torn or foreign: ``None``, redone)."""
+def _saved_run(path: Path, digests: set[str]) -> dict[str, Any] | None:
+    """The run stored at ``path`` if written for one of these config hashes (torn or foreign: ``None``, redone)."""
     saved = io.read_json_object(path) or {}
-    return saved["run"] if saved.get("config_hash") == digest and isinstance(saved.get("run"), dict) else None
+    return saved["run"] if saved.get("config_hash") in digests and isinstance(saved.get("run"), dict) else None
 
 
 def run_experiment(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | Path, *,
@@ -425,15 +424,16 @@ def run_experiment(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir:
     out = io.check_out_dir("out_dir", out_dir)
     progress = cfg.show_progress if show_progress is None else show_progress
     executor = executor or SerialExecutor()
-    digest = config_hash(cfg)
+    digest = config_hash(cfg)  # runs saved with the progress bars on or off are the same runs:
+    reusable = {digest, config_hash(cfg.model_copy(update={"show_progress": not cfg.show_progress}))}
     runs_dir = out / "runs"
     done: dict[str, dict[str, Any]] = {}
     tasks = []
     plan = _plan(cfg)
     check_inputs(cfg)
-    io.set_aside_stale(out / "results.json", digest)
+    io.set_aside_stale(out / "results.json", reusable)
     for rid, c, value, seed in plan:
-        saved = _saved_run(runs_dir / f"{rid}.json", digest)
+        saved = _saved_run(runs_dir / f"{rid}.json", reusable)
         if saved is not None:
             done[rid] = saved
             continue

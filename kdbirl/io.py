@@ -137,14 +137,14 @@ def read_json_object(path: str | os.PathLike) -> dict | None:
     return data if isinstance(data, dict) else None
 
 
-def set_aside_stale(path: str | os.PathLike, digest: str) -> Path | None:
-    """Rename a result file written for another config (``config_hash`` other than ``digest``)
+def set_aside_stale(path: str | os.PathLike, digests: str | set[str]) -> Path | None:
+    """Rename a result file written for another config (``config_hash`` not in ``digests``)
     to ``<stem>-<its hash>.json`` beside it, so that a run of a changed config into an old
     folder never leaves the old results looking like the new ones (a killed or failed run
     then leaves no results file) and loses nothing. Returns the new path, or ``None``."""
     path = Path(path)
     old = read_json_object(path)
-    if old is None or old.get("config_hash") == digest:
+    if old is None or old.get("config_hash") in ({digests} if isinstance(digests, str) else digests):
         return None
     aside = path.with_name(f"{path.stem}-{old.get('config_hash') or 'unknown'}{path.suffix}")
     path.replace(aside)

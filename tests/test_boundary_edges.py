@@ -372,3 +372,19 @@ def test_a_plug_in_that_fails_to_import_is_one_line_naming_it(tiny, tmp_path, mo
     assert capsys.readouterr().err.strip() == (
         "kdbirl: error: kdbirl.methods: entry point 'maxent' (mypkg.maxent:MaxEntMethod) failed to load: "
         "ModuleNotFoundError: No module named 'mypkg'")
+
+
+def test_turning_the_progress_bars_on_in_the_config_reuses_the_finished_runs(tiny, tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    first = json.loads(run_experiment(tiny, out).read_text())
+    calls = []
+    real = harness.run_one
+    monkeypatch.setattr(harness, "run_one", lambda c, seed, **kw: (calls.append(seed), real(c, seed, **kw))[1])
+    noisy = load_config(tiny).model_dump(mode="json")
+    noisy["show_progress"] = True
+    again = json.loads(run_experiment(noisy, out, show_progress=False).read_text())
+    assert calls == [] and again["runs"] == first["runs"]  # was: every run redone
+    assert sorted(p.name for p in out.iterdir()) == ["results.json", "runs"]  # nothing set aside
+    noisy["demos"]["expert_pairs"] = 8  # a real change is still a new run
+    run_experiment(noisy, out, show_progress=False)
+    assert calls == [0, 1]
