@@ -94,20 +94,24 @@ def main(argv: list[str] | None = None) -> int:
 
     use_single_thread()  # small tensors: one thread is faster, and see kdbirl.threads for MKL
     from kdbirl.config import load_config
+    from kdbirl.io import check_out_dir
 
     if args.command == "run":
         from kdbirl.harness import check_inputs, run_experiment
 
         try:  # validate everything before writing anything
             cfgs = [load_config(path) for path in args.configs]
+            _distinct_names(cfgs, args.configs)
             for cfg in cfgs:
                 check_inputs(cfg)
+            outs = [args.out if len(cfgs) == 1 else args.out / cfg.name for cfg in cfgs]
+            for out in outs:
+                check_out_dir("--out", out)
         except ValueError as exc:
             return _fail(str(exc))
 
         def run_all(executor) -> None:
-            for cfg in cfgs:
-                out = args.out if len(cfgs) == 1 else args.out / cfg.name
+            for cfg, out in zip(cfgs, outs):
                 path = run_experiment(cfg, out, show_progress=False if args.no_progress else None,
                                       executor=executor)
                 print(f"wrote {path}")
@@ -119,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         results = [_with_calibration(load_results(d), d) for d in args.dirs]
+        if args.out is not None:
+            check_out_dir("--out", args.out)
     except ValueError as exc:
         return _fail(str(exc))
     from kdbirl.report import write_report
@@ -129,6 +135,17 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(exc))
     print(f"wrote {path}")
     return 0
+
+
+def _distinct_names(cfgs: list, paths: list[Path]) -> None:
+    """Several configs go to one subfolder each, named by ``name``: two with one name would share it,
+    and the second would replace the first's results."""
+    first: dict[str, Path] = {}
+    for cfg, path in zip(cfgs, paths):
+        if len(cfgs) > 1 and cfg.name in first:
+            raise ValueError(f"name: got {cfg.name!r} in both {str(first[cfg.name])!r} and {str(path)!r}, expected "
+                             f"distinct experiment names (each config writes to --out/<name>)")
+        first.setdefault(cfg.name, path)
 
 
 def _with_calibration(results: dict, path: Path) -> dict:
@@ -153,6 +170,7 @@ def _parse_caps(items: list[str]) -> dict[str, int]:
 
 
 def _sbc(args: argparse.Namespace, load_config) -> int:
+    from kdbirl.io import check_out_dir
     from kdbirl.studies.sbc import DEFAULT_DRAWS, plan_sbc, run_sbc
 
     try:  # validate everything before writing anything
@@ -165,6 +183,7 @@ def _sbc(args: argparse.Namespace, load_config) -> int:
         if args.sims < 1:
             raise ValueError(f"--sims: got {args.sims}, expected an integer >= 1")
         plan_sbc(cfg, args.sims, methods, caps)
+        check_out_dir("--out", args.out)
     except ValueError as exc:
         return _fail(str(exc))
 

@@ -22,7 +22,7 @@ from kdbirl.rewards import FeatureSpec, feature_kinds
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)  # .inf / .nan: no number we take
 
 
 class EnvConfig(BaseModel):
@@ -42,7 +42,7 @@ class EnvConfig(BaseModel):
         data = dict(data)
         name = data.pop("name", "gridworld")
         try:
-            settings = get_env(str(name)).Settings(**data)
+            settings = get_env(str(name)).Settings.model_validate(data)  # (not **data: keys may not be text)
         except pydantic.ValidationError as exc:
             raise ValueError(str(ConfigError.from_pydantic(exc, prefix="env"))) from None
         return {"name": name, **settings.model_dump()}
@@ -183,9 +183,21 @@ class SweepConfig(_Strict):
     key: Literal["env.size", "demos.expert_pairs", "demos.expert_trajectories", "demos.training_pairs", "env.slip"]
     values: list[float | int] = Field(min_length=1)
 
+    @model_validator(mode="after")
+    def _distinct(self) -> SweepConfig:
+        # each value is one run per seed, named by the value: a repeated value (4 and 4.0 too) is one run twice
+        if len(set(self.values)) != len(self.values):
+            raise ValueError(f"sweep.values: got {self.values}, expected distinct values")
+        return self
+
+
+_LABEL = r"[A-Za-z0-9_.+-]+"
+"""What may follow ``@`` in a methods key (``kdbirl@grid``)."""
+
 
 class ExperimentConfig(_Strict):
-    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+    """Names the experiment's subfolder of ``kdbirl run A B --out DIR``, so not ``.`` or ``..``."""
     seeds: list[int] = Field([0], min_length=1)
     env: EnvConfig = EnvConfig()
     reward: RewardConfig
@@ -197,10 +209,15 @@ class ExperimentConfig(_Strict):
 
     @model_validator(mode="after")
     def _check(self) -> ExperimentConfig:
-        if any(s < 0 for s in self.seeds):
-            raise ValueError(f"seeds: got {self.seeds}, expected non-negative integers")
+        if any(s < 0 or s >= 2**63 for s in self.seeds):  # torch's generators take 64 bits; runs add offsets
+            raise ValueError(f"seeds: got {self.seeds}, expected non-negative integers below 2**63")
         if len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds: got {self.seeds}, expected distinct values")
+        for key in self.methods:  # a label names files (sbc's DIR/sims/<key>/) and columns
+            name, at, label = key.partition("@")
+            if not name or (at and not re.fullmatch(_LABEL, label)):
+                raise ValueError(f"methods: got key {key!r}, expected name@label with a label of "
+                                 "letters, digits, '_', '-', '.', '+'")
         simulated = not self.demos.logged and self.demos.expert is None
         if simulated and self.reward.true is None and self.reward.target is None:
             raise ValueError("reward.true: got None, expected exactly one of 'true' and 'target' "
@@ -248,6 +265,10 @@ class _Raw(str):
         return str(self)
 
 
+_UNION_TAGS = {"float", "int", "str", "bool"}
+"""Names pydantic puts in an error's location for the branch of a union (``float | list[float]``)."""
+
+
 class ConfigError(ValueError):
     """A config that does not validate: ``key``, the bad ``value`` and what was expected."""
 
@@ -258,8 +279,9 @@ class ConfigError(ValueError):
     @classmethod
     def from_pydantic(cls, exc: pydantic.ValidationError, prefix: str = "") -> ConfigError:
         err = exc.errors()[0]
-        # drop pydantic's union-branch tags ("constrained-float", "literal['a']") from the location
-        loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and ("-" in p or "[" in p)))
+        # drop pydantic's union-branch tags ("constrained-float", "literal['a']", "float") from the location
+        loc = ".".join(str(p) for p in err["loc"]
+                       if not (isinstance(p, str) and ("-" in p or "[" in p or p in _UNION_TAGS)))
         key = ".".join(p for p in (prefix, loc) if p) or "config"
         msg = err["msg"].removeprefix("Value error, ")
         value = err.get("input")
@@ -277,7 +299,8 @@ class ConfigError(ValueError):
 
 
 class _KeyLoader(yaml.SafeLoader):
-    """``yaml.SafeLoader`` that keeps mapping keys such as ``true`` as text.
+    """``yaml.SafeLoader`` that keeps mapping keys such as ``true`` as text and rejects a key
+    written twice in one mapping.
 
     YAML 1.1 reads an unquoted ``true`` as a boolean, and the schema's
     ``reward.true`` key would otherwise arrive as ``True``. Values are loaded
@@ -290,6 +313,26 @@ class _KeyLoader(yaml.SafeLoader):
                 key_node.tag = "tag:yaml.org,2002:str"
         return super().construct_mapping(node, deep)
 
+    def __init__(self, stream) -> None:
+        super().__init__(stream)
+        self._checked: set[int] = set()
+
+    def flatten_mapping(self, node):
+        # PyYAML keeps the last of two equal keys; a method (or any key) written twice would vanish
+        # without a word. Checked on the mapping as written, before merges (``<<: *base``) add the
+        # keys it may override, and once per node (merging flattens a node more than once).
+        if id(node) not in self._checked:
+            self._checked.add(id(node))
+            seen = set()
+            for key_node, _ in node.value:
+                if isinstance(key_node, yaml.ScalarNode) and key_node.tag != "tag:yaml.org,2002:merge":
+                    if key_node.value in seen:
+                        line = key_node.start_mark.line + 1
+                        raise yaml.constructor.ConstructorError(
+                            None, None, f"duplicate key {key_node.value!r} (line {line})", key_node.start_mark)
+                    seen.add(key_node.value)
+        super().flatten_mapping(node)
+
 
 def load_config(path: str | Path) -> ExperimentConfig:
     """Read and validate a YAML experiment file (``yaml.safe_load``).
@@ -301,7 +344,9 @@ def load_config(path: str | Path) -> ExperimentConfig:
     if not path.is_file():
         raise ConfigError("config", str(path), "an existing YAML file")
     try:
-        data = yaml.load(path.read_text(), Loader=_KeyLoader)  # a SafeLoader: see _KeyLoader
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_KeyLoader)  # a SafeLoader: see _KeyLoader
+    except UnicodeDecodeError as exc:
+        raise ConfigError("config", str(path), f"a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
     except yaml.YAMLError as exc:
         raise ConfigError("config", str(path), f"valid YAML ({str(exc).splitlines()[0]})") from None
     demos = data.get("demos") if isinstance(data, dict) else None
@@ -313,10 +358,12 @@ def load_config(path: str | Path) -> ExperimentConfig:
 
 def parse_config(data: Any) -> ExperimentConfig:
     """Validate a config mapping (experiment and every method's settings)."""
+    if data is None:
+        raise ConfigError("config", _Raw("an empty document"), "a mapping at the top level")
     if not isinstance(data, dict):
         raise ConfigError("config", type(data).__name__, "a mapping at the top level")
     try:
-        cfg = ExperimentConfig(**data)
+        cfg = ExperimentConfig.model_validate(data)  # (not **data: YAML keys may be numbers)
     except pydantic.ValidationError as exc:
         raise ConfigError.from_pydantic(exc) from None
     except ValueError as exc:  # a method name unknown to the registry
@@ -329,6 +376,21 @@ def parse_config(data: Any) -> ExperimentConfig:
     except ConfigError:
         raise
     except ValueError as exc:
+        if not str(exc).startswith("methods."):  # a method's plug-in failed to load: its own line
+            raise
         key = str(exc).split(":", 1)[0]
         raise ConfigError(key, key.rsplit(".", 1)[-1], f"a registered method ({str(exc).split(', ', 1)[-1]})") from None
     return cfg
+
+
+def as_config(cfg: ExperimentConfig | dict[str, Any] | str | Path) -> ExperimentConfig:
+    """A validated config from a config, a mapping (as YAML gives it) or the path of a YAML file.
+
+    Raises:
+        ConfigError: the mapping or file does not validate.
+    """
+    if isinstance(cfg, ExperimentConfig):
+        return cfg
+    if isinstance(cfg, (str, Path)):
+        return load_config(cfg)
+    return parse_config(cfg)

@@ -23,7 +23,7 @@ from typing import Any
 import torch
 
 from kdbirl import io, metrics
-from kdbirl.config import ConfigError, ExperimentConfig
+from kdbirl.config import ConfigError, ExperimentConfig, as_config
 from kdbirl.demos import Demonstrations, agent_policy
 from kdbirl.envs.mdp import TabularMDP
 from kdbirl.envs.registry import Environment, make_env
@@ -67,11 +67,16 @@ runs saved before them still match their configs."""
 
 
 def config_hash(cfg: ExperimentConfig) -> str:
+    """What the results of ``cfg`` depend on, hashed: the validated config and ``demos.file``'s
+    bytes (an edited demonstrations file is new input: the runs of the old one are not reused)."""
     data = cfg.model_dump(mode="json")
     for section, defaults in _UNHASHED_DEFAULTS.items():
         for key, value in defaults.items():
             if data[section].get(key, value) == value:
                 data[section].pop(key, None)
+    file = data["demos"].get("file")
+    if file is not None and Path(file).is_file():
+        data["demos"]["file_sha256"] = hashlib.sha256(Path(file).read_bytes()).hexdigest()
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -82,8 +87,13 @@ def reward_family(cfg: ExperimentConfig, model) -> RewardFamily:
         ValueError: a setting the feature kind or the prior box rejects, naming its key.
     """
     prior = cfg.reward.prior
-    return make_reward_family(cfg.reward.family, model, prior.low if prior else None,
-                              prior.high if prior else None, features=cfg.reward.feature_spec())
+    try:
+        return make_reward_family(cfg.reward.family, model, prior.low if prior else None,
+                                  prior.high if prior else None, features=cfg.reward.feature_spec())
+    except ValueError as exc:  # the family names its own argument ``prior``; in a config it is ``reward.prior``
+        if str(exc).startswith("prior"):
+            raise ValueError(f"reward.{exc}") from None
+        raise
 
 
 def true_reward(cfg: ExperimentConfig, model, family: RewardFamily, *, seed: int = 0,
@@ -192,12 +202,22 @@ def run_inputs(cfg: ExperimentConfig, seed: int) -> RunInputs:
 
 
 def check_inputs(cfg: ExperimentConfig) -> None:
-    """Build every variant's inputs once (seed of the first run) so that bad
-    input - a reward of the wrong length, a demonstrations file with a bad row -
-    fails with one ``ValueError`` before anything runs or is written."""
+    """Build every variant's inputs (first seed) and check every method on them (``Method.check``): bad input
+    (a reward of the wrong length, a bad demonstrations row, a grid too large) is one ``ValueError`` first."""
     variants = [cfg] if cfg.sweep is None else [cfg.with_sweep_value(v) for v in cfg.sweep.values]
     for c in variants:
-        run_inputs(c, cfg.seeds[0])
+        inputs = run_inputs(c, cfg.seeds[0])
+        check_methods(c, _problem(c, inputs.model, inputs.family, inputs.expert, inputs.horizon, inputs.environment))
+
+
+def check_methods(cfg: ExperimentConfig, problem: Problem, keys: list[str] | None = None) -> None:
+    """:meth:`~kdbirl.methods.Method.check` of every methods key (or ``keys``) on ``problem`` (``methods.<key>...``)."""
+    for key, settings in cfg.method_settings().items():
+        try:
+            if keys is None or key in keys:
+                get_method(key.split("@", 1)[0])(settings).check(problem)
+        except ValueError as exc:
+            raise ValueError(f"methods.{key}.{exc}") from None
 
 
 check_reward_config = check_inputs
@@ -372,22 +392,18 @@ def run_task(cfg: ExperimentConfig, seed: int, sweep: dict[str, Any] | None, sho
     return entry
 
 
-def _saved_run(path: Path, digest: str) -> dict[str, Any] | None:
-    """The run stored at ``path`` if it was written for this config hash."""
-    if path.is_file():
-        try:
-            saved = json.loads(path.read_text())
-            if saved.get("config_hash") == digest:
-                return saved["run"]
-        except (json.JSONDecodeError, KeyError):
-            pass  # rewritten when the run is redone
-    return None
+def _saved_run(path: Path, digests: set[str]) -> dict[str, Any] | None:
+    """The run stored at ``path`` if written for one of these config hashes (torn or foreign: ``None``, redone)."""
+    saved = io.read_json_object(path) or {}
+    return saved["run"] if saved.get("config_hash") in digests and isinstance(saved.get("run"), dict) else None
 
 
-def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress: bool | None = None,
-                   executor: Executor | None = None, reuse: bool = True) -> Path:
+def run_experiment(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | Path, *,
+                   show_progress: bool | None = None, executor: Executor | None = None,
+                   reuse: bool = True) -> Path:
     """Run every (sweep value, seed) of ``cfg`` and write ``out_dir/results.json``.
 
+    ``cfg`` is a validated config, a config mapping or a YAML file's path (:func:`kdbirl.config.as_config`).
     Each run is one task of ``executor`` (default: serial, in this process).
     Finished runs are saved as they end; runs already saved are skipped.
     ``reuse``: KD-BIRL's training sets and calibrations are reused across the runs
@@ -397,22 +413,27 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
         The path of ``results.json``.
 
     Raises:
+        ValueError: the config does not validate, its inputs are invalid, or ``out_dir``
+            is a file (nothing is run then).
         TaskFailures: some runs failed (each with its run id and error); the
             others are saved and ``results.json`` is not written, so a rerun
             redoes only the failed runs.
     """
     started = time.perf_counter()
-    out = Path(out_dir)
+    cfg = as_config(cfg)
+    out = io.check_out_dir("out_dir", out_dir)
     progress = cfg.show_progress if show_progress is None else show_progress
     executor = executor or SerialExecutor()
-    digest = config_hash(cfg)
+    digest = config_hash(cfg)  # runs saved with the progress bars on or off are the same runs:
+    reusable = {digest, config_hash(cfg.model_copy(update={"show_progress": not cfg.show_progress}))}
     runs_dir = out / "runs"
     done: dict[str, dict[str, Any]] = {}
     tasks = []
     plan = _plan(cfg)
     check_inputs(cfg)
+    io.set_aside_stale(out / "results.json", reusable)
     for rid, c, value, seed in plan:
-        saved = _saved_run(runs_dir / f"{rid}.json", digest)
+        saved = _saved_run(runs_dir / f"{rid}.json", reusable)
         if saved is not None:
             done[rid] = saved
             continue
@@ -446,9 +467,13 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | Path, *, show_progress:
 
 
 def load_results(path: str | Path) -> dict[str, Any]:
-    """Read a ``results.json`` (or the folder holding one), checking its format."""
+    """Read a ``results.json`` (or its folder), checking its format; a missing one's error counts the saved runs."""
+    folder = Path(path) if Path(path).is_dir() else Path(path).parent if Path(path).name == "results.json" else None
+    saved = sorted((folder / "runs").glob("*.json")) if folder is not None and (folder / "runs").is_dir() else []
+    hint = (f"{len(saved)} finished run(s) in {str(folder / 'runs')!r} but no results yet: run `kdbirl run` "
+            f"with the same config and --out {str(folder)!r} again to finish" if saved else "run `kdbirl run` first")
     return io.load_versioned_json(path, filename="results.json", kind="results", version=RESULTS_FORMAT_VERSION,
-                                  hint="run `kdbirl run` first")
+                                  hint=hint)
 
 
 HOST_FIELDS = ("versions", "executor")

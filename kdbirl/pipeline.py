@@ -45,13 +45,14 @@ import torch
 
 from kdbirl.demos import Agent, Demonstrations, encode_pairs, training_set
 from kdbirl.envs.mdp import TabularMDP
-from kdbirl.inference import grid_posterior, make_model, prior_distribution, run_mcmc, run_svi
+from kdbirl.inference import GRID_MAX_DIM, grid_posterior, make_model, prior_distribution, run_mcmc, run_svi
 from kdbirl.likelihood import CKDELikelihood, cosine_distance, euclidean_distance, merge_training_pairs
 from kdbirl.methods import Method, MethodSettings, Problem
+from kdbirl.plugins import settings_of
 from kdbirl.posterior import Posterior
 from kdbirl.reuse import memoised
 from kdbirl.rewards import RewardFamily
-from kdbirl.validate import check_float
+from kdbirl.validate import check_float, check_int
 from kdbirl.samplers import sample_chees, sample_smc
 from kdbirl.likelihood.tempering import Tempering, calibrate_tempering
 
@@ -277,8 +278,11 @@ class KDBIRL:
             nonparametric, about ``2 S / f`` beyond).
         horizon: trajectory length of the training agents.
         agent, alpha: the training agents (``optimal`` by default).
-        settings: a :class:`KDBIRLSettings`, or
+        settings: a :class:`KDBIRLSettings` (or a mapping of its fields), or
         **kwargs: its fields (not both).
+
+    Raises:
+        ValueError: one line naming the first argument or setting that is invalid.
 
     Example:
         >>> kd = KDBIRL(model, LinearReward(model), horizon=8, inference="grid")
@@ -291,17 +295,22 @@ class KDBIRL:
                  **kwargs: Any) -> None:
         if settings is not None and kwargs:
             raise ValueError(f"settings: got a KDBIRLSettings and the fields {sorted(kwargs)}, expected one or the other")
+        if agent not in ("optimal", "boltzmann"):
+            raise ValueError(f"agent: got {agent!r}, expected 'optimal' or 'boltzmann'")
         self.model, self.family = model, family
         self.simulator = simulator
         """A control task (:mod:`kdbirl.envs.control`): training agents act in it and the CKDE is on
         continuous ``(observation, action)`` pairs (observations scaled to its unit box)."""
-        self.horizon, self.agent, self.alpha = horizon, agent, alpha
-        self.settings = settings if settings is not None else KDBIRLSettings(**kwargs)
+        self.horizon = check_int("horizon", horizon, minimum=1)
+        self.agent, self.alpha = agent, check_float("alpha", alpha, low=0.0, low_open=True)
+        self.settings = settings_of(KDBIRLSettings, settings if settings is not None else kwargs)
         self.sizing: TrainingSetSize | None = None
         if training_rewards is None or training_pairs is None:
             self.sizing = self._sizing_rule()
-        self.training_rewards = self.sizing.training_rewards if training_rewards is None else training_rewards
-        self.training_pairs = self.sizing.training_pairs if training_pairs is None else training_pairs
+        self.training_rewards = (self.sizing.training_rewards if training_rewards is None
+                                 else check_int("training_rewards", training_rewards, minimum=1))
+        self.training_pairs = (self.sizing.training_pairs if training_pairs is None
+                               else check_int("training_pairs", training_pairs, minimum=1))
         self.likelihood: CKDELikelihood | None = None
         self.tempering: Tempering | None = None
         """The calibrated power of the likelihood (``None``: not calibrated, ``tau = 1``)."""
@@ -323,9 +332,13 @@ class KDBIRL:
                                  matches_per_state=s.training_matches, neighbour_rewards=s.training_neighbours)
 
     def _check_start(self) -> None:
-        """Reject a sampler start where the reward distance is undefined (the box's centre
-        is the zero vector for the usual symmetric box under the cosine)."""
+        """Reject a grid posterior over more parameters than it can enumerate, and a sampler
+        start where the reward distance is undefined (the box's centre is the zero vector for
+        the usual symmetric box under the cosine)."""
         s = self.settings
+        if s.inference == "grid" and self.family.dim > GRID_MAX_DIM:
+            raise ValueError(f"inference: got 'grid', expected another inference for the {self.family.name} "
+                             f"family's {self.family.dim} parameters (the grid takes at most {GRID_MAX_DIM})")
         if s.inference in ("nuts", "hmc") and s.init_strategy == "median":
             centre = (self.family.low + self.family.high) / 2
             if not bool(self.family.distance_defined(centre[None], s.reward_metric or self.family.reward_metric)[0]):
@@ -539,9 +552,14 @@ class KDBIRLMethod(Method):
     name = "kdbirl"
     Settings = KDBIRLSettings
 
+    def _kdbirl(self, problem: Problem) -> KDBIRL:
+        return KDBIRL(problem.model, problem.family, training_rewards=problem.training_rewards,
+                      training_pairs=problem.training_pairs, horizon=problem.horizon, agent=problem.agent,
+                      alpha=problem.alpha, settings=self.settings,
+                      simulator=problem.simulator if problem.expert.observations is not None else None)
+
+    def check(self, problem: Problem) -> None:
+        self._kdbirl(problem)  # the constructor checks the settings against the family
+
     def fit(self, problem: Problem, *, seed: int = 0, show_progress: bool = True) -> Posterior:
-        kd = KDBIRL(problem.model, problem.family, training_rewards=problem.training_rewards,
-                    training_pairs=problem.training_pairs, horizon=problem.horizon, agent=problem.agent,
-                    alpha=problem.alpha, settings=self.settings,
-                    simulator=problem.simulator if problem.expert.observations is not None else None)
-        return kd.fit(problem.expert, seed=seed, show_progress=show_progress)
+        return self._kdbirl(problem).fit(problem.expert, seed=seed, show_progress=show_progress)

@@ -32,10 +32,10 @@ from torch import Tensor
 
 from kdbirl import io
 from kdbirl.validate import check_int
-from kdbirl.config import ExperimentConfig
+from kdbirl.config import ExperimentConfig, as_config
 from kdbirl.diagnostics import ess_bulk
 from kdbirl.executors import Executor, SerialExecutor, Task, TaskOutcome, raise_failures
-from kdbirl.harness import config_hash, environment, make_problem, package_versions
+from kdbirl.harness import check_methods, config_hash, environment, make_problem, package_versions
 from kdbirl.methods import get_method
 from kdbirl.metrics import sbc_ranks
 from kdbirl.posterior import Posterior
@@ -80,7 +80,9 @@ def check_sbc_config(cfg: ExperimentConfig, sims: int, methods: Iterable[str] | 
         raise ValueError(f"sweep: got key {cfg.sweep.key!r}, expected no sweep in an SBC config (one problem per file)")
     settings = cfg.method_settings()
     keys = list(settings) if methods is None else list(methods)
-    for key in keys:
+    for i, key in enumerate(keys):
+        if key in keys[:i]:
+            raise ValueError(f"methods: got {key!r} twice, expected distinct method keys")
         if key not in settings:
             raise ValueError(f"methods: got {key!r}, expected one of the config's {sorted(settings)}")
         method_prior = getattr(settings[key], "prior", "uniform")
@@ -89,6 +91,9 @@ def check_sbc_config(cfg: ExperimentConfig, sims: int, methods: Iterable[str] | 
                              "SBC truths are drawn from)")
     if not keys:
         raise ValueError("methods: got none, expected at least one method to simulate")
+    model, family = environment(cfg)  # each method on a problem like the simulations' (a truth from the prior)
+    truth = family.rewards(family.sample_prior(1, generator=torch.Generator().manual_seed(0))[0])
+    check_methods(cfg, make_problem(cfg, model, family, truth, cfg.seeds[0])[0], keys)
     return keys
 
 
@@ -280,39 +285,41 @@ def record_digest(cfg: ExperimentConfig, method_key: str) -> str:
 
 
 def _load_record(path: Path, digest: str, num_draws: int) -> dict[str, Any] | None:
-    if not path.is_file():
+    saved = io.read_json_object(path)  # None for a torn or foreign file: simulated again
+    record = None if saved is None else saved.get("record")
+    if not isinstance(record, dict) or saved.get("config_hash") != digest:
         return None
-    try:
-        saved = json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return None  # a torn or foreign file: simulated again
-    if saved.get("config_hash") != digest or saved.get("record", {}).get("draws", {}).get("L") != num_draws:
-        return None
-    return saved["record"]
+    draws = record.get("draws")
+    return record if isinstance(draws, dict) and draws.get("L") == num_draws else None
 
 
-def run_sbc(cfg: ExperimentConfig, out_dir: str | Path, sims: int, *, methods: Iterable[str] | None = None,
-            max_sims: dict[str, int] | None = None, num_draws: int = DEFAULT_DRAWS,
-            show_progress: bool | None = None, figures: bool = True, executor: Executor | None = None) -> Path:
+def run_sbc(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | Path, sims: int, *,
+            methods: Iterable[str] | None = None, max_sims: dict[str, int] | None = None,
+            num_draws: int = DEFAULT_DRAWS, show_progress: bool | None = None, figures: bool = True,
+            executor: Executor | None = None) -> Path:
     """Run (or resume) the SBC plan of ``cfg`` and write ``out_dir/sbc.json``.
 
-    Each simulation is one task of ``executor`` (default: serial, here); its
-    record is written as it ends, so an interrupted or partly failed study
-    resumes with only the missing simulations.
+    ``cfg`` is a validated config, a config mapping or a YAML file's path
+    (:func:`kdbirl.config.as_config`). Each simulation is one task of ``executor``
+    (default: serial, here); its record is written as it ends, so an interrupted
+    or partly failed study resumes with only the missing simulations.
 
     Returns:
         The path of ``sbc.json``.
 
     Raises:
+        ValueError: the config or the arguments are invalid, or ``out_dir`` is a file.
         TaskFailures: some simulations failed (each named ``KEY/sim-NNNNN``
             with its error); the others are saved and ``sbc.json`` is not written.
     """
-    out = Path(out_dir)
+    cfg = as_config(cfg)
+    out = io.check_out_dir("out_dir", out_dir)
     plan = plan_sbc(cfg, sims, methods, max_sims)
     L = check_int("num_draws", num_draws, minimum=1)
     progress = cfg.show_progress if show_progress is None else show_progress
     digest = config_hash(cfg)
     digests = {key: record_digest(cfg, key) for key in {key for key, _ in plan}}
+    io.set_aside_stale(out / "sbc.json", digest)
     done: dict[tuple[str, int], dict[str, Any]] = {}
     tasks, where = [], {}
     for key, i in plan:
