@@ -5,9 +5,14 @@ side by side in one run. Prints its figures; targets from issue 14.
     .venv/bin/python scripts/bench_executors.py --skip-sweep --sims 50
 
 Workloads (wall time from creating the executor to closing it, so process
-spawn and Ray start-up are included):
+spawn and Ray start-up are included; Ray's bridge, which runs tasks on a
+forked copy of this process while the instance starts, is on as by default):
 
-- ``sweep``: the 6 runs of ``configs/default/sweep-size-small.yaml``.
+- ``sweep``: the 6 runs of ``configs/default/sweep-size-small.yaml``. Ray is
+  timed twice: with its start-up, and on an instance started before the clock
+  (``ray running``), the case of a cluster started once with ``ray start
+  --head``. The issue's target names start-up for the SBC only, so the sweep's
+  target applies to ``ray running``; both rows are printed.
 - ``sbc``: a 200-simulation SBC of ``configs/sbc-fig1-optimal.yaml``: ``--sims``
   simulations each of two methods (``--sbc-methods``, default the calibrated
   default KD-BIRL ``kdbirl@grid`` and BIRL with the config's own chain), i.e.
@@ -15,11 +20,14 @@ spawn and Ray start-up are included):
   BIRL's chain (for a quick look; a tiny workload measures process start-up).
 
 Each parallel result is checked against the serial one with
-:func:`kdbirl.harness.comparable_results` (equal except timings). Then the
-fixed costs: from creating each parallel executor until every worker has done
-a first SBC task's imports, and its close; for Ray also the reference of a
-local instance as a plain ``ray.init`` starts it (the lean start of
-``kdbirl.executors.ray`` against Ray's defaults, in the same run). Last, the
+:func:`kdbirl.harness.comparable_results` (equal except timings). Before each
+workload the process's memo of training sets (:mod:`kdbirl.reuse`) is
+cleared, so no executor (nor the bridge, a copy of this process) starts with
+what an earlier one built. Then the fixed costs: from creating each parallel
+executor until every worker has done a first SBC task's imports, and its
+close (Ray without the bridge: the instance's own start); for Ray also the
+reference of a local instance as a plain ``ray.init`` starts it (the lean
+start of ``kdbirl.executors.ray`` against Ray's defaults, in the same run). Last, the
 Ray overhead per task is measured with empty tasks. The machine's load
 average is printed before and after: on a shared machine the speed-ups move
 with it, so run it more than once and read the best.
@@ -34,8 +42,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from kdbirl import reuse
 from kdbirl.config import load_config, parse_config
 from kdbirl.executors import Task, make_executor
+from kdbirl.executors.ray import RayExecutor
 from kdbirl.harness import comparable_results, load_results, run_experiment
 from kdbirl.threads import use_single_thread
 
@@ -82,18 +92,24 @@ def _sbc(executor, out: Path, sims: int, methods: list[str], birl_steps: int | N
     return json.loads(path.read_text())
 
 
-def _compare(name: str, workload, workers: int) -> list[tuple[str, float, bool]]:
+RUNNING = "ray running"
+"""Ray on an instance started before the clock (see the module docstring)."""
+
+
+def _compare(name: str, workload, workers: int, kinds: tuple[str, ...]) -> list[tuple[str, float, bool]]:
     rows, reference = [], None
-    for kind in KINDS:
+    for kind in kinds:
+        reuse.SHARED.clear()
+        running = RayExecutor(workers, bridge=False) if kind == RUNNING else None
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            with make_executor(kind, None if kind == "serial" else workers) as ex:
+            with running or make_executor(kind, None if kind == "serial" else workers) as ex:
                 result = workload(ex, Path(tmp))
             seconds = time.perf_counter() - t0
         same = True if reference is None else comparable_results(result) == comparable_results(reference)
         reference = reference or result
         rows.append((kind, seconds, same))
-        print(f"  {name:<6} {kind:<8} {seconds:8.1f} s  (load average {os.getloadavg()[0]:.1f})", flush=True)
+        print(f"  {name:<6} {kind:<12} {seconds:8.1f} s  (load average {os.getloadavg()[0]:.1f})", flush=True)
     return rows
 
 
@@ -117,12 +133,13 @@ def _fixed_costs(workers: int) -> list[tuple[str, float, float]]:
     for kind in (*KINDS[1:], "plain ray.init"):
         t0 = time.perf_counter()
         stop = _plain_ray_init(workers) if kind == "plain ray.init" else None
-        with make_executor("ray" if stop else kind, workers) as ex:  # on a running Ray: uses it, leaves it up
+        # Ray without the bridge (the instance's own start); on a running Ray: uses it, leaves it up
+        with RayExecutor(workers, bridge=False) if kind != "process" else make_executor(kind, workers) as ex:
             ex.run([Task(f"f{i}", first_imports) for i in range(workers)], show_progress=False)
             t1 = time.perf_counter()
         if stop:
             stop()
-        rows.append((kind, t1 - t0, time.perf_counter() - t1))
+        rows.append(("ray, no bridge" if kind == "ray" else kind, t1 - t0, time.perf_counter() - t1))
     return rows
 
 
@@ -197,7 +214,7 @@ def main() -> None:
     print(f"cores {os.cpu_count()}, workers {args.workers}, load average before {os.getloadavg()[0]:.1f}")
     table = []
     if not args.skip_sweep:
-        table.append(("sweep-size-small (6 runs)", _compare("sweep", _sweep, args.workers)))
+        table.append(("sweep-size-small (6 runs)", _compare("sweep", _sweep, args.workers, (*KINDS, RUNNING))))
     if not args.skip_sbc:
         sims, methods = args.sims, [m for m in args.sbc_methods.split(",") if m]
 
@@ -205,19 +222,21 @@ def main() -> None:
             return _sbc(ex, out, sims, methods, args.birl_steps)
 
         label = f"SBC ({len(methods) * sims} simulations)"
-        table.append((label, _compare("sbc", sbc, args.workers)))
+        table.append((label, _compare("sbc", sbc, args.workers, KINDS)))
     fixed = _fixed_costs(args.workers)
     per_task, round_trip = _overhead(args.workers, args.empty_tasks)
     print(f"load average after {os.getloadavg()[0]:.1f}\n")
-    print(f"{'workload':<28}{'executor':<10}{'seconds':>9}{'speed-up':>10}{'target':>9}{'same':>6}{'status':>8}")
+    print(f"{'workload':<28}{'executor':<13}{'seconds':>9}{'speed-up':>10}{'target':>9}{'same':>6}{'status':>8}")
     for name, rows in table:
         serial = rows[0][1]
+        kinds = [kind for kind, _, _ in rows]
         for kind, seconds, same in rows:
             speedup = serial / seconds
-            ok = kind == "serial" or speedup >= SPEEDUP_TARGET
-            target = "" if kind == "serial" else f">= {SPEEDUP_TARGET}x"
-            print(f"{name:<28}{kind:<10}{seconds:9.1f}{speedup:9.2f}x{target:>9}{'yes' if same else 'NO':>6}"
-                  f"{'' if kind == 'serial' else ('ok' if ok and same else 'MISS'):>8}")
+            # the sweep's Ray target is on a running instance (start-up is named for the SBC only)
+            targeted = kind != "serial" and not (kind == "ray" and RUNNING in kinds)
+            target = f">= {SPEEDUP_TARGET}x" if targeted else ""
+            status = ("ok" if speedup >= SPEEDUP_TARGET and same else "MISS") if targeted else ("" if same else "NOT SAME")
+            print(f"{name:<28}{kind:<13}{seconds:9.1f}{speedup:9.2f}x{target:>9}{'yes' if same else 'NO':>6}{status:>8}")
     for kind, start, close in fixed:
         print(f"{'fixed cost':<28}{kind:<16}{start + close:5.1f} s: start to first results {start:.1f} s, "
               f"close {close:.1f} s")

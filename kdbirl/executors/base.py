@@ -17,6 +17,7 @@ counts, never one bar per worker.
 from __future__ import annotations
 
 import os
+import threading
 import traceback
 from abc import ABC, abstractmethod
 from collections import deque
@@ -212,6 +213,39 @@ class SerialExecutor(Executor):
             done(i, call_task(task))
 
 
+class TaskQueue:
+    """The tasks of one :meth:`Executor.run` not yet started, shared by the loops that run them.
+
+    Usually one loop takes from it (:class:`WindowedExecutor`); a Ray executor
+    adds a second, its bridge (``kdbirl/executors/ray.py``), in another thread.
+    Taking, putting back and finishing a task each hold one lock, so the
+    progress bar and the caller's ``on_done`` see one task at a time.
+    """
+
+    def __init__(self, count: int, progress: Progress, done: Callable[[int, TaskOutcome], None]) -> None:
+        self._pending = deque(range(count))
+        self._lock = threading.Lock()
+        self._progress, self._done = progress, done
+
+    def take(self) -> int | None:
+        """The index of the next task to start (counted as running), or ``None`` if none is left."""
+        with self._lock:
+            if not self._pending:
+                return None
+            self._progress.started()
+            return self._pending.popleft()
+
+    def put_back(self, index: int) -> None:
+        """Return a task that did not end through its own fault (it runs again, first)."""
+        with self._lock:
+            self._pending.appendleft(index)
+            self._progress.running -= 1
+
+    def finish(self, index: int, outcome: TaskOutcome) -> None:
+        with self._lock:
+            self._done(index, outcome)
+
+
 class WindowedExecutor(Executor):
     """Shared loop of the pool executors: at most ``workers`` tasks in flight.
 
@@ -225,32 +259,35 @@ class WindowedExecutor(Executor):
         return self.workers
 
     def _run(self, tasks: list[Task], progress: Progress, done: Callable[[int, TaskOutcome], None]) -> None:
-        pending = deque(range(len(tasks)))
+        self._drain(tasks, TaskQueue(len(tasks), progress, done))
+
+    def _drain(self, tasks: list[Task], queue: TaskQueue) -> None:
+        """Run tasks from ``queue`` until it is empty and none of this loop's is in flight."""
         inflight: dict[Any, int] = {}
 
         def fill() -> None:
-            while pending and len(inflight) < self._window():
-                i = pending.popleft()
+            while len(inflight) < self._window():
+                i = queue.take()
+                if i is None:
+                    return
                 inflight[self._submit(tasks[i])] = i
-                progress.started()
 
         try:
-            while pending or inflight:
-                fill()
+            fill()
+            while inflight:
                 ended: list[tuple[int, TaskOutcome]] = []
                 for handle in self._wait(list(inflight)):
                     i = inflight.pop(handle)
                     outcome = self._outcome(handle, tasks[i], alone=not inflight)
                     if outcome is None:  # lost with its worker pool, not through its own fault: run again
-                        pending.appendleft(i)
-                        progress.running -= 1
+                        queue.put_back(i)
                     else:
                         ended.append((i, outcome))
                 # the freed workers get their next tasks before `done` saves these results (the harness
                 # writes and fsyncs a file per task: milliseconds a worker would otherwise sit idle)
                 fill()
                 for i, outcome in ended:
-                    done(i, outcome)
+                    queue.finish(i, outcome)
         except BaseException:  # Ctrl-C included: stop the workers, then let it propagate
             self._abort(list(inflight))
             raise

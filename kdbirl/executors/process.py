@@ -11,10 +11,17 @@ A worker that dies (killed, out of memory, a crash in native code) breaks a
 ``ProcessPoolExecutor`` and every task then in flight fails with it. Those
 tasks are run again one at a time in a fresh pool; the one that breaks a
 pool while running alone is reported as failed, and the others finish.
+
+``start_method="fork"`` starts workers as copies of this process instead: no
+imports to wait for, which is what the Ray executor's bridge needs (it runs
+tasks while a local Ray instance starts, :mod:`kdbirl.executors.ray`). A fork
+is safe here only because this process runs torch on one thread (a forked
+child cannot use the parent's OpenMP pool); :func:`can_fork` checks that.
 """
 from __future__ import annotations
 
 import multiprocessing
+import os
 import signal
 import threading
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -23,31 +30,68 @@ from concurrent.futures.process import BrokenProcessPool
 from tqdm.auto import tqdm
 
 from kdbirl.executors.base import Task, TaskOutcome, WindowedExecutor, available_cores, call_task, worker_setup
+from kdbirl.validate import check_int
 
 
-def _init_worker() -> None:
+START_METHODS = ("spawn", "fork")
+
+
+def can_fork() -> bool:
+    """Whether workers may be forked from this process: the platform has ``fork`` and
+    torch runs on one thread here (the entry points' setting, ``kdbirl/threads.py``)."""
+    import torch
+
+    return "fork" in multiprocessing.get_all_start_methods() and torch.get_num_threads() == 1
+
+
+def _init_worker(niceness: int = 0) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # tqdm's default lock is a multiprocessing semaphore; one made in a worker that is later
     # terminated is never unlinked, and the resource tracker warns about it at exit
     tqdm.set_lock(threading.RLock())
+    if niceness:
+        os.nice(niceness)
     worker_setup()
 
 
+def _ready() -> None:
+    """The task :meth:`ProcessExecutor.start` waits on."""
+
+
 class ProcessExecutor(WindowedExecutor):
-    """``workers`` spawned processes on this machine (default: one per core)."""
+    """``workers`` processes on this machine (default: one per core).
+
+    Args:
+        workers: worker processes.
+        start_method: ``spawn`` (default: a clean interpreter per worker) or
+            ``fork`` (a copy of this process; needs :func:`can_fork`).
+        niceness: added to each worker's niceness (``0``: this process's priority).
+    """
 
     name = "process"
 
-    def __init__(self, workers: int | None = None) -> None:
+    def __init__(self, workers: int | None = None, *, start_method: str = "spawn", niceness: int = 0) -> None:
         super().__init__(available_cores() if workers is None else workers)
+        if start_method not in START_METHODS:
+            raise ValueError(f"start_method: got {start_method!r}, expected one of {', '.join(START_METHODS)}")
+        if start_method == "fork" and not can_fork():
+            raise ValueError("start_method: got 'fork', expected a platform with fork and torch on one thread "
+                             "(kdbirl.threads.use_single_thread)")
+        self._start_method = start_method
+        self._niceness = check_int("niceness", niceness, minimum=0)
         self._pool: ProcessPoolExecutor | None = None
         self._suspects: set[str] = set()
         """Tasks that were in flight when a worker died; run one at a time until cleared."""
 
+    def start(self) -> ProcessExecutor:
+        """Start the workers now (rather than at the first task) and wait until they are ready."""
+        self._get_pool().submit(_ready).result()
+        return self
+
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=_init_worker)
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context(self._start_method),
+                                             initializer=_init_worker, initargs=(self._niceness,))
         return self._pool
 
     def _window(self) -> int:

@@ -34,11 +34,15 @@ import os
 import re
 import socket
 import sys
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from kdbirl.executors.base import Task, TaskOutcome, WindowedExecutor, available_cores, call_task, worker_setup
+from kdbirl.executors.base import (
+    Progress, Task, TaskOutcome, TaskQueue, WindowedExecutor, available_cores, call_task, worker_setup,
+)
+from kdbirl.executors.process import ProcessExecutor, can_fork
 
 WORKER_PRELOAD = ("kdbirl.harness", "kdbirl.studies.sbc")
 """Modules a local instance's workers import as they start: those of kdbirl's own task functions
@@ -52,6 +56,9 @@ LOCAL_SYSTEM_CONFIG: dict[str, Any] = {
     "worker_niceness": 0,
 }
 """Ray's ``_system_config`` of a local instance (see the module docstring)."""
+
+BRIDGE_NICENESS = 5
+"""Niceness the bridge adds (:class:`RayExecutor`): it takes what Ray's start and workers leave idle."""
 
 _ADDRESS = re.compile(r"^(ray://)?(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>\d{1,5})$")
 _PROBE_TIMEOUT_S = 5.0
@@ -126,6 +133,54 @@ def start_local_instance(ray: Any, num_cpus: int) -> None:
             kill(check_alive=False)
 
 
+class BridgeLane:
+    """Runs tasks of a :class:`~kdbirl.executors.base.TaskQueue` on a bridge process, in a thread,
+    until :meth:`stop_taking` (see :class:`RayExecutor`)."""
+
+    def __init__(self, bridge: ProcessExecutor, tasks: list[Task], queue: TaskQueue) -> None:
+        self._bridge, self._tasks, self._queue = bridge, tasks, queue
+        self._stop = threading.Event()
+        self._aborted = False
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._loop, name="kdbirl-ray-bridge", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        try:
+            while not self._stop.is_set():
+                i = self._queue.take()
+                if i is None:
+                    return
+                task = self._tasks[i]
+                outcome = self._bridge._outcome(self._bridge._submit(task), task, alone=False)  # waits for it
+                if self._aborted:
+                    return
+                if outcome is None:  # the bridge died with this task: Ray runs it
+                    self._queue.put_back(i)
+                    return
+                self._queue.finish(i, outcome)
+        except BaseException as exc:  # noqa: BLE001 - e.g. from the caller's on_done: re-raised by finish()
+            self._error = exc
+
+    def stop_taking(self) -> None:
+        """Take no more tasks (the one in flight still ends and is recorded)."""
+        self._stop.set()
+
+    def finish(self) -> None:
+        """Wait for the task in flight, then stop; raise what the lane raised."""
+        self._stop.set()
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+
+    def abort(self) -> None:
+        """Stop now: kill the bridge and drop the task in flight."""
+        self._aborted = True
+        self._stop.set()
+        self._bridge._abort([])
+        self._thread.join(timeout=10)
+
+
 class RayExecutor(WindowedExecutor):
     """Tasks on Ray, at most ``workers`` in flight.
 
@@ -137,18 +192,39 @@ class RayExecutor(WindowedExecutor):
             this machine; ``HOST:PORT`` or ``ray://HOST:PORT`` joins another.
             If Ray is already initialised in this process, that instance is
             used as it is and left running.
+        bridge: run tasks on a forked copy of this process while a local
+            instance starts (below); ``False`` starts the instance here and now.
+
+    The bridge: a local instance takes seconds to start (its daemons, then
+    workers that import torch; ``docs/scaling.md``), and on a small machine the
+    cores sit partly idle meanwhile. With a bridge, the instance is started by
+    the first :meth:`run`, in this thread (where Ray expects it), while one
+    forked copy of this process, which has nothing to import, runs tasks from
+    the same queue in a second thread. Ray's first result stops the bridge from
+    taking more; its last task ends and is recorded as usual. Being a process,
+    the bridge isolates faults as a worker does: a task that kills it is run
+    again on Ray (and reported there if it fails again). There is no bridge
+    where :func:`~kdbirl.executors.process.can_fork` says no (no ``fork``, or
+    torch on more than one thread in this process), when joining a cluster, or
+    on an instance that is already running.
     """
 
     name = "ray"
 
-    def __init__(self, workers: int | None = None, address: str | None = None) -> None:
+    def __init__(self, workers: int | None = None, address: str | None = None, *, bridge: bool = True) -> None:
         ray = import_ray()
         super().__init__(1 if workers is None else workers)  # validates; the real default needs Ray up
         address = check_ray_address(address)
         self._ray, self._owned = ray, False
+        self._bridge: ProcessExecutor | None = None
+        self._lane: BridgeLane | None = None
         if not ray.is_initialized():
             if address is None:
-                start_local_instance(ray, available_cores() if workers is None else workers)
+                self.workers = available_cores() if workers is None else workers
+                if bridge and can_fork():
+                    self._bridge = ProcessExecutor(1, start_method="fork", niceness=BRIDGE_NICENESS).start()
+                else:
+                    start_local_instance(ray, self.workers)
             else:
                 try:
                     ray.init(address=address, log_to_driver=False)
@@ -156,9 +232,31 @@ class RayExecutor(WindowedExecutor):
                     first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
                     raise ValueError(f"ray_address: got {address!r}, expected a running Ray cluster ({first})") from None
             self._owned = True
-        if workers is None:
+        if workers is None and self._bridge is None:
             self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
         self._remote = ray.remote(num_cpus=1, max_retries=0)(run_on_worker)
+
+    def _run(self, tasks: list[Task], progress: Progress, done: Callable[[int, TaskOutcome], None]) -> None:
+        if self._bridge is None:
+            return super()._run(tasks, progress, done)
+        queue = TaskQueue(len(tasks), progress, done)
+        self._lane = lane = BridgeLane(self._bridge, tasks, queue)
+        try:
+            start_local_instance(self._ray, self.workers)  # while the bridge runs tasks
+            self._drain(tasks, queue)  # Ray takes what the bridge has not; its first result stops the bridge
+            lane.finish()
+            self._drain(tasks, queue)  # a task the bridge died with, put back
+        except BaseException:
+            lane.abort()
+            raise
+        finally:
+            self._lane = None
+            self._close_bridge()
+
+    def _close_bridge(self) -> None:
+        bridge, self._bridge = self._bridge, None
+        if bridge is not None:
+            bridge._abort([])  # its process is idle or dropped: kill rather than wait
 
     def _submit(self, task: Task) -> Any:
         return self._remote.remote(task)
@@ -168,6 +266,8 @@ class RayExecutor(WindowedExecutor):
         return ready
 
     def _outcome(self, handle: Any, task: Task, *, alone: bool) -> TaskOutcome | None:
+        if self._lane is not None:
+            self._lane.stop_taking()  # Ray's workers are up
         try:
             return self._ray.get(handle)
         except self._ray.exceptions.RayError as exc:  # the worker died, or the task could not run
@@ -181,6 +281,7 @@ class RayExecutor(WindowedExecutor):
             self._ray.cancel(ref, force=True)
 
     def close(self) -> None:
+        self._close_bridge()
         if self._owned and self._ray.is_initialized():
             self._ray.shutdown()
         self._owned = False
