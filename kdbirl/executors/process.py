@@ -16,7 +16,8 @@ pool while running alone is reported as failed, and the others finish.
 imports to wait for, which is what the Ray executor's bridge needs (it runs
 tasks while a local Ray instance starts, :mod:`kdbirl.executors.ray`). A fork
 is safe here only because this process runs torch on one thread (a forked
-child cannot use the parent's OpenMP pool); :func:`can_fork` checks that.
+child cannot use the parent's OpenMP pool) and no CUDA; :func:`can_fork`
+checks both.
 """
 from __future__ import annotations
 
@@ -37,11 +38,13 @@ START_METHODS = ("spawn", "fork")
 
 
 def can_fork() -> bool:
-    """Whether workers may be forked from this process: the platform has ``fork`` and
-    torch runs on one thread here (the entry points' setting, ``kdbirl/threads.py``)."""
+    """Whether workers may be forked from this process: the platform has ``fork``, torch runs
+    on one thread here (the entry points' setting, ``kdbirl/threads.py``) and CUDA is not in
+    use (a forked child cannot use the parent's CUDA context)."""
     import torch
 
-    return "fork" in multiprocessing.get_all_start_methods() and torch.get_num_threads() == 1
+    return ("fork" in multiprocessing.get_all_start_methods() and torch.get_num_threads() == 1
+            and not torch.cuda.is_initialized())
 
 
 def _init_worker(niceness: int = 0) -> None:
@@ -75,8 +78,8 @@ class ProcessExecutor(WindowedExecutor):
         if start_method not in START_METHODS:
             raise ValueError(f"start_method: got {start_method!r}, expected one of {', '.join(START_METHODS)}")
         if start_method == "fork" and not can_fork():
-            raise ValueError("start_method: got 'fork', expected a platform with fork and torch on one thread "
-                             "(kdbirl.threads.use_single_thread)")
+            raise ValueError("start_method: got 'fork', expected a platform with fork, torch on one thread "
+                             "(kdbirl.threads.use_single_thread) and CUDA not in use")
         self._start_method = start_method
         self._niceness = check_int("niceness", niceness, minimum=0)
         self._pool: ProcessPoolExecutor | None = None

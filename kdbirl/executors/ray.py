@@ -151,12 +151,14 @@ class BridgeLane:
                 i = self._queue.take()
                 if i is None:
                     return
-                task = self._tasks[i]
-                outcome = self._bridge._outcome(self._bridge._submit(task), task, alone=False)  # waits for it
-                if self._aborted:
+                try:
+                    outcome = self._bridge._submit(self._tasks[i]).result()  # the task's own errors are in it
+                except Exception:  # noqa: BLE001 - the bridge died, or could not pickle what Ray can: Ray runs it
+                    if not self._aborted:
+                        self._queue.put_back(i)
+                    self._bridge._abort([])
                     return
-                if outcome is None:  # the bridge died with this task: Ray runs it
-                    self._queue.put_back(i)
+                if self._aborted:
                     return
                 self._queue.finish(i, outcome)
         except BaseException as exc:  # noqa: BLE001 - e.g. from the caller's on_done: re-raised by finish()
@@ -202,11 +204,12 @@ class RayExecutor(WindowedExecutor):
     forked copy of this process, which has nothing to import, runs tasks from
     the same queue in a second thread. Ray's first result stops the bridge from
     taking more; its last task ends and is recorded as usual. Being a process,
-    the bridge isolates faults as a worker does: a task that kills it is run
-    again on Ray (and reported there if it fails again). There is no bridge
-    where :func:`~kdbirl.executors.process.can_fork` says no (no ``fork``, or
-    torch on more than one thread in this process), when joining a cluster, or
-    on an instance that is already running.
+    the bridge isolates faults as a worker does: a task that kills it, or that
+    it cannot pickle (Ray's cloudpickle can ship more), is run again on Ray and
+    reported there if it fails. There is no bridge where
+    :func:`~kdbirl.executors.process.can_fork` says no (no ``fork``, torch on
+    more than one thread in this process, or CUDA in use), when joining a
+    cluster, or on an instance that is already running.
     """
 
     name = "ray"

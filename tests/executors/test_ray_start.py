@@ -53,7 +53,10 @@ with RayExecutor(workers=2) as ex:
 with RayExecutor(workers=2) as ex:
     # the first task goes to the bridge and kills it: it runs again on Ray
     dies = ex.run([Task(f"d{i}", square_unless_on_bridge, (i, os.getpid())) for i in range(3)], show_progress=False)
-print(json.dumps({"slow": [o.value for o in slow], "errors": [o.error for o in slow + again + dies],
+with RayExecutor(workers=2) as ex:
+    # pickle cannot ship a lambda to the bridge, Ray's cloudpickle can: it runs on Ray
+    local = ex.run([Task("lambda", lambda: 7)], show_progress=False)
+print(json.dumps({"slow": [o.value for o in slow], "errors": [o.error for o in slow + again + dies + local], "local": local[0].value,
                   "bridge_pid": bridge_pid, "ray_up": ray_up, "again": again[0].value, "driver": os.getpid(),
                   "nice": os.nice(0), "dies": [o.value for o in dies]}))
 """
@@ -81,9 +84,9 @@ def _child(code: str) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def test_the_bridge_runs_tasks_while_the_instance_starts_and_a_task_that_kills_it_reruns_on_ray():
+def test_the_bridge_runs_tasks_while_the_instance_starts_and_what_it_cannot_run_reruns_on_ray():
     result = _child(BRIDGE_CHILD)
-    assert result["errors"] == [None] * 28
+    assert result["errors"] == [None] * 29 and result["local"] == 7
     assert [v[0] for v in result["slow"]] == [i * i for i in range(24)]
     where = [v[1] for v in result["slow"]]
     on_bridge = [v for v in result["slow"] if v[1] == result["bridge_pid"]]
@@ -95,12 +98,16 @@ def test_the_bridge_runs_tasks_while_the_instance_starts_and_a_task_that_kills_i
     assert all(v[1] != result["driver"] for v in result["dies"])
 
 
-def test_the_bridge_forks_only_a_process_on_one_torch_thread(monkeypatch):
+def test_the_bridge_forks_only_a_process_on_one_torch_thread_without_cuda(monkeypatch):
     import torch
 
+    assert can_fork()  # the test session runs one thread, no CUDA
+    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: True)
+    assert not can_fork()
+    monkeypatch.undo()
     monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
     assert not can_fork()
-    with pytest.raises(ValueError, match=r"start_method: got 'fork', expected a platform with fork and torch on one"):
+    with pytest.raises(ValueError, match=r"start_method: got 'fork', expected a platform with fork, torch on one thread"):
         ProcessExecutor(1, start_method="fork")
 
 
