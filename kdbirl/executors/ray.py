@@ -35,7 +35,9 @@ import re
 import socket
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import wait
 from contextlib import contextmanager
 from typing import Any
 
@@ -59,6 +61,12 @@ LOCAL_SYSTEM_CONFIG: dict[str, Any] = {
 
 BRIDGE_NICENESS = 5
 """Niceness the bridge adds (:class:`RayExecutor`): it takes what Ray's start and workers leave idle."""
+BRIDGE_GRACE_S = 2.0
+"""Seconds the bridge goes on after the instance has started (its workers still import torch,
+about 1.5 s here); a bridge task still running then is abandoned and run on Ray, so a long
+task never runs beside Ray's workers at the bridge's priority."""
+_POLL_S = 0.05
+"""Seconds between the bridge lane's looks at its deadline."""
 
 _ADDRESS = re.compile(r"^(ray://)?(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>\d{1,5})$")
 _PROBE_TIMEOUT_S = 5.0
@@ -134,43 +142,58 @@ def start_local_instance(ray: Any, num_cpus: int) -> None:
 
 
 class BridgeLane:
-    """Runs tasks of a :class:`~kdbirl.executors.base.TaskQueue` on a bridge process, in a thread,
-    until :meth:`stop_taking` (see :class:`RayExecutor`)."""
+    """Runs tasks of a :class:`~kdbirl.executors.base.TaskQueue` on a bridge process, in a
+    thread, while a local Ray instance starts (see :class:`RayExecutor`).
+
+    It takes tasks until :meth:`stop_taking` or its deadline; a task still running at the
+    deadline is abandoned (the bridge is killed) and put back for Ray.
+    """
 
     def __init__(self, bridge: ProcessExecutor, tasks: list[Task], queue: TaskQueue) -> None:
         self._bridge, self._tasks, self._queue = bridge, tasks, queue
-        self._stop = threading.Event()
+        self._taking = True
+        self._deadline = float("inf")
         self._aborted = False
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._loop, name="kdbirl-ray-bridge", daemon=True)
         self._thread.start()
 
+    def _late(self) -> bool:
+        return self._aborted or time.monotonic() >= self._deadline
+
     def _loop(self) -> None:
         try:
-            while not self._stop.is_set():
+            while self._taking and not self._late():
                 i = self._queue.take()
                 if i is None:
                     return
+                future = self._bridge._submit(self._tasks[i])
+                while not future.done() and not self._late():
+                    wait([future], timeout=_POLL_S)
                 try:
-                    outcome = self._bridge._submit(self._tasks[i]).result()  # the task's own errors are in it
-                except Exception:  # noqa: BLE001 - the bridge died, or could not pickle what Ray can: Ray runs it
+                    if not future.done():
+                        raise TimeoutError  # abandoned: Ray runs it from the start
+                    outcome = future.result()  # the task's own errors are in the outcome
+                except Exception:  # noqa: BLE001 - abandoned, the bridge died, or it could not pickle what Ray can
                     if not self._aborted:
                         self._queue.put_back(i)
                     self._bridge._abort([])
-                    return
-                if self._aborted:
                     return
                 self._queue.finish(i, outcome)
         except BaseException as exc:  # noqa: BLE001 - e.g. from the caller's on_done: re-raised by finish()
             self._error = exc
 
     def stop_taking(self) -> None:
-        """Take no more tasks (the one in flight still ends and is recorded)."""
-        self._stop.set()
+        """Take no more tasks (the one in flight still ends, before the deadline, and is recorded)."""
+        self._taking = False
+
+    def set_deadline(self, seconds: float) -> None:
+        """From now, take tasks for at most ``seconds``; abandon one still running then."""
+        self._deadline = min(self._deadline, time.monotonic() + seconds)
 
     def finish(self) -> None:
-        """Wait for the task in flight, then stop; raise what the lane raised."""
-        self._stop.set()
+        """Wait for the task in flight (or its abandonment); raise what the lane raised."""
+        self._taking = False
         self._thread.join()
         if self._error is not None:
             raise self._error
@@ -178,7 +201,6 @@ class BridgeLane:
     def abort(self) -> None:
         """Stop now: kill the bridge and drop the task in flight."""
         self._aborted = True
-        self._stop.set()
         self._bridge._abort([])
         self._thread.join(timeout=10)
 
@@ -203,7 +225,9 @@ class RayExecutor(WindowedExecutor):
     the first :meth:`run`, in this thread (where Ray expects it), while one
     forked copy of this process, which has nothing to import, runs tasks from
     the same queue in a second thread. Ray's first result stops the bridge from
-    taking more; its last task ends and is recorded as usual. Being a process,
+    taking more, and :data:`BRIDGE_GRACE_S` after the start it stops in any
+    case: a task of its own still running then is abandoned and run on Ray
+    (at its lower priority it used mostly what Ray left idle). Being a process,
     the bridge isolates faults as a worker does: a task that kills it, or that
     it cannot pickle (Ray's cloudpickle can ship more), is run again on Ray and
     reported there if it fails. There is no bridge where
@@ -221,11 +245,14 @@ class RayExecutor(WindowedExecutor):
         self._ray, self._owned = ray, False
         self._bridge: ProcessExecutor | None = None
         self._lane: BridgeLane | None = None
+        self._needs_start = False
+        """A local instance is to be started by the next :meth:`run` (the bridge's case)."""
         if not ray.is_initialized():
             if address is None:
                 self.workers = available_cores() if workers is None else workers
                 if bridge and can_fork():
                     self._bridge = ProcessExecutor(1, start_method="fork", niceness=BRIDGE_NICENESS).start()
+                    self._needs_start = True
                 else:
                     start_local_instance(ray, self.workers)
             else:
@@ -241,11 +268,16 @@ class RayExecutor(WindowedExecutor):
 
     def _run(self, tasks: list[Task], progress: Progress, done: Callable[[int, TaskOutcome], None]) -> None:
         if self._bridge is None:
+            if self._needs_start:  # the start with the bridge failed: again, without it
+                start_local_instance(self._ray, self.workers)
+                self._needs_start = False
             return super()._run(tasks, progress, done)
         queue = TaskQueue(len(tasks), progress, done)
         self._lane = lane = BridgeLane(self._bridge, tasks, queue)
         try:
             start_local_instance(self._ray, self.workers)  # while the bridge runs tasks
+            self._needs_start = False
+            lane.set_deadline(BRIDGE_GRACE_S)  # while Ray's workers import
             self._drain(tasks, queue)  # Ray takes what the bridge has not; its first result stops the bridge
             lane.finish()
             self._drain(tasks, queue)  # a task the bridge died with, put back

@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -36,7 +37,7 @@ print(json.dumps({"workers": [o.value for o in outcomes], "errors": [o.error for
 
 
 BRIDGE_CHILD = """
-import json, os
+import json, os, time
 from kdbirl.threads import use_single_thread
 use_single_thread()  # as the entry points do: the bridge forks only a one-thread process
 from kdbirl.executors import Task, raise_failures
@@ -56,7 +57,13 @@ with RayExecutor(workers=2) as ex:
 with RayExecutor(workers=2) as ex:
     # pickle cannot ship a lambda to the bridge, Ray's cloudpickle can: it runs on Ray
     local = ex.run([Task("lambda", lambda: 7)], show_progress=False)
-print(json.dumps({"slow": [o.value for o in slow], "errors": [o.error for o in slow + again + dies + local], "local": local[0].value,
+with RayExecutor(workers=2) as ex:
+    # a task still running on the bridge when the grace after the start ends is abandoned: Ray runs it
+    t0 = time.monotonic()
+    hang = ex.run([Task("hang", square_unless_on_bridge, (3, os.getpid(), "hang"))], show_progress=False)
+    hang_s = time.monotonic() - t0
+print(json.dumps({"slow": [o.value for o in slow], "errors": [o.error for o in slow + again + dies + local + hang], "local": local[0].value,
+                  "hang": hang[0].value, "hang_s": hang_s,
                   "bridge_pid": bridge_pid, "ray_up": ray_up, "again": again[0].value, "driver": os.getpid(),
                   "nice": os.nice(0), "dies": [o.value for o in dies]}))
 """
@@ -64,15 +71,15 @@ print(json.dumps({"slow": [o.value for o in slow], "errors": [o.error for o in s
 
 def slow_square(i: int) -> tuple[int, int, int]:
     """``i * i``, where it ran (process id, niceness); takes half a second (12 s for 24 alone: longer than a start)."""
-    import time
-
     time.sleep(0.5)
     return i * i, os.getpid(), os.nice(0)
 
 
-def square_unless_on_bridge(i: int, driver_pid: int) -> tuple[int, int]:
-    """Kills the process it runs in if that is the driver's bridge (a child of the driver)."""
+def square_unless_on_bridge(i: int, driver_pid: int, there: str = "die") -> tuple[int, int]:
+    """On the driver's bridge (a child of the driver): kill it (``die``) or hang (``hang``)."""
     if os.getppid() == driver_pid:
+        if there == "hang":
+            time.sleep(600)
         os._exit(3)
     return i * i, os.getpid()
 
@@ -86,7 +93,8 @@ def _child(code: str) -> dict:
 
 def test_the_bridge_runs_tasks_while_the_instance_starts_and_what_it_cannot_run_reruns_on_ray():
     result = _child(BRIDGE_CHILD)
-    assert result["errors"] == [None] * 29 and result["local"] == 7
+    assert result["errors"] == [None] * 30 and result["local"] == 7
+    assert result["hang"][0] == 9 and result["hang"][1] != result["driver"] and result["hang_s"] < 60
     assert [v[0] for v in result["slow"]] == [i * i for i in range(24)]
     where = [v[1] for v in result["slow"]]
     on_bridge = [v for v in result["slow"] if v[1] == result["bridge_pid"]]
