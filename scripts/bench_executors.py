@@ -9,10 +9,11 @@ spawn and Ray start-up are included; Ray's bridge, which runs tasks on a
 forked copy of this process while the instance starts, is on as by default):
 
 - ``sweep``: the 6 runs of ``configs/default/sweep-size-small.yaml``. Ray is
-  timed twice: with its start-up, and on an instance started before the clock
-  (``ray running``), the case of a cluster started once with ``ray start
-  --head``. The issue's target names start-up for the SBC only, so the sweep's
-  target applies to ``ray running``; both rows are printed.
+  timed three times: with its start-up (with and without the bridge), and on
+  an instance started before the clock (``ray running``), the case of a
+  cluster started once with ``ray start --head``. The issue's target names
+  start-up for the SBC only, so the sweep's target applies to ``ray running``;
+  every row is printed.
 - ``sbc``: a 200-simulation SBC of ``configs/sbc-fig1-optimal.yaml``: ``--sims``
   simulations each of two methods (``--sbc-methods``, default the calibrated
   default KD-BIRL ``kdbirl@grid`` and BIRL with the config's own chain), i.e.
@@ -94,16 +95,24 @@ def _sbc(executor, out: Path, sims: int, methods: list[str], birl_steps: int | N
 
 RUNNING = "ray running"
 """Ray on an instance started before the clock (see the module docstring)."""
+NO_BRIDGE = "ray no bridge"
+"""Ray with its start-up, without the bridge (``RayExecutor(bridge=False)``): what the bridge saves."""
+
+
+def _executor(kind: str, workers: int):
+    if kind == NO_BRIDGE:
+        return RayExecutor(workers, bridge=False)
+    return make_executor(kind, None if kind == "serial" else workers)
 
 
 def _compare(name: str, workload, workers: int, kinds: tuple[str, ...]) -> list[tuple[str, float, bool]]:
     rows, reference = [], None
     for kind in kinds:
         reuse.SHARED.clear()
-        running = RayExecutor(workers, bridge=False) if kind == RUNNING else None
+        running = RayExecutor(workers, bridge=False) if kind == RUNNING else None  # started before the clock
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            with running or make_executor(kind, None if kind == "serial" else workers) as ex:
+            with running or _executor(kind, workers) as ex:
                 result = workload(ex, Path(tmp))
             seconds = time.perf_counter() - t0
         same = True if reference is None else comparable_results(result) == comparable_results(reference)
@@ -144,8 +153,9 @@ def _fixed_costs(workers: int) -> list[tuple[str, float, float]]:
 
 
 def _overhead(workers: int, n: int) -> tuple[float, float]:
-    """Ray: ms per empty task with ``workers`` in flight, and one task's round trip alone."""
-    with make_executor("ray", workers) as ex:
+    """Ray: ms per empty task with ``workers`` in flight, and one task's round trip alone
+    (no bridge: the warm-up must reach Ray's workers)."""
+    with RayExecutor(workers, bridge=False) as ex:
         ex.run([Task(f"w{i}", empty) for i in range(4 * workers)], show_progress=False)  # workers up
         t0 = time.perf_counter()
         ex.run([Task(f"e{i}", empty) for i in range(n)], show_progress=False)
@@ -214,7 +224,7 @@ def main() -> None:
     print(f"cores {os.cpu_count()}, workers {args.workers}, load average before {os.getloadavg()[0]:.1f}")
     table = []
     if not args.skip_sweep:
-        table.append(("sweep-size-small (6 runs)", _compare("sweep", _sweep, args.workers, (*KINDS, RUNNING))))
+        table.append(("sweep-size-small (6 runs)", _compare("sweep", _sweep, args.workers, (*KINDS, NO_BRIDGE, RUNNING))))
     if not args.skip_sbc:
         sims, methods = args.sims, [m for m in args.sbc_methods.split(",") if m]
 
@@ -222,7 +232,7 @@ def main() -> None:
             return _sbc(ex, out, sims, methods, args.birl_steps)
 
         label = f"SBC ({len(methods) * sims} simulations)"
-        table.append((label, _compare("sbc", sbc, args.workers, KINDS)))
+        table.append((label, _compare("sbc", sbc, args.workers, (*KINDS, NO_BRIDGE))))
     fixed = _fixed_costs(args.workers)
     per_task, round_trip = _overhead(args.workers, args.empty_tasks)
     print(f"load average after {os.getloadavg()[0]:.1f}\n")
@@ -233,7 +243,7 @@ def main() -> None:
         for kind, seconds, same in rows:
             speedup = serial / seconds
             # the sweep's Ray target is on a running instance (start-up is named for the SBC only)
-            targeted = kind != "serial" and not (kind == "ray" and RUNNING in kinds)
+            targeted = kind in ("process", RUNNING) or (kind == "ray" and RUNNING not in kinds)
             target = f">= {SPEEDUP_TARGET}x" if targeted else ""
             status = ("ok" if speedup >= SPEEDUP_TARGET and same else "MISS") if targeted else ("" if same else "NOT SAME")
             print(f"{name:<28}{kind:<13}{seconds:9.1f}{speedup:9.2f}x{target:>9}{'yes' if same else 'NO':>6}{status:>8}")
