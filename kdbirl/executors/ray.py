@@ -22,6 +22,8 @@ shutdown are a visible share of a run (measured in ``docs/scaling.md``):
   Ray's agents, not during the first task;
 - the workers run at this process's priority (Ray's default puts them at
   niceness +15, behind every other process on the machine);
+- local socket connections are retried every 200 ms instead of every second
+  (:data:`LOCAL_ENVIRONMENT`);
 - the autoscaler monitor and the log monitor are stopped right after start-up:
   a fixed local instance never autoscales, and ``log_to_driver=False`` leaves
   the log monitor nothing to do; the autoscaler's SIGTERM handler also waits
@@ -58,6 +60,18 @@ LOCAL_SYSTEM_CONFIG: dict[str, Any] = {
     "worker_niceness": 0,
 }
 """Ray's ``_system_config`` of a local instance (see the module docstring)."""
+
+LOCAL_ENVIRONMENT: dict[str, str] = {
+    # Ray's processes connect to each other's local sockets (the raylet to its object store, the
+    # driver and each worker to the raylet) in a retry loop that sleeps 1 s after a first try
+    # made before the other side listens: a whole second of the start, in some starts and not
+    # others. 50 tries 200 ms apart keep Ray's 10-s limit at a fifth of the wait.
+    "RAY_raylet_client_connect_timeout_milliseconds": "200",
+    "RAY_raylet_client_num_connect_attempts": "50",
+}
+"""Environment of a local instance's processes (the driver's core worker reads it too, as
+``ray.init`` starts it); these are Ray config keys, which every Ray process reads as
+``RAY_<key>``."""
 
 BRIDGE_NICENESS = 5
 """Niceness the bridge adds (:class:`RayExecutor`): it takes what Ray's start and workers leave idle."""
@@ -130,7 +144,8 @@ def start_local_instance(ray: Any, num_cpus: int) -> None:
     """``ray.init`` of a lean local instance with ``num_cpus`` CPUs (see the module docstring)."""
     # the raylet inherits this process's environment and its workers the raylet's, so the workers
     # (prestarted ones included) import what this process imports, as spawned processes do
-    with _environment(PYTHONPATH=os.pathsep.join(p for p in sys.path if p)):
+    ours = {key: value for key, value in LOCAL_ENVIRONMENT.items() if key not in os.environ}  # the caller's win
+    with _environment(PYTHONPATH=os.pathsep.join(p for p in sys.path if p), **ours):
         ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
                  _system_config=dict(LOCAL_SYSTEM_CONFIG))
     # ray.init has no switch for these two daemons; Node.kill_* is the API Ray's own tests use

@@ -16,7 +16,7 @@ import pytest
 pytest.importorskip("ray")
 
 from kdbirl.executors.process import ProcessExecutor, can_fork  # noqa: E402
-from kdbirl.executors.ray import BRIDGE_NICENESS, WORKER_PRELOAD, _environment  # noqa: E402
+from kdbirl.executors.ray import BRIDGE_NICENESS, LOCAL_ENVIRONMENT, WORKER_PRELOAD, _environment  # noqa: E402
 
 CHILD = """
 import json, os, sys
@@ -32,7 +32,8 @@ with RayExecutor(workers=2, bridge=False) as ex:
     daemons = sorted({kind for kind, _ in node.live_processes()})
 print(json.dumps({"workers": [o.value for o in outcomes], "errors": [o.error for o in outcomes],
                   "nice": os.nice(0),
-                  "daemons": daemons, "same_env": os.environ.get("PYTHONPATH") == before}))
+                  "daemons": daemons, "same_env": os.environ.get("PYTHONPATH") == before
+                  and "RAY_raylet_client_connect_timeout_milliseconds" not in os.environ}))
 """
 
 
@@ -131,7 +132,8 @@ def test_process_executor_rejects_bad_options(kwargs, message):
 def worker_state() -> dict[str, bool | int]:
     """In a worker: its niceness, and which of the preloaded modules it has (this task and its
     module import none of them)."""
-    return {"nice": os.nice(0), **{name: name in sys.modules for name in WORKER_PRELOAD}}
+    return {"nice": os.nice(0), "retry_ms": os.environ.get("RAY_raylet_client_connect_timeout_milliseconds"),
+            **{name: name in sys.modules for name in WORKER_PRELOAD}}
 
 
 def test_a_fresh_local_instance_is_lean():
@@ -141,7 +143,9 @@ def test_a_fresh_local_instance_is_lean():
     for got in result["workers"]:
         # nothing these workers ran imports these modules: each worker did, as it started;
         # and they run at the caller's priority (Ray's default would be +15)
-        assert got == {"nice": result["nice"], **{name: True for name in WORKER_PRELOAD}}
+        # and they got the local instance's environment (LOCAL_ENVIRONMENT) through the raylet
+        assert got == {"nice": result["nice"], "retry_ms": LOCAL_ENVIRONMENT["RAY_raylet_client_connect_timeout_milliseconds"],
+                       **{name: True for name in WORKER_PRELOAD}}
     assert "raylet" in result["daemons"] and "gcs_server" in result["daemons"]
     assert "monitor" not in result["daemons"] and "log_monitor" not in result["daemons"]
     assert result["same_env"]
