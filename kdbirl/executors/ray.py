@@ -22,6 +22,8 @@ shutdown are a visible share of a run (measured in ``docs/scaling.md``):
   Ray's agents, not during the first task;
 - the workers run at this process's priority (Ray's default puts them at
   niceness +15, behind every other process on the machine);
+- local socket connections are retried every 200 ms instead of every second
+  (:data:`LOCAL_ENVIRONMENT`);
 - the autoscaler monitor and the log monitor are stopped right after start-up:
   a fixed local instance never autoscales, and ``log_to_driver=False`` leaves
   the log monitor nothing to do; the autoscaler's SIGTERM handler also waits
@@ -34,11 +36,17 @@ import os
 import re
 import socket
 import sys
-from collections.abc import Iterator
+import threading
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import wait
 from contextlib import contextmanager
 from typing import Any
 
-from kdbirl.executors.base import Task, TaskOutcome, WindowedExecutor, available_cores, call_task, worker_setup
+from kdbirl.executors.base import (
+    Progress, Task, TaskOutcome, TaskQueue, WindowedExecutor, available_cores, call_task, worker_setup,
+)
+from kdbirl.executors.process import ProcessExecutor, can_fork
 
 WORKER_PRELOAD = ("kdbirl.harness", "kdbirl.studies.sbc")
 """Modules a local instance's workers import as they start: those of kdbirl's own task functions
@@ -52,6 +60,27 @@ LOCAL_SYSTEM_CONFIG: dict[str, Any] = {
     "worker_niceness": 0,
 }
 """Ray's ``_system_config`` of a local instance (see the module docstring)."""
+
+LOCAL_ENVIRONMENT: dict[str, str] = {
+    # Ray's processes connect to each other's local sockets (the raylet to its object store, the
+    # driver and each worker to the raylet) in a retry loop that sleeps 1 s after a first try
+    # made before the other side listens: a whole second of the start, in some starts and not
+    # others. 50 tries 200 ms apart keep Ray's 10-s limit at a fifth of the wait.
+    "RAY_raylet_client_connect_timeout_milliseconds": "200",
+    "RAY_raylet_client_num_connect_attempts": "50",
+}
+"""Environment of a local instance's processes (the driver's core worker reads it too, as
+``ray.init`` starts it); these are Ray config keys, which every Ray process reads as
+``RAY_<key>``."""
+
+BRIDGE_NICENESS = 5
+"""Niceness the bridge adds (:class:`RayExecutor`): it takes what Ray's start and workers leave idle."""
+BRIDGE_GRACE_S = 2.0
+"""Seconds the bridge goes on after the instance has started (its workers still import torch,
+about 1.5 s here); a bridge task still running then is abandoned and run on Ray, so a long
+task never runs beside Ray's workers at the bridge's priority."""
+_POLL_S = 0.05
+"""Seconds between the bridge lane's looks at its deadline."""
 
 _ADDRESS = re.compile(r"^(ray://)?(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\]):(?P<port>\d{1,5})$")
 _PROBE_TIMEOUT_S = 5.0
@@ -115,7 +144,8 @@ def start_local_instance(ray: Any, num_cpus: int) -> None:
     """``ray.init`` of a lean local instance with ``num_cpus`` CPUs (see the module docstring)."""
     # the raylet inherits this process's environment and its workers the raylet's, so the workers
     # (prestarted ones included) import what this process imports, as spawned processes do
-    with _environment(PYTHONPATH=os.pathsep.join(p for p in sys.path if p)):
+    ours = {key: value for key, value in LOCAL_ENVIRONMENT.items() if key not in os.environ}  # the caller's win
+    with _environment(PYTHONPATH=os.pathsep.join(p for p in sys.path if p), **ours):
         ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
                  _system_config=dict(LOCAL_SYSTEM_CONFIG))
     # ray.init has no switch for these two daemons; Node.kill_* is the API Ray's own tests use
@@ -124,6 +154,70 @@ def start_local_instance(ray: Any, num_cpus: int) -> None:
         kill = getattr(node, name, None)
         if kill is not None:  # another Ray version without it: the daemon just keeps running
             kill(check_alive=False)
+
+
+class BridgeLane:
+    """Runs tasks of a :class:`~kdbirl.executors.base.TaskQueue` on a bridge process, in a
+    thread, while a local Ray instance starts (see :class:`RayExecutor`).
+
+    It takes tasks until :meth:`stop_taking` or its deadline; a task still running at the
+    deadline is abandoned (the bridge is killed) and put back for Ray.
+    """
+
+    def __init__(self, bridge: ProcessExecutor, tasks: list[Task], queue: TaskQueue) -> None:
+        self._bridge, self._tasks, self._queue = bridge, tasks, queue
+        self._taking = True
+        self._deadline = float("inf")
+        self._aborted = False
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._loop, name="kdbirl-ray-bridge", daemon=True)
+        self._thread.start()
+
+    def _late(self) -> bool:
+        return self._aborted or time.monotonic() >= self._deadline
+
+    def _loop(self) -> None:
+        try:
+            while self._taking and not self._late():
+                i = self._queue.take()
+                if i is None:
+                    return
+                future = self._bridge._submit(self._tasks[i])
+                while not future.done() and not self._late():
+                    wait([future], timeout=_POLL_S)
+                try:
+                    if not future.done():
+                        raise TimeoutError  # abandoned: Ray runs it from the start
+                    outcome = future.result()  # the task's own errors are in the outcome
+                except Exception:  # noqa: BLE001 - abandoned, the bridge died, or it could not pickle what Ray can
+                    if not self._aborted:
+                        self._queue.put_back(i)
+                    self._bridge._abort([])
+                    return
+                self._queue.finish(i, outcome)
+        except BaseException as exc:  # noqa: BLE001 - e.g. from the caller's on_done: re-raised by finish()
+            self._error = exc
+
+    def stop_taking(self) -> None:
+        """Take no more tasks (the one in flight still ends, before the deadline, and is recorded)."""
+        self._taking = False
+
+    def set_deadline(self, seconds: float) -> None:
+        """From now, take tasks for at most ``seconds``; abandon one still running then."""
+        self._deadline = min(self._deadline, time.monotonic() + seconds)
+
+    def finish(self) -> None:
+        """Wait for the task in flight (or its abandonment); raise what the lane raised."""
+        self._taking = False
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+
+    def abort(self) -> None:
+        """Stop now: kill the bridge and drop the task in flight."""
+        self._aborted = True
+        self._bridge._abort([])
+        self._thread.join(timeout=10)
 
 
 class RayExecutor(WindowedExecutor):
@@ -137,18 +231,45 @@ class RayExecutor(WindowedExecutor):
             this machine; ``HOST:PORT`` or ``ray://HOST:PORT`` joins another.
             If Ray is already initialised in this process, that instance is
             used as it is and left running.
+        bridge: run tasks on a forked copy of this process while a local
+            instance starts (below); ``False`` starts the instance here and now.
+
+    The bridge: a local instance takes seconds to start (its daemons, then
+    workers that import torch; ``docs/scaling.md``), and on a small machine the
+    cores sit partly idle meanwhile. With a bridge, the instance is started by
+    the first :meth:`run`, in this thread (where Ray expects it), while one
+    forked copy of this process, which has nothing to import, runs tasks from
+    the same queue in a second thread. Ray's first result stops the bridge from
+    taking more, and :data:`BRIDGE_GRACE_S` after the start it stops in any
+    case: a task of its own still running then is abandoned and run on Ray
+    (at its lower priority it used mostly what Ray left idle). Being a process,
+    the bridge isolates faults as a worker does: a task that kills it, or that
+    it cannot pickle (Ray's cloudpickle can ship more), is run again on Ray and
+    reported there if it fails. There is no bridge where
+    :func:`~kdbirl.executors.process.can_fork` says no (no ``fork``, torch on
+    more than one thread in this process, or CUDA in use), when joining a
+    cluster, or on an instance that is already running.
     """
 
     name = "ray"
 
-    def __init__(self, workers: int | None = None, address: str | None = None) -> None:
+    def __init__(self, workers: int | None = None, address: str | None = None, *, bridge: bool = True) -> None:
         ray = import_ray()
         super().__init__(1 if workers is None else workers)  # validates; the real default needs Ray up
         address = check_ray_address(address)
         self._ray, self._owned = ray, False
+        self._bridge: ProcessExecutor | None = None
+        self._lane: BridgeLane | None = None
+        self._needs_start = False
+        """A local instance is to be started by the next :meth:`run` (the bridge's case)."""
         if not ray.is_initialized():
             if address is None:
-                start_local_instance(ray, available_cores() if workers is None else workers)
+                self.workers = available_cores() if workers is None else workers
+                if bridge and can_fork():
+                    self._bridge = ProcessExecutor(1, start_method="fork", niceness=BRIDGE_NICENESS).start()
+                    self._needs_start = True
+                else:
+                    start_local_instance(ray, self.workers)
             else:
                 try:
                     ray.init(address=address, log_to_driver=False)
@@ -156,9 +277,36 @@ class RayExecutor(WindowedExecutor):
                     first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
                     raise ValueError(f"ray_address: got {address!r}, expected a running Ray cluster ({first})") from None
             self._owned = True
-        if workers is None:
+        if workers is None and self._bridge is None:
             self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
         self._remote = ray.remote(num_cpus=1, max_retries=0)(run_on_worker)
+
+    def _run(self, tasks: list[Task], progress: Progress, done: Callable[[int, TaskOutcome], None]) -> None:
+        if self._bridge is None:
+            if self._needs_start:  # the start with the bridge failed: again, without it
+                start_local_instance(self._ray, self.workers)
+                self._needs_start = False
+            return super()._run(tasks, progress, done)
+        queue = TaskQueue(len(tasks), progress, done)
+        self._lane = lane = BridgeLane(self._bridge, tasks, queue)
+        try:
+            start_local_instance(self._ray, self.workers)  # while the bridge runs tasks
+            self._needs_start = False
+            lane.set_deadline(BRIDGE_GRACE_S)  # while Ray's workers import
+            self._drain(tasks, queue)  # Ray takes what the bridge has not; its first result stops the bridge
+            lane.finish()
+            self._drain(tasks, queue)  # a task the bridge died with, put back
+        except BaseException:
+            lane.abort()
+            raise
+        finally:
+            self._lane = None
+            self._close_bridge()
+
+    def _close_bridge(self) -> None:
+        bridge, self._bridge = self._bridge, None
+        if bridge is not None:
+            bridge._abort([])  # its process is idle or dropped: kill rather than wait
 
     def _submit(self, task: Task) -> Any:
         return self._remote.remote(task)
@@ -168,6 +316,8 @@ class RayExecutor(WindowedExecutor):
         return ready
 
     def _outcome(self, handle: Any, task: Task, *, alone: bool) -> TaskOutcome | None:
+        if self._lane is not None:
+            self._lane.stop_taking()  # Ray's workers are up
         try:
             return self._ray.get(handle)
         except self._ray.exceptions.RayError as exc:  # the worker died, or the task could not run
@@ -181,6 +331,7 @@ class RayExecutor(WindowedExecutor):
             self._ray.cancel(ref, force=True)
 
     def close(self) -> None:
+        self._close_bridge()
         if self._owned and self._ray.is_initialized():
             self._ray.shutdown()
         self._owned = False
