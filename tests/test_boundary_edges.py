@@ -213,7 +213,7 @@ def test_a_method_label_that_is_not_a_plain_name_is_rejected(key, tiny):
 
 @pytest.mark.parametrize("change, message", [
     ({"agent": "boltz"}, "agent: got 'boltz', expected 'optimal' or 'boltzmann'"),
-    ({"alpha": -1.0}, "alpha: got -1.0, expected a finite number in (0.0, inf]"),
+    ({"alpha": -1.0}, "alpha: got -1.0, expected a finite number in (0.0, inf)"),
     ({"training_pairs": 0}, "training_pairs: got 0, expected an integer >= 1"),
     ({"training_rewards": 2.5}, "training_rewards: got 2.5, expected an integer"),
     ({"horizon": 0}, "horizon: got 0, expected an integer >= 1"),
