@@ -260,14 +260,11 @@ class RayExecutor(WindowedExecutor):
         self._ray, self._owned = ray, False
         self._bridge: ProcessExecutor | None = None
         self._lane: BridgeLane | None = None
-        self._needs_start = False
-        """A local instance is to be started by the next :meth:`run` (the bridge's case)."""
         if not ray.is_initialized():
             if address is None:
                 self.workers = available_cores() if workers is None else workers
                 if bridge and can_fork():
                     self._bridge = ProcessExecutor(1, start_method="fork", niceness=BRIDGE_NICENESS).start()
-                    self._needs_start = True
                 else:
                     start_local_instance(ray, self.workers)
             else:
@@ -283,15 +280,13 @@ class RayExecutor(WindowedExecutor):
 
     def _run(self, tasks: list[Task], progress: Progress, done: Callable[[int, TaskOutcome], None]) -> None:
         if self._bridge is None:
-            if self._needs_start:  # the start with the bridge failed: again, without it
+            if self._owned and not self._ray.is_initialized():  # the start with the bridge failed: again, without it
                 start_local_instance(self._ray, self.workers)
-                self._needs_start = False
             return super()._run(tasks, progress, done)
         queue = TaskQueue(len(tasks), progress, done)
         self._lane = lane = BridgeLane(self._bridge, tasks, queue)
         try:
             start_local_instance(self._ray, self.workers)  # while the bridge runs tasks
-            self._needs_start = False
             lane.set_deadline(BRIDGE_GRACE_S)  # while Ray's workers import
             self._drain(tasks, queue)  # Ray takes what the bridge has not; its first result stops the bridge
             lane.finish()
