@@ -1,19 +1,23 @@
 """Benchmark: the serial, process and Ray executors on the issue-14 workloads,
 side by side in one run. Prints its figures; targets from issue 14.
 
-    .venv/bin/python scripts/bench_executors.py            # both workloads, 2 workers
+    .venv/bin/python scripts/bench_executors.py             # both workloads, 2 workers
+    .venv/bin/python scripts/bench_executors.py --repeat 3  # each leg 3 times, interleaved
     .venv/bin/python scripts/bench_executors.py --skip-sweep --sims 50
 
-Workloads (wall time from creating the executor to closing it, so process
-spawn and Ray start-up are included; Ray's bridge, which runs tasks on a
-forked copy of this process while the instance starts, is on as by default):
+Workloads (wall time from creating the executor to closing it, so the
+process pool's start (its workers forked from this process, the default
+where that is safe) and Ray's start-up are included; Ray's bridge, which
+runs tasks on a forked copy of this process while the instance starts, is on
+as by default):
 
 - ``sweep``: the 6 runs of ``configs/default/sweep-size-small.yaml``. Ray is
   timed three times: with its start-up (with and without the bridge), and on
   an instance started before the clock (``ray running``), the case of a
-  cluster started once with ``ray start --head``. The issue's target names
-  start-up for the SBC only, so the sweep's target applies to ``ray running``;
-  every row is printed.
+  cluster started once with ``ray start --head``: its workers have run a
+  first task (their imports) before the clock, as the idle workers of such a
+  cluster have. The issue's target names start-up for the SBC only, so the
+  sweep's target applies to ``ray running``; every row is printed.
 - ``sbc``: a 200-simulation SBC of ``configs/sbc-fig1-optimal.yaml``: ``--sims``
   simulations each of two methods (``--sbc-methods``, default the calibrated
   default KD-BIRL ``kdbirl@grid`` and BIRL with the config's own chain), i.e.
@@ -31,13 +35,19 @@ reference of a local instance as a plain ``ray.init`` starts it (the lean
 start of ``kdbirl.executors.ray`` against Ray's defaults, in the same run). Last, the
 Ray overhead per task is measured with empty tasks. The machine's load
 average is printed before and after: on a shared machine the speed-ups move
-with it, so run it more than once and read the best.
+with it. ``--repeat N`` times every leg N times, in rounds (serial, process,
+ray, ... then again), so that a slow spell of the machine falls on all
+executors alike; the table gives each executor's best and median seconds,
+its speed-up from the best times (the ``timeit`` convention: other load only
+ever adds time) and from the medians, and the targets are judged on the best
+times.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -66,6 +76,13 @@ def first_imports() -> None:
     from kdbirl.studies import sbc  # noqa: F401
 
     get_method("kdbirl"), get_method("birl")
+
+
+def warm_worker() -> None:
+    """A worker's first imports, then a short hold, so that ``workers`` of these at once
+    land on ``workers`` different workers."""
+    first_imports()
+    time.sleep(0.5)
 
 
 def _sweep(executor, out: Path) -> dict:
@@ -105,20 +122,32 @@ def _executor(kind: str, workers: int):
     return make_executor(kind, None if kind == "serial" else workers)
 
 
-def _compare(name: str, workload, workers: int, kinds: tuple[str, ...]) -> list[tuple[str, float, bool]]:
-    rows, reference = [], None
-    for kind in kinds:
-        reuse.SHARED.clear()
-        running = RayExecutor(workers, bridge=False) if kind == RUNNING else None  # started before the clock
-        with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
-            with running or _executor(kind, workers) as ex:
-                result = workload(ex, Path(tmp))
-            seconds = time.perf_counter() - t0
-        same = True if reference is None else comparable_results(result) == comparable_results(reference)
-        reference = reference or result
-        rows.append((kind, seconds, same))
-        print(f"  {name:<6} {kind:<12} {seconds:8.1f} s  (load average {os.getloadavg()[0]:.1f})", flush=True)
+def _running(workers: int) -> RayExecutor:
+    """A Ray instance started, and its workers warmed up, before the clock (``ray running``)."""
+    ex = RayExecutor(workers, bridge=False)
+    ex.run([Task(f"warm{i}", warm_worker) for i in range(workers)], show_progress=False)
+    return ex
+
+
+def _compare(name: str, workload, workers: int, kinds: tuple[str, ...], repeat: int) -> dict[str, list]:
+    """Time ``workload`` on each executor kind (``serial`` first), ``repeat`` rounds; per kind:
+    its seconds, and whether every result equals the first serial one (except timings)."""
+    rows: dict[str, list] = {kind: [[], True] for kind in kinds}
+    reference = None
+    for round_ in range(repeat):
+        for kind in kinds:
+            reuse.SHARED.clear()
+            running = _running(workers) if kind == RUNNING else None  # started before the clock
+            with tempfile.TemporaryDirectory() as tmp:
+                t0 = time.perf_counter()
+                with running or _executor(kind, workers) as ex:
+                    result = workload(ex, Path(tmp))
+                seconds = time.perf_counter() - t0
+            reference = reference or result
+            rows[kind][0].append(seconds)
+            rows[kind][1] &= comparable_results(result) == comparable_results(reference)
+            print(f"  {name:<6} {kind:<14} {seconds:8.1f} s  round {round_ + 1}/{repeat}  "
+                  f"(load average {os.getloadavg()[0]:.1f})", flush=True)
     return rows
 
 
@@ -212,11 +241,14 @@ def main() -> None:
     parser.add_argument("--birl-steps", type=int, default=None,
                         help="shorten BIRL's chain to this many steps (default: the config's)")
     parser.add_argument("--empty-tasks", type=int, default=1000)
+    parser.add_argument("--repeat", type=int, default=1, help="rounds of every leg (interleaved)")
     parser.add_argument("--skip-sweep", action="store_true")
     parser.add_argument("--skip-sbc", action="store_true")
     parser.add_argument("--footprint", type=int, nargs="*", default=None, metavar="L",
                         help="instead: memory and data moved per task, for sweep-size runs at these grid sizes")
     args = parser.parse_args()
+    if args.repeat < 1:
+        parser.error(f"--repeat: got {args.repeat}, expected an integer >= 1")
     use_single_thread()  # see kdbirl.threads; the workers set the same
     if args.footprint is not None:
         _footprint(args.footprint or [4, 8, 16])
@@ -224,7 +256,7 @@ def main() -> None:
     print(f"cores {os.cpu_count()}, workers {args.workers}, load average before {os.getloadavg()[0]:.1f}")
     table = []
     if not args.skip_sweep:
-        table.append(("sweep-size-small (6 runs)", _compare("sweep", _sweep, args.workers, (*KINDS, NO_BRIDGE, RUNNING))))
+        table.append(("sweep-size-small (6 runs)", _compare("sweep", _sweep, args.workers, (*KINDS, NO_BRIDGE, RUNNING), args.repeat)))
     if not args.skip_sbc:
         sims, methods = args.sims, [m for m in args.sbc_methods.split(",") if m]
 
@@ -232,21 +264,22 @@ def main() -> None:
             return _sbc(ex, out, sims, methods, args.birl_steps)
 
         label = f"SBC ({len(methods) * sims} simulations)"
-        table.append((label, _compare("sbc", sbc, args.workers, (*KINDS, NO_BRIDGE))))
+        table.append((label, _compare("sbc", sbc, args.workers, (*KINDS, NO_BRIDGE), args.repeat)))
     fixed = _fixed_costs(args.workers)
     per_task, round_trip = _overhead(args.workers, args.empty_tasks)
     print(f"load average after {os.getloadavg()[0]:.1f}\n")
-    print(f"{'workload':<28}{'executor':<13}{'seconds':>9}{'speed-up':>10}{'target':>9}{'same':>6}{'status':>8}")
+    print(f"{'workload':<28}{'executor':<15}{'best s':>8}{'median s':>10}{'speed-up':>10}{'(median)':>10}"
+          f"{'target':>9}{'same':>6}{'status':>8}")
     for name, rows in table:
-        serial = rows[0][1]
-        kinds = [kind for kind, _, _ in rows]
-        for kind, seconds, same in rows:
-            speedup = serial / seconds
+        serial = rows["serial"][0]
+        for kind, (seconds, same) in rows.items():
+            speedup, median_speedup = min(serial) / min(seconds), statistics.median(serial) / statistics.median(seconds)
             # the sweep's Ray target is on a running instance (start-up is named for the SBC only)
-            targeted = kind in ("process", RUNNING) or (kind == "ray" and RUNNING not in kinds)
+            targeted = kind in ("process", RUNNING) or (kind == "ray" and RUNNING not in rows)
             target = f">= {SPEEDUP_TARGET}x" if targeted else ""
             status = ("ok" if speedup >= SPEEDUP_TARGET and same else "MISS") if targeted else ("" if same else "NOT SAME")
-            print(f"{name:<28}{kind:<13}{seconds:9.1f}{speedup:9.2f}x{target:>9}{'yes' if same else 'NO':>6}{status:>8}")
+            print(f"{name:<28}{kind:<15}{min(seconds):8.1f}{statistics.median(seconds):10.1f}{speedup:9.2f}x"
+                  f"{median_speedup:9.2f}x{target:>9}{'yes' if same else 'NO':>6}{status:>8}")
     for kind, start, close in fixed:
         print(f"{'fixed cost':<28}{kind:<16}{start + close:5.1f} s: start to first results {start:.1f} s, "
               f"close {close:.1f} s")

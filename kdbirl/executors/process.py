@@ -1,29 +1,39 @@
 """A local process pool (standard library ``concurrent.futures``).
 
-Workers are started with the ``spawn`` method, so each begins with a clean
-torch / MKL state (a forked child inherits the parent's thread pools and
-locks), and each calls :func:`~kdbirl.executors.base.worker_setup` (one torch
-thread) once. Workers ignore SIGINT: Ctrl-C reaches the calling process,
-which stops the workers itself, so a worker is never killed half-way through
-handing back a result.
+Workers ignore SIGINT: Ctrl-C reaches the calling process, which stops the
+workers itself, so a worker is never killed half-way through handing back a
+result. Each calls :func:`~kdbirl.executors.base.worker_setup` (one torch
+thread) once.
+
+How workers start (``start_method``):
+
+- ``fork``: as copies of this process, which has already imported torch and
+  kdbirl: nothing to import, so a worker takes its first task at once (two
+  spawned workers spend about 2 s importing torch on two cores, which is a
+  tenth of a short sweep's parallel wall time; ``docs/scaling.md``). A fork is
+  safe here only because this process runs torch on one thread (a forked child
+  cannot use the parent's OpenMP pool), no CUDA (nor its context) and no Ray
+  connection (the child would share Ray's sockets and threads);
+  :func:`can_fork` checks all three.
+- ``spawn``: a fresh interpreter per worker, which imports what the task needs;
+  a clean state whatever this process did before.
+- ``auto`` (the default): ``fork`` where :func:`can_fork` allows it, else
+  ``spawn``, decided each time a pool starts (after a worker died, too).
 
 A worker that dies (killed, out of memory, a crash in native code) breaks a
 ``ProcessPoolExecutor`` and every task then in flight fails with it. Those
 tasks are run again one at a time in a fresh pool; the one that breaks a
 pool while running alone is reported as failed, and the others finish.
 
-``start_method="fork"`` starts workers as copies of this process instead: no
-imports to wait for, which is what the Ray executor's bridge needs (it runs
-tasks while a local Ray instance starts, :mod:`kdbirl.executors.ray`). A fork
-is safe here only because this process runs torch on one thread (a forked
-child cannot use the parent's OpenMP pool) and no CUDA; :func:`can_fork`
-checks both.
+The Ray executor's bridge (:mod:`kdbirl.executors.ray`) is a one-worker pool
+started with ``fork``: it runs tasks while a local Ray instance starts.
 """
 from __future__ import annotations
 
 import multiprocessing
 import os
 import signal
+import sys
 import threading
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -34,17 +44,20 @@ from kdbirl.executors.base import Task, TaskOutcome, WindowedExecutor, available
 from kdbirl.validate import check_int
 
 
-START_METHODS = ("spawn", "fork")
+START_METHODS = ("auto", "spawn", "fork")
 
 
 def can_fork() -> bool:
     """Whether workers may be forked from this process: the platform has ``fork``, torch runs
-    on one thread here (the entry points' setting, ``kdbirl/threads.py``) and CUDA is not in
-    use (a forked child cannot use the parent's CUDA context)."""
+    on one thread here (the entry points' setting, ``kdbirl/threads.py``), CUDA is not in
+    use (a forked child cannot use the parent's CUDA context) and this process holds no Ray
+    connection (a child would inherit Ray's sockets and the state of its threads)."""
     import torch
 
+    ray = sys.modules.get("ray")
+    ray_up = ray is not None and callable(getattr(ray, "is_initialized", None)) and ray.is_initialized()
     return ("fork" in multiprocessing.get_all_start_methods() and torch.get_num_threads() == 1
-            and not torch.cuda.is_initialized())
+            and not torch.cuda.is_initialized() and not ray_up)
 
 
 def _init_worker(niceness: int = 0) -> None:
@@ -66,21 +79,24 @@ class ProcessExecutor(WindowedExecutor):
 
     Args:
         workers: worker processes.
-        start_method: ``spawn`` (default: a clean interpreter per worker) or
-            ``fork`` (a copy of this process; needs :func:`can_fork`).
+        start_method: ``auto`` (default: ``fork`` where :func:`can_fork` allows it,
+            else ``spawn``), ``spawn`` (a clean interpreter per worker) or ``fork``
+            (a copy of this process; needs :func:`can_fork`).
         niceness: added to each worker's niceness (``0``: this process's priority).
     """
 
     name = "process"
 
-    def __init__(self, workers: int | None = None, *, start_method: str = "spawn", niceness: int = 0) -> None:
+    def __init__(self, workers: int | None = None, *, start_method: str = "auto", niceness: int = 0) -> None:
         super().__init__(available_cores() if workers is None else workers)
         if start_method not in START_METHODS:
             raise ValueError(f"start_method: got {start_method!r}, expected one of {', '.join(START_METHODS)}")
         if start_method == "fork" and not can_fork():
             raise ValueError("start_method: got 'fork', expected a platform with fork, torch on one thread "
-                             "(kdbirl.threads.use_single_thread) and CUDA not in use")
+                             "(kdbirl.threads.use_single_thread), CUDA not in use and no Ray connection")
         self._start_method = start_method
+        self.started_with: str | None = None
+        """How the current (or last) pool's workers started: ``fork`` or ``spawn``."""
         self._niceness = check_int("niceness", niceness, minimum=0)
         self._pool: ProcessPoolExecutor | None = None
         self._suspects: set[str] = set()
@@ -93,7 +109,11 @@ class ProcessExecutor(WindowedExecutor):
 
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context(self._start_method),
+            method = self._start_method
+            if method == "auto":
+                method = "fork" if can_fork() else "spawn"
+            self.started_with = method
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context(method),
                                              initializer=_init_worker, initargs=(self._niceness,))
         return self._pool
 

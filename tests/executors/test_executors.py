@@ -2,7 +2,9 @@
 worker deaths, bad input; the same training set on every executor."""
 from __future__ import annotations
 
+import json
 import os
+import subprocess
 import sys
 
 import pytest
@@ -36,6 +38,14 @@ def torch_threads() -> int:
     return torch.get_num_threads()
 
 
+PARENT_MARK: list[int] = []
+"""Filled in the test process only: a forked worker sees it filled, a spawned one empty."""
+
+
+def parent_mark() -> int:
+    return len(PARENT_MARK)
+
+
 def test_outcomes_come_in_task_order_and_a_failure_names_its_task(executor):
     tasks = [Task(f"t{i}", fail_on, (i, 3)) for i in range(6)]
     seen = []
@@ -66,6 +76,43 @@ def test_a_worker_that_dies_fails_its_task_only(kind, request):
     assert dead.task_id == "t2" and ("WorkerDied" in dead.error or "WorkerCrashed" in dead.error)
     # the executor is still usable afterwards
     assert [o.value for o in ex.run([Task("again", square, (7,))], show_progress=False)] == [49]
+
+
+FORK_CHILD = """
+import json, sys, torch
+from kdbirl.threads import use_single_thread
+use_single_thread()  # as the entry points do
+import test_executors
+from kdbirl.executors import ProcessExecutor, Task
+
+test_executors.PARENT_MARK.append(1)
+
+def started(**kwargs):
+    with ProcessExecutor(1, **kwargs) as ex:
+        (outcome,) = ex.run([Task("mark", test_executors.parent_mark)], show_progress=False)
+        return [ex.started_with, outcome.value]
+
+found = {"auto": started(), "spawn": started(start_method="spawn")}
+get = torch.get_num_threads  # as if torch ran two threads here:
+torch.get_num_threads = lambda: 2
+found["two threads"] = started()
+torch.get_num_threads = get
+ray = type(sys)("ray")  # a Ray connection in this process
+ray.is_initialized = lambda: True
+sys.modules["ray"] = ray
+found["ray"] = started()
+print(json.dumps(found))
+"""
+
+
+def test_the_process_pool_forks_where_it_can_and_spawns_otherwise():
+    # in a fresh process: this test session may hold a Ray instance, and then no pool forks
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([os.path.dirname(__file__), *sys.path])}
+    proc = subprocess.run([sys.executable, "-c", FORK_CHILD], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    found = json.loads(proc.stdout.strip().splitlines()[-1])
+    # a worker forked from the caller sees what the caller put in memory; a spawned one does not
+    assert found == {"auto": ["fork", 1], "spawn": ["spawn", 0], "two threads": ["spawn", 0], "ray": ["spawn", 0]}
 
 
 def test_duplicate_task_ids_are_rejected():

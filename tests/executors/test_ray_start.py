@@ -107,21 +107,29 @@ def test_the_bridge_runs_tasks_while_the_instance_starts_and_what_it_cannot_run_
     assert all(v[1] != result["driver"] for v in result["dies"])
 
 
-def test_the_bridge_forks_only_a_process_on_one_torch_thread_without_cuda(monkeypatch):
+def test_the_bridge_forks_only_a_process_on_one_torch_thread_without_cuda_or_ray(monkeypatch):
+    import ray
     import torch
 
-    assert can_fork()  # the test session runs one thread, no CUDA
-    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: True)
-    assert not can_fork()
-    monkeypatch.undo()
-    monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
-    assert not can_fork()
-    with pytest.raises(ValueError, match=r"start_method: got 'fork', expected a platform with fork, torch on one thread"):
-        ProcessExecutor(1, start_method="fork")
+    def patched(*changes):
+        with monkeypatch.context() as m:
+            m.setattr(ray, "is_initialized", lambda: False)  # this test session may hold a Ray instance
+            for owner, name, value in changes:
+                m.setattr(owner, name, value)
+            return can_fork()
+
+    assert patched()  # the test session runs one thread, no CUDA
+    assert not patched((torch.cuda, "is_initialized", lambda: True))
+    assert not patched((torch, "get_num_threads", lambda: 2))
+    assert not patched((ray, "is_initialized", lambda: True))
+    with monkeypatch.context() as m:
+        m.setattr(torch, "get_num_threads", lambda: 2)
+        with pytest.raises(ValueError, match=r"start_method: got 'fork', expected a platform with fork, torch on one thread"):
+            ProcessExecutor(1, start_method="fork")
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
-    ({"start_method": "forkserver"}, r"start_method: got 'forkserver', expected one of spawn, fork"),
+    ({"start_method": "forkserver"}, r"start_method: got 'forkserver', expected one of auto, spawn, fork"),
     ({"niceness": -1}, r"niceness: got -1, expected an integer >= 0"),
 ])
 def test_process_executor_rejects_bad_options(kwargs, message):
