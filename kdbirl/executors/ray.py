@@ -17,9 +17,10 @@ shutdown are a visible share of a run (measured in ``docs/scaling.md``):
   the raylet prestarts while ``ray.init`` runs (they have the default one), so
   it started two more and waited for them; ``PYTHONPATH`` reaches the workers
   through the raylet's environment instead;
-- the prestarted workers import torch and kdbirl's task modules as they start
-  (Ray's ``preload_python_modules``), i.e. while ``ray.init`` still waits for
-  Ray's agents, not during the first task;
+- the raylet prestarts its workers as soon as it is up (Ray's
+  ``enable_worker_prestart``), not when the driver connects, and they import
+  torch and kdbirl's task modules as they start (``preload_python_modules``),
+  i.e. while ``ray.init`` still runs, not during the first task;
 - the workers run at this process's priority (Ray's default puts them at
   niceness +15, behind every other process on the machine);
 - local socket connections are retried every 200 ms instead of every second
@@ -58,6 +59,11 @@ LOCAL_SYSTEM_CONFIG: dict[str, Any] = {
     # process on the machine (ray-project/ray#24928); a local executor's workers, one per core, run
     # at the caller's priority instead, as the process pool's do
     "worker_niceness": 0,
+    # the raylet prestarts its workers (one per CPU) as soon as it is up, instead of when the
+    # driver registers: their imports overlap the rest of ray.init (first results about 0.4 s
+    # sooner here, docs/scaling.md). The executor keeps at most one task per CPU in flight, so
+    # this setting's prestarts for a backlog of queued tasks never happen.
+    "enable_worker_prestart": True,
 }
 """Ray's ``_system_config`` of a local instance (see the module docstring)."""
 
