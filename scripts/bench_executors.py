@@ -7,12 +7,12 @@ side by side in one run. Prints its figures; targets from issue 14.
 
 Workloads (wall time from creating the executor to closing it, so the
 process pool's start (its workers forked from this process, the default
-where that is safe) and Ray's start-up are included; Ray's bridge, which
-runs tasks on a forked copy of this process while the instance starts, is on
-as by default):
+where that is safe) and Ray's start-up are included):
 
 - ``sweep``: the 6 runs of ``configs/default/sweep-size-small.yaml``. Ray is
-  timed three times: with its start-up (with and without the bridge), and on
+  timed three times: with its start-up (as by default, and with the bridge
+  that runs tasks on a forked copy of this process while the instance
+  starts, ``RayExecutor(bridge=True)``), and on
   an instance started before the clock (``ray running``), the case of a
   cluster started once with ``ray start --head``: its workers have run a
   first task (their imports) before the clock, as the idle workers of such a
@@ -24,13 +24,19 @@ as by default):
   the study a user runs, not a shortened stand-in. ``--birl-steps N`` shortens
   BIRL's chain (for a quick look; a tiny workload measures process start-up).
 
-Each parallel result is checked against the serial one with
+First, untimed, this process runs one task of each workload (a sweep run, an
+SBC simulation of each method), so that every leg starts warm: the serial
+leg in this process and the pool's workers forked from it (imports and
+torch's and Pyro's first-call costs paid; a spawned worker, or a Ray worker,
+pays its own in its first task, as in use). Each parallel result is checked
+against the serial one with
 :func:`kdbirl.harness.comparable_results` (equal except timings). Before each
 workload the process's memo of training sets (:mod:`kdbirl.reuse`) is
 cleared, so no executor (nor the bridge, a copy of this process) starts with
 what an earlier one built. Then the fixed costs: from creating each parallel
 executor until every worker has done a first SBC task's imports, and its
-close (Ray without the bridge: the instance's own start); for Ray also the
+close (the pool forked, as by default here, and spawned; Ray as by default,
+without the bridge: the instance's own start); for Ray also the
 reference of a local instance as a plain ``ray.init`` starts it (the lean
 start of ``kdbirl.executors.ray`` against Ray's defaults, in the same run). Last, the
 Ray overhead per task is measured with empty tasks. The machine's load
@@ -56,6 +62,7 @@ from pathlib import Path
 from kdbirl import reuse
 from kdbirl.config import load_config, parse_config
 from kdbirl.executors import Task, make_executor
+from kdbirl.executors.process import ProcessExecutor
 from kdbirl.executors.ray import RayExecutor
 from kdbirl.harness import comparable_results, load_results, run_experiment
 from kdbirl.threads import use_single_thread
@@ -112,19 +119,19 @@ def _sbc(executor, out: Path, sims: int, methods: list[str], birl_steps: int | N
 
 RUNNING = "ray running"
 """Ray on an instance started before the clock (see the module docstring)."""
-NO_BRIDGE = "ray no bridge"
-"""Ray with its start-up, without the bridge (``RayExecutor(bridge=False)``): what the bridge saves."""
+BRIDGE = "ray bridge"
+"""Ray with its start-up and the bridge (``RayExecutor(bridge=True)``): what the bridge saves."""
 
 
 def _executor(kind: str, workers: int):
-    if kind == NO_BRIDGE:
-        return RayExecutor(workers, bridge=False)
+    if kind == BRIDGE:
+        return RayExecutor(workers, bridge=True)
     return make_executor(kind, None if kind == "serial" else workers)
 
 
 def _running(workers: int) -> RayExecutor:
     """A Ray instance started, and its workers warmed up, before the clock (``ray running``)."""
-    ex = RayExecutor(workers, bridge=False)
+    ex = RayExecutor(workers)
     ex.run([Task(f"warm{i}", warm_worker) for i in range(workers)], show_progress=False)
     return ex
 
@@ -168,23 +175,25 @@ def _fixed_costs(workers: int) -> list[tuple[str, float, float]]:
     task's imports, and seconds to close it (the costs that do not shrink with more workers);
     last, the same for a plain ``ray.init`` instance (see :func:`_plain_ray_init`)."""
     rows = []
-    for kind in (*KINDS[1:], "plain ray.init"):
+    for kind in ("process", "process, spawned", "ray", "plain ray.init"):
         t0 = time.perf_counter()
         stop = _plain_ray_init(workers) if kind == "plain ray.init" else None
-        # Ray without the bridge (the instance's own start); on a running Ray: uses it, leaves it up
-        with RayExecutor(workers, bridge=False) if kind != "process" else make_executor(kind, workers) as ex:
+        if kind.startswith("process"):  # forked from this process (the default here), or spawned
+            ex = ProcessExecutor(workers, start_method="spawn" if kind.endswith("spawned") else "auto")
+        else:  # Ray as by default, without the bridge; on a running Ray: uses it, leaves it up
+            ex = RayExecutor(workers)
+        with ex:
             ex.run([Task(f"f{i}", first_imports) for i in range(workers)], show_progress=False)
             t1 = time.perf_counter()
         if stop:
             stop()
-        rows.append(("ray, no bridge" if kind == "ray" else kind, t1 - t0, time.perf_counter() - t1))
+        rows.append((kind, t1 - t0, time.perf_counter() - t1))
     return rows
 
 
 def _overhead(workers: int, n: int) -> tuple[float, float]:
-    """Ray: ms per empty task with ``workers`` in flight, and one task's round trip alone
-    (no bridge: the warm-up must reach Ray's workers)."""
-    with RayExecutor(workers, bridge=False) as ex:
+    """Ray: ms per empty task with ``workers`` in flight, and one task's round trip alone."""
+    with RayExecutor(workers) as ex:
         ex.run([Task(f"w{i}", empty) for i in range(4 * workers)], show_progress=False)  # workers up
         t0 = time.perf_counter()
         ex.run([Task(f"e{i}", empty) for i in range(n)], show_progress=False)
@@ -208,6 +217,19 @@ def measure_task(task: Task) -> dict:
     return {"seconds": time.perf_counter() - t0, "baseline_mb": base / 1024,
             "peak_extra_mb": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024,
             "task_kb": len(pickle.dumps(task)) / 1024, "result_kb": len(pickle.dumps(value)) / 1024}
+
+
+def _warm_up(sbc_methods: list[str], birl_steps: int | None) -> None:
+    """One task of each workload in this process, untimed (see the module docstring)."""
+    from kdbirl.harness import run_task
+    from kdbirl.studies.sbc import simulate
+
+    cfg = load_config(ROOT / "configs/default/sweep-size-small.yaml")
+    run_task(cfg.with_sweep_value(cfg.sweep.values[0]), cfg.seeds[0], None, False)
+    sbc = _sbc_config(sbc_methods, birl_steps)
+    for key in sbc.methods:
+        simulate(sbc, key, 0)
+    reuse.SHARED.clear()
 
 
 def _footprint(sizes: list[int]) -> None:
@@ -255,8 +277,11 @@ def main() -> None:
         return
     print(f"cores {os.cpu_count()}, workers {args.workers}, load average before {os.getloadavg()[0]:.1f}")
     table = []
+    t0 = time.perf_counter()
+    _warm_up([m for m in args.sbc_methods.split(",") if m], args.birl_steps)
+    print(f"warm-up (untimed legs start after it) {time.perf_counter() - t0:.1f} s", flush=True)
     if not args.skip_sweep:
-        table.append(("sweep-size-small (6 runs)", _compare("sweep", _sweep, args.workers, (*KINDS, NO_BRIDGE, RUNNING), args.repeat)))
+        table.append(("sweep-size-small (6 runs)", _compare("sweep", _sweep, args.workers, (*KINDS, BRIDGE, RUNNING), args.repeat)))
     if not args.skip_sbc:
         sims, methods = args.sims, [m for m in args.sbc_methods.split(",") if m]
 
@@ -264,7 +289,7 @@ def main() -> None:
             return _sbc(ex, out, sims, methods, args.birl_steps)
 
         label = f"SBC ({len(methods) * sims} simulations)"
-        table.append((label, _compare("sbc", sbc, args.workers, (*KINDS, NO_BRIDGE), args.repeat)))
+        table.append((label, _compare("sbc", sbc, args.workers, (*KINDS, BRIDGE), args.repeat)))
     fixed = _fixed_costs(args.workers)
     per_task, round_trip = _overhead(args.workers, args.empty_tasks)
     print(f"load average after {os.getloadavg()[0]:.1f}\n")
@@ -281,8 +306,8 @@ def main() -> None:
             print(f"{name:<28}{kind:<15}{min(seconds):8.1f}{statistics.median(seconds):10.1f}{speedup:9.2f}x"
                   f"{median_speedup:9.2f}x{target:>9}{'yes' if same else 'NO':>6}{status:>8}")
     for kind, start, close in fixed:
-        print(f"{'fixed cost':<28}{kind:<16}{start + close:5.1f} s: start to first results {start:.1f} s, "
-              f"close {close:.1f} s")
+        print(f"{'fixed cost':<28}{kind:<16}{start + close:5.2f} s: start to first results {start:.2f} s, "
+              f"close {close:.2f} s")
     print(f"{'Ray, empty task':<28}{'ray':<10}{per_task:7.2f} ms per task ({args.workers} in flight), "
           f"{round_trip:.2f} ms round trip alone; target < {OVERHEAD_TARGET_MS:.0f} ms: "
           f"{'ok' if max(per_task, round_trip) < OVERHEAD_TARGET_MS else 'MISS'}")

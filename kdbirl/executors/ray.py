@@ -238,11 +238,15 @@ class RayExecutor(WindowedExecutor):
             If Ray is already initialised in this process, that instance is
             used as it is and left running.
         bridge: run tasks on a forked copy of this process while a local
-            instance starts (below); ``False`` starts the instance here and now.
+            instance starts (below); ``False`` (the default) starts the
+            instance here and now.
 
-    The bridge: a local instance takes seconds to start (its daemons, then
-    workers that import torch; ``docs/scaling.md``), and on a small machine the
-    cores sit partly idle meanwhile. With a bridge, the instance is started by
+    The bridge (off by default): a local instance takes seconds to start (its
+    daemons, then workers that import torch; ``docs/scaling.md``), and the
+    bridge was meant to use what the cores leave idle meanwhile. Measured on
+    two cores since the workers prestart as soon as the raylet is up, the start
+    keeps both cores busy and the bridge made runs 0.1-1.3 s *slower* in each
+    of four pairs, so it is an option, not the default. With a bridge, the instance is started by
     the first :meth:`run`, in this thread (where Ray expects it), while one
     forked copy of this process, which has nothing to import, runs tasks from
     the same queue in a second thread. Ray's first result stops the bridge from
@@ -253,13 +257,13 @@ class RayExecutor(WindowedExecutor):
     it cannot pickle (Ray's cloudpickle can ship more), is run again on Ray and
     reported there if it fails. There is no bridge where
     :func:`~kdbirl.executors.process.can_fork` says no (no ``fork``, torch on
-    more than one thread in this process, or CUDA in use), when joining a
+    more than one thread in this process, CUDA in use), when joining a
     cluster, or on an instance that is already running.
     """
 
     name = "ray"
 
-    def __init__(self, workers: int | None = None, address: str | None = None, *, bridge: bool = True) -> None:
+    def __init__(self, workers: int | None = None, address: str | None = None, *, bridge: bool = False) -> None:
         ray = import_ray()
         super().__init__(1 if workers is None else workers)  # validates; the real default needs Ray up
         address = check_ray_address(address)

@@ -45,20 +45,20 @@ from kdbirl.executors import Task, raise_failures
 from kdbirl.executors.ray import RayExecutor
 from test_ray_start import slow_square, square_unless_on_bridge
 
-with RayExecutor(workers=2) as ex:
+with RayExecutor(workers=2, bridge=True) as ex:
     assert ex._bridge is not None
     bridge_pid = next(iter(ex._bridge._pool._processes))
     slow = ex.run([Task(f"s{i}", slow_square, (i,)) for i in range(24)], show_progress=False)
     ray_up = ex._bridge is None
     # the instance is up now: no bridge for a later run
     again = ex.run([Task("again", slow_square, (5,))], show_progress=False)
-with RayExecutor(workers=2) as ex:
+with RayExecutor(workers=2, bridge=True) as ex:
     # the first task goes to the bridge and kills it: it runs again on Ray
     dies = ex.run([Task(f"d{i}", square_unless_on_bridge, (i, os.getpid())) for i in range(3)], show_progress=False)
-with RayExecutor(workers=2) as ex:
+with RayExecutor(workers=2, bridge=True) as ex:
     # pickle cannot ship a lambda to the bridge, Ray's cloudpickle can: it runs on Ray
     local = ex.run([Task("lambda", lambda: 7)], show_progress=False)
-with RayExecutor(workers=2) as ex:
+with RayExecutor(workers=2, bridge=True) as ex:
     # a task still running on the bridge when the grace after the start ends is abandoned: Ray runs it
     t0 = time.monotonic()
     hang = ex.run([Task("hang", square_unless_on_bridge, (3, os.getpid(), "hang"))], show_progress=False)
