@@ -18,7 +18,10 @@ How workers start (``start_method``):
 - ``spawn``: a fresh interpreter per worker, which imports what the task needs;
   a clean state whatever this process did before.
 - ``auto`` (the default): ``fork`` where :func:`can_fork` allows it, else
-  ``spawn``, decided each time a pool starts (after a worker died, too).
+  ``spawn``, decided each time a pool starts (after a worker died, too). A
+  pool to be forked is started at the top of :meth:`ProcessExecutor.run`,
+  before the progress bar, so that tqdm's monitor thread does not exist yet
+  (a fork copies only the calling thread).
 
 A worker that dies (killed, out of memory, a crash in native code) breaks a
 ``ProcessPoolExecutor`` and every task then in flight fails with it. Those
@@ -35,8 +38,10 @@ import os
 import signal
 import sys
 import threading
+from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from typing import Any
 
 from tqdm.auto import tqdm
 
@@ -107,12 +112,22 @@ class ProcessExecutor(WindowedExecutor):
         self._get_pool().submit(_ready).result()
         return self
 
+    def run(self, tasks: Sequence[Task], **kwargs: Any) -> list[TaskOutcome]:
+        """:meth:`Executor.run`; a pool to be forked is started first."""
+        if tasks and self._pool is None and self._method() == "fork":
+            # fork before the progress bar exists: tqdm's monitor thread starts with the first bar,
+            # and a fork copies only the calling thread (Python 3.12+ warns about forking threads)
+            self.start()
+        return super().run(tasks, **kwargs)
+
+    def _method(self) -> str:
+        if self._start_method == "auto":
+            return "fork" if can_fork() else "spawn"
+        return self._start_method
+
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            method = self._start_method
-            if method == "auto":
-                method = "fork" if can_fork() else "spawn"
-            self.started_with = method
+            self.started_with = method = self._method()
             self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context(method),
                                              initializer=_init_worker, initargs=(self._niceness,))
         return self._pool

@@ -92,7 +92,19 @@ def started(**kwargs):
         (outcome,) = ex.run([Task("mark", test_executors.parent_mark)], show_progress=False)
         return [ex.started_with, outcome.value]
 
-found = {"auto": started(), "spawn": started(start_method="spawn")}
+import os, threading
+threads_at_fork = []
+fork = os.fork
+
+def counting_fork():
+    threads_at_fork.append(threading.active_count())
+    return fork()
+
+os.fork = counting_fork
+with ProcessExecutor(2) as ex:  # with its progress bar: the workers fork before it (and tqdm's thread)
+    ex.run([Task(f"t{i}", test_executors.parent_mark) for i in range(4)], show_progress=True)
+os.fork = fork
+found = {"auto": started(), "spawn": started(start_method="spawn"), "threads at fork": threads_at_fork}
 get = torch.get_num_threads  # as if torch ran two threads here:
 torch.get_num_threads = lambda: 2
 found["two threads"] = started()
@@ -112,7 +124,8 @@ def test_the_process_pool_forks_where_it_can_and_spawns_otherwise():
     assert proc.returncode == 0, proc.stderr[-2000:]
     found = json.loads(proc.stdout.strip().splitlines()[-1])
     # a worker forked from the caller sees what the caller put in memory; a spawned one does not
-    assert found == {"auto": ["fork", 1], "spawn": ["spawn", 0], "two threads": ["spawn", 0], "ray": ["spawn", 0]}
+    assert found == {"auto": ["fork", 1], "spawn": ["spawn", 0], "two threads": ["spawn", 0], "ray": ["spawn", 0],
+                     "threads at fork": [1, 1]}
 
 
 def test_duplicate_task_ids_are_rejected():
