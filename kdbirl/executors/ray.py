@@ -245,9 +245,9 @@ class RayExecutor(WindowedExecutor):
     daemons, then workers that import torch; ``docs/scaling.md``), and the
     bridge was meant to use what the cores leave idle meanwhile. Measured on
     two cores since the workers prestart as soon as the raylet is up, the start
-    keeps both cores busy, and on 45-50 s workloads the bridge made 7 of 8 runs
-    0.1-1.3 s *slower* (the eighth 0.3 s faster), so it is an option, not the
-    default (it still pays on a few seconds of work). With a bridge, the instance is started by
+    keeps both cores busy, and on 45-50 s workloads the bridge made 10 of 12 runs
+    0.1-1.5 s *slower* (median of all 12: 0.8 s slower), so it is an option, not
+    the default (it still pays on a few seconds of work). With a bridge, the instance is started by
     the first :meth:`run`, in this thread (where Ray expects it), while one
     forked copy of this process, which has nothing to import, runs tasks from
     the same queue in a second thread. Ray's first result stops the bridge from
