@@ -8,13 +8,13 @@ thread) once.
 How workers start (``start_method``):
 
 - ``fork``: as copies of this process, which has already imported torch and
-  kdbirl: nothing to import, so a worker takes its first task at once (two
-  spawned workers spend about 2 s importing torch on two cores, which is a
-  tenth of a short sweep's parallel wall time; ``docs/scaling.md``). A fork is
+  kdbirl: nothing to import, so a worker takes its first task at once (a pool
+  of two costs 0.03-0.04 s from creation to first results and close, a spawned
+  one 1.6-1.8 s, against a 25-s parallel sweep; ``docs/scaling.md``). A fork is
   safe here only because this process runs torch on one thread (a forked child
-  cannot use the parent's OpenMP pool), no CUDA (nor its context) and no Ray
-  connection (the child would share Ray's sockets and threads);
-  :func:`can_fork` checks all three.
+  cannot use the parent's OpenMP pool), does not use CUDA (a child cannot use
+  the parent's context) and holds no Ray connection (the child would share
+  Ray's sockets and threads); :func:`can_fork` checks all three.
 - ``spawn``: a fresh interpreter per worker, which imports what the task needs;
   a clean state whatever this process did before.
 - ``auto`` (the default): ``fork`` where :func:`can_fork` allows it, else

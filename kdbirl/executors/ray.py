@@ -244,16 +244,17 @@ class RayExecutor(WindowedExecutor):
     The bridge (off by default): a local instance takes seconds to start (its
     daemons, then workers that import torch; ``docs/scaling.md``), and the
     bridge was meant to use what the cores leave idle meanwhile. Measured on
-    two cores since the workers prestart as soon as the raylet is up, the start
-    keeps both cores busy, and on 45-50 s workloads the bridge made 10 of 12 runs
-    0.1-1.5 s *slower* (median of all 12: 0.8 s slower), so it is an option, not
-    the default (it still pays on a few seconds of work). With a bridge, the instance is started by
-    the first :meth:`run`, in this thread (where Ray expects it), while one
-    forked copy of this process, which has nothing to import, runs tasks from
-    the same queue in a second thread. Ray's first result stops the bridge from
-    taking more, and :data:`BRIDGE_GRACE_S` after the start it stops in any
-    case: a task of its own still running then is abandoned and run on Ray
-    (at its lower priority it used mostly what Ray left idle). Being a process,
+    two cores since the workers prestart as soon as the raylet is up, the
+    start keeps both cores busy, and on 45-50 s workloads the bridge made 10
+    of 12 runs 0.1-1.5 s *slower* (median of all 12: 0.8 s slower), so it is
+    an option, not the default (it still pays on a few seconds of work).
+
+    With a bridge, the instance is started by the first :meth:`run`, in this
+    thread (where Ray expects it), while one forked copy of this process,
+    which has nothing to import, runs tasks from the same queue in a second
+    thread. Ray's first result stops the bridge from taking more, and
+    :data:`BRIDGE_GRACE_S` after the start it stops in any case: a task of its
+    own still running then is abandoned and run on Ray. Being a process,
     the bridge isolates faults as a worker does: a task that kills it, or that
     it cannot pickle (Ray's cloudpickle can ship more), is run again on Ray and
     reported there if it fails. There is no bridge where
