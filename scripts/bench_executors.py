@@ -71,6 +71,7 @@ ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("serial", "process", "ray")
 SPEEDUP_TARGET = 1.7
 OVERHEAD_TARGET_MS = 50.0
+SWEEP_CONFIG = ROOT / "configs/default/sweep-size-small.yaml"
 
 
 def empty() -> None:
@@ -93,7 +94,7 @@ def warm_worker() -> None:
 
 
 def _sweep(executor, out: Path) -> dict:
-    cfg = load_config(ROOT / "configs/default/sweep-size-small.yaml")
+    cfg = load_config(SWEEP_CONFIG)
     return load_results(run_experiment(cfg, out, show_progress=False, executor=executor))
 
 
@@ -219,16 +220,18 @@ def measure_task(task: Task) -> dict:
             "task_kb": len(pickle.dumps(task)) / 1024, "result_kb": len(pickle.dumps(value)) / 1024}
 
 
-def _warm_up(sbc_methods: list[str], birl_steps: int | None) -> None:
-    """One task of each workload in this process, untimed (see the module docstring)."""
+def _warm_up(sweep: bool, sbc_methods: list[str] | None, birl_steps: int | None) -> None:
+    """One task of each workload that will run, in this process, untimed (see the module docstring)."""
     from kdbirl.harness import run_task
     from kdbirl.studies.sbc import simulate
 
-    cfg = load_config(ROOT / "configs/default/sweep-size-small.yaml")
-    run_task(cfg.with_sweep_value(cfg.sweep.values[0]), cfg.seeds[0], None, False)
-    sbc = _sbc_config(sbc_methods, birl_steps)
-    for key in sbc.methods:
-        simulate(sbc, key, 0)
+    if sweep:
+        cfg = load_config(SWEEP_CONFIG)
+        run_task(cfg.with_sweep_value(cfg.sweep.values[0]), cfg.seeds[0], None, False)
+    if sbc_methods:
+        sbc = _sbc_config(sbc_methods, birl_steps)
+        for key in sbc.methods:
+            simulate(sbc, key, 0)
     reuse.SHARED.clear()
 
 
@@ -278,7 +281,8 @@ def main() -> None:
     print(f"cores {os.cpu_count()}, workers {args.workers}, load average before {os.getloadavg()[0]:.1f}")
     table = []
     t0 = time.perf_counter()
-    _warm_up([m for m in args.sbc_methods.split(",") if m], args.birl_steps)
+    _warm_up(not args.skip_sweep, None if args.skip_sbc else [m for m in args.sbc_methods.split(",") if m],
+             args.birl_steps)
     print(f"warm-up (untimed legs start after it) {time.perf_counter() - t0:.1f} s", flush=True)
     if not args.skip_sweep:
         table.append(("sweep-size-small (6 runs)", _compare("sweep", _sweep, args.workers, (*KINDS, BRIDGE, RUNNING), args.repeat)))
