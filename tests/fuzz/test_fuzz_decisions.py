@@ -23,7 +23,7 @@ outside_lam = st.one_of(st.floats(max_value=0.0, exclude_max=True), st.floats(mi
 outside_delta = st.one_of(st.floats(max_value=0.0), st.floats(min_value=1.0), st.just(math.nan))
 
 
-@settings(max_examples=25, deadline=None)
+@settings(deadline=None)  # examples: the profile (tests/fuzz/conftest.py)
 @given(outside_alpha)
 def test_alpha_outside_zero_one(alpha):
     with pytest.raises(ValueError, match="alpha"):
@@ -32,21 +32,21 @@ def test_alpha_outside_zero_one(alpha):
         cvar([1.0, 2.0], alpha=alpha)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(deadline=None)  # examples: the profile (tests/fuzz/conftest.py)
 @given(outside_lam)
 def test_lam_outside_zero_one(lam):
     with pytest.raises(ValueError, match="lam"):
         robust_policy(MODEL, R, lam=lam)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(deadline=None)  # examples: the profile (tests/fuzz/conftest.py)
 @given(outside_delta)
 def test_delta_outside_zero_one(delta):
     with pytest.raises(ValueError, match="delta"):
         loss_bound(MODEL, UNIFORM, R, delta=delta)
 
 
-@settings(max_examples=10, deadline=None)
+@settings(deadline=None)  # examples: the profile (tests/fuzz/conftest.py)
 @given(st.floats(0.001, 1.0), st.floats(0.0, 1.0))
 def test_edges_inside_the_ranges_are_accepted(alpha, lam):
     result = robust_policy(MODEL, R, alpha=alpha, lam=lam)
@@ -66,7 +66,7 @@ def test_zero_samples_and_wrong_states():
         cvar([], alpha=0.5)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(deadline=None)  # examples: the profile (tests/fuzz/conftest.py)
 @given(st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=8, max_size=8)
        .filter(lambda w: any(not math.isfinite(x) or x < 0 for x in w) or sum(w) <= 0))
 def test_bad_weights(w):
@@ -85,7 +85,7 @@ def test_weights_shape_and_posterior_conflict():
         robust_policy(MODEL, Posterior("x", reward_samples=R), torch.ones(8))
 
 
-@settings(max_examples=25, deadline=None)
+@settings(deadline=None)  # examples: the profile (tests/fuzz/conftest.py)
 @given(st.floats(-1.0, 2.0).filter(lambda x: abs(x - 0.2) > 1e-6))
 def test_baseline_rows_must_sum_to_one(p):
     bad = UNIFORM.clone()
@@ -105,7 +105,7 @@ def test_baseline_shape_and_sign():
         loss_bound(MODEL, UNIFORM[:, :4], R)
 
 
-@settings(max_examples=20, deadline=None)
+@settings(deadline=None)  # examples: the profile (tests/fuzz/conftest.py)
 @given(st.one_of(st.integers(max_value=0), st.integers(min_value=10)))
 def test_k_out_of_range(k):
     with pytest.raises(ValueError, match="k"):
