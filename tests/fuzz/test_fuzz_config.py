@@ -36,11 +36,20 @@ PATHS = [
     ("methods", "birl", "num_samples"), ("methods", "birl", "alpha"), ("methods", "avril", "steps"),
     ("metrics",), ("metrics", "posterior_evd_samples"), ("metrics", "posterior_evd_rel_se"), ("sweep",),
     ("sweep", "key"), ("sweep", "values"), ("show_progress",),
+    # the blocks and settings later issues added: decisions, the exact reference, the conditional
+    # likelihood, and the peers (MaxEnt; NPE/NLE validate without the sbi extra)
+    ("metrics", "reference"), ("metrics", "reference_resolution"), ("methods", "kdbirl", "likelihood"),
+    ("methods", "kdbirl", "repeats"), ("methods", "kdbirl", "calibration"), ("methods", "maxent"),
+    ("methods", "maxent", "lr"), ("methods", "npe"), ("methods", "npe", "simulations"), ("methods", "nle"),
+    ("decisions",), ("decisions", "alpha"), ("decisions", "lam"), ("decisions", "delta"), ("decisions", "baseline"),
+    ("decisions", "query_rounds"), ("decisions", "query_k"), ("decisions", "query_criterion"),
+    ("decisions", "samples"),
 ]
 WORDS = ["gridworld", "sepsis", "mountaincar", "linear", "features", "nonparametric", "sample", "rbf", "coords",
          "optimal", "boltzmann", "auto", "grid", "nuts", "smc", "svi", "chees", "silverman", "scott", "env.size",
          "demos.expert_pairs", "env.slip", "clinicians", "", " ", "true", "null", "NaN", "kdbirl", "x@y", "..",
-         "a.csv", "../x", "\x00", "é", "1e400"]
+         "a.csv", "../x", "\x00", "é", "1e400", "joint", "conditional", "once", "count", "exact", "none",
+         "tempering", "expert", "uniform", "action_entropy", "value_of_information"]
 
 scalars = (st.none() | st.booleans() | st.integers(min_value=-2**70, max_value=2**70)
            | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=6) | st.sampled_from(WORDS))
