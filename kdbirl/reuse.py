@@ -25,6 +25,12 @@ parallelism at the number of seeds). The memo holds at most ``capacity`` results
 ``max_bytes`` of their tensors, least recently used first out; a training set is a few MB at
 ``l = 64`` and about 40 MB at ``l = 128``.
 
+Across processes: :meth:`FixedCostMemo.snapshot` pickles chosen results once (a
+:class:`MemoSnapshot`), which a task carries to its worker, whose memo takes them in
+(:meth:`FixedCostMemo.preload`) before it builds anything. ``kdbirl sbc`` does this for an
+amortised method (NPE, NLE): it trains in this process and ships the trained network, so a
+process pool or Ray trains once per SBC, as the serial run does (``kdbirl/studies/sbc.py``).
+
 Why the digest is written here: ``functools.lru_cache`` needs hashable arguments
 (tensors hash by identity, models and configs not at all), and ``joblib.hash``
 pickles its input, which writes functions and classes by name only (a changed
@@ -38,13 +44,14 @@ import dataclasses
 import enum
 import functools
 import hashlib
+import pickle
 import threading
 import time
 import types
 from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 import pydantic
@@ -219,6 +226,7 @@ class FixedCostMemo:
         self._entries: OrderedDict[tuple[str, str], tuple[Any, float, int]] = OrderedDict()
         self._bytes = 0
         self._lock = threading.Lock()
+        self._recorders: list[set[tuple[str, str]]] = []
         self.hits = 0
         self.misses = 0
 
@@ -239,6 +247,8 @@ class FixedCostMemo:
         """The value stored under ``(kind, key)``, or ``build()`` (stored unless ``key`` is ``None``)."""
         if key is not None:
             with self._lock:
+                for keys in self._recorders:
+                    keys.add((kind, key))
                 entry = self._entries.get((kind, key))
                 if entry is not None:
                     self._entries.move_to_end((kind, key))
@@ -258,6 +268,75 @@ class FixedCostMemo:
                 while len(self._entries) > self.capacity or self._bytes > self.max_bytes:
                     self._bytes -= self._entries.popitem(last=False)[1][2]
         return Memoised(value, seconds, False)
+
+    @contextmanager
+    def recording(self) -> Iterator[set[tuple[str, str]]]:
+        """Collect, inside the block, the ``(kind, key)`` of every result asked for (built or
+        reused; from any thread), e.g. to :meth:`snapshot` what one fit needed."""
+        keys: set[tuple[str, str]] = set()
+        with self._lock:
+            self._recorders.append(keys)
+        try:
+            yield keys
+        finally:
+            with self._lock:
+                self._recorders.remove(keys)
+
+    def snapshot(self, keys: Iterable[tuple[str, str]]) -> MemoSnapshot:
+        """The results stored under ``keys`` (those still kept; others are left out), pickled once."""
+        with self._lock:
+            entries = [(kind, key, *self._entries[kind, key][:2]) for kind, key in sorted(set(keys))
+                       if (kind, key) in self._entries]
+        return MemoSnapshot(tuple((kind, key) for kind, key, *_ in entries),
+                            pickle.dumps(entries, protocol=pickle.HIGHEST_PROTOCOL))
+
+    def preload(self, snapshot: MemoSnapshot) -> int:
+        """Store the results of ``snapshot`` this memo lacks (unpickled only if it lacks any), as if
+        built here, with the seconds they took to build where they were built.
+
+        Returns:
+            How many were added (0 when every one was here already).
+        """
+        with self._lock:
+            if all(k in self._entries for k in snapshot.keys):
+                return 0
+        added = 0
+        for kind, key, value, seconds in snapshot.entries():
+            size = tensor_bytes(value)
+            with self._lock:
+                if (kind, key) in self._entries or size > self.max_bytes:
+                    continue
+                self._entries[(kind, key)] = (value, seconds, size)
+                self._bytes += size
+                added += 1
+                while len(self._entries) > self.capacity or self._bytes > self.max_bytes:
+                    self._bytes -= self._entries.popitem(last=False)[1][2]
+        return added
+
+
+@dataclass(frozen=True)
+class MemoSnapshot:
+    """Results of a :class:`FixedCostMemo`, pickled once, for the memo of another process.
+
+    Made by :meth:`FixedCostMemo.snapshot`, taken in by :meth:`FixedCostMemo.preload`. Pickle is
+    the channel itself: the executors already pickle every task and result between this process
+    and its own workers (``concurrent.futures``, Ray's cloudpickle), and a trained sbi network is
+    an object graph (flow, prior, transforms), not a state dict. The bytes are made in this
+    process for its workers and never read from a file or from a user. Pickled once as bytes, a
+    snapshot costs each task a copy, and each worker one unpickling (:meth:`~FixedCostMemo.preload`
+    skips it when the worker holds the results already, e.g. a forked one).
+    """
+
+    keys: tuple[tuple[str, str], ...]
+    """``(kind, key)`` of the results inside."""
+    payload: bytes
+
+    def entries(self) -> list[tuple[str, str, Any, float]]:
+        """``(kind, key, value, seconds to build)`` of every result."""
+        return pickle.loads(self.payload)  # noqa: S301 - this process's own bytes (see the class docstring)
+
+    def __len__(self) -> int:
+        return len(self.keys)
 
 
 SHARED = FixedCostMemo()
@@ -297,5 +376,5 @@ def memoised(kind: str, key_parts: tuple[Any, ...], build: Callable[[], Any]) ->
     return memo.get_or_build(kind, try_digest(torch.get_default_dtype(), *key_parts), build)
 
 
-__all__ = ["DEFAULT_CAPACITY", "DEFAULT_MAX_BYTES", "FixedCostMemo", "Memoised", "NotDigestible", "SHARED", "active_memo", "digest",
+__all__ = ["DEFAULT_CAPACITY", "DEFAULT_MAX_BYTES", "FixedCostMemo", "MemoSnapshot", "Memoised", "NotDigestible", "SHARED", "active_memo", "digest",
            "memoised", "reusing", "tensor_bytes", "try_digest"]

@@ -14,7 +14,7 @@ import importlib
 import io
 import warnings
 from contextlib import contextmanager
-from typing import Any, Iterator
+from typing import Any, ClassVar, Iterator
 
 import torch
 
@@ -67,6 +67,11 @@ def check_tabular(problem: Problem, method: str) -> None:
 class SBIMethod(Method):
     """What NPE and NLE share: the extra is required when the method is built, and both refuse
     control tasks (their simulator is the tabular model's agents)."""
+
+    amortised: ClassVar[bool] = True
+    """What a fit trains does not depend on the expert's data (it is memoised by
+    :mod:`kdbirl.reuse`): ``kdbirl sbc`` trains once in its own process and ships the result
+    to its workers (``kdbirl/studies/sbc.py``)."""
 
     def __init__(self, settings: MethodSettings | dict[str, Any] | None = None) -> None:
         super().__init__(settings)

@@ -16,6 +16,9 @@ independent tasks. :func:`run_sbc` runs the plan on an executor
 ``DIR/sims/<method key>/sim-<index>.json`` as soon as it is done (a rerun reuses the records whose config hash matches, like
 ``kdbirl run``), then writes ``DIR/sbc.json`` (format in ``docs/calibration.md``)
 (the CLI then asks the report for the figures, :mod:`kdbirl.report.sbc_figures`).
+An amortised method (NPE, NLE) is trained once per SBC on every executor: its first
+simulation runs here and the others get the trained network with their task
+(:func:`train_amortised`).
 
 Size: one study's plan, simulation, record, resumption and summary (ranks, coverage, loss-bound
 validity, amortised timings) share their seeds and hashes, and read best in one place.
@@ -43,7 +46,7 @@ from kdbirl.mdp.planning import greedy_policy, value_iteration
 from kdbirl.methods import get_method
 from kdbirl.metrics import sbc_ranks
 from kdbirl.posterior import Posterior
-from kdbirl.reuse import reusing
+from kdbirl.reuse import SHARED, MemoSnapshot, reusing
 from kdbirl.rewards import RewardFamily
 from kdbirl.studies.rank_tests import (
     COVERAGE_LEVELS,
@@ -68,6 +71,13 @@ _PRIOR_MC = 20000  # prior draws for the prior variance of derived quantities (r
 def is_point_estimate(method_key: str) -> bool:
     """Whether the method of ``method_key`` (``name`` or ``name@variant``) returns a point estimate."""
     return bool(getattr(get_method(method_key.split("@", 1)[0]), "point_estimate", False))
+
+
+def is_amortised(method_key: str) -> bool:
+    """Whether the method of ``method_key`` trains something that does not depend on the expert's
+    data (its class says so with ``amortised = True``, as NPE and NLE do), memoised by
+    :mod:`kdbirl.reuse`: :func:`run_sbc` then trains it once, here, for every simulation."""
+    return bool(getattr(get_method(method_key.split("@", 1)[0]), "amortised", False))
 
 
 def check_sbc_config(cfg: ExperimentConfig, sims: int, methods: Iterable[str] | None = None) -> list[str]:
@@ -219,7 +229,7 @@ def simulation_seeds(cfg: ExperimentConfig, sim_index: int) -> tuple[int, int, i
 
 
 def simulate(cfg: ExperimentConfig, method_key: str, sim_index: int, *, num_draws: int = DEFAULT_DRAWS,
-             show_progress: bool = False) -> dict[str, Any]:
+             show_progress: bool = False, trained: MemoSnapshot | None = None) -> dict[str, Any]:
     """One SBC simulation of one method: truth from the prior, data, fit, ranks.
 
     Args:
@@ -227,6 +237,8 @@ def simulate(cfg: ExperimentConfig, method_key: str, sim_index: int, *, num_draw
         method_key: a key of ``cfg.methods`` (``name`` or ``name@label``).
         sim_index: the simulation's index; with the config it fixes every seed.
         num_draws: ``L``, posterior draws per rank.
+        trained: what an amortised method's fit built in another process (:func:`run_sbc`),
+            taken into this process's memo first, so that the fit reuses it instead of training.
 
     Returns:
         A JSON-ready record: ``sim``, ``method``, ``true_params``, ``ranks``
@@ -236,6 +248,8 @@ def simulate(cfg: ExperimentConfig, method_key: str, sim_index: int, *, num_draw
         :func:`bound_checks` at :data:`BOUND_DELTAS`).
     """
     L = check_int("num_draws", num_draws, minimum=1)
+    if trained is not None:
+        SHARED.preload(trained)  # before the clock starts: the training's cost is in the record that trained
     truth_seed, data_seed, method_seed, draws_seed = simulation_seeds(cfg, sim_index)
     model, family = environment(cfg)
     theta = family.sample_prior(1, generator=torch.Generator().manual_seed(truth_seed))[0]
@@ -383,8 +397,10 @@ def run_sbc(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | 
             io.atomic_write_text(record_path(out, key, i), io.dumps_json({"config_hash": digests[key], "record": outcome.value}))
             done[key, i] = outcome.value
 
-    raise_failures((executor or SerialExecutor()).run(tasks, on_done=save, show_progress=progress,
-                                                      desc=f"sbc {cfg.name}", unit="sim"))
+    first, tasks = train_amortised(tasks, where, save, show_progress=progress, desc=f"sbc {cfg.name}")
+    outcomes = (executor or SerialExecutor()).run(tasks, on_done=save, show_progress=progress,
+                                                  desc=f"sbc {cfg.name}", unit="sim")
+    raise_failures(first + outcomes)
     records: dict[str, list[dict[str, Any]]] = {}
     for key, i in plan:
         records.setdefault(key, []).append(done[key, i])
@@ -402,6 +418,48 @@ def run_sbc(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | 
     target = out / "sbc.json"
     io.atomic_write_text(target, io.dumps_json(summary, indent=1))
     return target
+
+
+def train_amortised(tasks: list[Task], where: dict[str, tuple[str, int]], save: Any, *, show_progress: bool,
+                    desc: str) -> tuple[list[TaskOutcome], list[Task]]:
+    """Run the first pending simulation of every amortised method key here, then give the
+    others what it trained.
+
+    An amortised method (NPE, NLE; :func:`is_amortised`) trains once per process and reuses the
+    result (:mod:`kdbirl.reuse`), so a serial SBC trains once; on a process pool or Ray each
+    worker would train its own copy. Here the first simulation of such a key runs in this
+    process (its record carries the training's seconds, as a serial run's first one does), the
+    memo results it asked for are pickled once (:meth:`~kdbirl.reuse.FixedCostMemo.snapshot`)
+    and every other simulation of the key carries them to its worker (``simulate(trained=...)``),
+    whose fit then reuses them. A result that cannot be kept (no digest, over the memo's size)
+    is not in the snapshot, and a worker builds it as before. The records are the serial run's:
+    every simulation's seeds are its own, and the training seed is a setting.
+
+    Returns:
+        The outcomes of the simulations run here (saved through ``save``), and the tasks left.
+    """
+    firsts: dict[str, int] = {}
+    for j, task in enumerate(tasks):
+        key = where[task.task_id][0]
+        if key not in firsts and is_amortised(key):
+            firsts[key] = j
+    if not firsts:
+        return [], tasks
+    outcomes, shipped = [], {}
+    for key, j in firsts.items():
+        with SHARED.recording() as used:
+            outcomes += SerialExecutor().run([tasks[j]], on_done=save, show_progress=show_progress,
+                                             desc=f"{desc} ({key}: training)", unit="sim")
+        shipped[key] = SHARED.snapshot(used) if outcomes[-1].ok else None
+    rest = []
+    for j, task in enumerate(tasks):
+        key = where[task.task_id][0]
+        if j in firsts.values():
+            continue
+        if shipped.get(key) is not None:
+            task = Task(task.task_id, task.fn, task.args, {**task.kwargs, "trained": shipped[key]})
+        rest.append(task)
+    return outcomes, rest
 
 
 def prior_variances(family: RewardFamily) -> dict[str, float]:
@@ -510,7 +568,7 @@ def load_sbc(path: str | Path) -> dict[str, Any]:
 
 __all__ = [
     "BOUND_DELTAS", "DEFAULT_DRAWS", "PosteriorDraws", "SBC_FORMAT_VERSION", "bound_checks", "bound_validity",
-    "check_sbc_config", "is_point_estimate", "load_sbc", "plan_sbc",
+    "check_sbc_config", "is_amortised", "is_point_estimate", "load_sbc", "plan_sbc",
     "posterior_draws", "prior_variances", "ranks_with_ties", "record_path", "run_sbc", "simulate",
-    "simulation_seeds", "summarize_method", "sbc_quantities",
+    "simulation_seeds", "summarize_method", "sbc_quantities", "train_amortised",
 ]

@@ -1,0 +1,106 @@
+"""An amortised method (NPE) is trained once per SBC on a process pool too, with the serial run's
+records; the memo snapshot that carries the trained network to the workers."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from kdbirl.config import as_config
+from kdbirl.executors import ProcessExecutor
+from kdbirl.reuse import FixedCostMemo, MemoSnapshot, memoised, reusing
+from kdbirl.studies.sbc import record_path, run_sbc
+from kdbirl.threads import use_single_thread
+
+use_single_thread()  # the forked pool below needs torch on one thread here
+
+SBC_CONFIG = {
+    "name": "sbc-npe-pool", "seeds": [4],
+    "env": {"size": 3, "gamma": 0.9, "horizon": 6},
+    "reward": {"family": "linear", "true": [-1.0, 1.0], "prior": {"low": -1.0, "high": 1.0}},
+    "demos": {"expert_pairs": 12, "training_pairs": 300, "training_rewards": 30},
+    "methods": {"npe": {"simulations": 300, "max_num_epochs": 10, "num_samples": 200}},
+    "show_progress": False,
+}
+SIMS = 5
+
+
+def _records(out):
+    return [json.loads(record_path(out, "npe", i).read_text())["record"] for i in range(SIMS)]
+
+
+def _without_clocks(record):
+    return {k: v for k, v in record.items() if k not in ("seconds", "timings")}
+
+
+@pytest.mark.parametrize("start_method", ["fork", "spawn"])
+def test_a_process_pool_trains_npe_once_per_sbc_with_the_serial_records(tmp_path, monkeypatch, start_method):
+    pytest.importorskip("sbi")
+    from baselines.sbi import NPEMethod
+    from baselines.sbi import npe as npe_module
+    from kdbirl.methods import register_method
+    from kdbirl.reuse import SHARED
+
+    register_method("npe", NPEMethod)  # the setup.cfg entry point, for a checkout not installed anew
+    log = tmp_path / "trainings.log"
+    real = NPEMethod._train
+
+    def counted(self, *args, **kwargs):  # a forked worker inherits this: its trainings land in the log too
+        with open(log, "a") as f:
+            f.write("trained\n")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(npe_module.NPEMethod, "_train", counted)
+    cfg = as_config(SBC_CONFIG)
+    SHARED.clear()  # no flow from an earlier test of this process
+    run_sbc(cfg, tmp_path / "serial", SIMS, num_draws=9, show_progress=False)
+    SHARED.clear()  # the pool's run must not find the serial run's flow here
+    with ProcessExecutor(2, start_method=start_method) as pool:
+        run_sbc(cfg, tmp_path / "pool", SIMS, num_draws=9, show_progress=False, executor=pool)
+    assert log.read_text().count("trained") == 2  # one training per SBC: the serial one and the pool's
+    serial, pooled = _records(tmp_path / "serial"), _records(tmp_path / "pool")
+    # the records say which fit trained (a spawned worker cannot log through the patch; its records do)
+    trained = [r["sim"] for r in pooled if r["timings"]["fit"] > 0]
+    assert trained == [0] == [r["sim"] for r in serial if r["timings"]["fit"] > 0]
+    for r in pooled[1:]:
+        assert r["timings"]["fit"] == 0 and r["timings"]["fit_reused"] == pooled[0]["timings"]["fit"] > 0
+    assert [_without_clocks(r) for r in pooled] == [_without_clocks(r) for r in serial]
+
+
+def test_a_snapshot_carries_what_a_block_asked_for_to_another_memo():
+    here, there = FixedCostMemo(), FixedCostMemo()
+    calls = []
+
+    def build(value):
+        calls.append(value)
+        return torch.full((3,), float(value))
+
+    with reusing(here):
+        memoised("a", (1,), lambda: build(1))
+        with here.recording() as used:
+            memoised("a", (1,), lambda: build(1))  # reused: recorded all the same
+            memoised("b", (2,), lambda: build(2))
+    assert calls == [1, 2] and len(used) == 2
+    snap = here.snapshot(used)
+    assert isinstance(snap, MemoSnapshot) and len(snap) == 2
+    assert there.preload(snap) == 2 and there.preload(snap) == 0  # the second time: nothing to add
+    with reusing(there):
+        got = memoised("b", (2,), lambda: build(99))
+    assert calls == [1, 2] and got.reused and torch.equal(got.value, torch.full((3,), 2.0))
+    assert there.hits == 1 and there.misses == 0
+
+
+def test_a_snapshot_leaves_out_what_the_memo_did_not_keep_and_preload_respects_the_limits():
+    small = FixedCostMemo(capacity=1, max_bytes=64)
+    with reusing(small), small.recording() as used:
+        memoised("big", (0,), lambda: torch.zeros(100))  # 800 bytes: built, never kept
+        memoised("x", (1,), lambda: torch.zeros(2))
+    snap = small.snapshot(used)
+    assert len(used) == 2 and [kind for kind, _ in snap.keys] == ["x"]
+    full = FixedCostMemo()
+    with reusing(full), full.recording() as both:
+        memoised("y", (1,), lambda: torch.zeros(2))
+        memoised("z", (1,), lambda: torch.zeros(2))
+    tiny = FixedCostMemo(capacity=1)
+    assert tiny.preload(full.snapshot(both)) == 2 and len(tiny) == 1  # one in, then out for the next
