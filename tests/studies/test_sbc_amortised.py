@@ -1,5 +1,6 @@
-"""An amortised method (NPE) is trained once per SBC on a process pool too, with the serial run's
-records; the memo snapshot that carries the trained network to the workers."""
+"""An amortised method (NPE) is trained once per SBC on a process pool (forked or spawned) and on
+Ray too, with the serial run's records; the memo snapshot that carries the trained network to
+the workers."""
 from __future__ import annotations
 
 import json
@@ -8,8 +9,8 @@ import pytest
 import torch
 
 from kdbirl.config import as_config
-from kdbirl.executors import ProcessExecutor
-from kdbirl.reuse import FixedCostMemo, MemoSnapshot, memoised, reusing
+from kdbirl.executors import ProcessExecutor, make_executor
+from kdbirl.reuse import SHARED, FixedCostMemo, MemoSnapshot, memoised, reusing
 from kdbirl.studies.sbc import record_path, run_sbc
 from kdbirl.threads import use_single_thread
 
@@ -34,17 +35,35 @@ def _without_clocks(record):
     return {k: v for k, v in record.items() if k not in ("seconds", "timings")}
 
 
-@pytest.mark.parametrize("start_method", ["fork", "spawn"])
-def test_a_process_pool_trains_npe_once_per_sbc_with_the_serial_records(tmp_path, monkeypatch, start_method):
+@pytest.fixture(scope="module")
+def npe_registered():
     pytest.importorskip("sbi")
     from baselines.sbi import NPEMethod
-    from baselines.sbi import npe as npe_module
     from kdbirl.methods import register_method
-    from kdbirl.reuse import SHARED
 
     register_method("npe", NPEMethod)  # the setup.cfg entry point, for a checkout not installed anew
+    return NPEMethod
+
+
+@pytest.fixture(scope="module")
+def serial_records(npe_registered, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sbc-serial")
+    SHARED.clear()  # no flow from an earlier test of this process
+    run_sbc(as_config(SBC_CONFIG), out, SIMS, num_draws=9, show_progress=False)
+    return _records(out)
+
+
+@pytest.mark.filterwarnings("ignore:Maximum number of epochs")  # 10 epochs: a tiny flow, on purpose
+@pytest.mark.parametrize("where", ["fork", pytest.param("spawn", marks=pytest.mark.slow),
+                                   pytest.param("ray", marks=pytest.mark.slow)])
+def test_a_pool_trains_npe_once_per_sbc_with_the_serial_records(where, serial_records, npe_registered, tmp_path,
+                                                                 monkeypatch):
+    from baselines.sbi import npe as npe_module
+
+    if where == "ray":
+        pytest.importorskip("ray")
     log = tmp_path / "trainings.log"
-    real = NPEMethod._train
+    real = npe_registered._train
 
     def counted(self, *args, **kwargs):  # a forked worker inherits this: its trainings land in the log too
         with open(log, "a") as f:
@@ -52,20 +71,18 @@ def test_a_process_pool_trains_npe_once_per_sbc_with_the_serial_records(tmp_path
         return real(self, *args, **kwargs)
 
     monkeypatch.setattr(npe_module.NPEMethod, "_train", counted)
-    cfg = as_config(SBC_CONFIG)
-    SHARED.clear()  # no flow from an earlier test of this process
-    run_sbc(cfg, tmp_path / "serial", SIMS, num_draws=9, show_progress=False)
     SHARED.clear()  # the pool's run must not find the serial run's flow here
-    with ProcessExecutor(2, start_method=start_method) as pool:
-        run_sbc(cfg, tmp_path / "pool", SIMS, num_draws=9, show_progress=False, executor=pool)
-    assert log.read_text().count("trained") == 2  # one training per SBC: the serial one and the pool's
-    serial, pooled = _records(tmp_path / "serial"), _records(tmp_path / "pool")
-    # the records say which fit trained (a spawned worker cannot log through the patch; its records do)
+    pool = make_executor("ray", 2) if where == "ray" else ProcessExecutor(2, start_method=where)
+    with pool:
+        run_sbc(as_config(SBC_CONFIG), tmp_path / "pool", SIMS, num_draws=9, show_progress=False, executor=pool)
+    assert log.read_text().count("trained") == 1  # here, before the pool's tasks
+    pooled = _records(tmp_path / "pool")
+    # the records say which fit trained (a spawned or Ray worker cannot log through the patch; its records do)
     trained = [r["sim"] for r in pooled if r["timings"]["fit"] > 0]
-    assert trained == [0] == [r["sim"] for r in serial if r["timings"]["fit"] > 0]
+    assert trained == [0] == [r["sim"] for r in serial_records if r["timings"]["fit"] > 0]
     for r in pooled[1:]:
         assert r["timings"]["fit"] == 0 and r["timings"]["fit_reused"] == pooled[0]["timings"]["fit"] > 0
-    assert [_without_clocks(r) for r in pooled] == [_without_clocks(r) for r in serial]
+    assert [_without_clocks(r) for r in pooled] == [_without_clocks(r) for r in serial_records]
 
 
 def test_a_snapshot_carries_what_a_block_asked_for_to_another_memo():
