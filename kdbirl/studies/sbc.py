@@ -38,7 +38,7 @@ from torch import Tensor
 from kdbirl import io
 from kdbirl.validate import check_int
 from kdbirl.config import ExperimentConfig, as_config
-from kdbirl.decisions import evd_distribution, loss_bound
+from kdbirl.decisions import evd_distribution, order_statistic_index
 from kdbirl.diagnostics import ess_bulk
 from kdbirl.executors import Executor, SerialExecutor, Task, TaskOutcome, raise_failures
 from kdbirl.harness import check_methods, config_hash, environment, make_problem, package_versions
@@ -302,9 +302,14 @@ def bound_checks(model, reward: Tensor, mean_reward: Tensor, draws: Tensor,
     """
     policy = greedy_policy(value_iteration(model, mean_reward).q_values)
     true_evd = max(0.0, float(evd_distribution(model, policy, reward[None])[0]))
+    # the draws are equally weighted, so each delta's bound is one order statistic of the same EVD
+    # draws: evaluated once here, where loss_bound(model, policy, draws, delta=d).value would solve
+    # them again per delta (a third of a 100-simulation NPE SBC's time went to those solves)
+    ordered = torch.sort(evd_distribution(model, policy, draws)).values
     values, holds = [], []
     for delta in deltas:
-        value = float(loss_bound(model, policy, draws, delta=delta).value)
+        k = order_statistic_index(ordered.shape[0], 1.0 - delta, 1.0 - delta)
+        value = math.inf if k is None else float(ordered[k - 1])
         values.append(value if math.isfinite(value) else None)
         holds.append(bool(true_evd <= value))
     return {"deltas": list(deltas), "values": values, "true_evd": true_evd, "holds": holds}

@@ -121,3 +121,23 @@ def test_a_snapshot_leaves_out_what_the_memo_did_not_keep_and_preload_respects_t
         memoised("z", (1,), lambda: torch.zeros(2))
     tiny = FixedCostMemo(capacity=1)
     assert tiny.preload(full.snapshot(both)) == 2 and len(tiny) == 1  # one in, then out for the next
+
+
+@pytest.mark.parametrize("num_draws", [99, 40])
+def test_bound_checks_give_loss_bound_values_from_one_evaluation_of_the_draws(num_draws):
+    from kdbirl.decisions import loss_bound
+    from kdbirl.envs import gridworld_model
+    from kdbirl.mdp.planning import greedy_policy, value_iteration
+    from kdbirl.studies.sbc import BOUND_DELTAS, bound_checks
+
+    model = gridworld_model(4, slip=0.1, gamma=0.9)
+    gen = torch.Generator().manual_seed(num_draws)
+    truth = torch.randn(16, generator=gen, dtype=torch.float64)
+    draws = truth + 0.7 * torch.randn(num_draws, 16, generator=gen, dtype=torch.float64)
+    mean = draws.mean(0)
+    out = bound_checks(model, truth, mean, draws)
+    policy = greedy_policy(value_iteration(model, mean).q_values)
+    expected = [loss_bound(model, policy, draws, delta=d).value for d in BOUND_DELTAS]
+    assert out["values"] == [v if v != float("inf") else None for v in expected]
+    assert (out["values"][0] is None) == (num_draws < 59)  # 40 draws: no order statistic at delta = 0.05
+    assert out["holds"] == [out["true_evd"] <= v for v in expected]
