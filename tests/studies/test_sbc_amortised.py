@@ -7,7 +7,9 @@ import json
 
 import pytest
 import torch
+import yaml
 
+from kdbirl.cli import main
 from kdbirl.config import as_config
 from kdbirl.executors import ProcessExecutor, make_executor
 from kdbirl.reuse import SHARED, FixedCostMemo, MemoSnapshot, memoised, reusing
@@ -54,7 +56,7 @@ def serial_records(npe_registered, tmp_path_factory):
 
 
 @pytest.mark.filterwarnings("ignore:Maximum number of epochs")  # 10 epochs: a tiny flow, on purpose
-@pytest.mark.parametrize("where", ["fork", pytest.param("spawn", marks=pytest.mark.slow),
+@pytest.mark.parametrize("where", ["cli", pytest.param("spawn", marks=pytest.mark.slow),
                                    pytest.param("ray", marks=pytest.mark.slow)])
 def test_a_pool_trains_npe_once_per_sbc_with_the_serial_records(where, serial_records, npe_registered, tmp_path,
                                                                  monkeypatch):
@@ -65,16 +67,21 @@ def test_a_pool_trains_npe_once_per_sbc_with_the_serial_records(where, serial_re
     log = tmp_path / "trainings.log"
     real = npe_registered._train
 
-    def counted(self, *args, **kwargs):  # a forked worker inherits this: its trainings land in the log too
+    def counted(self, *args, **kwargs):  # a forked worker inherits this: its trainings would land in the log
         with open(log, "a") as f:
             f.write("trained\n")
         return real(self, *args, **kwargs)
 
     monkeypatch.setattr(npe_module.NPEMethod, "_train", counted)
     SHARED.clear()  # the pool's run must not find the serial run's flow here
-    pool = make_executor("ray", 2) if where == "ray" else ProcessExecutor(2, start_method=where)
-    with pool:
-        run_sbc(as_config(SBC_CONFIG), tmp_path / "pool", SIMS, num_draws=9, show_progress=False, executor=pool)
+    if where == "cli":  # what the Makefile runs: its pool forks here (one torch thread), so the log sees all
+        config = tmp_path / "sbc.yaml"
+        config.write_text(yaml.safe_dump(SBC_CONFIG))
+        assert main(["sbc", str(config), "--sims", str(SIMS), "--draws", "9", "--out", str(tmp_path / "pool"),
+                     "--executor", "process", "--workers", "2", "--no-progress"]) == 0
+    else:
+        with make_executor("ray", 2) if where == "ray" else ProcessExecutor(2, start_method=where) as pool:
+            run_sbc(as_config(SBC_CONFIG), tmp_path / "pool", SIMS, num_draws=9, show_progress=False, executor=pool)
     assert log.read_text().count("trained") == 1  # here, before the pool's tasks
     pooled = _records(tmp_path / "pool")
     # the records say which fit trained (a spawned or Ray worker cannot log through the patch; its records do)
