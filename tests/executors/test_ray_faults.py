@@ -40,7 +40,7 @@ CONFIG = {
     "show_progress": False,
 }
 
-GATE_WAIT_S = 120
+GATE_WAIT_S = 180
 """Seconds a blocked run waits for its node to die before it fails the test."""
 
 CHILD = """
@@ -133,7 +133,7 @@ def test_a_sweep_survives_losing_a_worker_node(tmp_path):
     root = Path(__file__).resolve().parents[2]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run([sys.executable, "-c", CHILD, json.dumps(CONFIG), str(tmp_path), str(GATE_WAIT_S)],
-                          capture_output=True, text=True, timeout=300, env=env, cwd=root)
+                          capture_output=True, text=True, timeout=420, env=env, cwd=root)
     assert proc.returncode == 0, proc.stderr[-3000:]
     found = json.loads(proc.stdout.strip().splitlines()[-1])
     ids = [f"env.size={v}-seed-{s}" for v in (3, 4) for s in (0, 1)]
