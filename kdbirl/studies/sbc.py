@@ -29,7 +29,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import torch
@@ -304,7 +304,7 @@ def bound_checks(model, reward: Tensor, mean_reward: Tensor, draws: Tensor,
     true_evd = max(0.0, float(evd_distribution(model, policy, reward[None])[0]))
     # the draws are equally weighted, so each delta's bound is one order statistic of the same EVD
     # draws: evaluated once here, where loss_bound(model, policy, draws, delta=d).value would solve
-    # them again per delta (a third of a 100-simulation NPE SBC's time went to those solves)
+    # them again per delta (16 of the 54 s a profiled 100-simulation NPE SBC spent in run_sbc)
     ordered = torch.sort(evd_distribution(model, policy, draws)).values
     values, holds = [], []
     for delta in deltas:
@@ -425,8 +425,8 @@ def run_sbc(cfg: ExperimentConfig | dict[str, Any] | str | Path, out_dir: str | 
     return target
 
 
-def train_amortised(tasks: list[Task], where: dict[str, tuple[str, int]], save: Any, *, show_progress: bool,
-                    desc: str) -> tuple[list[TaskOutcome], list[Task]]:
+def train_amortised(tasks: list[Task], where: dict[str, tuple[str, int]], save: Callable[[TaskOutcome], None],
+                    *, show_progress: bool, desc: str) -> tuple[list[TaskOutcome], list[Task]]:
     """Run the first pending simulation of every amortised method key here, then give the
     others what it trained.
 
