@@ -34,7 +34,7 @@ from kdbirl.mdp.model import TabularMDP
 from kdbirl.mdp.planning import PlanningError, _evaluate_paths, optimal_action_mask, q_from_values, sweep_cap
 from kdbirl.mdp.checks import check_reward
 from kdbirl.mdp.sparse import csr_product, keep_rows
-from kdbirl.validate import check_float
+from kdbirl.validate import check_float, check_int
 
 _BLOCK_BYTES = 2 * 2**20
 """Rewards are certified in blocks whose ``[A, S, n]`` backups take at most this many bytes
@@ -267,8 +267,8 @@ _PROBE_EVERY = 8
 about two sweeps; a jump, about ten)."""
 
 
-def _certify_block(model: TabularMDP, R: Tensor, V: Tensor, tie_tol: float, tol: float,
-                   max_iter: int, jumps: bool = True) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+def _certify_block(model: TabularMDP, R: Tensor, V: Tensor, tie_tol: float, tol: float, max_iter: int,
+                   jumps: bool = True, first_check: int = _FIRST_CHECK) -> tuple[Tensor, ...]:
     """Certified value iteration on ``[S, n]`` columns; returns per column
     ``(optimal [n, S, A], V [S, n], error [n], sweeps [n], certified [n], evaluations [n])``.
 
@@ -296,7 +296,7 @@ def _certify_block(model: TabularMDP, R: Tensor, V: Tensor, tie_tol: float, tol:
     previous = jumped_to = None  # [S, n] the greedy actions at the last look, and at each column's last jump
     has_jumped = torch.zeros(n, dtype=torch.bool)
     bound = None  # (span, sup, scale) of the last sweep's change, when this sweep may be checked
-    next_check, last = (_PROBE_EVERY if succ is not None else _FIRST_CHECK), None  # last: (sweep, slack)
+    next_check, last = (_PROBE_EVERY if succ is not None else first_check), None  # last: (sweep, slack)
     pending = None  # [n] columns whose residual fell below tol: checked once more, then decided by it
     residual = float("inf")
     for it in range(1, max_iter + 1):
@@ -429,6 +429,7 @@ def optimal_policies(
     max_iter: int | None = None,
     initial_values: Tensor | None = None,
     policy_jumps: bool = True,
+    first_check: int | None = None,
 ) -> OptimalPolicies:
     """The optimal agent's action sets for ``K`` rewards, by certified value iteration.
 
@@ -468,6 +469,7 @@ def optimal_policies(
             (:func:`kdbirl.mdp.planning.sweep_cap`).
         initial_values: optional ``[K, S]`` (or ``[S]``) start; the bounds hold from any start.
         policy_jumps: jump to greedy policies' exact values on deterministic models.
+        first_check: sweep of the first check on a stochastic model (``>= 2``, default 8); sets do not depend on it.
 
     Returns:
         :class:`OptimalPolicies` (batched even for one ``[S]`` reward: ``K = 1``).
@@ -478,6 +480,7 @@ def optimal_policies(
     """
     tie_tol = check_float("tie_tol", tie_tol, low=0.0)
     tol = check_float("tol", tol, low=0.0, low_open=True)
+    first_check = check_int("first_check", _FIRST_CHECK if first_check is None else first_check, minimum=2)
     S, A = model.n_states, model.n_actions
     R = check_reward("rewards", rewards, S).reshape(-1, S)
     max_iter = sweep_cap(max_iter, model.gamma, tol, R, *(() if initial_values is None else (initial_values,)),
@@ -490,7 +493,7 @@ def optimal_policies(
         Vt = check_reward("initial_values", initial_values, S).reshape(-1, S).expand(K, S).T.contiguous()
     block = max(1, _BLOCK_BYTES // (S * A * Rt.element_size()))
     parts = [_certify_block(model, Rt[:, i : i + block], Vt[:, i : i + block], tie_tol, tol, max_iter,
-                            jumps=bool(policy_jumps))
+                            jumps=bool(policy_jumps), first_check=first_check)
              for i in range(0, K, block)]
     optimal, V, err, sweeps, cert, evals = (torch.cat(p, dim=1 if j == 1 else 0) for j, p in enumerate(zip(*parts)))
     return OptimalPolicies(optimal, V.T.contiguous(), err, sweeps, cert, evals)

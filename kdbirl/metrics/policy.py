@@ -16,6 +16,8 @@ from torch import Tensor
 from kdbirl.mdp.model import TabularMDP
 from kdbirl.metrics._common import _as_output, _probabilities, _state_reward
 from kdbirl.mdp.optimality import OptimalPolicies, optimal_policies
+from kdbirl.mdp.lowrank import ReferenceInverse, optimal_policies_near
+from kdbirl.mdp.lowrank import fits as lowrank_fits
 from kdbirl.mdp.planning import policy_evaluation, uniform_policy
 from kdbirl.posterior import Posterior
 from kdbirl.mdp.checks import check_reward
@@ -67,13 +69,24 @@ def _deterministic_equivalent(model: TabularMDP, policies: Tensor) -> tuple[Tens
     return used.to(torch.int8).argmax(-1), (lo == hi).all(-1)
 
 
-def _returns(model: TabularMDP, policies: Tensor, reward: Tensor) -> Tensor:
+def _returns(model: TabularMDP, policies: Tensor, reward: Tensor,
+             reference: Tensor | ReferenceInverse | None = None) -> Tensor:
     """``[K]`` exact returns ``rho0^T V^pi_R`` of policies ``[K, S, A]`` under one reward ``[S]``
-    (each distinct policy evaluated once: a concentrated posterior's samples share a few)."""
+    (each distinct policy evaluated once: a concentrated posterior's samples share a few).
+
+    With ``reference`` (a deterministic policy ``[S]`` the policies are near, or its inverse) on
+    a stochastic model where its dense tables fit, by :class:`kdbirl.mdp.lowrank.ReferenceInverse`
+    (a ``d x d`` solve per policy that differs from it at ``d`` states, certified to ``1e-10``):
+    the posterior EVD passes its mean's policy, and EVD and the optimal return the model's last
+    reference, if the posterior EVD made one (the same values to ``1e-10`` as without)."""
     if policies.shape[0] > 1:
         distinct, inverse = torch.unique(policies, dim=0, return_inverse=True)
         if distinct.shape[0] < policies.shape[0]:
-            return _returns(model, distinct, reward)[inverse]
+            return _returns(model, distinct, reward, reference)[inverse]
+    if reference is not None and _near_route(model):
+        inverse = reference if isinstance(reference, ReferenceInverse) else ReferenceInverse.of(model, reference)
+        values = inverse.evaluate(policies, reward[None], tol=_RETURN_TOL).values
+        return values @ model.start_distribution
     det = _deterministic_equivalent(model, policies)
     if det is None:
         return policy_evaluation(model, policies, reward) @ model.start_distribution
@@ -86,14 +99,36 @@ def _returns(model: TabularMDP, policies: Tensor, reward: Tensor) -> Tensor:
     return out
 
 
+_RETURN_TOL = 1e-10
+"""Error bound of every value behind a return (:func:`kdbirl.mdp.planning.policy_evaluation`'s default)."""
+
+
+def _near_route(model: TabularMDP) -> bool:
+    """Whether the posterior EVD solves its samples near their mean's policy (:mod:`kdbirl.mdp.lowrank`):
+    on stochastic models whose dense tables fit (deterministic ones have the doubling)."""
+    return model.successors().index.shape[-1] != 1 and lowrank_fits(model)
+
+
 def _optimal_return(model: TabularMDP, true_reward: Tensor, tie_tol: float) -> Tensor:
     """Scalar exact optimal return ``rho0^T V^{pi*}_{R*}`` (the last one is cached on the model:
     the standard metric set asks for it four times)."""
     cached = getattr(model, "_optimal_return_cache", None)
     if cached is not None and cached[1] == tie_tol and torch.equal(cached[0], true_reward):
         return cached[2]
-    value = _returns(model, _optimal_policy(model, true_reward[None], tie_tol), true_reward)[0]
+    value = _returns(model, _optimal_policy(model, true_reward[None], tie_tol), true_reward,
+                     ReferenceInverse.latest(model))[0]
     object.__setattr__(model, "_optimal_return_cache", (true_reward.clone(), tie_tol, value))
+    return value
+
+
+def _uniform_return(model: TabularMDP, true_reward: Tensor) -> Tensor:
+    """Scalar exact return of the uniform policy (the last one cached on the model: every
+    method's nEVD asks for it)."""
+    cached = getattr(model, "_uniform_return_cache", None)
+    if cached is not None and torch.equal(cached[0], true_reward):
+        return cached[1]
+    value = _returns(model, uniform_policy(model)[None], true_reward)[0]
+    object.__setattr__(model, "_uniform_return_cache", (true_reward.clone(), value))
     return value
 
 
@@ -128,7 +163,7 @@ def evd(
     single = r_hat.ndim == 1
     r_hat = r_hat.reshape(-1, model.n_states)
     best = _optimal_return(model, r_true, tie_tol)
-    achieved = _returns(model, _optimal_policy(model, r_hat, tie_tol), r_true)
+    achieved = _returns(model, _optimal_policy(model, r_hat, tie_tol), r_true, ReferenceInverse.latest(model))
     return _as_output((best - achieved).clamp_min(0.0), single)
 
 
@@ -263,11 +298,14 @@ def posterior_evd_estimate(
     mean_reward = (w_unique / w_unique.sum()) @ unique
     mean_solve = _solve(model, mean_reward[None], tie_tol)
     by_doubling = model.successors().index.shape[-1] == 1
+    near = _near_route(model)
 
     def start(rewards: Tensor) -> Tensor:
         if by_doubling:
             return policy_evaluation(model, mean_solve.first_action, rewards)
         return mean_solve.values
+    if near:  # the samples' reference (before the optimal return, which then uses it too)
+        ReferenceInverse.of(model, mean_solve.first_action[0])
     best = _optimal_return(model, r_true, tie_tol)
     M = keep.shape[0]
     order = _spread_order(M) if rel_se is not None else torch.arange(M)
@@ -279,8 +317,19 @@ def posterior_evd_estimate(
         need = need[per_unique[need].isnan()]
         if need.numel():
             # (not through the solve cache: these are used once, and would evict the point estimates)
-            policies = optimal_policies(model, unique[need], tie_tol=tie_tol, initial_values=start(unique[need])).policy
-            per_unique[need] = (best - _returns(model, policies, r_true)).clamp_min(0.0)
+            if near:  # policy iteration from the mean's policy, exact low-rank evaluations (docs/evaluation.md)
+                reference = mean_solve.first_action[0]
+                found = optimal_policies_near(model, unique[need], reference, tie_tol=tie_tol, tol=_RETURN_TOL,
+                                              evaluate=r_true)
+                returns = found.values @ model.start_distribution
+                other = ~found.same_moves  # genuine ties between different rows: evaluated as they are
+                if bool(other.any()):
+                    returns[other] = _returns(model, found.sets.policy[other], r_true, reference)
+            else:
+                policies = optimal_policies(model, unique[need], tie_tol=tie_tol,
+                                            initial_values=start(unique[need])).policy
+                returns = _returns(model, policies, r_true)
+            per_unique[need] = (best - returns).clamp_min(0.0)
         taken = order[:used]
         values, wt = per_unique[inverse[taken]], w_keep[taken]
         value = float(wt @ values / wt.sum())
@@ -342,7 +391,7 @@ def normalized_evd(
     single = isinstance(values, float)
     values = torch.as_tensor(values, dtype=torch.float64).reshape(-1)
     best = _optimal_return(model, r_true, tie_tol)
-    gap = float(best - _returns(model, uniform_policy(model)[None], r_true)[0])
+    gap = float(best - _uniform_return(model, r_true))
     if gap <= gap_tol * max(1.0, abs(float(best))):
         return _as_output(torch.zeros_like(values), single)
     return _as_output(values / gap, single)

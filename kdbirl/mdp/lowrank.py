@@ -1,0 +1,474 @@
+"""Exact values of many policies that differ from one reference policy at a few states (Woodbury).
+
+The metrics evaluate many policies on one model: the optimal policies of a
+posterior's samples, each under its own reward while they are found and under
+the true reward for the posterior EVD. On a stochastic model with a few hundred
+states (ICU-Sepsis: 716 states, 85 successors per pair) neither general route of
+:func:`kdbirl.mdp.planning.policy_evaluation` is cheap there: the sweeps grow as
+``1 / (1 - gamma)``, and a sparse factorisation of each policy's system fills in
+to nearly dense factors (``docs/evaluation.md``). But those policies are close to
+each other: a posterior's sample policies differ from the policy of its mean at
+16 (KD-BIRL) to 230 (AVRIL) of the 716 states.
+
+So one reference policy ``pi_0`` is factored once, as the dense inverse
+``G = (I - gamma P_0)^{-1}``, and a policy ``pi`` that differs from it at the
+states ``D`` (``d = |D|``) is a rank-``d`` change of it:
+``I - gamma P_pi = (I - gamma P_0) - gamma E_D Delta`` with ``Delta = P_pi[D] - P_0[D]``.
+The Woodbury identity gives its values for rewards ``R``::
+
+    X = G R,   (I_d - gamma Delta G[:, D]) z = Delta X,   V = X + gamma G[:, D] z.
+
+Every product there is a gather from two tables built once per reference:
+``H = P G`` over the allowed state-action pairs (so ``P_pi[D] G`` is rows of
+``H``) and ``P_0 G = (G - I) / gamma``. A policy then costs a ``d x d`` dense
+solve (``d^3 / 3`` multiply-adds) and gathers, and nothing grows with
+``1 / (1 - gamma)``. The capacitance matrix ``I_d - gamma Delta G[:, D]`` is
+nonsingular because ``I - gamma P_pi`` is (its determinant is ``det(I - gamma
+P_pi) / det(I - gamma P_0)``).
+
+Error: as the sparse direct solve (:mod:`kdbirl.mdp.direct`), certified a
+posteriori from the residual ``R - (I - gamma P_pi) V`` against the model's own
+transitions, ``||V^pi - V||_inf <= ||res||_inf / (1 - gamma)``; a column above
+``tol`` gets a refinement step (the same formula applied to the residual).
+
+Memory: ``G`` and ``H`` are dense, ``S^2`` and ``(allowed pairs) * S``
+entries, so the route exists only where they fit (:func:`fits`:
+:data:`MAX_STATES` states, :data:`MAX_TABLE_ENTRIES` entries of ``H``); larger
+models keep the ``O(S A)`` routes of :mod:`kdbirl.mdp.planning`.
+
+Threads: ``G`` is one ``torch.linalg.inv`` of one matrix and each policy one
+``torch.linalg.solve`` of one ``d x d`` matrix; torch 2.13's thread bug is in
+its *batched* LU (:mod:`kdbirl.threads`), which is never called here.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from kdbirl.mdp.checks import check_reward
+from kdbirl.mdp.direct import DirectSolution
+from kdbirl.mdp.model import TabularMDP
+from kdbirl.mdp.optimality import OptimalPolicies, action_classes, optimal_policies
+from kdbirl.mdp.planning import _check_policy
+from kdbirl.mdp.sparse import policy_matrix, transitions_csr
+from kdbirl.validate import as_tensor, check_float
+
+MAX_STATES = 2048
+"""Most states for the dense reference inverse (``S^2`` float64: 32 MiB at 2048)."""
+
+MAX_TABLE_ENTRIES = 2**23
+"""Most entries of ``H = P G`` (allowed pairs times states: 64 MiB of float64)."""
+
+_ROUNDING = 64 * torch.finfo(torch.float64).eps
+"""A residual below this times the size of its terms is rounding (as in :mod:`kdbirl.mdp.direct`)."""
+
+_REFINEMENTS = 2
+"""Refinement steps tried on a column whose residual bound is above ``tol``."""
+
+
+def _allowed_pairs(model: TabularMDP) -> Tensor:
+    """``[S, A]`` long: the row of each allowed pair in the compact table, ``-1`` where masked."""
+    S, A = model.n_states, model.n_actions
+    allowed = torch.ones(S, A, dtype=torch.bool) if model.action_mask is None else model.action_mask.bool()
+    ids = torch.full((S, A), -1, dtype=torch.long)
+    ids[allowed] = torch.arange(int(allowed.sum()))
+    return ids
+
+
+def _check_reference(model: TabularMDP, reference: Any) -> Tensor:
+    """``reference`` as ``[S]`` long actions, each allowed in its state; one ``ValueError`` naming it."""
+    S, A = model.n_states, model.n_actions
+    r = as_tensor("reference", reference)
+    if r.shape != (S,) or r.is_floating_point() or r.is_complex() or r.dtype == torch.bool:
+        raise ValueError(f"reference: got shape {tuple(r.shape)} dtype {r.dtype}, expected [{S}] integer actions")
+    r = r.long()
+    if bool(((r < 0) | (r >= A)).any()):
+        raise ValueError(f"reference: got actions outside [0, {A}), expected actions of the model")
+    if model.action_mask is not None and not bool(model.action_mask[torch.arange(S), r].all()):
+        raise ValueError("reference: takes a masked action, expected an allowed action in every state")
+    return r.clone()
+
+
+def _check_policies(model: TabularMDP, policies: Any) -> Tensor:
+    """``policies`` as ``[K, S]`` long or ``[K, S, A]`` float64, on allowed actions only."""
+    pol = as_tensor("policies", policies)
+    if pol.dtype == torch.bool or pol.is_complex():
+        raise ValueError(f"policies: got dtype {pol.dtype}, expected integer actions or probabilities")
+    try:
+        action, _, pi = _check_policy(model, pol)
+    except ValueError as err:  # the planner's messages name "policy"
+        raise ValueError("policies" + str(err)[len("policy"):]) from None
+    mask = model.action_mask
+    if pi is not None:
+        if mask is not None and bool(((pi > 0) & ~mask).any()):
+            raise ValueError("policies: put mass on a masked action, expected allowed actions only")
+        return pi
+    if mask is not None and not bool(mask.gather(1, action.T).all()):
+        raise ValueError("policies: take a masked action, expected allowed actions only")
+    return action
+
+
+def fits(model: TabularMDP) -> bool:
+    """Whether the dense tables of a reference fit (:data:`MAX_STATES`, :data:`MAX_TABLE_ENTRIES`)."""
+    S = model.n_states
+    if S > MAX_STATES:
+        return False
+    pairs = S * model.n_actions if model.action_mask is None else int(model.action_mask.sum())
+    return pairs * S <= MAX_TABLE_ENTRIES
+
+
+def _compact_rows(csr: Tensor, rows: Tensor):
+    """The rows ``rows`` of a torch CSR ``csr`` as a SciPy CSR matrix."""
+    import scipy.sparse as sp
+
+    ours = sp.csr_matrix((csr.values().numpy(), csr.col_indices().numpy(), csr.crow_indices().numpy()),
+                         shape=tuple(csr.shape))
+    return ours[rows.numpy()]
+
+
+@dataclass(frozen=True)
+class _Tables:
+    G: Tensor
+    """``[S, S]`` ``(I - gamma P_0)^{-1}``."""
+    GT: Tensor
+    """``G`` transposed, contiguous (its columns are gathered as rows)."""
+    H: Tensor
+    """``[pairs, S]`` ``P[pair] G`` for every allowed pair."""
+    P: object
+    """``[pairs, S]`` SciPy CSR: the allowed pairs' transition rows (``P X = H R`` for ``X = G R``)."""
+    pair: Tensor
+    """``[S, A]`` long row of ``H`` of each pair (``-1``: masked)."""
+
+
+class ReferenceInverse:
+    """One reference policy's dense inverse, and the exact values of policies near it.
+
+    Build with :meth:`of` (cached on the model per reference policy). See the
+    module docstring for the method and its error bound.
+    """
+
+    def __init__(self, model: TabularMDP, reference: Tensor):
+        """Factor the reference ``[S]`` (integer actions, allowed by the model's mask).
+
+        Raises:
+            ValueError: a model the dense tables do not fit (:func:`fits`), or a bad reference.
+        """
+        if not fits(model):
+            raise ValueError(f"model: has {model.n_states} states and {model.n_actions} actions, expected at most "
+                             f"{MAX_STATES} states and {MAX_TABLE_ENTRIES} allowed pairs times states")
+        S = model.n_states
+        self.model = model
+        self.reference = _check_reference(model, reference)
+        pair = _allowed_pairs(model)
+        P0 = policy_matrix(model, self.reference[None]).to_dense()
+        G = torch.linalg.inv(torch.eye(S, dtype=torch.float64) - model.gamma * P0).contiguous()
+        P = _compact_rows(transitions_csr(model), torch.nonzero(pair.reshape(-1) >= 0).squeeze(1))
+        self._t = _Tables(G, G.T.contiguous(), torch.from_numpy(P @ G.numpy()), P, pair)
+        state, action = torch.nonzero(pair >= 0, as_tuple=True)  # pairs in row order, state-major
+        self._pair_state, self._pair_action = state, action
+
+    def backup(self, Vt: Tensor) -> Tensor:
+        """``[pairs, K]`` ``P V`` on the allowed pairs for values ``Vt [S, K]`` (SciPy's CSR product)."""
+        return torch.from_numpy(self._t.P @ Vt.numpy())
+
+    def best(self, Bc: Tensor) -> tuple[Tensor, Tensor]:
+        """``(max [S, K], first best action [S, K])`` of a backup ``Bc [pairs, K]`` over each state's pairs."""
+        S, K = self.model.n_states, Bc.shape[1]
+        where = self._pair_state[:, None].expand(-1, K)
+        top = torch.full((S, K), float("-inf"), dtype=Bc.dtype).scatter_reduce_(0, where, Bc, "amax")
+        pairs = Bc.shape[0]
+        at = torch.where(Bc == top.gather(0, where), torch.arange(pairs)[:, None], pairs)
+        first = torch.full((S, K), pairs, dtype=torch.long).scatter_reduce_(0, where, at, "amin")
+        return top, self._pair_action[first]
+
+    def mix(self, policies: Tensor, Bc: Tensor) -> Tensor:
+        """``[S, K]`` ``P_pi_k V[:, k]`` from the backup ``Bc = P V [pairs, K]`` (policies broadcast from 1)."""
+        K = Bc.shape[1]
+        pol = policies.expand(K, *policies.shape[1:]) if policies.shape[0] == 1 else policies
+        S = self.model.n_states
+        if not pol.is_floating_point():
+            return Bc.gather(0, self._t.pair.gather(1, pol.T.long()))
+        B = Bc[self._t.pair.clamp(min=0)]  # [S, A, K]; masked pairs carry no probability
+        return (B * pol.permute(1, 2, 0)).sum(1)
+
+    @classmethod
+    def of(cls, model: TabularMDP, reference: Tensor) -> ReferenceInverse:
+        """The (cached) :class:`ReferenceInverse` of ``reference [S]`` on ``model`` (the last two kept)."""
+        cache = getattr(model, "_reference_inverses", None)
+        if cache is None:
+            cache = []
+            object.__setattr__(model, "_reference_inverses", cache)
+        reference = _check_reference(model, reference)
+        for item in cache:
+            if torch.equal(item.reference, reference):
+                return item
+        item = cls(model, reference)
+        cache.append(item)
+        del cache[:-2]
+        return item
+
+    @staticmethod
+    def latest(model: TabularMDP) -> ReferenceInverse | None:
+        """The last :class:`ReferenceInverse` built on ``model`` by :meth:`of`, or ``None``."""
+        cache = getattr(model, "_reference_inverses", None)
+        return cache[-1] if cache else None
+
+    def _rows(self, policy: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``(D [d], row [m], pairs [m], weights [m])`` of one policy ``[S]`` or ``[S, A]``: the states
+        where it differs from the reference, and the (row of ``D``, pair, probability) entries its rows
+        mix there."""
+        S = self.model.n_states
+        pair = self._t.pair
+        if not policy.is_floating_point():
+            D = torch.nonzero(policy != self.reference).squeeze(1)
+            p = pair[D, policy[D]]
+            return D, torch.arange(D.shape[0]), p, torch.ones(p.shape, dtype=torch.float64)
+        D = torch.nonzero((policy != 0).sum(-1).ne(1) | (policy[torch.arange(S), self.reference] != 1.0)).squeeze(1)
+        i, a = torch.nonzero(policy[D] != 0, as_tuple=True)
+        p = pair[D[i], a]
+        return D, i, p, policy[D[i], a].to(torch.float64)
+
+    def _solve(self, policy: Tensor, X: Tensor, R: Tensor, HR: Tensor) -> Tensor:
+        """``V [S, c]`` of one policy for rewards ``R [S, c]``, with ``X = G R`` and ``HR = H R`` (Woodbury)."""
+        D, i, p, w = self._rows(policy)
+        if D.numel() == 0:
+            return X.clone()
+        G, H, gamma = self._t.G, self._t.H, self.model.gamma
+        GT = self._t.GT
+        d = D.shape[0]
+        # P_pi[D] G[:, D]: weighted rows of H; P_0[D] G[:, D] = (G[D, D] - I) / gamma
+        eye = torch.eye(d, dtype=torch.float64)
+        S = G.shape[0]
+        rows = H.view(-1).index_select(0, (p[:, None] * S + D[None, :]).view(-1)).view(-1, d)  # [m, d]
+        unit = p.shape[0] == d and bool((w == 1.0).all())  # one action per state: rows as they are
+        new = rows if unit else torch.zeros(d, d, dtype=torch.float64).index_add_(0, i, w[:, None] * rows)
+        GDD = G.view(-1).index_select(0, (D[:, None] * S + D[None, :]).view(-1)).view(d, d)
+        C = new - (GDD - eye) / gamma  # Delta G[:, D]
+        # Delta X = P_pi[D] X - P_0[D] X, with P X = H R and P_0 X = (X - R) / gamma
+        newX = HR[p] if unit else torch.zeros(d, X.shape[1], dtype=torch.float64).index_add_(
+            0, i, w[:, None] * HR[p])
+        z = torch.linalg.solve(eye - gamma * C, newX - (X[D] - R[D]) / gamma)
+        return torch.addmm(X, GT.index_select(0, D).T, z, alpha=gamma)
+
+    def evaluate(self, policies: Tensor, rewards: Tensor, tol: float = 1e-10) -> DirectSolution:
+        """Values ``[K, S]`` of ``K`` (policy, reward) columns, each certified to ``tol``.
+
+        Args:
+            policies: ``[Kp, S]`` integer or ``[Kp, S, A]`` probabilities, ``Kp`` 1 or ``K``.
+            rewards: ``[Kr, S]`` float64 rewards, ``Kr`` 1 or ``K``.
+            tol: the error each column should reach; a column still above it after
+                :data:`_REFINEMENTS` steps (not observed) keeps its bound in the result.
+
+        Returns:
+            :class:`kdbirl.mdp.direct.DirectSolution` (values, residual bounds, rounding flags).
+        """
+        pol = _check_policies(self.model, policies)
+        R = check_reward("rewards", rewards, self.model.n_states).reshape(-1, self.model.n_states)
+        tol = check_float("tol", tol, low=0.0, low_open=True)
+        if pol.shape[0] != R.shape[0] and 1 not in (pol.shape[0], R.shape[0]):
+            raise ValueError(f"rewards: got {R.shape[0]} rewards for {pol.shape[0]} policies, expected 1 or as many")
+        return self._evaluate(pol, R, tol)[0]
+
+    def _evaluate(self, policies: Tensor, rewards: Tensor, tol: float,
+                  extra: Tensor | None = None) -> tuple[DirectSolution, Tensor, Tensor | None]:
+        """:meth:`evaluate`, ``[pairs, K]`` the backup ``P V`` of the values returned, and with
+        ``extra [S]`` (a second reward) each column's policy's values ``[S, K]`` under it too, from
+        the same factorisation (not yet certified: see :func:`optimal_policies_near`)."""
+        S, gamma = self.model.n_states, self.model.gamma
+        Kp, Kr = policies.shape[0], rewards.shape[0]
+        K = max(Kp, Kr)
+        Rt = rewards.reshape(Kr, S).to(torch.float64).T.contiguous()  # [S, Kr]
+        V, Ve = self._solve_all(policies, Rt, K, extra)
+        R_full = Rt.expand(S, K) if Kr == 1 else Rt
+        c = 1.0 / (1.0 - gamma)
+        for step in range(_REFINEMENTS + 1):
+            B = self.backup(V)  # [pairs, K]
+            res = R_full - V + gamma * self.mix(policies, B)
+            size = R_full.abs().amax(0) + (1.0 + gamma) * V.abs().amax(0)
+            norm = res.abs().amax(0)
+            bound, rounding = norm * c, norm <= _ROUNDING * size
+            loose = torch.nonzero((bound > tol) & ~rounding).squeeze(1)
+            if step == _REFINEMENTS or loose.numel() == 0:
+                return DirectSolution(V.T.contiguous(), bound, rounding), B, Ve
+            # V += (I - gamma P_pi)^{-1} res, by the same formula
+            pol = policies if Kp == 1 else policies[loose]
+            V[:, loose] += self._solve_all(pol, res[:, loose].contiguous(), loose.numel())[0]
+        raise AssertionError("unreachable")
+
+    def _solve_all(self, policies: Tensor, Rt: Tensor, K: int,
+                   extra: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """``([S, K], [S, K] or None)`` values of ``K`` columns (``policies`` and ``Rt [S, Kr]``
+        broadcast, 1 or ``K``), and with ``extra [S]`` each column's policy's values under it."""
+        Kp, Kr = policies.shape[0], Rt.shape[1]
+        if extra is not None:  # one more right-hand side, shared by every column
+            Rt = torch.cat([Rt, extra.to(torch.float64).reshape(-1, 1)], 1)
+        X = self._t.G @ Rt
+        HR = torch.from_numpy(self._t.P @ X.numpy())
+        S = Rt.shape[0]
+        V = torch.empty(S, K, dtype=torch.float64)
+        Ve = None if extra is None else torch.empty(S, K, dtype=torch.float64)
+        if Kp == 1:  # one policy: every column at once
+            both = self._solve(policies[0], X, Rt, HR)
+            V[:] = both[:, :Kr].expand(-1, K)
+            if Ve is not None:
+                Ve[:] = both[:, Kr:]
+            return V, Ve
+        for k in range(K):
+            j = [0 if Kr == 1 else k] + ([Kr] if extra is not None else [])
+            out = self._solve(policies[k], X[:, j], Rt[:, j], HR[:, j])
+            V[:, k] = out[:, 0]
+            if Ve is not None:
+                Ve[:, k] = out[:, 1]
+        return V, Ve
+
+_MAX_ROUNDS = 50
+"""Policy-improvement rounds before the certification takes over from the last values."""
+
+_WARM_SWEEPS = 4
+"""Value-iteration sweeps from the reference's values before the first greedy policy: they take
+it most of the way to the optimal one, so fewer columns need a second evaluation (ICU-Sepsis,
+AVRIL's spread posterior: 100, 100, 80 and 5 columns re-evaluated in four rounds from the
+reference's own greedy policy; 100, 40, 1 after four sweeps; ``docs/evaluation.md``)."""
+
+
+@dataclass(frozen=True)
+class NearOptimal:
+    """What :func:`optimal_policies_near` found."""
+
+    sets: OptimalPolicies
+    """The certified optimal action sets (as :func:`kdbirl.mdp.optimality.optimal_policies`)."""
+    policies: Tensor
+    """``[K, S]`` long the optimal deterministic policy policy iteration ended with."""
+    values: Tensor | None
+    """``[K, S]`` each of those policies' values under ``evaluate`` (``None`` without), within ``tol``."""
+    error_bound: Tensor | None
+    """``[K]`` their certified error bounds (``None`` without ``evaluate``)."""
+    same_moves: Tensor
+    """``[K]`` bool: every optimal action of ``sets`` has the transition row of the policy's action
+    in its state, so ``sets.policy`` has the same ``P_pi`` (and values) as ``policies``."""
+
+
+def optimal_policies_near(model: TabularMDP, rewards: Tensor, start: Tensor, *, tie_tol: float = 1e-8,
+                          tol: float = 1e-10, evaluate: Tensor | None = None) -> NearOptimal:
+    """Certified optimal action sets of rewards ``[K, S]`` whose optimal policies are near ``start [S]``.
+
+    Policy iteration with ``start`` (a posterior mean's optimal policy, for
+    its samples) as the reference of exact evaluations (:class:`ReferenceInverse`):
+    from the reference's values, :data:`_WARM_SWEEPS` value-iteration sweeps,
+    their greedy policy, then rounds in which a column switches the states
+    where another action gains more than twice its evaluation's error bound,
+    until none does; its values are then those of an optimal policy, ``V*`` to
+    that bound. From those values :func:`kdbirl.mdp.optimality.optimal_policies`
+    certifies the sets at its first check (sweep 2), so the sets are exactly
+    what that function gives from any start (its bounds hold from any start; a
+    reward with a gap on the tie threshold falls back, as there, to the
+    residual stop).
+
+    Args:
+        model, rewards, tie_tol, tol: as for :func:`kdbirl.mdp.optimality.optimal_policies`.
+        start: ``[S]`` integer actions (allowed), the reference.
+        evaluate: optional ``[S]`` reward under which each final policy's values are wanted
+            (the posterior EVD's true reward): a second right-hand side of the same
+            factorisations, certified to ``tol`` at the end.
+
+    Returns:
+        :class:`NearOptimal`.
+    """
+    R = check_reward("rewards", rewards, model.n_states).reshape(-1, model.n_states)
+    tie_tol = check_float("tie_tol", tie_tol, low=0.0)
+    tol = check_float("tol", tol, low=0.0, low_open=True)
+    if evaluate is not None:
+        evaluate = check_reward("evaluate", evaluate, model.n_states)
+        if evaluate.ndim != 1:
+            raise ValueError(f"evaluate: got shape {tuple(evaluate.shape)}, expected [{model.n_states}]")
+    K, gamma = R.shape[0], model.gamma
+    ref = ReferenceInverse.of(model, start)
+    Rt = R.T.contiguous()
+    Vt = ref._t.G @ Rt  # the reference's values
+    for _ in range(_WARM_SWEEPS):
+        Vt = Rt + gamma * ref.best(ref.backup(Vt))[0]
+    pol = ref.best(ref.backup(Vt))[1].T.contiguous()  # [K, S] greedy, allowed actions only
+    sol, B, Ve = ref._evaluate(pol, R, tol, evaluate)  # B [pairs, n]: the backup of the active columns' values
+    V, bound = sol.values.clone(), sol.error_bound.clone()
+    VE = None if Ve is None else Ve.T.contiguous()
+    evaluations = torch.ones(K, dtype=torch.long)
+    active = torch.arange(K)
+    for _ in range(_MAX_ROUNDS):
+        current = ref.mix(pol[active], B)  # [S, n]
+        best, arg = ref.best(B)
+        scale = V[active].abs().amax(1) + R[active].abs().amax(1)
+        switch = gamma * (best - current) > (2.0 * gamma * bound[active] + _ROUNDING * scale)[None]
+        moved = switch.any(0)
+        if not bool(moved.any()):
+            break
+        active = active[moved]
+        pol[active] = torch.where(switch[:, moved], arg[:, moved], pol[active].T).T
+        sol, B, Ve = ref._evaluate(pol[active], R[active], tol, evaluate)
+        V[active], bound[active] = sol.values, sol.error_bound
+        evaluations[active] += 1
+        if VE is not None:
+            VE[active] = Ve.T
+    sets = _certify(ref, R, V, tie_tol, tol, evaluations)
+    classes = action_classes(model)  # [S, A] the first action with the same row
+    own = classes.gather(1, pol.T).T  # [K, S] the class of each policy's action
+    same = ~(sets.optimal_actions & (classes[None] != own[:, :, None])).any(-1).any(-1)
+    if evaluate is None:
+        return NearOptimal(sets, pol, None, None, same)
+    # certify the values under ``evaluate``; a column above tol is evaluated again by itself
+    r = evaluate.to(torch.float64).reshape(-1, 1)
+    Vt = VE.T.contiguous()
+    norm = (r - Vt + gamma * ref.mix(pol, ref.backup(Vt))).abs().amax(0)
+    size = r.abs().amax() + (1.0 + gamma) * Vt.abs().amax(0)
+    err = norm / (1.0 - gamma)
+    loose = torch.nonzero((err > tol) & (norm > _ROUNDING * size)).squeeze(1)
+    if loose.numel():
+        again = ref.evaluate(pol[loose], evaluate[None], tol)
+        VE[loose], err[loose] = again.values, again.error_bound
+    return NearOptimal(sets, pol, VE, err, same)
+
+
+_PRODUCT_ROUNDING = 1e-12
+"""Relative allowance for the rounding of a backup ``P V`` and of ``T V - V`` (rows of up to a
+few hundred terms: far above their ``n eps``)."""
+
+
+def _certify(ref: ReferenceInverse, R: Tensor, V: Tensor, tie_tol: float, tol: float,
+             evaluations: Tensor) -> OptimalPolicies:
+    """The optimal action sets of rewards ``R [K, S]`` from values ``V [K, S]`` near ``V*``.
+
+    ``||V* - V||_inf <= ||T V - V||_inf / (1 - gamma)`` (the Bellman operator
+    contracts), so every backup ``P V`` is within that ``eps`` of ``P V*`` and
+    every gap ``gamma (max_b B(s, b) - B(s, a))`` within ``2 gamma eps`` of the
+    exact one: an action is decided when its gap is further than that from
+    ``tie_tol`` (and the best one when ``tie_tol`` exceeds it). Columns with an
+    undecided action go to :func:`kdbirl.mdp.optimality.optimal_policies` from
+    these values (its bounds hold from any start), so the sets are exactly that
+    function's in every case.
+    """
+    model = ref.model
+    K, S = R.shape
+    gamma = model.gamma
+    Vt = V.T.contiguous()
+    Bc = ref.backup(Vt)  # [pairs, K]
+    top = ref.best(Bc)[0]  # [S, K]
+    scale = Vt.abs().amax(0).clamp(min=1.0)
+    eps = ((R.T + gamma * top - Vt).abs().amax(0) + _PRODUCT_ROUNDING * scale) / (1.0 - gamma)
+    slack = 2.0 * gamma * eps + _PRODUCT_ROUNDING * scale  # [K]
+    gap = gamma * (top.index_select(0, ref._pair_state) - Bc)  # [pairs, K], >= 0
+    undecided = ((gap - tie_tol).abs() <= slack).any(0) | (slack >= tie_tol)
+    optimal = torch.zeros(K, S, model.n_actions, dtype=torch.bool)
+    optimal[:, ref._pair_state, ref._pair_action] = (gap <= tie_tol).T
+    sets = OptimalPolicies(optimal, V.clone(), eps, torch.full((K,), _WARM_SWEEPS, dtype=torch.long),
+                           torch.ones(K, dtype=torch.bool), evaluations.clone())
+    if not bool(undecided.any()):
+        return sets
+    cols = torch.nonzero(undecided).squeeze(1)
+    rest = optimal_policies(model, R[cols], tie_tol=tie_tol, tol=tol, initial_values=V[cols], first_check=2)
+    for name in ("optimal_actions", "values", "value_error", "sweeps", "certified"):
+        getattr(sets, name)[cols] = getattr(rest, name)
+    return sets
+
+__all__ = ["MAX_STATES", "MAX_TABLE_ENTRIES", "NearOptimal", "ReferenceInverse", "fits", "optimal_policies_near"]

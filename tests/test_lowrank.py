@@ -1,0 +1,219 @@
+"""Low-rank (Woodbury) evaluation and policy iteration near a reference (kdbirl/mdp/lowrank.py):
+against dense solves, against the certified value iteration, and the posterior EVD before it."""
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from kdbirl.envs import gridworld_model
+from kdbirl.mdp import TabularMDP
+from kdbirl.mdp.lowrank import ReferenceInverse, optimal_policies_near
+from kdbirl.mdp.optimality import optimal_policies
+from kdbirl.mdp.planning import greedy_policy, policy_evaluation, policy_transitions, value_iteration
+
+
+def _dense_values(model: TabularMDP, policy: torch.Tensor, rewards: torch.Tensor) -> torch.Tensor:
+    """``[K, S]`` values by a dense solve of ``(I - gamma P_pi) V = R`` per policy."""
+    P = policy_transitions(model, policy)
+    eye = torch.eye(model.n_states, dtype=torch.float64)
+    K = max(P.shape[0], rewards.shape[0])
+    P, R = P.expand(K, -1, -1), rewards.expand(K, -1)
+    return torch.stack([torch.linalg.solve(eye - model.gamma * P[k], R[k]) for k in range(K)])
+
+
+def _random_mdp(S: int, A: int, gamma: float, seed: int, masked: bool = False) -> TabularMDP:
+    gen = torch.Generator().manual_seed(seed)
+    logits = torch.randn(S, A, S, generator=gen, dtype=torch.float64)
+    keep = torch.rand(S, A, S, generator=gen) < 0.3
+    keep[torch.arange(S), :, torch.arange(S)] = True
+    P = torch.where(keep, logits.exp(), torch.zeros((), dtype=torch.float64))
+    coords = torch.stack([torch.arange(S, dtype=torch.float64), torch.zeros(S, dtype=torch.float64)], 1)
+    mask = None
+    if masked:
+        mask = torch.rand(S, A, generator=gen) < 0.6
+        mask[torch.arange(S), torch.randint(A, (S,), generator=gen)] = True
+    return TabularMDP(P / P.sum(-1, keepdim=True), gamma, torch.full((S,), 1.0 / S), coords, coords.clone(),
+                      action_mask=mask)
+
+
+def _models():
+    return [("slip gridworld", gridworld_model(6, slip=0.2, gamma=0.95)),
+            ("slip gridworld, gamma 0.999", gridworld_model(5, slip=0.1, gamma=0.999)),
+            ("random MDP", _random_mdp(40, 4, 0.9, seed=3)),
+            ("random MDP, masked", _random_mdp(30, 5, 0.95, seed=4, masked=True))]
+
+
+def _allowed_random_policy(model: TabularMDP, K: int, gen: torch.Generator) -> torch.Tensor:
+    S, A = model.n_states, model.n_actions
+    score = torch.rand(K, S, A, generator=gen)
+    if model.action_mask is not None:
+        score = score.masked_fill(~model.action_mask, -1.0)
+    return score.argmax(-1)
+
+
+def _first_allowed(model: TabularMDP) -> torch.Tensor:
+    if model.action_mask is None:
+        return torch.zeros(model.n_states, dtype=torch.long)
+    return model.action_mask.to(torch.int8).argmax(-1)
+
+
+@pytest.mark.parametrize("name, model", _models())
+def test_woodbury_values_equal_the_dense_solve(name, model):
+    gen = torch.Generator().manual_seed(0)
+    S, A = model.n_states, model.n_actions
+    reference = _allowed_random_policy(model, 1, gen)[0]
+    inverse = ReferenceInverse.of(model, reference)
+    R = torch.randn(6, S, generator=gen, dtype=torch.float64)
+    near = reference.repeat(6, 1)
+    for k in range(1, 6):  # from 2 changed states to every state
+        changed = torch.randperm(S, generator=gen)[: [0, 2, 5, S // 3, S // 2, S][k]]
+        near[k, changed] = _allowed_random_policy(model, 1, gen)[0][changed]
+    ties = greedy_policy(value_iteration(model, R).q_values)  # uniform over ties: stochastic rows
+    mixed = torch.softmax(torch.randn(6, S, A, generator=gen, dtype=torch.float64), -1)
+    if model.action_mask is not None:
+        mixed = mixed * model.action_mask
+        mixed = mixed / mixed.sum(-1, keepdim=True)
+    for policy in (near, ties, mixed):
+        sol = inverse.evaluate(policy, R)
+        assert (sol.values - _dense_values(model, policy, R)).abs().max() < 1e-8, name
+        assert bool((sol.error_bound <= 1e-10).all() | sol.at_rounding.all()), name
+    one = inverse.evaluate(near[3:4], R)  # one policy, many rewards
+    assert (one.values - _dense_values(model, near[3:4].expand(6, S), R)).abs().max() < 1e-8
+    many = inverse.evaluate(near, R[:1])  # many policies, one reward
+    assert (many.values - _dense_values(model, near, R[:1])).abs().max() < 1e-8
+
+
+@pytest.mark.parametrize("name, model", _models())
+def test_policy_iteration_near_a_reference_gives_the_certified_sets(name, model):
+    gen = torch.Generator().manual_seed(1)
+    S = model.n_states
+    mean = torch.randn(S, generator=gen, dtype=torch.float64)
+    samples = mean + 0.3 * torch.randn(12, S, generator=gen, dtype=torch.float64)
+    samples[3] = 0.0  # a constant reward: every action ties, with different rows
+    samples[4] = samples[5]  # a repeat
+    start = optimal_policies(model, mean[None]).first_action[0]
+    truth = torch.randn(S, generator=gen, dtype=torch.float64)
+    found = optimal_policies_near(model, samples, start, evaluate=truth)
+    plain = optimal_policies(model, samples)
+    assert torch.equal(found.sets.optimal_actions, plain.optimal_actions), name
+    assert bool(found.sets.certified.all())
+    assert (found.sets.values - value_iteration(model, samples, tol=1e-12).values).abs().max() < 1e-8
+    # the policies it ends with are optimal, and their values under ``evaluate`` are exact
+    assert bool(plain.optimal_actions.gather(2, found.policies[..., None]).all())
+    assert (found.values - _dense_values(model, found.policies, truth[None])).abs().max() < 1e-8
+    assert not bool(found.same_moves[3]) or model.n_actions == 1  # the constant reward's ties move apart
+    same = found.same_moves
+    dense_sets = _dense_values(model, found.sets.policy[same], truth[None])
+    assert (found.values[same] - dense_sets).abs().max() < 1e-8
+
+
+def test_posterior_evd_equals_the_certified_value_iteration_route(monkeypatch):
+    """The posterior EVD through the low-rank route equals the one before it (to 1e-8), on
+    posteriors concentrated and spread, weighted and not."""
+    import kdbirl.metrics.policy as policy_metrics
+    from kdbirl.metrics import evd, normalized_evd, posterior_evd
+
+    for make in (lambda: _random_mdp(40, 4, 0.9, seed=5), lambda: _random_mdp(30, 5, 0.95, seed=6, masked=True),
+                 lambda: gridworld_model(5, slip=0.2, gamma=0.95)):
+        gen = torch.Generator().manual_seed(2)
+        S = make().n_states
+        truth = torch.randn(S, generator=gen, dtype=torch.float64)
+        for spread, weighted in ((0.05, False), (0.5, True), (2.0, False)):
+            samples = truth + spread * torch.randn(60, S, generator=gen, dtype=torch.float64)
+            weights = torch.rand(60, generator=gen, dtype=torch.float64) if weighted else None
+            values = {}
+            for near in (True, False):
+                monkeypatch.setattr(policy_metrics, "_near_route", lambda m, near=near: near)
+                fresh = make()  # no caches from the other route
+                values[near] = (posterior_evd(fresh, truth, samples, weights, max_samples=40),
+                                evd(fresh, truth, samples.mean(0)), normalized_evd(fresh, truth, samples.mean(0)))
+            for a, b in zip(values[True], values[False]):
+                assert abs(a - b) < 1e-8, (S, spread)
+
+
+def test_bad_inputs_are_named():
+    model = _random_mdp(10, 3, 0.9, seed=7, masked=True)
+    S, A = model.n_states, model.n_actions
+    with pytest.raises(ValueError, match=r"^reference: got shape \(9,\)"):
+        ReferenceInverse(model, torch.zeros(9, dtype=torch.long))
+    with pytest.raises(ValueError, match=r"^reference: got shape .* dtype torch.float64"):
+        ReferenceInverse(model, torch.zeros(S, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"^reference: got actions outside \[0, 3\)"):
+        ReferenceInverse(model, torch.full((S,), 3))
+    bad = _first_allowed(model).clone()
+    s = int(torch.nonzero(~model.action_mask.all(-1))[0])
+    bad[s] = int(torch.nonzero(~model.action_mask[s])[0])
+    with pytest.raises(ValueError, match="^reference: takes a masked action"):
+        ReferenceInverse(model, bad)
+    inverse = ReferenceInverse.of(model, _first_allowed(model))
+    R = torch.zeros(2, S, dtype=torch.float64)
+    with pytest.raises(ValueError, match="^policies: take a masked action"):
+        inverse.evaluate(bad[None], R)
+    with pytest.raises(ValueError, match="^policies: got shape"):
+        inverse.evaluate(torch.zeros(2, S + 1, dtype=torch.long), R)
+    with pytest.raises(ValueError, match="^policies: contains NaN"):
+        inverse.evaluate(torch.full((1, S, A), float("nan"), dtype=torch.float64), R)
+    with pytest.raises(ValueError, match="^policies: rows must be probability distributions"):
+        inverse.evaluate(torch.full((1, S, A), 0.5, dtype=torch.float64), R)
+    with pytest.raises(ValueError, match="^rewards: got 2 rewards for 3 policies"):
+        inverse.evaluate(_first_allowed(model).repeat(3, 1), R)
+    with pytest.raises(ValueError, match="^tol: "):
+        inverse.evaluate(_first_allowed(model)[None], R, tol=0.0)
+    with pytest.raises(ValueError, match="^evaluate: got shape"):
+        optimal_policies_near(model, R, _first_allowed(model), evaluate=R)
+    with pytest.raises(ValueError, match="^first_check: "):
+        optimal_policies(model, R, first_check=1)
+    big = gridworld_model(46, slip=0.1, gamma=0.9)  # 2116 states: beyond the dense tables
+    with pytest.raises(ValueError, match="^model: has 2116 states"):
+        ReferenceInverse(big, torch.zeros(big.n_states, dtype=torch.long))
+
+
+@settings(max_examples=40)
+@given(S=st.integers(2, 12), A=st.integers(1, 4), gamma=st.floats(0.05, 0.99), seed=st.integers(0, 2**16),
+       changed=st.floats(0.0, 1.0), masked=st.booleans(), stochastic=st.booleans())
+def test_property_woodbury_equals_dense(S, A, gamma, seed, changed, masked, stochastic):
+    model = _random_mdp(S, A, gamma, seed, masked=masked)
+    gen = torch.Generator().manual_seed(seed + 1)
+    reference = _allowed_random_policy(model, 1, gen)[0]
+    policy = reference.clone()
+    flip = torch.rand(S, generator=gen) < changed
+    policy[flip] = _allowed_random_policy(model, 1, gen)[0][flip]
+    policies = policy[None]
+    if stochastic:
+        mix = torch.rand(1, S, A, generator=gen, dtype=torch.float64)
+        if model.action_mask is not None:
+            mix = mix * model.action_mask
+        policies = mix / mix.sum(-1, keepdim=True)
+    R = torch.randn(3, S, generator=gen, dtype=torch.float64)
+    sol = ReferenceInverse(model, reference).evaluate(policies, R)
+    assert (sol.values - _dense_values(model, policies, R)).abs().max() < 1e-8
+
+
+@settings(max_examples=40)
+@given(S=st.integers(2, 10), A=st.integers(1, 4), seed=st.integers(0, 2**16), masked=st.booleans(),
+       scale=st.sampled_from([0.0, 1e-9, 1.0, 100.0]))
+def test_property_near_sets_equal_the_certified_sets(S, A, seed, masked, scale):
+    model = _random_mdp(S, A, 0.9, seed, masked=masked)
+    gen = torch.Generator().manual_seed(seed + 2)
+    R = scale * torch.randn(4, S, generator=gen, dtype=torch.float64)
+    start = _allowed_random_policy(model, 1, gen)[0]
+    found = optimal_policies_near(model, R, start)
+    assert torch.equal(found.sets.optimal_actions, optimal_policies(model, R).optimal_actions)
+
+
+@pytest.mark.slow
+def test_sepsis_near_route_matches_the_iterative_result():
+    pytest.importorskip("icu_sepsis")
+    from kdbirl.envs.sepsis import Sepsis
+
+    model = Sepsis({"inadmissible": "restrict", "gamma": 0.9}).model()
+    gen = torch.Generator().manual_seed(0)
+    w = torch.rand(4, dtype=torch.float64, generator=gen) * 2 - 1
+    mean = w @ model.features.T
+    samples = (w + 0.3 * torch.randn(30, 4, dtype=torch.float64, generator=gen)) @ model.features.T
+    start = optimal_policies(model, mean[None]).first_action[0]
+    found = optimal_policies_near(model, samples, start, evaluate=mean)
+    plain = optimal_policies(model, samples)
+    assert torch.equal(found.sets.optimal_actions, plain.optimal_actions)
+    iterative = policy_evaluation(model, found.policies, mean, tol=1e-10, route="iterative")
+    assert (found.values - iterative).abs().max() <= 2e-10
