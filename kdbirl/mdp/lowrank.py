@@ -133,10 +133,8 @@ def _compact_rows(csr: Tensor, rows: Tensor):
 class _Tables:
     G: Tensor
     """``[S, S]`` ``(I - gamma P_0)^{-1}``."""
-    GT: Tensor
-    """``G`` transposed, contiguous (its columns are gathered as rows)."""
     H: Tensor
-    """``[pairs, S]`` ``P[pair] G`` for every allowed pair."""
+    """``[pairs, S]`` ``P[pair] G`` for the allowed pairs (rows formed when first read)."""
     P: object
     """``[pairs, S]`` SciPy CSR: the allowed pairs' transition rows (``P X = H R`` for ``X = G R``)."""
     pair: Tensor
@@ -166,7 +164,8 @@ class ReferenceInverse:
         P0 = policy_matrix(model, self.reference[None]).to_dense()
         G = torch.linalg.inv(torch.eye(S, dtype=torch.float64) - model.gamma * P0).contiguous()
         P = _compact_rows(transitions_csr(model), torch.nonzero(pair.reshape(-1) >= 0).squeeze(1))
-        self._t = _Tables(G, G.T.contiguous(), torch.from_numpy(P @ G.numpy()), P, pair)
+        self._t = _Tables(G, torch.empty(P.shape[0], S, dtype=torch.float64), P, pair)  # H: rows on demand
+        self._have = torch.zeros(P.shape[0], dtype=torch.bool)
         state, action = torch.nonzero(pair >= 0, as_tuple=True)  # pairs in row order, state-major
         self._pair_state, self._pair_action = state, action
 
@@ -231,27 +230,35 @@ class ReferenceInverse:
         p = pair[D[i], a]
         return D, i, p, policy[D[i], a].to(torch.float64)
 
-    def _solve(self, policy: Tensor, X: Tensor, R: Tensor, HR: Tensor) -> Tensor:
-        """``V [S, c]`` of one policy for rewards ``R [S, c]``, with ``X = G R`` and ``HR = H R`` (Woodbury)."""
+    def _h_rows(self, pairs: Tensor) -> None:
+        """Fill the rows ``pairs`` of ``H = P G`` not yet formed (a policy reads only the pairs it
+        takes where it differs from the reference: KD-BIRL's posterior on ICU-Sepsis, a few hundred
+        of 1100)."""
+        missing = pairs[~self._have[pairs]].unique()
+        if missing.numel():
+            self._t.H[missing] = torch.from_numpy(self._t.P[missing.numpy()] @ self._t.G.numpy())
+            self._have[missing] = True
+
+    def _correction(self, policy: Tensor, X: Tensor, R: Tensor, HR: Tensor) -> tuple[Tensor, Tensor] | None:
+        """``(D [d], z [d, c])`` with ``V = X + gamma G[:, D] z`` the values of one policy for rewards
+        ``R [S, c]``, given ``X = G R`` and ``HR = P X`` (Woodbury); ``None`` where it is the reference."""
         D, i, p, w = self._rows(policy)
         if D.numel() == 0:
-            return X.clone()
+            return None
         G, H, gamma = self._t.G, self._t.H, self.model.gamma
-        GT = self._t.GT
-        d = D.shape[0]
+        d, S = D.shape[0], G.shape[0]
+        self._h_rows(p)
         # P_pi[D] G[:, D]: weighted rows of H; P_0[D] G[:, D] = (G[D, D] - I) / gamma
         eye = torch.eye(d, dtype=torch.float64)
-        S = G.shape[0]
         rows = H.view(-1).index_select(0, (p[:, None] * S + D[None, :]).view(-1)).view(-1, d)  # [m, d]
         unit = p.shape[0] == d and bool((w == 1.0).all())  # one action per state: rows as they are
         new = rows if unit else torch.zeros(d, d, dtype=torch.float64).index_add_(0, i, w[:, None] * rows)
         GDD = G.view(-1).index_select(0, (D[:, None] * S + D[None, :]).view(-1)).view(d, d)
         C = new - (GDD - eye) / gamma  # Delta G[:, D]
-        # Delta X = P_pi[D] X - P_0[D] X, with P X = H R and P_0 X = (X - R) / gamma
+        # Delta X = P_pi[D] X - P_0[D] X, with P X = HR and P_0 X = (X - R) / gamma
         newX = HR[p] if unit else torch.zeros(d, X.shape[1], dtype=torch.float64).index_add_(
             0, i, w[:, None] * HR[p])
-        z = torch.linalg.solve(eye - gamma * C, newX - (X[D] - R[D]) / gamma)
-        return torch.addmm(X, GT.index_select(0, D).T, z, alpha=gamma)
+        return D, torch.linalg.solve(eye - gamma * C, newX - (X[D] - R[D]) / gamma)
 
     def evaluate(self, policies: Tensor, rewards: Tensor, tol: float = 1e-10) -> DirectSolution:
         """Values ``[K, S]`` of ``K`` (policy, reward) columns, each certified to ``tol``.
@@ -301,28 +308,36 @@ class ReferenceInverse:
     def _solve_all(self, policies: Tensor, Rt: Tensor, K: int,
                    extra: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
         """``([S, K], [S, K] or None)`` values of ``K`` columns (``policies`` and ``Rt [S, Kr]``
-        broadcast, 1 or ``K``), and with ``extra [S]`` each column's policy's values under it."""
+        broadcast, 1 or ``K``), and with ``extra [S]`` each column's policy's values under it.
+
+        The corrections ``gamma G[:, D] z`` of all columns are one product with ``G`` (scattered
+        ``z``), not one gather of ``G``'s columns per policy."""
         Kp, Kr = policies.shape[0], Rt.shape[1]
         if extra is not None:  # one more right-hand side, shared by every column
             Rt = torch.cat([Rt, extra.to(torch.float64).reshape(-1, 1)], 1)
+        S, gamma = Rt.shape[0], self.model.gamma
         X = self._t.G @ Rt
         HR = torch.from_numpy(self._t.P @ X.numpy())
-        S = Rt.shape[0]
-        V = torch.empty(S, K, dtype=torch.float64)
-        Ve = None if extra is None else torch.empty(S, K, dtype=torch.float64)
         if Kp == 1:  # one policy: every column at once
-            both = self._solve(policies[0], X, Rt, HR)
-            V[:] = both[:, :Kr].expand(-1, K)
-            if Ve is not None:
-                Ve[:] = both[:, Kr:]
-            return V, Ve
+            out = X.clone()
+            fix = self._correction(policies[0], X, Rt, HR)
+            if fix is not None:
+                out += gamma * (self._t.G.index_select(1, fix[0]) @ fix[1])
+            V = out[:, :Kr].expand(-1, K).contiguous()
+            return V, None if extra is None else out[:, Kr:].expand(-1, K).contiguous()
+        width = 1 if extra is None else 2
+        Z = torch.zeros(S, K * width, dtype=torch.float64)  # column k * width + j: right-hand side j of policy k
+        base = torch.empty(S, K * width, dtype=torch.float64)
         for k in range(K):
             j = [0 if Kr == 1 else k] + ([Kr] if extra is not None else [])
-            out = self._solve(policies[k], X[:, j], Rt[:, j], HR[:, j])
-            V[:, k] = out[:, 0]
-            if Ve is not None:
-                Ve[:, k] = out[:, 1]
-        return V, Ve
+            base[:, k * width : (k + 1) * width] = X[:, j]
+            fix = self._correction(policies[k], X[:, j], Rt[:, j], HR[:, j])
+            if fix is not None:
+                Z[fix[0], k * width : (k + 1) * width] = fix[1]
+        out = torch.addmm(base, self._t.G, Z, alpha=gamma)
+        if extra is None:
+            return out, None
+        return out[:, 0::2].contiguous(), out[:, 1::2].contiguous()
 
 _MAX_ROUNDS = 50
 """Policy-improvement rounds before the certification takes over from the last values."""

@@ -1,6 +1,7 @@
 """Calibration and cost: interval coverage, SBC ranks, Wasserstein-1, seconds per effective sample."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -80,13 +81,16 @@ def sbc_histogram(ranks: Tensor, num_samples: int, bins: int | None = None) -> T
     return torch.bincount(k * bins // (L + 1), minlength=bins)
 
 
-def _wasserstein1_1d(x: Tensor, y: Tensor, wx: Tensor, wy: Tensor) -> Tensor:
-    """Exact ``int |F_x - F_y|`` of two weighted 1-D empirical distributions."""
-    values, order = torch.sort(torch.cat([x, y]))
-    mass_x = torch.cat([wx, torch.zeros_like(wy)])[order]
-    mass_y = torch.cat([torch.zeros_like(wx), wy])[order]
-    cdf_gap = (torch.cumsum(mass_x, 0) - torch.cumsum(mass_y, 0))[:-1]
-    return (cdf_gap.abs() * torch.diff(values)).sum()
+def _wasserstein1_columns(x: Tensor, y: Tensor, wx: Tensor, wy: Tensor) -> Tensor:
+    """``[d]`` exact ``int |F_x - F_y|`` of two weighted empirical distributions per column of
+    ``x [N, d]`` and ``y [M, d]`` (all columns in one sort: a loop over ICU-Sepsis' 716 states
+    cost 0.2 s a posterior)."""
+    both = torch.cat([x, y]).T.contiguous().numpy()  # [d, N + M]: contiguous rows sort fastest
+    order = np.argsort(both, axis=1)  # (NumPy's SIMD sort: 1.7x torch.sort's speed here)
+    values = torch.from_numpy(np.take_along_axis(both, order, 1))
+    signed = torch.cat([wx, -wy])  # F_x - F_y jumps by +wx at an x sample and by -wy at a y sample
+    cdf_gap = torch.cumsum(signed[torch.from_numpy(order)], 1)[:, :-1]
+    return (cdf_gap.abs() * torch.diff(values, dim=1)).sum(1)
 
 
 def wasserstein1(
@@ -125,8 +129,7 @@ def wasserstein1(
     N, M = a.shape[0], b.shape[0]
     wa = torch.full((N,), 1.0 / N, dtype=torch.float64) if weights_a is None else _probabilities("weights_a", weights_a, N)
     wb = torch.full((M,), 1.0 / M, dtype=torch.float64) if weights_b is None else _probabilities("weights_b", weights_b, M)
-    per_coordinate = [_wasserstein1_1d(a[:, j], b[:, j], wa, wb) for j in range(a.shape[1])]
-    return float(torch.stack(per_coordinate).mean())
+    return float(_wasserstein1_columns(a, b, wa, wb).mean())
 
 
 def posterior_wasserstein1(a: Posterior, b: Posterior) -> float:
@@ -143,6 +146,10 @@ def posterior_wasserstein1(a: Posterior, b: Posterior) -> float:
     total = 0.0
     for states in a.state_blocks(ka.shape[0] + kb.shape[0]):
         width = states.stop - states.start
-        total += width * wasserstein1(a.reward_columns(states, ka), b.reward_columns(states, kb), wa[ka], wb[kb])
+        # (the posteriors' rewards and weights are checked at construction: straight to the distance)
+        gaps = _wasserstein1_columns(a.reward_columns(states, ka).to(torch.float64),
+                                     b.reward_columns(states, kb).to(torch.float64),
+                                     wa[ka] / wa[ka].sum(), wb[kb] / wb[kb].sum())
+        total += width * float(gaps.mean())
     return total / a.num_states
 

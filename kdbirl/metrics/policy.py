@@ -127,7 +127,7 @@ def _uniform_return(model: TabularMDP, true_reward: Tensor) -> Tensor:
     cached = getattr(model, "_uniform_return_cache", None)
     if cached is not None and torch.equal(cached[0], true_reward):
         return cached[1]
-    value = _returns(model, uniform_policy(model)[None], true_reward)[0]
+    value = _returns(model, uniform_policy(model)[None], true_reward, ReferenceInverse.latest(model))[0]
     object.__setattr__(model, "_uniform_return_cache", (true_reward.clone(), value))
     return value
 
