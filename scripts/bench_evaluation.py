@@ -5,6 +5,9 @@ Gridworld, in the same run. The table of ``docs/evaluation.md``.
 Rows: one deterministic greedy policy; "smooth" rewards are feature rewards (Gaussian on the
 grid), "random" Gaussian ones; 1 or 100 reward columns. Single-threaded.
 
+Then the low-rank route near a reference (posterior-like policies, ICU-Sepsis): 100 policies x 1
+reward column and 1 policy x 100 columns, against the same routes.
+
 ``python scripts/bench_evaluation.py [--repeats 2]``
 """
 from __future__ import annotations
@@ -62,6 +65,45 @@ def main() -> None:
             iterative = _best(lambda: planning.policy_evaluation(model, policy, R, route="iterative"), args.repeats)
             direct = _best(lambda: planning.policy_evaluation(model, policy, R, route="direct"), args.repeats)
             print(f"{name:28s} {label:10s} {text:24s} {auto * 1e3:8.1f} {iterative * 1e3:13.1f} {direct * 1e3:10.1f}")
+    near_reference(models, args.repeats)
+
+
+def near_reference(models, repeats: int) -> None:
+    """The low-rank route (:mod:`kdbirl.mdp.lowrank`) on posterior-like policies: the optimal
+    policies of feature rewards spread around a mean (weights + ``spread`` * N(0, 1)), evaluated
+    exactly near the mean's optimal policy, against the routes of ``policy_evaluation``. The
+    low-rank time includes building the reference's inverse (its cache is emptied each repeat)."""
+    from kdbirl.mdp import planning
+    from kdbirl.mdp.lowrank import ReferenceInverse, fits
+    from kdbirl.mdp.optimality import optimal_policies
+
+    print(f"\n{'model (near a reference)':28s} {'case':26s} {'mean d':>6s} {'low-rank ms':>11s} {'auto ms':>8s} "
+          f"{'iterative ms':>13s} {'max |diff|':>10s}")
+    for name, model in models:
+        if not name.startswith("ICU") or not fits(model):
+            continue
+        gen = torch.Generator().manual_seed(1)
+        phi = model.features[:, :4]
+        w = torch.rand(4, dtype=torch.float64, generator=gen) * 2 - 1
+        mean = optimal_policies(model, (w @ phi.T)[None]).first_action[0]
+        for spread in (0.1, 0.5):
+            W = w + spread * torch.randn(100, 4, dtype=torch.float64, generator=gen)
+            policies = optimal_policies(model, W @ phi.T).first_action
+            d = float((policies != mean).sum(1).double().mean())
+            truth = (w @ phi.T)[None]
+            cases = [(f"100 policies x 1 (spread {spread})", policies, truth)]
+            if spread == 0.1:
+                cases.append(("1 policy x 100 columns", policies[:1], W @ phi.T))
+            for label, pol, R in cases:
+                def low_rank():
+                    object.__setattr__(model, "_reference_inverses", [])  # its build is part of the time
+                    return ReferenceInverse.of(model, mean).evaluate(pol, R).values
+                t_low = _best(low_rank, repeats)
+                t_auto = _best(lambda: planning.policy_evaluation(model, pol, R), repeats)
+                t_it = _best(lambda: planning.policy_evaluation(model, pol, R, route="iterative"), repeats)
+                diff = float((low_rank() - planning.policy_evaluation(model, pol, R, route="iterative")).abs().max())
+                print(f"{name:28s} {label:26s} {d:6.0f} {t_low * 1e3:11.1f} {t_auto * 1e3:8.1f} {t_it * 1e3:13.1f} "
+                      f"{diff:10.1e}")
 
 
 if __name__ == "__main__":

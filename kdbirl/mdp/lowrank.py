@@ -133,6 +133,8 @@ def _compact_rows(csr: Tensor, rows: Tensor):
 class _Tables:
     G: Tensor
     """``[S, S]`` ``(I - gamma P_0)^{-1}``."""
+    GT: Tensor
+    """``G`` transposed, contiguous (the corrections' product reads its rows)."""
     H: Tensor
     """``[pairs, S]`` ``P[pair] G`` for the allowed pairs (rows formed when first read)."""
     P: object
@@ -164,7 +166,7 @@ class ReferenceInverse:
         P0 = policy_matrix(model, self.reference[None]).to_dense()
         G = torch.linalg.inv(torch.eye(S, dtype=torch.float64) - model.gamma * P0).contiguous()
         P = _compact_rows(transitions_csr(model), torch.nonzero(pair.reshape(-1) >= 0).squeeze(1))
-        self._t = _Tables(G, torch.empty(P.shape[0], S, dtype=torch.float64), P, pair)  # H: rows on demand
+        self._t = _Tables(G, G.T.contiguous(), torch.empty(P.shape[0], S, dtype=torch.float64), P, pair)
         self._have = torch.zeros(P.shape[0], dtype=torch.bool)
         state, action = torch.nonzero(pair >= 0, as_tuple=True)  # pairs in row order, state-major
         self._pair_state, self._pair_action = state, action
@@ -279,8 +281,8 @@ class ReferenceInverse:
             raise ValueError(f"rewards: got {R.shape[0]} rewards for {pol.shape[0]} policies, expected 1 or as many")
         return self._evaluate(pol, R, tol)[0]
 
-    def _evaluate(self, policies: Tensor, rewards: Tensor, tol: float,
-                  extra: Tensor | None = None) -> tuple[DirectSolution, Tensor, Tensor | None]:
+    def _evaluate(self, policies: Tensor, rewards: Tensor, tol: float, extra: Tensor | None = None,
+                  pre: tuple[Tensor, Tensor] | None = None) -> tuple[DirectSolution, Tensor, Tensor | None]:
         """:meth:`evaluate`, ``[pairs, K]`` the backup ``P V`` of the values returned, and with
         ``extra [S]`` (a second reward) each column's policy's values ``[S, K]`` under it too, from
         the same factorisation (not yet certified: see :func:`optimal_policies_near`)."""
@@ -288,7 +290,7 @@ class ReferenceInverse:
         Kp, Kr = policies.shape[0], rewards.shape[0]
         K = max(Kp, Kr)
         Rt = rewards.reshape(Kr, S).to(torch.float64).T.contiguous()  # [S, Kr]
-        V, Ve = self._solve_all(policies, Rt, K, extra)
+        V, Ve = self._solve_all(policies, Rt, K, extra, pre)
         R_full = Rt.expand(S, K) if Kr == 1 else Rt
         c = 1.0 / (1.0 - gamma)
         for step in range(_REFINEMENTS + 1):
@@ -305,19 +307,23 @@ class ReferenceInverse:
             V[:, loose] += self._solve_all(pol, res[:, loose].contiguous(), loose.numel())[0]
         raise AssertionError("unreachable")
 
-    def _solve_all(self, policies: Tensor, Rt: Tensor, K: int,
-                   extra: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+    def _solve_all(self, policies: Tensor, Rt: Tensor, K: int, extra: Tensor | None = None,
+                   pre: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor | None]:
         """``([S, K], [S, K] or None)`` values of ``K`` columns (``policies`` and ``Rt [S, Kr]``
         broadcast, 1 or ``K``), and with ``extra [S]`` each column's policy's values under it.
 
-        The corrections ``gamma G[:, D] z`` of all columns are one product with ``G`` (scattered
-        ``z``), not one gather of ``G``'s columns per policy."""
+        ``pre``: ``(G R, P G R)`` of ``Rt`` (and ``extra`` as its last column) when the caller has
+        them. The corrections ``gamma G[:, D] z`` of all columns are one sparse-times-dense
+        product (``z`` scattered), not one gather of ``G``'s columns per policy."""
         Kp, Kr = policies.shape[0], Rt.shape[1]
         if extra is not None:  # one more right-hand side, shared by every column
             Rt = torch.cat([Rt, extra.to(torch.float64).reshape(-1, 1)], 1)
         S, gamma = Rt.shape[0], self.model.gamma
-        X = self._t.G @ Rt
-        HR = torch.from_numpy(self._t.P @ X.numpy())
+        if pre is None:
+            X = self._t.G @ Rt
+            HR = torch.from_numpy(self._t.P @ X.numpy())
+        else:
+            X, HR = pre
         if Kp == 1:  # one policy: every column at once
             out = X.clone()
             fix = self._correction(policies[0], X, Rt, HR)
@@ -325,19 +331,27 @@ class ReferenceInverse:
                 out += gamma * (self._t.G.index_select(1, fix[0]) @ fix[1])
             V = out[:, :Kr].expand(-1, K).contiguous()
             return V, None if extra is None else out[:, Kr:].expand(-1, K).contiguous()
+        import scipy.sparse as sp
+
         width = 1 if extra is None else 2
-        Z = torch.zeros(S, K * width, dtype=torch.float64)  # column k * width + j: right-hand side j of policy k
         base = torch.empty(S, K * width, dtype=torch.float64)
+        rows, cols, vals = [], [], []  # z as a sparse [K * width, S]: row k * width + j, right-hand side j of policy k
         for k in range(K):
             j = [0 if Kr == 1 else k] + ([Kr] if extra is not None else [])
             base[:, k * width : (k + 1) * width] = X[:, j]
             fix = self._correction(policies[k], X[:, j], Rt[:, j], HR[:, j])
             if fix is not None:
-                Z[fix[0], k * width : (k + 1) * width] = fix[1]
-        out = torch.addmm(base, self._t.G, Z, alpha=gamma)
+                D, z = fix
+                rows.append((k * width + torch.arange(width)).repeat(D.shape[0]))
+                cols.append(D.repeat_interleave(width))
+                vals.append(z.reshape(-1))
+        if rows:
+            Zt = sp.csr_matrix((torch.cat(vals).numpy(), (torch.cat(rows).numpy(), torch.cat(cols).numpy())),
+                               shape=(K * width, S))
+            base += gamma * torch.from_numpy(Zt @ self._t.GT.numpy()).T
         if extra is None:
-            return out, None
-        return out[:, 0::2].contiguous(), out[:, 1::2].contiguous()
+            return base, None
+        return base[:, 0::2].contiguous(), base[:, 1::2].contiguous()
 
 _MAX_ROUNDS = 50
 """Policy-improvement rounds before the certification takes over from the last values."""
@@ -402,11 +416,18 @@ def optimal_policies_near(model: TabularMDP, rewards: Tensor, start: Tensor, *, 
     K, gamma = R.shape[0], model.gamma
     ref = ReferenceInverse.of(model, start)
     Rt = R.T.contiguous()
-    Vt = ref._t.G @ Rt  # the reference's values
+    both = Rt if evaluate is None else torch.cat([Rt, evaluate.reshape(-1, 1)], 1)
+    X_all = ref._t.G @ both  # the reference's values (of every column, and under ``evaluate``)
+    HR_all = torch.from_numpy(ref._t.P @ X_all.numpy())
+
+    def pre(cols: Tensor) -> tuple[Tensor, Tensor]:
+        take = cols if evaluate is None else torch.cat([cols, torch.tensor([K])])
+        return X_all[:, take], HR_all[:, take]
+    Vt = X_all[:, :K]
     for _ in range(_WARM_SWEEPS):
         Vt = Rt + gamma * ref.best(ref.backup(Vt))[0]
     pol = ref.best(ref.backup(Vt))[1].T.contiguous()  # [K, S] greedy, allowed actions only
-    sol, B, Ve = ref._evaluate(pol, R, tol, evaluate)  # B [pairs, n]: the backup of the active columns' values
+    sol, B, Ve = ref._evaluate(pol, R, tol, evaluate, pre(torch.arange(K)))  # B [pairs, n]: the backup of the active columns' values
     V, bound = sol.values.clone(), sol.error_bound.clone()
     VE = None if Ve is None else Ve.T.contiguous()
     evaluations = torch.ones(K, dtype=torch.long)
@@ -421,7 +442,7 @@ def optimal_policies_near(model: TabularMDP, rewards: Tensor, start: Tensor, *, 
             break
         active = active[moved]
         pol[active] = torch.where(switch[:, moved], arg[:, moved], pol[active].T).T
-        sol, B, Ve = ref._evaluate(pol[active], R[active], tol, evaluate)
+        sol, B, Ve = ref._evaluate(pol[active], R[active], tol, evaluate, pre(active))
         V[active], bound[active] = sol.values, sol.error_bound
         evaluations[active] += 1
         if VE is not None:

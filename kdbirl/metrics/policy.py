@@ -37,7 +37,11 @@ def _solve(model: TabularMDP, rewards: Tensor, tie_tol: float, initial_values: T
     for R, tol, result in cache:
         if tol == tie_tol and R.shape == rewards.shape and torch.equal(R, rewards):
             return result
-    result = optimal_policies(model, rewards, tie_tol=tie_tol, initial_values=initial_values)
+    latest = ReferenceInverse.latest(model) if initial_values is None and _near_route(model) else None
+    if latest is not None:  # near the posterior EVD's reference (the same certified sets, fewer sweeps)
+        result = optimal_policies_near(model, rewards, latest.reference, tie_tol=tie_tol).sets
+    else:
+        result = optimal_policies(model, rewards, tie_tol=tie_tol, initial_values=initial_values)
     cache.append((rewards.clone(), tie_tol, result))
     del cache[:-_SOLVE_CACHE]
     return result
