@@ -198,7 +198,13 @@ def test_property_near_sets_equal_the_certified_sets(S, A, seed, masked, scale):
     R = scale * torch.randn(4, S, generator=gen, dtype=torch.float64)
     start = _allowed_random_policy(model, 1, gen)[0]
     found = optimal_policies_near(model, R, start)
-    assert torch.equal(found.sets.optimal_actions, optimal_policies(model, R).optimal_actions)
+    plain = optimal_policies(model, R)
+    # where value iteration certifies, the sets are the same facts about Q*; where it cannot (a gap
+    # within its error of tie_tol: scale 1e-9) it decides at its residual stop, and the exact values
+    # here may certify instead (more sets certified, never fewer)
+    cert = plain.certified
+    assert torch.equal(found.sets.optimal_actions[cert], plain.optimal_actions[cert])
+    assert bool(found.sets.certified[cert].all())
 
 
 @pytest.mark.slow

@@ -36,8 +36,12 @@ entries, so the route exists only where they fit (:func:`fits`:
 :data:`MAX_STATES` states, :data:`MAX_TABLE_ENTRIES` entries of ``H``); larger
 models keep the ``O(S A)`` routes of :mod:`kdbirl.mdp.planning`.
 
+Size: the reference's tables, its two Woodbury steps, the residual certificate and the policy
+iteration that uses them share their index tables and read best together; the metrics' use of
+them is in :mod:`kdbirl.metrics.policy`.
+
 Threads: ``G`` is one ``torch.linalg.inv`` of one matrix and each policy one
-``torch.linalg.solve`` of one ``d x d`` matrix; torch 2.13's thread bug is in
+``torch.linalg.lu_factor`` of one ``d x d`` matrix; torch 2.13's thread bug is in
 its *batched* LU (:mod:`kdbirl.threads`), which is never called here.
 """
 from __future__ import annotations
@@ -236,7 +240,10 @@ class ReferenceInverse:
         """Fill the rows ``pairs`` of ``H = P G`` not yet formed (a policy reads only the pairs it
         takes where it differs from the reference: KD-BIRL's posterior on ICU-Sepsis, a few hundred
         of 1100)."""
-        missing = pairs[~self._have[pairs]].unique()
+        have = self._have[pairs]
+        if bool(have.all()):
+            return
+        missing = pairs[~have].unique()
         if missing.numel():
             self._t.H[missing] = torch.from_numpy(self._t.P[missing.numpy()] @ self._t.G.numpy())
             self._have[missing] = True
@@ -260,7 +267,37 @@ class ReferenceInverse:
         # Delta X = P_pi[D] X - P_0[D] X, with P X = HR and P_0 X = (X - R) / gamma
         newX = HR[p] if unit else torch.zeros(d, X.shape[1], dtype=torch.float64).index_add_(
             0, i, w[:, None] * HR[p])
-        return D, torch.linalg.solve(eye - gamma * C, newX - (X[D] - R[D]) / gamma)
+        LU, pivots = torch.linalg.lu_factor(eye - gamma * C)  # one matrix (never torch's batched LU)
+        z = torch.linalg.lu_solve(LU, pivots, newX - (X[D] - R[D]) / gamma)
+        return D, z, ((D, p, LU, pivots) if unit else None)
+
+    def _update(self, state: tuple[Tensor, Tensor, Tensor, Tensor], old: Tensor, new: Tensor, V1: Tensor,
+                B1: Tensor) -> Tensor:
+        """``V2 [S, c]``: the values of policy ``new [S]`` from those of ``old`` (``V1 [S, c]``, their
+        backup ``B1 = P V1 [pairs, c]``), where ``old`` was solved by :meth:`_correction` with
+        ``state``: a second Woodbury step on the ``e`` states where they differ, reusing the first's
+        factorisation. With ``M1 = I - gamma P_old`` and ``Delta' = P_new[E] - P_old[E]``,
+        ``V2 = V1 + gamma W (I_e - gamma Delta' W)^{-1} Delta' V1`` with ``W = M1^{-1}[:, E]
+        = G[:, E] + gamma G[:, D] Y``, ``Y = K^{-1} Delta G[:, E]`` (``K`` the first capacitance
+        matrix); every product is a gather from ``H`` or ``G`` or a solve with ``K``'s factors:
+        ``d^2 e`` work where a fresh solve costs ``d^3 / 3``."""
+        D, p, LU, pivots = state
+        G, H, gamma = self._t.G, self._t.H, self.model.gamma
+        S = G.shape[0]
+        E = torch.nonzero(new != old).squeeze(1)
+        pe_new, pe_old = self._t.pair[E, new[E]], self._t.pair[E, old[E]]
+        self._h_rows(torch.cat([pe_new, pe_old]))
+        e = E.shape[0]
+        dH = H.index_select(0, pe_new) - H.index_select(0, pe_old)  # [e, S] Delta' G
+        # Delta G[:, E] for the first step's rows: H[p, E] - (G[D, E] - I[D, E]) / gamma
+        first = H.view(-1).index_select(0, (p[:, None] * S + E[None, :]).view(-1)).view(-1, e)
+        GDE = G.view(-1).index_select(0, (D[:, None] * S + E[None, :]).view(-1)).view(-1, e)
+        Y = torch.linalg.lu_solve(LU, pivots, first - (GDE - (D[:, None] == E[None, :]).to(G.dtype)) / gamma)
+        dW = dH.index_select(1, E) + gamma * (dH.index_select(1, D) @ Y)  # Delta' W [e, e]
+        dV = B1.index_select(0, pe_new) - B1.index_select(0, pe_old)  # Delta' V1 [e, c]
+        z = torch.linalg.solve(torch.eye(e, dtype=G.dtype) - gamma * dW, dV)
+        GT = self._t.GT
+        return V1 + gamma * (GT.index_select(0, E).T @ z + gamma * (GT.index_select(0, D).T @ (Y @ z)))
 
     def evaluate(self, policies: Tensor, rewards: Tensor, tol: float = 1e-10) -> DirectSolution:
         """Values ``[K, S]`` of ``K`` (policy, reward) columns, each certified to ``tol``.
@@ -282,15 +319,16 @@ class ReferenceInverse:
         return self._evaluate(pol, R, tol)[0]
 
     def _evaluate(self, policies: Tensor, rewards: Tensor, tol: float, extra: Tensor | None = None,
-                  pre: tuple[Tensor, Tensor] | None = None) -> tuple[DirectSolution, Tensor, Tensor | None]:
-        """:meth:`evaluate`, ``[pairs, K]`` the backup ``P V`` of the values returned, and with
+                  pre: tuple[Tensor, Tensor] | None = None) -> tuple[DirectSolution, Tensor, Tensor | None, list]:
+        """:meth:`evaluate`, ``[pairs, K]`` the backup ``P V`` of the values returned, with
         ``extra [S]`` (a second reward) each column's policy's values ``[S, K]`` under it too, from
-        the same factorisation (not yet certified: see :func:`optimal_policies_near`)."""
+        the same factorisation (not yet certified: see :func:`optimal_policies_near`), and each
+        column's factorisation for :meth:`_update`."""
         S, gamma = self.model.n_states, self.model.gamma
         Kp, Kr = policies.shape[0], rewards.shape[0]
         K = max(Kp, Kr)
         Rt = rewards.reshape(Kr, S).to(torch.float64).T.contiguous()  # [S, Kr]
-        V, Ve = self._solve_all(policies, Rt, K, extra, pre)
+        V, Ve, states = self._solve_all(policies, Rt, K, extra, pre)
         R_full = Rt.expand(S, K) if Kr == 1 else Rt
         c = 1.0 / (1.0 - gamma)
         for step in range(_REFINEMENTS + 1):
@@ -301,16 +339,17 @@ class ReferenceInverse:
             bound, rounding = norm * c, norm <= _ROUNDING * size
             loose = torch.nonzero((bound > tol) & ~rounding).squeeze(1)
             if step == _REFINEMENTS or loose.numel() == 0:
-                return DirectSolution(V.T.contiguous(), bound, rounding), B, Ve
+                return DirectSolution(V.T.contiguous(), bound, rounding), B, Ve, states
             # V += (I - gamma P_pi)^{-1} res, by the same formula
             pol = policies if Kp == 1 else policies[loose]
             V[:, loose] += self._solve_all(pol, res[:, loose].contiguous(), loose.numel())[0]
         raise AssertionError("unreachable")
 
     def _solve_all(self, policies: Tensor, Rt: Tensor, K: int, extra: Tensor | None = None,
-                   pre: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor | None]:
+                   pre: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor | None, list]:
         """``([S, K], [S, K] or None)`` values of ``K`` columns (``policies`` and ``Rt [S, Kr]``
-        broadcast, 1 or ``K``), and with ``extra [S]`` each column's policy's values under it.
+        broadcast, 1 or ``K``), and with ``extra [S]`` each column's policy's values under it; and
+        per column the factorisation :meth:`_update` can continue from (``None`` if none).
 
         ``pre``: ``(G R, P G R)`` of ``Rt`` (and ``extra`` as its last column) when the caller has
         them. The corrections ``gamma G[:, D] z`` of all columns are one sparse-times-dense
@@ -330,18 +369,19 @@ class ReferenceInverse:
             if fix is not None:
                 out += gamma * (self._t.G.index_select(1, fix[0]) @ fix[1])
             V = out[:, :Kr].expand(-1, K).contiguous()
-            return V, None if extra is None else out[:, Kr:].expand(-1, K).contiguous()
+            return V, None if extra is None else out[:, Kr:].expand(-1, K).contiguous(), [None] * K
         import scipy.sparse as sp
 
         width = 1 if extra is None else 2
         base = torch.empty(S, K * width, dtype=torch.float64)
         rows, cols, vals = [], [], []  # z as a sparse [K * width, S]: row k * width + j, right-hand side j of policy k
+        states: list = [None] * K
         for k in range(K):
             j = [0 if Kr == 1 else k] + ([Kr] if extra is not None else [])
             base[:, k * width : (k + 1) * width] = X[:, j]
             fix = self._correction(policies[k], X[:, j], Rt[:, j], HR[:, j])
             if fix is not None:
-                D, z = fix
+                D, z, states[k] = fix
                 rows.append((k * width + torch.arange(width)).repeat(D.shape[0]))
                 cols.append(D.repeat_interleave(width))
                 vals.append(z.reshape(-1))
@@ -350,8 +390,8 @@ class ReferenceInverse:
                                shape=(K * width, S))
             base += gamma * torch.from_numpy(Zt @ self._t.GT.numpy()).T
         if extra is None:
-            return base, None
-        return base[:, 0::2].contiguous(), base[:, 1::2].contiguous()
+            return base, None, states
+        return base[:, 0::2].contiguous(), base[:, 1::2].contiguous(), states
 
 _MAX_ROUNDS = 50
 """Policy-improvement rounds before the certification takes over from the last values."""
@@ -427,11 +467,12 @@ def optimal_policies_near(model: TabularMDP, rewards: Tensor, start: Tensor, *, 
     for _ in range(_WARM_SWEEPS):
         Vt = Rt + gamma * ref.best(ref.backup(Vt))[0]
     pol = ref.best(ref.backup(Vt))[1].T.contiguous()  # [K, S] greedy, allowed actions only
-    sol, B, Ve = ref._evaluate(pol, R, tol, evaluate, pre(torch.arange(K)))  # B [pairs, n]: the backup of the active columns' values
+    sol, B, Ve, factors = ref._evaluate(pol, R, tol, evaluate, pre(torch.arange(K)))  # B [pairs, n]: P V
     V, bound = sol.values.clone(), sol.error_bound.clone()
     VE = None if Ve is None else Ve.T.contiguous()
     evaluations = torch.ones(K, dtype=torch.long)
     active = torch.arange(K)
+    factors = dict(enumerate(factors))  # column -> its last solve's factorisation, while an update may use it
     for _ in range(_MAX_ROUNDS):
         current = ref.mix(pol[active], B)  # [S, n]
         best, arg = ref.best(B)
@@ -440,13 +481,49 @@ def optimal_policies_near(model: TabularMDP, rewards: Tensor, start: Tensor, *, 
         moved = switch.any(0)
         if not bool(moved.any()):
             break
+        B_moved = B[:, moved]
         active = active[moved]
+        old = pol[active].clone()
         pol[active] = torch.where(switch[:, moved], arg[:, moved], pol[active].T).T
-        sol, B, Ve = ref._evaluate(pol[active], R[active], tol, evaluate, pre(active))
-        V[active], bound[active] = sol.values, sol.error_bound
         evaluations[active] += 1
-        if VE is not None:
-            VE[active] = Ve.T
+        # columns whose last solve was a first Woodbury step: a second step from it (``_update``);
+        # the others (and any update the residual does not certify) a fresh solve
+        up = [j for j, k in enumerate(active.tolist()) if factors.get(k) is not None]
+        fresh = torch.tensor([j for j in range(active.shape[0]) if j not in set(up)], dtype=torch.long)
+        B_next = torch.empty(B.shape[0], active.shape[0], dtype=torch.float64)
+        if up:
+            cols = active[up]
+            BE = None if VE is None else ref.backup(VE[cols].T.contiguous())
+            Vu = torch.empty(model.n_states, len(up), dtype=torch.float64)
+            VEu = None if VE is None else torch.empty_like(Vu)
+            for i, (j, k) in enumerate(zip(up, cols.tolist())):
+                if VE is None:
+                    Vu[:, i] = ref._update(factors[k], old[j], pol[k], V[k][:, None], B_moved[:, j : j + 1])[:, 0]
+                else:  # both right-hand sides in one step
+                    both = ref._update(factors[k], old[j], pol[k], torch.stack([V[k], VE[k]], 1),
+                                       torch.stack([B_moved[:, j], BE[:, i]], 1))
+                    Vu[:, i], VEu[:, i] = both[:, 0], both[:, 1]
+                factors[k] = None  # (a third step would need the second's factors)
+            Bu = ref.backup(Vu)
+            norm = (Rt[:, cols] - Vu + gamma * ref.mix(pol[cols], Bu)).abs().amax(0)
+            size = Rt[:, cols].abs().amax(0) + (1.0 + gamma) * Vu.abs().amax(0)
+            err = norm / (1.0 - gamma)
+            ok = (err <= tol) | (norm <= _ROUNDING * size)
+            V[cols], bound[cols] = Vu.T, err
+            if VE is not None:
+                VE[cols] = VEu.T
+            B_next[:, up] = Bu
+            if not bool(ok.all()):
+                fresh = torch.cat([fresh, torch.tensor(up)[~ok]]).sort().values
+        if fresh.numel():
+            cols = active[fresh]
+            sol, Bf, Ve, new_factors = ref._evaluate(pol[cols], R[cols], tol, evaluate, pre(cols))
+            V[cols], bound[cols] = sol.values, sol.error_bound
+            if VE is not None:
+                VE[cols] = Ve.T
+            B_next[:, fresh] = Bf
+            factors.update(zip(cols.tolist(), new_factors))
+        B = B_next
     sets = _certify(ref, R, V, tie_tol, tol, evaluations)
     classes = action_classes(model)  # [S, A] the first action with the same row
     own = classes.gather(1, pol.T).T  # [K, S] the class of each policy's action
