@@ -248,10 +248,12 @@ class ReferenceInverse:
             self._t.H[missing] = torch.from_numpy(self._t.P[missing.numpy()] @ self._t.G.numpy())
             self._have[missing] = True
 
-    def _correction(self, policy: Tensor, X: Tensor, R: Tensor, HR: Tensor) -> tuple[Tensor, Tensor] | None:
-        """``(D [d], z [d, c])`` with ``V = X + gamma G[:, D] z`` the values of one policy for rewards
-        ``R [S, c]``, given ``X = G R`` and ``HR = P X`` (Woodbury); ``None`` where it is the reference."""
-        D, i, p, w = self._rows(policy)
+    def _correction(self, policy: Tensor, X: Tensor, R: Tensor, HR: Tensor,
+                    rows_of: tuple[Tensor, Tensor, Tensor, Tensor] | None = None) -> tuple | None:
+        """``(D [d], z [d, c], factors)`` with ``V = X + gamma G[:, D] z`` the values of one policy for
+        rewards ``R [S, c]``, given ``X = G R`` and ``HR = P X`` (Woodbury; ``rows_of``: its
+        :meth:`_rows`, if the caller has them); ``None`` where it is the reference."""
+        D, i, p, w = self._rows(policy) if rows_of is None else rows_of
         if D.numel() == 0:
             return None
         G, H, gamma = self._t.G, self._t.H, self.model.gamma
@@ -376,10 +378,12 @@ class ReferenceInverse:
         base = torch.empty(S, K * width, dtype=torch.float64)
         rows, cols, vals = [], [], []  # z as a sparse [K * width, S]: row k * width + j, right-hand side j of policy k
         states: list = [None] * K
+        rows_of = [self._rows(policies[k]) for k in range(K)]
+        self._h_rows(torch.cat([r[2] for r in rows_of]))  # every row of H the batch reads, in one product
         for k in range(K):
             j = [0 if Kr == 1 else k] + ([Kr] if extra is not None else [])
             base[:, k * width : (k + 1) * width] = X[:, j]
-            fix = self._correction(policies[k], X[:, j], Rt[:, j], HR[:, j])
+            fix = self._correction(policies[k], X[:, j], Rt[:, j], HR[:, j], rows_of[k])
             if fix is not None:
                 D, z, states[k] = fix
                 rows.append((k * width + torch.arange(width)).repeat(D.shape[0]))
@@ -496,6 +500,8 @@ def optimal_policies_near(model: TabularMDP, rewards: Tensor, start: Tensor, *, 
             BE = None if VE is None else ref.backup(VE[cols].T.contiguous())
             Vu = torch.empty(model.n_states, len(up), dtype=torch.float64)
             VEu = None if VE is None else torch.empty_like(Vu)
+            moved_pairs = ref._t.pair.gather(1, torch.cat([old[up], pol[cols]]).T)  # [S, 2u]: every row of H read
+            ref._h_rows(moved_pairs[torch.cat([old[up] != pol[cols]] * 2).T])
             for i, (j, k) in enumerate(zip(up, cols.tolist())):
                 if VE is None:
                     Vu[:, i] = ref._update(factors[k], old[j], pol[k], V[k][:, None], B_moved[:, j : j + 1])[:, 0]
