@@ -4,7 +4,11 @@ Optimal action sets come from :func:`kdbirl.mdp.optimality.optimal_policies`
 (value iteration stopped once the sets are certified; a posterior's samples
 start from the values of their mean); returns from
 :func:`kdbirl.mdp.planning.policy_evaluation` (no dense solve; its rule picks the doubling, a
-sparse direct solve per distinct policy, or sweeps: ``docs/evaluation.md``).
+sparse direct solve per distinct policy, or sweeps: ``docs/evaluation.md``). On stochastic
+models whose dense tables fit (ICU-Sepsis), the posterior EVD solves its samples by policy
+iteration near their mean's optimal policy, with exact low-rank evaluations
+(:mod:`kdbirl.mdp.lowrank`: the same certified sets, returns to ``1e-10``), and the other
+metrics reuse that reference.
 """
 from __future__ import annotations
 
