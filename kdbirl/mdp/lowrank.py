@@ -224,13 +224,12 @@ class ReferenceInverse:
     def _rows(self, policy: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """``(D [d], row [m], pairs [m], weights [m])`` of one policy ``[S]`` or ``[S, A]``: the states
         where it differs from the reference, and the (row of ``D``, pair, probability) entries its rows
-        mix there."""
+        mix there (``row`` and ``weights`` ``None`` for an integer policy: one pair per state)."""
         S = self.model.n_states
         pair = self._t.pair
         if not policy.is_floating_point():
             D = torch.nonzero(policy != self.reference).squeeze(1)
-            p = pair[D, policy[D]]
-            return D, torch.arange(D.shape[0]), p, torch.ones(p.shape, dtype=torch.float64)
+            return D, None, pair[D, policy[D]], None  # one action per state: rows as they are
         D = torch.nonzero((policy != 0).sum(-1).ne(1) | (policy[torch.arange(S), self.reference] != 1.0)).squeeze(1)
         i, a = torch.nonzero(policy[D] != 0, as_tuple=True)
         p = pair[D[i], a]
@@ -258,18 +257,18 @@ class ReferenceInverse:
             return None
         G, H, gamma = self._t.G, self._t.H, self.model.gamma
         d, S = D.shape[0], G.shape[0]
-        self._h_rows(p)
+        if rows_of is None:
+            self._h_rows(p)
         # P_pi[D] G[:, D]: weighted rows of H; P_0[D] G[:, D] = (G[D, D] - I) / gamma
-        eye = torch.eye(d, dtype=torch.float64)
         rows = H.view(-1).index_select(0, (p[:, None] * S + D[None, :]).view(-1)).view(-1, d)  # [m, d]
-        unit = p.shape[0] == d and bool((w == 1.0).all())  # one action per state: rows as they are
+        unit = w is None
         new = rows if unit else torch.zeros(d, d, dtype=torch.float64).index_add_(0, i, w[:, None] * rows)
         GDD = G.view(-1).index_select(0, (D[:, None] * S + D[None, :]).view(-1)).view(d, d)
-        C = new - (GDD - eye) / gamma  # Delta G[:, D]
+        # the capacitance I - gamma Delta G[:, D] = I - gamma new + (G[D, D] - I) = G[D, D] - gamma new
         # Delta X = P_pi[D] X - P_0[D] X, with P X = HR and P_0 X = (X - R) / gamma
         newX = HR[p] if unit else torch.zeros(d, X.shape[1], dtype=torch.float64).index_add_(
             0, i, w[:, None] * HR[p])
-        LU, pivots = torch.linalg.lu_factor(eye - gamma * C)  # one matrix (never torch's batched LU)
+        LU, pivots = torch.linalg.lu_factor(GDD - gamma * new)  # one matrix (never torch's batched LU)
         z = torch.linalg.lu_solve(LU, pivots, newX - (X[D] - R[D]) / gamma)
         return D, z, ((D, p, LU, pivots) if unit else None)
 
