@@ -19,8 +19,10 @@
 #   inference by tempered SMC (1000 particles), which samples the same posterior as NUTS
 #   in a fraction of the time;
 # - BIRL: lattice step 0.1 = 1/20 of the box side, 300 steps of which 100 warm-up;
-# - posterior EVD over 100 systematic posterior draws (its Monte Carlo standard error is
-#   at most a tenth of the EVD's posterior spread; each draw is one MDP solve).
+# - posterior EVD over at most 100 systematic posterior draws, stopping once its Monte Carlo
+#   standard error is 5 % of its value (as configs/scale-features*.yaml; results.json records
+#   evd_posterior_se and the draws used); each draw is one MDP solve, by the low-rank route near
+#   the posterior mean's policy (docs/evaluation.md).
 # Needs the extra: pip install -e '.[sepsis]'.
 name: sepsis-synthetic
 seeds: [0, 1, 2]
@@ -42,5 +44,5 @@ methods:
   kdbirl: {inference: smc, state_bandwidth: 0.03, reward_bandwidth: 0.03, calibration: none, training_matches: 12}
   birl: {num_samples: 200, warmup_steps: 100, step_size: 0.1}
   avril: {encoding: coords, steps: 2000}
-metrics: {posterior_evd_samples: 100}
+metrics: {posterior_evd_samples: 100, posterior_evd_rel_se: 0.05}
 show_progress: false
