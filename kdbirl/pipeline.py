@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING, Any, Callable, Literal, Union
 import pydantic
 import torch
 
-from kdbirl.demos import Agent, Demonstrations, encode_pairs, encoding_action_dims, training_set
+from kdbirl.demos import Agent, Demonstrations, TrainingSet, encode_pairs, encoding_action_dims, training_set
 from kdbirl.mdp.model import TabularMDP
 from kdbirl.inference import GRID_MAX_DIM, grid_posterior, make_model, run_mcmc, run_svi
 from kdbirl.likelihood import CKDELikelihood, cosine_distance, euclidean_distance, merge_training_pairs
@@ -267,6 +267,14 @@ class KDBIRLSettings(MethodSettings):
     tried (``docs/calibration.md``). Raise it where the calibration's own noise matters more."""
     calibration_points: int = pydantic.Field(4096, ge=16)
     """Prior draws on which the simulated tempered posteriors are estimated."""
+    calibration_truths: Literal["prior", "training"] = "prior"
+    """``prior`` (default): all ``calibration_sims`` truths are fresh prior draws, solved and
+    rolled out for the calibration. ``training``: the training agents are the first
+    ``min(J, K)`` simulated experts (truth the agent's reward, data its first ``n`` training
+    pairs), each scored by the CKDE without its own pairs (leave-one-out), which saves their
+    solves and rollouts (:func:`kdbirl.likelihood.tempering.training_simulations`). Not the
+    default: at l = 64 it chose a ``tau`` about 30 % lower on every seed tried, a shift beyond
+    the calibration's noise whose cause is not found (``docs/calibration.md``)."""
 
     @pydantic.model_validator(mode="after")
     def _chees_needs_two_chains(self) -> KDBIRLSettings:
@@ -328,6 +336,9 @@ class KDBIRL:
         self.training_pairs = (self.sizing.training_pairs if training_pairs is None
                                else check_int("training_pairs", training_pairs, minimum=1))
         self.likelihood: CKDELikelihood | None = None
+        self.training_data: TrainingSet | None = None
+        """The tabular training set :meth:`fit_likelihood` built the likelihood from (``None``
+        before, or on a control task); the calibration's ``calibration_truths: training`` reads it."""
         self.tempering: Tempering | None = None
         """The calibrated power of the likelihood (``None``: not calibrated, ``tau = 1``)."""
         self.reused_s = {"data": 0.0, "fit": 0.0}
@@ -395,12 +406,14 @@ class KDBIRL:
             inputs = sim.encode(ts.pairs.observations, ts.pairs.actions, s.encoding)
             self.likelihood = CKDELikelihood.from_merged(
                 merge_training_pairs(inputs, ts.reward_params, ts.reward_index), **kernel)
+            self.training_data = None
         else:
             key = ("tabular", self.model, self.family, self.training_rewards, self.training_pairs, sizes)
             built = memoised("training_set", key, lambda: training_set(
                 self.model, self.family, self.training_rewards, self.training_pairs, **sizes,
                 show_progress=show_progress))
             self.likelihood = CKDELikelihood.from_training_set(built.value, **kernel)
+            self.training_data = built.value
         self.reused_s = {"data": built.built_s if built.reused else 0.0, "fit": 0.0}
         self.tempering = None
         if expert_pairs is not None:
@@ -463,8 +476,10 @@ class KDBIRL:
         if s.repeats != "count":
             options["repeats"] = s.repeats
         lik = self.likelihood
-        key = (lik.defining_state(), self.model, self.family, options)
-        built = memoised("tempering", key, lambda: calibrate_tempering(lik, self.model, self.family, **options))
+        training = self.training_data if s.calibration_truths == "training" and self.simulator is None else None
+        key = (lik.defining_state(), self.model, self.family, options, training is not None)
+        built = memoised("tempering", key, lambda: calibrate_tempering(lik, self.model, self.family, **options,
+                                                                       training=training))
         self.tempering = built.value
         self.reused_s["fit"] += built.built_s if built.reused else 0.0
         if trajectory_lengths is None:  # the cache by n holds the default protocol's powers only

@@ -35,12 +35,17 @@ from kdbirl.likelihood.distances import (
 from kdbirl.likelihood.fast_path import _FastPath
 from kdbirl.likelihood.general_path import _GeneralPath, second_order_exact
 from kdbirl.likelihood.kernels import (
+    PRUNE_SAFETY,
+    PRUNED_LOG_KERNEL,
+    _linear_state_log_kernel,
     _log_state_kernel,
     _logsumexp_,
     _reward_blocks,
     _scaled_kernel,
     _scales,
     _segment_logsumexp,
+    count_matrix,
+    prune_margin_holds,
 )
 from kdbirl.likelihood.pairs import MergedPairs, _check_matrix, _merge_pair_rewards, merge_training_pairs
 from kdbirl.likelihood.storage import DATA_BUFFERS, read_likelihood, save_likelihood
@@ -164,6 +169,8 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         """Calibrated tempering powers by expert-set size ``n``
         (:class:`kdbirl.likelihood.tempering.Tempering`), kept in the file by :meth:`save`."""
         self._expert_source: tuple[Tensor, int] | None = None
+        self._expert_leave_out: Tensor | None = None  # the cached set's leave_out (set_expert)
+        self._expert_pruned = False  # whether the cached state kernel may have dropped entries (reward_bandwidth)
         self._fast_cache: tuple | None = None
         self.uncovered_states: Tensor | None = None
         """Conditional density: ``[k, d_s]`` the cached expert set's uncovered states (their pairs
@@ -267,16 +274,21 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
     def state_bandwidth(self, value: float | str) -> None:
         previous, self._state_bandwidth = self._state_bandwidth, self._resolve_bandwidth("state_bandwidth", value)
         if self.expert_inputs is not None and self._state_bandwidth != previous:
-            self._cache_expert(self.expert_inputs)
+            self._cache_expert(self.expert_inputs, self._expert_leave_out)
 
     @property
     def reward_bandwidth(self) -> float:
-        """``h'`` (variance convention); the expert cache does not depend on it."""
+        """``h'`` (variance convention). The expert cache depends on it only through the entries
+        it may drop (:func:`~.kernels.prune_margin_holds`): a value for which they may not be
+        dropped recomputes a cache that dropped them."""
         return self._reward_bandwidth
 
     @reward_bandwidth.setter
     def reward_bandwidth(self, value: float | str) -> None:
         self._reward_bandwidth = self._resolve_bandwidth("reward_bandwidth", value)
+        if (self.expert_inputs is not None and self._expert_pruned
+                and not prune_margin_holds(self._reward_metric, self._reward_bandwidth)):
+            self._cache_expert(self.expert_inputs, self._expert_leave_out)
 
     @property
     def memory_budget_bytes(self) -> int:
@@ -343,34 +355,97 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
 
     # -- the expert cache ---------------------------------------------------------
 
-    def set_expert(self, expert_inputs: Tensor) -> None:
+    def set_expert(self, expert_inputs: Tensor, *, leave_out: Tensor | None = None) -> None:
         """Cache the reward-independent state kernel of an expert set.
 
         Args:
             expert_inputs: ``[n, d_x]`` encoded expert pairs (identical rows are merged).
+            leave_out: ``[n]`` integers, per pair a training reward (agent) whose pairs its
+                density leaves out, or ``-1`` for none: pair ``i`` then scores the CKDE fitted
+                without training reward ``leave_out[i]`` (same bandwidths), as if that agent had
+                never been in the training set. The tempering calibration uses it to take training
+                agents as simulated experts (:func:`kdbirl.likelihood.tempering.calibrate_tempering`).
+                Joint density only; ``None``: no pair leaves anything out.
         """
         x = _check_matrix("expert_inputs", expert_inputs, width=self.input_dim, width_of=" (the width of train_inputs)")
-        self._cache_expert(x)
+        if leave_out is not None:
+            leave_out = self._check_leave_out(leave_out, x.shape[0])
+        self._cache_expert(x, leave_out)
         self._expert_source = (expert_inputs, expert_inputs._version) if isinstance(expert_inputs, Tensor) else None
 
+    def _check_leave_out(self, leave_out: Any, n: int) -> Tensor:
+        K = self.num_training_rewards
+        if self._conditional:
+            raise ValueError("leave_out: given, expected None for the conditional likelihood (joint density only)")
+        lo = leave_out if isinstance(leave_out, Tensor) else torch.as_tensor(leave_out)
+        if lo.dtype.is_floating_point or lo.dtype.is_complex or lo.dtype == torch.bool or lo.shape != (n,):
+            raise ValueError(f"leave_out: got a {lo.dtype} tensor of shape {tuple(lo.shape)}, expected [{n}] "
+                             "integers (one per expert pair)")
+        lo = lo.to(dtype=torch.long, device=self.pair_counts.device)
+        if n and (int(lo.min()) < -1 or int(lo.max()) >= K):
+            raise ValueError(f"leave_out: got values in [{int(lo.min())}, {int(lo.max())}], expected -1 (none) "
+                             f"or a training reward index in [0, {K})")
+        if K < 2 and bool((lo >= 0).any()):
+            raise ValueError(f"leave_out: got a training reward to leave out, expected -1 only with {K} training reward")
+        return lo
+
     @torch.no_grad()
-    def _cache_expert(self, x: Tensor) -> None:
+    def _cache_expert(self, x: Tensor, leave_out: Tensor | None = None) -> None:
         ref = self.train_unique_inputs
         x = x.to(device=ref.device, dtype=ref.dtype, copy=True)  # never alias the caller's tensor
         unique, inverse, counts = torch.unique(x, dim=0, return_inverse=True, return_counts=True)
         n_u = unique.shape[0]
+        self._expert_pruned = prune_margin_holds(self._reward_metric, self._reward_bandwidth)
         if self._conditional:
             log_kernel, weights, den_index = self._conditional_rows(unique, counts)
+        elif leave_out is not None:
+            log_kernel, weights, den_index, inverse = self._leave_out_rows(unique, inverse, leave_out)
         else:
             log_kernel = self._state_log_kernel(unique)
             weights = torch.cat([counts, counts.new_tensor([-x.shape[0]])])
             den_index = torch.full((n_u,), n_u, dtype=torch.long, device=ref.device)
         self.expert_inputs = x
+        self._expert_leave_out = leave_out
         self.expert_inverse = inverse
         self.expert_weights = weights.to(ref.dtype)
         self.expert_log_kernel = log_kernel.to(ref.dtype)
         self.expert_den_index = den_index
         self._cache_scaled_kernel(log_kernel)
+
+    def _leave_out_rows(self, unique: Tensor, inverse: Tensor,
+                        leave_out: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The joint density's cache when pairs leave training rewards out: ``(log_kernel, weights,
+        den_index, inverse)``.
+
+        One numerator row per distinct (pair, left-out reward): the pair's state-kernel row
+        with that reward's entry ``-inf`` (an empty sum: the reward has no pairs); one
+        normaliser row ``log n_k`` per distinct left-out reward, its entry ``-inf`` likewise.
+        The state kernel itself is computed once per distinct pair.
+        """
+        G, near = self._state_log_kernel(unique, nearest=True)  # [n_u + 1, K], the normaliser last
+        keys, row_of, row_counts = torch.unique(torch.stack([inverse, leave_out], 1), dim=0, return_inverse=True,
+                                                return_counts=True)
+        if prune_margin_holds(self._reward_metric, self._reward_bandwidth) and G.shape[1] > 1:
+            # a pruned entry is more than -PRUNED_LOG_KERNEL below the nearest input's kernel, which may belong
+            # to the reward left out: where the row's largest other entry is not high enough for the entries
+            # dropped to stay invisible (prune_margin_holds), that pair's row is computed without pruning
+            best = G[:-1].topk(2, dim=1)
+            x_of, k_of = keys[:, 0], keys[:, 1]
+            other = torch.where(best.indices[x_of, 0] == k_of, best.values[x_of, 1], best.values[x_of, 0])
+            slack = -PRUNED_LOG_KERNEL - PRUNE_SAFETY - 2.0 / self._reward_bandwidth
+            redo = torch.unique(x_of[(k_of >= 0) & (other < near[x_of] - slack)])
+            if redo.numel():
+                G[redo] = self._state_log_kernel(unique[redo], normaliser=False, prune=False)
+        values, den_of = torch.unique(keys[:, 1], return_inverse=True)
+        n_rows, n_den = keys.shape[0], values.shape[0]
+        numerators = G[keys[:, 0]]
+        normalisers = G[-1:].repeat(n_den, 1)
+        drop = keys[:, 1] >= 0
+        numerators[torch.nonzero(drop).reshape(-1), keys[drop, 1]] = -math.inf
+        left = values >= 0
+        normalisers[torch.nonzero(left).reshape(-1), values[left]] = -math.inf
+        den_counts = torch.zeros(n_den, dtype=row_counts.dtype, device=G.device).index_add_(0, den_of, row_counts)
+        return (torch.cat([numerators, normalisers]), torch.cat([row_counts, -den_counts]), den_of + n_rows, row_of)
 
     def _conditional_rows(self, unique: Tensor, counts: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """The conditional density's cache: ``(log_kernel [n_u + n_s, K], weights, den_index [n_u])``.
@@ -441,7 +516,7 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         return self
 
     def _state_log_kernel(self, expert_unique: Tensor, *, columns: int | None = None, normaliser: bool = True,
-                          nearest: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+                          nearest: bool = False, prune: bool | None = None) -> Tensor | tuple[Tensor, Tensor]:
         """``[n_u + 1, K]`` float64: rows ``G_ik = logsumexp_{u in k}(-d_s(x_i, x_u)^2 / (2h) + log c_uk)``,
         then the row ``log n_k``. Most of a calibration's time at large ``S``: ``[U, r]`` kernel columns
         are gathered into slot-major ``[L, K_b, r]`` blocks (:func:`~.kernels._reward_blocks`) in chunks
@@ -449,7 +524,12 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
 
         ``columns``: use only the first ``columns`` input columns (the state's, for the conditional
         density's denominators); ``normaliser=False`` leaves out the ``log n_k`` row; ``nearest``
-        also returns ``[n_u]`` the largest log state kernel to any training input (coverage)."""
+        also returns ``[n_u]`` the largest log state kernel to any training input (coverage).
+
+        ``prune`` (``None``: where :meth:`_prunes_state_kernel` allows): compute it instead by
+        :func:`~.kernels._linear_state_log_kernel`, which drops (``-inf``) the entries that no
+        density of this likelihood can see (:func:`~.kernels.prune_margin_holds`); every value of the
+        likelihood is the same to rounding, 4-6x faster at l = 64 (``docs/calibration.md``)."""
         train = self.train_unique_inputs.double()
         if columns is not None:
             train, expert_unique = train[:, :columns], expert_unique[:, :columns]
@@ -457,6 +537,8 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         xs = _prepare(self._state_metric, expert_unique.double(), center)
         train = _prepare(self._state_metric, train, center)
         counts = self.pair_counts.double()
+        if self._prunes_state_kernel(xs, counts) if prune is None else prune:
+            return self._linear_state_log_kernel(xs, train, counts, normaliser, nearest)
         pad_input, pad_log_count, block_reward = _reward_blocks(
             self.pair_input_index, self.pair_reward_index, counts.log())
         n_blocks, slots = pad_input.shape
@@ -484,6 +566,35 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
                 0, self.pair_reward_index, counts).log_()
         return (out, near) if nearest else out
 
+    def _prunes_state_kernel(self, xs: Tensor, counts: Tensor) -> bool:
+        """Whether :meth:`_state_log_kernel` takes the pruned linear-space route: the reward kernel's
+        range allows it (:func:`~.kernels.prune_margin_holds`), the counts are whole numbers of at
+        least 1 (so a row's largest entry is at least its nearest input's), on the CPU."""
+        return (xs.device.type == "cpu" and prune_margin_holds(self._reward_metric, self._reward_bandwidth)
+                and bool((counts >= 1).all()) and bool((counts == counts.round()).all()))
+
+    def _linear_state_log_kernel(self, xs: Tensor, train: Tensor, counts: Tensor, normaliser: bool,
+                                 nearest: bool) -> Tensor | tuple[Tensor, Tensor]:
+        """:meth:`_state_log_kernel` by :func:`~.kernels._linear_state_log_kernel`, in chunks of rows."""
+        n_u, U, K = xs.shape[0], train.shape[0], self.num_training_rewards
+        matrix = count_matrix(self.pair_input_index, self.pair_reward_index, counts, U, K)
+        out = torch.empty(n_u + int(normaliser), K, dtype=torch.float64)
+        near = torch.empty(n_u, dtype=torch.float64) if nearest else None
+        rows = max(1, min(n_u, self._chunk_elements(8, _KERNEL_CHUNK_CAP_BYTES) // (U + 2 * K)))
+        coef = -0.5 / self._state_bandwidth
+        for r0 in range(0, n_u, rows):
+            log_state, row_term = _log_state_kernel(self._state_metric, xs[r0:r0 + rows], train, coef)  # [U, r]
+            G, top = _linear_state_log_kernel(log_state, matrix)
+            if row_term is not None:
+                G.add_(row_term[:, None])
+                top = top + row_term
+            out[r0:r0 + G.shape[0]] = G
+            if near is not None:
+                near[r0:r0 + top.shape[0]] = top
+        if normaliser:
+            out[n_u] = torch.zeros(K, dtype=torch.float64).index_add_(0, self.pair_reward_index, counts).log_()
+        return (out, near) if nearest else out
+
     def _chunk_elements(self, itemsize: int, cap: int = 0) -> int:
         """Elements of temporaries one chunk may use: the budget, capped at ``cap`` (default ``_CHUNK_CAP_BYTES``)."""
         return max(1, min(self._memory_budget_bytes, cap or _CHUNK_CAP_BYTES) // itemsize)
@@ -492,6 +603,9 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         if expert_inputs is None:
             if self.expert_log_kernel is None:
                 raise ValueError("expert_inputs: got None, but no expert set is cached; call set_expert() first")
+            return
+        if self._expert_leave_out is not None:  # the cache leaves agents out; these inputs are to score plainly
+            self.set_expert(expert_inputs)
             return
         src = self._expert_source
         if src is not None and src[0] is expert_inputs and src[1] == expert_inputs._version:
@@ -552,8 +666,14 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
     def _pair_scores(self, L: Tensor) -> Tensor:
         """``[B, n]`` per-pair log densities from the rows' log sums ``L [B, rows]``: each unique
         pair's numerator row less its denominator row (the normaliser, or its state's)."""
-        n_u = self.expert_den_index.shape[0]
-        return (L[:, :n_u] - L[:, self.expert_den_index])[:, self.expert_inverse]
+        n_u, inverse = self.expert_den_index.shape[0], self.expert_inverse
+        if L.shape[1] == n_u + 1:  # one denominator row (the joint's normaliser): a broadcast, not n_u copies
+            scores = L[:, :n_u] - L[:, n_u:]
+        else:
+            scores = L[:, :n_u] - L[:, self.expert_den_index]
+        if inverse.shape[0] == n_u and torch.equal(inverse, torch.arange(n_u, device=inverse.device)):
+            return scores  # distinct pairs in sorted order (the calibration's): no gather
+        return scores[:, inverse]
 
     def _check_rewards(self, rewards: Tensor) -> tuple[Tensor, bool]:
         R = rewards if isinstance(rewards, Tensor) else as_tensor("rewards", rewards)
@@ -617,6 +737,7 @@ def _all_finite(t: Tensor) -> bool:
 def _after_load_state_dict(module: nn.Module, incompatible_keys: Any) -> None:
     """After ``load_state_dict`` the data and the expert set may be others: re-derive what depends on them."""
     module._expert_source = None
+    module._expert_leave_out = None  # a cache from a file is scored as it was built
     module._derive_reward_buffers()
     if module.expert_log_kernel is not None and module.expert_den_index is None:
         n_u = module.expert_log_kernel.shape[0] - 1  # a checkpoint from before the index: the joint's rows

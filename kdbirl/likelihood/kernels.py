@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
+import scipy.sparse as sp
 import torch
 from torch import Tensor
 
@@ -164,3 +166,57 @@ def _segment_logsumexp(values: Tensor, segment: Tensor, n_segments: int) -> Tens
     shifted = (values - seg_max.gather(1, index)).clamp_min_(_exp_floor(values.dtype))  # as _logsumexp_
     total.scatter_add_(1, index, shifted.exp_())
     return total.log_() + seg_max
+
+
+LINEAR_KERNEL_FLOOR = -700.0
+""":func:`_linear_state_log_kernel`: state-kernel terms more than this below the row's largest are
+counted as ``e^-700`` (a normal float; subnormal ``exp`` results are 10x slower)."""
+PRUNED_LOG_KERNEL = -600.0
+""":func:`_linear_state_log_kernel`: entries ``G_ik`` more than this below row ``i``'s largest are
+dropped (set to ``-inf``); see :func:`prune_margin_holds` for when that changes no density."""
+PRUNE_SAFETY = 40.0
+"""How far below a density's largest term, in log units, a dropped term must stay (``e^-40`` is
+about ``4e-18``, under float64's resolution)."""
+
+
+def prune_margin_holds(reward_metric: object, reward_bandwidth: float) -> bool:
+    """Whether :func:`_linear_state_log_kernel` may drop the entries it drops for this reward kernel.
+
+    Every density the cache serves is ``logsumexp_k(G_ik + lk_k(R))`` over the training rewards,
+    with ``lk_k = -d_r(R, R_k)^2 / (2 h')``. For the cosine distance (``d_r = 1 - cos`` in
+    ``[0, 2]``), ``lk`` lies in ``[-2 / h', 0]`` whatever ``R``, so an entry ``G_ik`` more than
+    ``-PRUNED_LOG_KERNEL`` below the row's largest contributes less than
+    ``e^(2 / h' + PRUNED_LOG_KERNEL)`` relative to that row's largest term at every reward:
+    nothing, when ``2 / h' <= -PRUNED_LOG_KERNEL - PRUNE_SAFETY`` (``h' >= 0.0036``). Under the
+    Euclidean (or a user's) distance ``lk`` has no such bound, and no entry is dropped.
+    """
+    return reward_metric == "cosine" and 2.0 / reward_bandwidth <= -PRUNED_LOG_KERNEL - PRUNE_SAFETY
+
+
+def count_matrix(pair_input_index: Tensor, pair_reward_index: Tensor, counts: Tensor, n_inputs: int,
+                 n_rewards: int) -> sp.csr_matrix:
+    """``C [K, U]``, ``C_ku`` = the count of training input ``u`` under reward ``k`` (SciPy CSR, float64)."""
+    return sp.csr_matrix((counts.detach().cpu().double().numpy(),
+                          (pair_reward_index.cpu().numpy(), pair_input_index.cpu().numpy())),
+                         shape=(n_rewards, n_inputs))
+
+
+def _linear_state_log_kernel(log_state: Tensor, counts: sp.csr_matrix) -> tuple[Tensor, Tensor]:
+    """``(G [r, K], top [r])`` from ``log_state [U, r]`` (CPU float64, overwritten): ``G_ik``, the
+    logsumexp over reward ``k``'s training inputs of ``log_state_ui + log c_uk``, less nothing, and
+    ``top_i = max_u log_state_ui``; entries more than ``-PRUNED_LOG_KERNEL`` below ``top_i`` are ``-inf``.
+
+    Each column is shifted by its largest entry and exponentiated once (``U r`` exponentials), and
+    the sums over rewards are one sparse product with the count matrix (SciPy's CSR product; torch's
+    sparse CSR is as fast but warns that it is a beta). The log-space reduction it replaces takes the
+    logsumexp of every (input, reward) combination (``P r`` terms, ``P`` about 3 ``U`` at l = 64, and
+    several passes over each). Accuracy: a term more than 700 below ``top_i`` counts as ``e^-700``,
+    adding at most ``n_k e^-700`` to a sum; a kept sum is at least ``e^-600``, so it is exact to about
+    ``n_k e^-100`` relative. Rows with integer counts (``c >= 1``) have ``max_k G_ik >= top_i``, so a
+    dropped entry is more than 600 below its row's largest (:func:`prune_margin_holds`).
+    """
+    top = log_state.amax(0)
+    e = log_state.sub_(top).clamp_min_(LINEAR_KERNEL_FLOOR).exp_()
+    sums = torch.from_numpy(np.asarray(counts @ e.numpy()))  # [K, r]
+    G = sums.log_().T
+    return G.masked_fill_(G < PRUNED_LOG_KERNEL, -math.inf).add_(top[:, None]), top

@@ -38,11 +38,14 @@ import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import numpy as np
+import scipy.sparse as sp
 import torch
 from torch import Tensor
 
 from kdbirl.validate import check_int, check_seed
-from kdbirl.demos import Agent, Demonstrations, agent_policy, encode_pairs, rollout
+from kdbirl.demos import (Agent, Demonstrations, TrainingSet, agent_policy, concat_demonstrations, encode_pairs,
+                          rollout)
 from kdbirl.mdp.model import TabularMDP
 from kdbirl.priors import Prior, RewardPrior, as_reward_prior
 from kdbirl.rewards import RewardFamily
@@ -320,6 +323,48 @@ def trajectory_structure(pairs: Demonstrations, horizon: int) -> tuple[int, ...]
     return None if lengths == default else lengths
 
 
+def training_simulations(likelihood, training: TrainingSet, count: int,
+                         n: int) -> tuple[Tensor, Demonstrations, Tensor, Tensor] | None:
+    """The first ``count`` training agents as simulated experts, or ``None``.
+
+    Returns ``(truths [count, d], pairs, owner, columns [count])``: agent ``k``'s reward, the
+    ``count * n`` pairs grouped by agent, the agent of each, and the likelihood's column
+    (``training_rewards`` row) of each agent, which its set leaves out.
+
+    Agent ``k``'s set is its first ``n`` training pairs. The training set draws its rewards from the
+    family's prior and rolls each agent out from the start distribution in trajectories of the
+    training horizon, kept in trajectory order (:func:`kdbirl.demos.training_set`): the first ``n``
+    pairs are the first ``n`` of ``ceil(n / horizon)`` such trajectories, as :func:`simulate_experts`
+    draws a set. With agent ``k``'s pairs left out of the CKDE, its reward and this set are an
+    independent prior draw and its data, as a fresh simulation's are, facing the other ``K - 1`` agents.
+
+    ``None`` (simulate afresh instead) when the set does not fit: ``likelihood`` was not fitted on it
+    (other training rewards), it is conditional, an agent has fewer than ``n`` pairs, or the pairs
+    are not grouped by agent. (The training set trims only the last pair of some agents' blocks,
+    which an agent with at least ``n`` pairs left does not need.) The caller checks that the
+    prior is the family's box and the expert structure the default one; the agent model, horizon and
+    encoding must be the training set's (as :class:`~kdbirl.pipeline.KDBIRL` calls it).
+    """
+    K = training.reward_params.shape[0]
+    if count < 1 or likelihood.conditional or likelihood.num_training_rewards != K:
+        return None
+    params = training.reward_params.detach().cpu().double()
+    # the likelihood keeps its training rewards sorted (merge_training_pairs): agent k is column columns[k]
+    unique, columns = torch.unique(params, dim=0, return_inverse=True)
+    if unique.shape[0] != K or not torch.equal(likelihood.training_rewards.detach().cpu().double()[columns], params):
+        return None  # another training set, or two agents with one reward (one column)
+    index = training.reward_index
+    per_agent = torch.bincount(index, minlength=K)
+    if bool((per_agent[:count] < n).any()) or not bool((index[1:] >= index[:-1]).all()):
+        return None
+    first = torch.cumsum(per_agent, 0) - per_agent  # each agent's block is contiguous, in trajectory order
+    rank = torch.arange(index.shape[0]) - first[index]
+    keep = (index < count) & (rank < n)
+    order = torch.argsort(index[keep] * n + rank[keep])
+    chosen = torch.nonzero(keep).reshape(-1)[order]
+    return params[:count], training.pairs.subset(chosen), index[chosen], columns[:count]
+
+
 @torch.no_grad()
 def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, expert_pairs: int, horizon: int,
                         encoding: str = "coords_move", agent: Agent = "optimal", alpha: float = 1.0,
@@ -327,7 +372,8 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
                         prior_centre: Any = None, simulations: int = 200,
                         design_points: int = 4096, seed: int = 0, block: int = 1024,
                         marginals: bool = False, standardized: bool = True,
-                        trajectory_lengths: tuple[int, ...] | None = None, repeats: str = "count") -> Tempering:
+                        trajectory_lengths: tuple[int, ...] | None = None, repeats: str = "count",
+                        training: TrainingSet | None = None) -> Tempering:
     """Choose the power ``tau`` of a fitted CKDE likelihood by simulation on the prior.
 
     Args:
@@ -349,6 +395,12 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
             ``None``: ``ceil(n / horizon)`` trajectories of ``horizon`` pairs.
         repeats: ``count`` (every pair counts) or ``once`` (each trajectory's distinct pairs
             count once, as the likelihood then scores the real expert's).
+        training: the likelihood's training set, or ``None``. Given, and where it can serve
+            (:func:`training_simulations`), its agents are the first ``min(J, K)`` simulated
+            experts: truth the agent's reward, data its first ``n`` training pairs, each scored
+            by the CKDE without that agent (``set_expert(leave_out=...)``); only the other
+            ``J - K`` are drawn and solved here. A truth then faces ``K - 1`` training agents
+            instead of ``K``.
 
     Returns:
         :class:`Tempering`.
@@ -358,29 +410,56 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
     P = check_int("design_points", design_points, minimum=16)
     gen = torch.Generator().manual_seed(check_seed("seed", seed))
     reward_prior = as_reward_prior(family, prior, prior_scale, prior_centre)
-    if reward_prior.kind == "uniform":  # the family's draws: no truth where its reward distance is undefined
-        truths = family.sample_prior(J, generator=gen)
-    else:
-        truths = reward_prior.sample(J, generator=gen)
     if repeats not in ("count", "once"):
         raise ValueError(f"repeats: got {repeats!r}, expected 'count' or 'once'")
-    pairs, owner = simulate_experts(model, family.rewards(truths), n, horizon=horizon, agent=agent, alpha=alpha,
-                                    generator=gen, trajectory_lengths=trajectory_lengths)
+    trained = None
+    if training is not None and reward_prior.kind == "uniform" and trajectory_lengths is None:
+        trained = training_simulations(likelihood, training, min(J, training.reward_params.shape[0]), n)
+    J_t = 0 if trained is None else trained[0].shape[0]
+    if reward_prior.kind == "uniform":  # the family's draws: no truth where its reward distance is undefined
+        truths = family.sample_prior(J - J_t, generator=gen)
+    else:
+        truths = reward_prior.sample(J - J_t, generator=gen)
+    if J_t < J:
+        pairs, owner = simulate_experts(model, family.rewards(truths), n, horizon=horizon, agent=agent, alpha=alpha,
+                                        generator=gen, trajectory_lengths=trajectory_lengths)
     design = prior_design(family, P, prior=reward_prior, seed=int(torch.randint(0, 2**31 - 1, (1,),
                                                                                                  generator=gen)))
+    if trained is None:
+        leave = None
+    else:  # the training agents first (sets 0..J_t-1, each leaving its own agent out), then the fresh ones
+        t_truths, t_pairs, t_owner, t_columns = trained
+        if J_t < J:
+            offset = int(t_pairs.trajectory_ids.max()) + 1  # the fresh trajectories' ids after the training ones'
+            pairs = concat_demonstrations([t_pairs, Demonstrations(
+                pairs.states, pairs.actions, pairs.next_states, pairs.next_actions, pairs.trajectory_ids + offset)])
+            owner, truths = torch.cat([t_owner, owner + J_t]), torch.cat([t_truths, truths])
+        else:
+            pairs, owner, truths = t_pairs, t_owner, t_truths
+        leave = torch.where(owner < J_t, t_columns[owner.clamp(max=J_t - 1)], -1)
     inputs = encode_pairs(model, pairs.states, pairs.actions, encoding)
-    unique, inverse = torch.unique(inputs, dim=0, return_inverse=True)
+    if leave is None:
+        unique, inverse = torch.unique(inputs, dim=0, return_inverse=True)
+        unique_leave = None
+    else:  # rows are (pair, agent left out): the same pair from two training agents scores two CKDEs
+        keyed, inverse = torch.unique(torch.cat([inputs, leave[:, None].to(inputs.dtype)], 1), dim=0,
+                                      return_inverse=True)
+        unique, unique_leave = keyed[:, :-1], keyed[:, -1].long()
     counts = torch.zeros(unique.shape[0], J, dtype=torch.float64).index_put_((inverse, owner),
                                                                              torch.ones((), dtype=torch.float64), accumulate=True)
     if repeats == "once":  # each (pair, trajectory) once: count the distinct trajectories holding the pair
         combos = torch.unique(torch.stack([inverse, pairs.trajectory_ids, owner], 1), dim=0)
         counts = torch.zeros_like(counts).index_put_((combos[:, 0], combos[:, 2]),
                                                      torch.ones((), dtype=torch.float64), accumulate=True)
-    likelihood.set_expert(unique)  # each distinct pair once; counts [n_u, J] give every set's sum
+    likelihood.set_expert(unique, leave_out=unique_leave)  # each distinct row once; counts [rows, J] sum the sets
+    # each set holds at most n of the n_u distinct pairs: a sparse product, not a dense [B, n_u] x [n_u, J] one
+    # (SciPy's CSR; 6x fewer operations at l = 64, where n_u = 3900 and J = 200)
+    weights = sp.csr_matrix(counts.T.numpy())  # [J, n_u]
 
     def per_set(theta: Tensor) -> Tensor:  # [B, d] -> [B, J]: log L of every simulated set
-        return torch.cat([likelihood.per_pair(None, theta[i:i + block]).to(torch.float64) @ counts
-                          for i in range(0, theta.shape[0], block)])
+        return torch.cat([torch.from_numpy(np.ascontiguousarray(
+            (weights @ likelihood.per_pair(None, theta[i:i + block]).to(torch.float64).numpy().T).T))
+            for i in range(0, theta.shape[0], block)])
 
     design_ll = per_set(design).T.contiguous()  # [J, P]
     truth_ll = per_set(truths).diagonal().clone()  # [J]: each set at its own truth
@@ -407,5 +486,5 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
 
 __all__ = [
     "CALIBRATION_LEVELS", "FlatPriorLevels", "TAU_GRID", "Tempering", "calibrate_tempering", "choose_tau", "coverage_curve",
-    "credible_levels", "prior_design", "search_tau", "simulate_experts", "trajectory_structure",
+    "credible_levels", "prior_design", "search_tau", "simulate_experts", "training_simulations", "trajectory_structure",
 ]
