@@ -377,7 +377,10 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         K = self.num_training_rewards
         if self._conditional:
             raise ValueError("leave_out: given, expected None for the conditional likelihood (joint density only)")
-        lo = leave_out if isinstance(leave_out, Tensor) else torch.as_tensor(leave_out)
+        try:
+            lo = leave_out if isinstance(leave_out, Tensor) else torch.as_tensor(leave_out)
+        except (TypeError, ValueError, RuntimeError, OverflowError):
+            raise ValueError(f"leave_out: got {leave_out!r:.80}, expected [{n}] integers (one per expert pair)") from None
         if lo.dtype.is_floating_point or lo.dtype.is_complex or lo.dtype == torch.bool or lo.shape != (n,):
             raise ValueError(f"leave_out: got a {lo.dtype} tensor of shape {tuple(lo.shape)}, expected [{n}] "
                              "integers (one per expert pair)")

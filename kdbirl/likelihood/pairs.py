@@ -58,6 +58,28 @@ class MergedPairs:
         return MergedPairs(self.unique_inputs[used_in], self.rewards[used_k], new_in, new_k, self.pair_counts[keep])
 
 
+def unique_rows(x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``torch.unique(x, dim=0, return_inverse=True, return_counts=True)`` for a ``[m, d]`` matrix.
+
+    The same rows in the same (lexicographic) order, by ``d`` stable one-column sorts and a
+    comparison of neighbours. Why not ``torch.unique(dim=0)`` itself: on the CPU it sorts rows
+    with a generic comparator, 20x slower at the l = 64 training set's ``m = 128826`` rows of 4
+    columns (about a third of building that training set's likelihood; ``docs/calibration.md``).
+    """
+    m = x.shape[0]
+    order = torch.arange(m, device=x.device)
+    for j in reversed(range(x.shape[1])):  # least significant column first: a lexicographic order
+        order = order[torch.argsort(x[order, j], stable=True)]
+    rows = x[order]
+    new = torch.ones(m, dtype=torch.bool, device=x.device)
+    if m > 1:
+        new[1:] = (rows[1:] != rows[:-1]).any(1)
+    group = torch.cumsum(new, 0) - 1
+    inverse = torch.empty(m, dtype=torch.long, device=x.device)
+    inverse[order] = group
+    return rows[new], inverse, torch.bincount(group, minlength=int(new.sum()))
+
+
 def _check_matrix(name: str, value: Any, *, width: int | None = None, width_of: str = "") -> Tensor:
     t = as_tensor(name, value, ndim=2)
     if not t.is_floating_point():
@@ -95,12 +117,14 @@ def merge_training_pairs(train_inputs: Any, reward_params: Any, reward_index: An
         raise ValueError(
             f"reward_index: got values in [{int(index.min())}, {int(index.max())}], expected [0, {params.shape[0]})"
         )
-    unique_inputs, input_of_pair = torch.unique(inputs, dim=0, return_inverse=True)
-    unique_params, param_to_unique = torch.unique(params, dim=0, return_inverse=True)
+    unique_inputs, input_of_pair, _ = unique_rows(inputs)
+    unique_params, param_to_unique, _ = unique_rows(params)
     used, reward_of_pair = torch.unique(param_to_unique[index], return_inverse=True)
     rewards = unique_params[used]
-    combos, counts = torch.unique(torch.stack([input_of_pair, reward_of_pair], 1), dim=0, return_counts=True)
-    return MergedPairs(unique_inputs, rewards, combos[:, 0].contiguous(), combos[:, 1].contiguous(), counts)
+    # (input, reward) combinations as one key, input-major: the order of a row-unique of the pairs
+    K = used.shape[0]
+    keys, counts = torch.unique(input_of_pair * K + reward_of_pair, return_counts=True)
+    return MergedPairs(unique_inputs, rewards, (keys // K).contiguous(), (keys % K).contiguous(), counts)
 
 
 def _merge_pair_rewards(train_inputs: Any, train_rewards: Any) -> MergedPairs:

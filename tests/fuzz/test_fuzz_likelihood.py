@@ -76,3 +76,29 @@ def test_setting_hyperparameters_succeeds_or_names_the_field(boundary, name, val
         assert result.args[0].startswith(f"{name}: ")
     value_after = lik(None, torch.tensor([0.5, 0.5], dtype=torch.float64))
     assert torch.isfinite(value_after)
+
+
+LEAVE_OUT = (st.tuples(st.sampled_from([np.int64, np.int32, np.int8, np.float64, np.bool_]),
+                       hnp.arrays(np.int64, st.sampled_from([(3,), (2,), (3, 1), ()]), elements=st.integers(-3, 7)))
+             .map(lambda args: args[1].astype(args[0]))
+             | st.lists(st.integers(-3, 7) | st.floats(allow_nan=True) | st.none(), min_size=0, max_size=4))
+
+
+@given(LEAVE_OUT, st.booleans(), st.sampled_from(["cosine", "euclidean"]))
+def test_leave_out_succeeds_or_names_the_field(boundary, leave_out, conditional, metric):
+    """``set_expert(leave_out=...)``: any array or list either caches (then every per-pair value is a
+    number or -inf, and they sum to the log-likelihood) or is one ValueError naming ``leave_out``."""
+    g = torch.Generator().manual_seed(0)
+    train = torch.cat([torch.randint(0, 4, (12, 2), generator=g).double(), torch.zeros(12, 2, dtype=torch.float64)], 1)
+    lik = CKDELikelihood(train, torch.rand(12, 2, dtype=torch.float64, generator=g).repeat_interleave(3, 0)[:12],
+                         reward_metric=metric, conditional=conditional, action_dims=2, state_bandwidth=0.3)
+    expert = train[:3] + 0.1
+    lo = torch.as_tensor(leave_out) if isinstance(leave_out, np.ndarray) else leave_out
+    result = boundary(lik.set_expert, expert, leave_out=lo)
+    if isinstance(result, ValueError):
+        assert str(result).startswith("leave_out: ")
+        return
+    rewards = torch.rand(5, 2, dtype=torch.float64, generator=g)
+    per_pair = lik.per_pair(None, rewards)
+    assert per_pair.shape == (5, 3) and not torch.isnan(per_pair).any()
+    torch.testing.assert_close(per_pair.sum(1), lik(None, rewards), rtol=1e-9, atol=1e-9)

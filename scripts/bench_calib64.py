@@ -1,0 +1,109 @@
+"""KD-BIRL's calibrated default against BIRL at l = 64 (issue 25 item 2), with the reference code beside it.
+
+The problem is ``configs/scale-features-64.yaml`` (64 x 64 grid, 4 RBF features, n = 30, 3 seeds)
+with only its ``kdbirl`` (the calibrated default, SMC) and ``birl`` (the tuned defaults) methods,
+one seed at a time through :func:`kdbirl.harness.run_one`, serial. For each seed, first the
+reference (``--reference DIR``: the same run of KD-BIRL alone with the code of another checkout,
+``PYTHONPATH=DIR``, in a fresh process), then this checkout's KD-BIRL and BIRL, so that the three
+meet the machine in the same state. Printed per seed: KD-BIRL's data / fit / sample / total and
+metric seconds, nEVD and ``tau``, the same for the reference, BIRL's total, metrics and nEVD; then
+the sums and the ratio KD-BIRL / BIRL of the summed totals, without and with each side's metrics
+(the target is 0.12x), and the reference's ratio against the same BIRL runs.
+
+    python scripts/bench_calib64.py --reference /work/main
+    python scripts/bench_calib64.py --seeds 0 1 2 --reference /work/main
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before NumPy loads its BLAS
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "scale-features-64.yaml"
+
+
+def run(config: str, seed: int, methods: list[str]) -> dict:
+    """One seed of ``config`` with only ``methods``: each method's seconds, nEVD and ``tau``."""
+    from kdbirl.threads import use_single_thread
+
+    use_single_thread()
+    from kdbirl.config import ExperimentConfig, load_config
+    from kdbirl.harness import run_one
+
+    cfg = load_config(config)
+    cfg = cfg.with_sweep_value(cfg.sweep.values[0]) if cfg.sweep is not None else cfg
+    data = cfg.model_dump()
+    data["methods"] = {k: v for k, v in data["methods"].items() if k in methods}
+    data["sweep"] = None
+    entry = run_one(ExperimentConfig(**data), seed, show_progress=False)
+    out = {}
+    for key, m in entry["methods"].items():
+        t = m["runtime_s"]
+        out[key] = {"data": t.get("data", 0.0), "fit": t.get("fit", 0.0), "sample": t.get("sample", 0.0),
+                    "total": t["total"], "metrics": t["metrics"], "nevd": m["metrics"]["nevd"],
+                    "tau": m["diagnostics"].get("tau")}
+    return out
+
+
+def reference_run(reference: str, config: str, seed: int) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(Path(reference).resolve())}
+    out = subprocess.run([sys.executable, __file__, "--config", config, "--seeds", str(seed), "--child"],
+                         env=env, check=True, capture_output=True, text=True, cwd=reference).stdout
+    return json.loads(out.strip().splitlines()[-1])["kdbirl"]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", default=str(CONFIG))
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--reference", help="a checkout whose KD-BIRL gives the reference figures")
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)  # the reference's process
+    args = p.parse_args()
+    args.config = str(Path(args.config).resolve())
+    if args.child:
+        print(json.dumps(run(args.config, args.seeds[0], ["kdbirl"])))
+        return
+    print(f"load average {os.getloadavg()[0]:.1f} (2 cores)")
+    head = (f"{'seed':>4} {'who':>9} {'data s':>7} {'fit s':>7} {'sample s':>8} {'total s':>8} {'metrics s':>9} "
+            f"{'nEVD':>7} {'tau':>8}")
+    print(head)
+    sums = {"ref": [0.0, 0.0], "kd": [0.0, 0.0], "birl": [0.0, 0.0]}
+
+    def row(seed: int, who: str, m: dict) -> None:
+        tau = "" if m.get("tau") is None else f"{m['tau']:.4g}"
+        print(f"{seed:>4} {who:>9} {m['data']:>7.2f} {m['fit']:>7.2f} {m['sample']:>8.2f} {m['total']:>8.2f} "
+              f"{m['metrics']:>9.2f} {m['nevd']:>7.3f} {tau:>8}")
+
+    for seed in args.seeds:
+        if args.reference:
+            ref = reference_run(args.reference, args.config, seed)
+            row(seed, "reference", ref)
+            sums["ref"][0] += ref["total"]
+            sums["ref"][1] += ref["metrics"]
+        current = run(args.config, seed, ["kdbirl", "birl"])
+        row(seed, "kdbirl", current["kdbirl"])
+        row(seed, "birl", current["birl"])
+        for key, name in (("kd", "kdbirl"), ("birl", "birl")):
+            sums[key][0] += current[name]["total"]
+            sums[key][1] += current[name]["metrics"]
+    (kd, kd_m), (birl, birl_m) = sums["kd"], sums["birl"]
+    print(f"sums: kdbirl {kd:.2f} s (+ metrics {kd_m:.2f}), birl {birl:.2f} s (+ metrics {birl_m:.2f})")
+    print(f"ratio kdbirl / birl: {kd / birl:.3f}x without metrics, {(kd + kd_m) / (birl + birl_m):.3f}x with them "
+          "(target 0.12x)")
+    if args.reference:
+        ref, ref_m = sums["ref"]
+        print(f"reference kdbirl {ref:.2f} s (+ metrics {ref_m:.2f}): {ref / birl:.3f}x / "
+              f"{(ref + ref_m) / (birl + birl_m):.3f}x of the same birl runs; this checkout {ref / kd:.2f}x faster")
+    print(json.dumps({"load_average_end": os.getloadavg()[0]}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,261 @@
+"""The calibration's cheaper parts (issue 25 item 2): the pruned linear-space state kernel, the
+leave-one-out expert cache and the training agents as simulated experts."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from kdbirl.demos import encode_pairs, training_set
+from kdbirl.envs import gridworld_model
+from kdbirl.likelihood import CKDELikelihood, merge_training_pairs
+from kdbirl.likelihood.kernels import PRUNED_LOG_KERNEL, prune_margin_holds
+from kdbirl.pipeline import KDBIRL, KDBIRLSettings
+from kdbirl.rewards import FeatureReward, LinearReward
+
+MOVES = torch.tensor([[0, 0], [0, 1], [1, 0], [-1, 0], [0, -1]], dtype=torch.float64)
+
+
+def lattice_problem(seed: int = 0, K: int = 12, per: int = 15, size: int = 20):
+    """Training pairs on a size x size lattice, clustered per reward (far from each other), and expert pairs."""
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.randint(0, size, (K, 2), generator=g)
+    steps = torch.randint(-2, 3, (K, per, 2), generator=g)
+    cells = (centres[:, None, :] + steps).clamp(0, size - 1).reshape(-1, 2).double()
+    train = torch.cat([cells, MOVES[torch.randint(0, 5, (K * per,), generator=g)]], 1)
+    params = torch.randn(K, 3, generator=g, dtype=torch.float64)
+    index = torch.arange(K).repeat_interleave(per)
+    expert = torch.cat([train[::7], torch.tensor([[size + 30.0, -25.0, 0.0, 1.0]], dtype=torch.float64)])
+    return train, params, index, expert
+
+
+def fit(train, params, index, **kwargs) -> CKDELikelihood:
+    kwargs.setdefault("state_bandwidth", 0.03)
+    kwargs.setdefault("reward_bandwidth", 0.03)
+    return CKDELikelihood.from_merged(merge_training_pairs(train, params, index), **kwargs)
+
+
+def test_prune_margin_holds_only_for_a_bounded_reward_kernel():
+    assert prune_margin_holds("cosine", 0.03) and prune_margin_holds("cosine", 2.0 / 560.0)
+    assert not prune_margin_holds("cosine", 0.003)  # 2 / h' = 667: the reward kernel spans more than 560
+    assert not prune_margin_holds("euclidean", 0.03) and not prune_margin_holds(lambda a, b: a, 0.03)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_pruned_state_kernel_keeps_every_value_of_the_likelihood(seed):
+    """Entries are dropped (the clusters are far apart) and no log-likelihood or per-pair value moves."""
+    train, params, index, expert = lattice_problem(seed)
+    lik = fit(train, params, index)
+    exact = lik._state_log_kernel(torch.unique(expert, dim=0), prune=False)
+    pruned = lik._state_log_kernel(torch.unique(expert, dim=0), prune=True)
+    kept = torch.isfinite(pruned)
+    assert (~kept).any()  # the test exercises the dropping
+    torch.testing.assert_close(pruned[kept], exact[kept], rtol=1e-13, atol=1e-10)
+    gap = exact.amax(1, keepdim=True) - exact
+    assert bool((gap[~kept] > -PRUNED_LOG_KERNEL).all())
+    rewards = torch.randn(300, 3, generator=torch.Generator().manual_seed(seed + 10), dtype=torch.float64)
+    lik.set_expert(expert)
+    assert lik._expert_pruned
+    value, per_pair = lik(None, rewards), lik.per_pair(None, rewards)
+    reference = fit(train, params, index)
+    reference._prunes_state_kernel = lambda xs, counts: False  # this instance: the log-space kernel
+    reference.set_expert(expert)
+    torch.testing.assert_close(value, reference(None, rewards), rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(per_pair, reference.per_pair(None, rewards), rtol=1e-12, atol=1e-9)
+
+
+def test_the_kernel_is_not_pruned_where_the_reward_kernel_is_unbounded():
+    train, params, index, expert = lattice_problem(3)
+    x = torch.unique(expert, dim=0)
+    for kwargs in ({"reward_metric": "euclidean"}, {"reward_bandwidth": 0.001}):
+        lik = fit(train, params, index, **kwargs)
+        assert not lik._prunes_state_kernel(x, lik.pair_counts.double())
+        assert torch.isfinite(lik._state_log_kernel(x)).all()
+
+
+def test_a_reward_bandwidth_that_breaks_the_margin_recomputes_a_pruned_cache():
+    train, params, index, expert = lattice_problem(4)
+    lik = fit(train, params, index)
+    lik.set_expert(expert)
+    assert not torch.isfinite(lik.expert_log_kernel).all()
+    lik.reward_bandwidth = 0.001
+    assert torch.isfinite(lik.expert_log_kernel).all()
+    fresh = fit(train, params, index, reward_bandwidth=0.001)
+    rewards = torch.randn(50, 3, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    torch.testing.assert_close(lik(expert, rewards), fresh(expert, rewards), rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize("metric", ["cosine", "euclidean"])
+def test_leave_out_equals_the_ckde_fitted_without_that_agent(metric):
+    train, params, index, expert = lattice_problem(5, K=8)
+    x = torch.cat([expert, expert[:4]])  # a pair twice, under different agents below
+    leave = torch.randint(-1, 8, (x.shape[0],), generator=torch.Generator().manual_seed(6))
+    leave[-4:] = (leave[:4] + 1) % 8
+    lik = fit(train, params, index, reward_metric=metric, state_bandwidth=0.5)
+    lik.set_expert(x, leave_out=leave)
+    rewards = torch.randn(40, 3, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+    per_pair = lik.per_pair(None, rewards)
+    for k in range(-1, 8):  # k: a row of lik.training_rewards (they are sorted), the agent whose reward it is
+        agent = -1 if k < 0 else int(torch.nonzero((params == lik.training_rewards[k]).all(1)).reshape(-1)[0])
+        keep = index != agent
+        without = fit(train[keep], params, index[keep], reward_metric=metric, state_bandwidth=0.5)
+        at = leave == k
+        if at.any():
+            ref = without.per_pair(x[at], rewards)
+            torch.testing.assert_close(per_pair[:, at], ref, rtol=1e-12, atol=1e-11)
+    torch.testing.assert_close(lik(None, rewards), per_pair.sum(1), rtol=1e-12, atol=1e-9)
+    lik(x, rewards)  # the same inputs passed again are scored plainly, not with the cache's leave_out
+    plain = fit(train, params, index, reward_metric=metric, state_bandwidth=0.5)
+    torch.testing.assert_close(lik(x, rewards), plain(x, rewards), rtol=1e-12, atol=1e-9)
+
+
+def test_leave_out_survives_a_state_bandwidth_change():
+    train, params, index, expert = lattice_problem(8, K=6)
+    leave = torch.arange(expert.shape[0]) % 6
+    lik = fit(train, params, index)
+    lik.set_expert(expert, leave_out=leave)
+    lik.state_bandwidth = 0.4
+    again = fit(train, params, index, state_bandwidth=0.4)
+    again.set_expert(expert, leave_out=leave)
+    rewards = torch.randn(20, 3, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
+    torch.testing.assert_close(lik.per_pair(None, rewards), again.per_pair(None, rewards), rtol=1e-12, atol=1e-11)
+
+
+@pytest.mark.parametrize("leave_out, fragment", [
+    (torch.full((3,), 0.5), "leave_out: got a torch.float32"),
+    (torch.zeros(2, dtype=torch.long), "expected [3] integers"),
+    (torch.tensor([0, 1, 9]), "expected -1 (none) or a training reward index in [0, 4)"),
+    (torch.tensor([0, -2, 1]), "got values in [-2, 1]"),
+    (torch.tensor([True, False, True]), "leave_out: got a torch.bool"),
+])
+def test_bad_leave_out_is_one_value_error(leave_out, fragment):
+    train, params, index, _ = lattice_problem(9, K=4)
+    lik = fit(train, params, index)
+    with pytest.raises(ValueError) as err:
+        lik.set_expert(train[:3], leave_out=leave_out)
+    assert fragment in str(err.value) and "\n" not in str(err.value)
+
+
+def test_leave_out_is_refused_by_the_conditional_likelihood_and_with_one_agent():
+    train, params, index, _ = lattice_problem(10, K=4)
+    conditional = fit(train, params, index, conditional=True, action_dims=2)
+    with pytest.raises(ValueError, match="leave_out: given, expected None for the conditional"):
+        conditional.set_expert(train[:3], leave_out=torch.zeros(3, dtype=torch.long))
+    one = fit(train[:15], params[:1], index[:15])
+    with pytest.raises(ValueError, match="leave_out: got a training reward to leave out"):
+        one.set_expert(train[:3], leave_out=torch.zeros(3, dtype=torch.long))
+    one.set_expert(train[:3], leave_out=torch.full((3,), -1))  # nothing left out: fine
+
+
+# ----------------------------------------------------------------------------- the calibration
+
+
+def small_kdbirl(seed: int = 0, **settings):
+    model = gridworld_model(6)
+    family = LinearReward(model)
+    kd = KDBIRL(model, family, horizon=8, inference="grid", training_rewards=30, training_pairs=600, **settings)
+    kd.fit_likelihood(seed=seed, show_progress=False)
+    return kd
+
+
+def test_training_agents_are_the_simulated_experts_with_their_first_pairs():
+    from kdbirl.likelihood.tempering import training_simulations
+
+    kd = small_kdbirl()
+    ts, lik = kd.training_data, kd.likelihood
+    truths, pairs, owner, columns = training_simulations(lik, ts, 5, 12)
+    assert torch.equal(owner, torch.arange(5).repeat_interleave(12))
+    assert torch.equal(truths, ts.reward_params[:5])
+    assert torch.equal(lik.training_rewards[columns], ts.reward_params[:5])
+    for k in range(5):
+        block = torch.nonzero(ts.reward_index == k).reshape(-1)[:12]
+        assert torch.equal(pairs.states[owner == k], ts.pairs.states[block])
+        assert torch.equal(pairs.actions[owner == k], ts.pairs.actions[block])
+    assert training_simulations(lik, ts, 5, 21) is None  # 20 pairs per agent: too few
+    other = training_set(kd.model, kd.family, 30, 600, horizon=8, seed=1, show_progress=False)
+    assert training_simulations(lik, other, 5, 12) is None  # not this likelihood's training set
+
+
+def test_training_truths_leave_each_agent_out_and_solve_only_the_rest(monkeypatch):
+    """J = 40 > K = 30: 10 fresh solves; each training set's truth log-likelihood is the CKDE's without its agent."""
+    import kdbirl.likelihood.tempering as tempering
+
+    kd = small_kdbirl(1)
+    solved = []
+    policy = tempering.agent_policy
+    monkeypatch.setattr(tempering, "agent_policy", lambda m, r, *a, **k: solved.append(r.shape[0]) or policy(m, r, *a, **k))
+    captured = {}
+    search = tempering.search_tau
+    monkeypatch.setattr(tempering, "search_tau", lambda d, t, *a: captured.update(d=d, t=t) or search(d, t, *a))
+    result = tempering.calibrate_tempering(kd.likelihood, kd.model, kd.family, expert_pairs=12, horizon=8,
+                                           simulations=40, design_points=256, seed=3, training=kd.training_data)
+    assert solved == [10] and result.simulations == 40 and 0 < result.tau <= 10
+    ts = kd.training_data
+    inputs = encode_pairs(kd.model, ts.pairs.states, ts.pairs.actions, "coords_move")
+    for k in (0, 7, 29):
+        block = torch.nonzero(ts.reward_index == k).reshape(-1)[:12]
+        keep = ts.reward_index != k
+        without = CKDELikelihood.from_merged(merge_training_pairs(inputs[keep], ts.reward_params, ts.reward_index[keep]),
+                                             state_bandwidth=kd.likelihood.state_bandwidth,
+                                             reward_bandwidth=kd.likelihood.reward_bandwidth)
+        value = without(inputs[block], ts.reward_params[k])
+        assert float(captured["t"][k]) == pytest.approx(float(value), rel=1e-12, abs=1e-9)
+
+
+def test_calibration_truths_setting_picks_the_route(monkeypatch):
+    import kdbirl.likelihood.tempering as tempering
+
+    seen = []
+    calibrate = tempering.calibrate_tempering
+    monkeypatch.setattr("kdbirl.pipeline.calibrate_tempering",
+                        lambda *a, **k: seen.append(k["training"]) or calibrate(*a, **k))
+    for truths in ("prior", "training"):
+        kd = small_kdbirl(2, calibration_truths=truths, calibration_sims=20, calibration_points=64)
+        kd.calibrate(10, seed=0)
+    assert seen[0] is None and seen[1] is not None
+    with pytest.raises(ValueError, match="calibration_truths"):
+        KDBIRLSettings(calibration_truths="fresh")
+    assert KDBIRLSettings().calibration_truths == "prior"
+
+
+def test_the_pruned_kernel_gives_the_same_calibration(monkeypatch):
+    """Feature reward on a 12 x 12 grid (cosine, h' = 0.03): the same tau, coverages and ESS to rounding."""
+    from kdbirl.likelihood.tempering import calibrate_tempering
+    from kdbirl.rewards import FeatureSpec, feature_matrix
+
+    model = gridworld_model(12)
+    family = FeatureReward(feature_matrix(model, FeatureSpec(kind="rbf", count=4, width=0.25)))
+    kd = KDBIRL(model, family, horizon=24, inference="smc", training_rewards=40, training_pairs=2000)
+    kd.fit_likelihood(seed=0, show_progress=False)
+    options = dict(expert_pairs=30, horizon=24, simulations=60, design_points=512, seed=0)
+    pruned = calibrate_tempering(kd.likelihood, model, family, **options)
+    monkeypatch.setattr(CKDELikelihood, "_prunes_state_kernel", lambda self, xs, counts: False)
+    exact = calibrate_tempering(kd.likelihood, model, family, **options)
+    assert pruned.tau == exact.tau and pruned.coverage_90 == exact.coverage_90
+    assert pruned.coverage_error == pytest.approx(exact.coverage_error, abs=1e-12)
+    assert pruned.min_design_ess == pytest.approx(exact.min_design_ess, rel=1e-9)
+    assert isinstance(family, FeatureReward) and math.isfinite(pruned.tau)
+
+
+@pytest.mark.parametrize("shape, values", [((500, 4), 3), ((1, 3), 5), ((200, 1), 4), ((300, 2), 1000), ((50, 6), 2)])
+def test_unique_rows_equals_torch_unique_over_rows(shape, values):
+    from kdbirl.likelihood.pairs import unique_rows
+
+    g = torch.Generator().manual_seed(shape[0])
+    x = (torch.randint(0, values, shape, generator=g).double() - values / 2) / 3
+    expected = torch.unique(x, dim=0, return_inverse=True, return_counts=True)
+    for got, want in zip(unique_rows(x), expected):
+        assert torch.equal(got, want)
+
+
+def test_merged_pairs_are_those_of_the_row_unique_construction():
+    """The merge's combination keys give the combinations torch.unique over (input, reward) rows gives."""
+    train, params, index, _ = lattice_problem(11, K=9)
+    merged = merge_training_pairs(train, params, index)
+    u, inp = torch.unique(train, dim=0, return_inverse=True)
+    p, rew = torch.unique(params, dim=0, return_inverse=True)
+    combos, counts = torch.unique(torch.stack([inp, rew[index]], 1), dim=0, return_counts=True)
+    assert torch.equal(merged.unique_inputs, u) and torch.equal(merged.rewards, p)
+    assert torch.equal(merged.pair_input_index, combos[:, 0]) and torch.equal(merged.pair_reward_index, combos[:, 1])
+    assert torch.equal(merged.pair_counts, counts)
