@@ -452,14 +452,20 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
         counts = torch.zeros_like(counts).index_put_((combos[:, 0], combos[:, 2]),
                                                      torch.ones((), dtype=torch.float64), accumulate=True)
     likelihood.set_expert(unique, leave_out=unique_leave)  # each distinct row once; counts [rows, J] sum the sets
-    # each set holds at most n of the n_u distinct pairs: a sparse product, not a dense [B, n_u] x [n_u, J] one
-    # (SciPy's CSR; 6x fewer operations at l = 64, where n_u = 3900 and J = 200)
-    weights = sp.csr_matrix(counts.T.numpy())  # [J, n_u]
+    # each set holds at most n of the n_u distinct rows, so its sum is not a dense [B, n_u] x [n_u, J] product
+    # (30x the work at l = 64, where n_u = 3900 and J = 200): every pair counting, the sets' n pairs are
+    # gathered and summed; otherwise (repeats: once) a SciPy sparse product with the counts
+    grouped = repeats == "count" and bool(torch.equal(owner, torch.arange(J).repeat_interleave(n)))
+    weights = None if grouped else sp.csr_matrix(counts.T.numpy())  # [J, rows]
+
+    def set_sums(L: Tensor) -> Tensor:  # [b, rows] per-row log densities -> [b, J]
+        if weights is None:
+            return L[:, inverse].view(L.shape[0], J, n).sum(2)
+        return torch.from_numpy(np.ascontiguousarray((weights @ np.ascontiguousarray(L.numpy().T)).T))
 
     def per_set(theta: Tensor) -> Tensor:  # [B, d] -> [B, J]: log L of every simulated set
-        return torch.cat([torch.from_numpy(np.ascontiguousarray(
-            (weights @ likelihood.per_pair(None, theta[i:i + block]).to(torch.float64).numpy().T).T))
-            for i in range(0, theta.shape[0], block)])
+        return torch.cat([set_sums(likelihood.per_pair(None, theta[i:i + block]).to(torch.float64))
+                          for i in range(0, theta.shape[0], block)])
 
     design_ll = per_set(design).T.contiguous()  # [J, P]
     truth_ll = per_set(truths).diagonal().clone()  # [J]: each set at its own truth
