@@ -323,6 +323,19 @@ def trajectory_structure(pairs: Demonstrations, horizon: int) -> tuple[int, ...]
     return None if lengths == default else lengths
 
 
+def independent_seed(seed: int) -> int:
+    """A seed for the calibration's own draws, unrelated to ``seed``'s stream.
+
+    :class:`~kdbirl.pipeline.KDBIRL` gives the training set and the calibration the same seed, and
+    both draw rewards with ``family.sample_prior`` first: from a generator seeded with ``seed`` the
+    calibration's first ``K`` truths would be the training rewards themselves, scored by a CKDE
+    holding their own agents' pairs (which is what ``calibration_truths: prior`` does, kept for its
+    ``tau``; ``docs/calibration.md``). NumPy's ``SeedSequence`` hashes ``(seed, tag)`` into an
+    unrelated seed.
+    """
+    return int(np.random.SeedSequence([check_seed("seed", seed), 0x6B646269]).generate_state(1, np.uint64)[0] >> 1)
+
+
 def training_simulations(likelihood, training: TrainingSet, count: int,
                          n: int) -> tuple[Tensor, Demonstrations, Tensor, Tensor] | None:
     """The first ``count`` training agents as simulated experts, or ``None``.
@@ -416,6 +429,8 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
     if training is not None and reward_prior.kind == "uniform" and trajectory_lengths is None:
         trained = training_simulations(likelihood, training, min(J, training.reward_params.shape[0]), n)
     J_t = 0 if trained is None else trained[0].shape[0]
+    if J_t:  # the fresh truths from a stream of their own: `seed`'s is the training set's when both get the fit's seed
+        gen = torch.Generator().manual_seed(independent_seed(seed))
     if reward_prior.kind == "uniform":  # the family's draws: no truth where its reward distance is undefined
         truths = family.sample_prior(J - J_t, generator=gen)
     else:
@@ -492,5 +507,5 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
 
 __all__ = [
     "CALIBRATION_LEVELS", "FlatPriorLevels", "TAU_GRID", "Tempering", "calibrate_tempering", "choose_tau", "coverage_curve",
-    "credible_levels", "prior_design", "search_tau", "simulate_experts", "training_simulations", "trajectory_structure",
+    "credible_levels", "independent_seed", "prior_design", "search_tau", "simulate_experts", "training_simulations", "trajectory_structure",
 ]
