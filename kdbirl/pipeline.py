@@ -6,7 +6,7 @@
 The likelihood needs no planning once fitted; the only MDP solves are the
 ``K`` batched ones that build the training set.
 
-Size: a little over 500 lines, because this is where the validated settings,
+Size: about 630 lines, because this is where the validated settings,
 the sizing rule, the calibration and the dispatch to six inference routes meet;
 each route itself lives in ``kdbirl.inference`` or ``kdbirl.samplers``.
 

@@ -11,7 +11,11 @@ the sums and the ratio KD-BIRL / BIRL of the summed totals, without and with eac
 (the target is 0.12x), and the reference's ratio against the same BIRL runs.
 
     python scripts/bench_calib64.py --reference /work/main
-    python scripts/bench_calib64.py --seeds 0 1 2 --reference /work/main
+    python scripts/bench_calib64.py --seeds 0 1 2 --reference /work/main --variants
+
+``--variants`` adds both ``calibration_truths`` protocols as two more methods of the same runs
+(``kdbirl@prior``, ``kdbirl@training``); they share the default's training set through
+:mod:`kdbirl.reuse`, which the figures charge back to each (``data_reused``, ``fit_reused``).
 """
 from __future__ import annotations
 
@@ -41,15 +45,19 @@ def run(config: str, seed: int, methods: list[str]) -> dict:
     cfg = load_config(config)
     cfg = cfg.with_sweep_value(cfg.sweep.values[0]) if cfg.sweep is not None else cfg
     data = cfg.model_dump()
+    variants = {"kdbirl@prior": "prior", "kdbirl@training": "training"}  # the calibration's two truth protocols
     data["methods"] = {k: v for k, v in data["methods"].items() if k in methods}
+    data["methods"].update({k: {**data["methods"].get("kdbirl", {}), "calibration_truths": v}
+                            for k, v in variants.items() if k in methods})
     data["sweep"] = None
     entry = run_one(ExperimentConfig(**data), seed, show_progress=False)
     out = {}
     for key, m in entry["methods"].items():
         t = m["runtime_s"]
-        out[key] = {"data": t.get("data", 0.0), "fit": t.get("fit", 0.0), "sample": t.get("sample", 0.0),
-                    "total": t["total"], "metrics": t["metrics"], "nevd": m["metrics"]["nevd"],
-                    "tau": m["diagnostics"].get("tau")}
+        reused = t.get("data_reused", 0.0) + t.get("fit_reused", 0.0)  # kdbirl.reuse: charged back
+        out[key] = {"data": t.get("data", 0.0) + t.get("data_reused", 0.0), "fit": t.get("fit", 0.0) + t.get("fit_reused", 0.0),
+                    "sample": t.get("sample", 0.0), "total": t["total"] + reused, "metrics": t["metrics"],
+                    "nevd": m["metrics"]["nevd"], "tau": m["diagnostics"].get("tau")}
     return out
 
 
@@ -65,6 +73,9 @@ def main() -> None:
     p.add_argument("--config", default=str(CONFIG))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--reference", help="a checkout whose KD-BIRL gives the reference figures")
+    p.add_argument("--variants", action="store_true",
+                   help="also both calibration_truths protocols (kdbirl@prior, kdbirl@training; their shared "
+                        "training set charged to each)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)  # the reference's process
     args = p.parse_args()
     args.config = str(Path(args.config).resolve())
@@ -75,7 +86,9 @@ def main() -> None:
     head = (f"{'seed':>4} {'who':>9} {'data s':>7} {'fit s':>7} {'sample s':>8} {'total s':>8} {'metrics s':>9} "
             f"{'nEVD':>7} {'tau':>8}")
     print(head)
-    sums = {"ref": [0.0, 0.0], "kd": [0.0, 0.0], "birl": [0.0, 0.0]}
+    sums = {"ref": [0.0, 0.0], "kd": [0.0, 0.0], "birl": [0.0, 0.0], "kdbirl@prior": [0.0, 0.0],
+            "kdbirl@training": [0.0, 0.0]}
+    extra = ["kdbirl@prior", "kdbirl@training"] if args.variants else []
 
     def row(seed: int, who: str, m: dict) -> None:
         tau = "" if m.get("tau") is None else f"{m['tau']:.4g}"
@@ -88,8 +101,12 @@ def main() -> None:
             row(seed, "reference", ref)
             sums["ref"][0] += ref["total"]
             sums["ref"][1] += ref["metrics"]
-        current = run(args.config, seed, ["kdbirl", "birl"])
+        current = run(args.config, seed, ["kdbirl", "birl", *extra])
         row(seed, "kdbirl", current["kdbirl"])
+        for key in extra:
+            row(seed, key.split("@")[1], current[key])
+            sums[key][0] += current[key]["total"]
+            sums[key][1] += current[key]["metrics"]
         row(seed, "birl", current["birl"])
         for key, name in (("kd", "kdbirl"), ("birl", "birl")):
             sums[key][0] += current[name]["total"]
@@ -98,6 +115,9 @@ def main() -> None:
     print(f"sums: kdbirl {kd:.2f} s (+ metrics {kd_m:.2f}), birl {birl:.2f} s (+ metrics {birl_m:.2f})")
     print(f"ratio kdbirl / birl: {kd / birl:.3f}x without metrics, {(kd + kd_m) / (birl + birl_m):.3f}x with them "
           "(target 0.12x)")
+    for key in extra:
+        t, t_m = sums[key]
+        print(f"{key}: {t:.2f} s (+ metrics {t_m:.2f}): {t / birl:.3f}x / {(t + t_m) / (birl + birl_m):.3f}x")
     if args.reference:
         ref, ref_m = sums["ref"]
         print(f"reference kdbirl {ref:.2f} s (+ metrics {ref_m:.2f}): {ref / birl:.3f}x / "

@@ -30,7 +30,13 @@ The training set is not regenerated, so the cost is ``J`` expert rollouts
 (batched) plus one CKDE evaluation of ``P + J`` rewards on the union of the
 simulated pairs, paid once per likelihood and expert-set size ``n``
 (``KDBIRL.fit_likelihood``); nothing is specific to a family, a prior, an
-inference method or ``n``.
+inference method or ``n``. With the likelihood's training set given, its agents
+serve as the first ``min(J, K)`` simulated experts, each scored leaving its own
+pairs out (:func:`training_simulations`), and only the others are solved.
+
+Size: a little over 500 lines, because the search, its statistics and both ways of
+drawing the simulated experts (fresh, and the training agents left out one at a
+time) belong to one procedure whose parts share its seeding and protocol.
 """
 from __future__ import annotations
 
