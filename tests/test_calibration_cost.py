@@ -203,6 +203,15 @@ def test_training_truths_leave_each_agent_out_and_solve_only_the_rest(monkeypatc
         assert float(captured["t"][k]) == pytest.approx(float(value), rel=1e-12, abs=1e-9)
 
 
+def test_a_training_argument_that_is_no_training_set_is_one_value_error():
+    from kdbirl.likelihood.tempering import calibrate_tempering
+
+    kd = small_kdbirl(3)
+    with pytest.raises(ValueError, match="training: got a dict, expected a kdbirl.demos.TrainingSet or None"):
+        calibrate_tempering(kd.likelihood, kd.model, kd.family, expert_pairs=10, horizon=8, simulations=10,
+                            design_points=16, training={"reward_params": 1})
+
+
 def test_calibration_truths_setting_picks_the_route(monkeypatch):
     import kdbirl.likelihood.tempering as tempering
 

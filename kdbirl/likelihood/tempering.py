@@ -431,6 +431,8 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
     reward_prior = as_reward_prior(family, prior, prior_scale, prior_centre)
     if repeats not in ("count", "once"):
         raise ValueError(f"repeats: got {repeats!r}, expected 'count' or 'once'")
+    if training is not None and not isinstance(training, TrainingSet):
+        raise ValueError(f"training: got a {type(training).__name__}, expected a kdbirl.demos.TrainingSet or None")
     trained = None
     if training is not None and reward_prior.kind == "uniform" and trajectory_lengths is None:
         trained = training_simulations(likelihood, training, min(J, training.reward_params.shape[0]), n)
