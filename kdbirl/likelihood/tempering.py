@@ -474,7 +474,10 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
         combos = torch.unique(torch.stack([inverse, pairs.trajectory_ids, owner], 1), dim=0)
         counts = torch.zeros_like(counts).index_put_((combos[:, 0], combos[:, 2]),
                                                      torch.ones((), dtype=torch.float64), accumulate=True)
-    likelihood.set_expert(unique, leave_out=unique_leave)  # each distinct row once; counts [rows, J] sum the sets
+    if unique_leave is None:  # each distinct row once; counts [rows, J] sum the sets
+        likelihood.set_expert(unique)  # (any likelihood with the CKDE's interface, e.g. sbi's cell likelihood)
+    else:
+        likelihood.set_expert(unique, leave_out=unique_leave)
     # each set holds at most n of the n_u distinct rows, so its sum is not a dense [B, n_u] x [n_u, J] product
     # (30x the work at l = 64, where n_u = 3900 and J = 200): every pair counting, the sets' n pairs are
     # gathered and summed; otherwise (repeats: once) a SciPy sparse product with the counts
