@@ -419,7 +419,8 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
             experts: truth the agent's reward, data its first ``n`` training pairs, each scored
             by the CKDE without that agent (``set_expert(leave_out=...)``); only the other
             ``J - K`` are drawn and solved here. A truth then faces ``K - 1`` training agents
-            instead of ``K``.
+            instead of ``K``. Given at all, the fresh truths (all ``J`` where the training set
+            cannot serve) come from :func:`independent_seed`'s stream, not ``seed``'s.
 
     Returns:
         :class:`Tempering`.
@@ -437,8 +438,8 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
     if training is not None and reward_prior.kind == "uniform" and trajectory_lengths is None:
         trained = training_simulations(likelihood, training, min(J, training.reward_params.shape[0]), n)
     J_t = 0 if trained is None else trained[0].shape[0]
-    if J_t:  # the fresh truths from a stream of their own: `seed`'s is the training set's when both get the fit's seed
-        gen = torch.Generator().manual_seed(independent_seed(seed))
+    if training is not None:  # fresh truths from a stream of their own: `seed`'s is the training set's when both
+        gen = torch.Generator().manual_seed(independent_seed(seed))  # get the fit's seed (independent_seed)
     if reward_prior.kind == "uniform":  # the family's draws: no truth where its reward distance is undefined
         truths = family.sample_prior(J - J_t, generator=gen)
     else:
