@@ -268,3 +268,20 @@ def test_merged_pairs_are_those_of_the_row_unique_construction():
     assert torch.equal(merged.unique_inputs, u) and torch.equal(merged.rewards, p)
     assert torch.equal(merged.pair_input_index, combos[:, 0]) and torch.equal(merged.pair_reward_index, combos[:, 1])
     assert torch.equal(merged.pair_counts, counts)
+
+
+def test_with_a_training_set_no_fresh_truth_is_a_training_reward(monkeypatch):
+    """Without it, the fit's seed (also the training set's) makes the first K truths the training rewards."""
+    import kdbirl.likelihood.tempering as tempering
+
+    kd = small_kdbirl(4)  # 20 pairs per agent: with n = 25 the agents cannot serve, every truth is fresh
+    drawn = []
+    simulate = tempering.simulate_experts
+    monkeypatch.setattr(tempering, "simulate_experts", lambda m, r, *a, **k: drawn.append(r) or simulate(m, r, *a, **k))
+    options = dict(expert_pairs=25, horizon=8, simulations=40, design_points=64, seed=4)
+    tempering.calibrate_tempering(kd.likelihood, kd.model, kd.family, **options)
+    tempering.calibrate_tempering(kd.likelihood, kd.model, kd.family, **options, training=kd.training_data)
+    training_rewards = kd.family.rewards(kd.training_data.reward_params)
+    assert torch.equal(drawn[0][:30], training_rewards)  # the default protocol: the same draws (docs/calibration.md)
+    assert drawn[1].shape[0] == 40
+    assert not (drawn[1][:, None, :] == training_rewards[None]).all(-1).any()
