@@ -268,13 +268,17 @@ class KDBIRLSettings(MethodSettings):
     calibration_points: int = pydantic.Field(4096, ge=16)
     """Prior draws on which the simulated tempered posteriors are estimated."""
     calibration_truths: Literal["prior", "training"] = "prior"
-    """``prior`` (default): all ``calibration_sims`` truths are fresh prior draws, solved and
+    """``prior`` (default): all ``calibration_sims`` truths are prior draws, solved and
     rolled out for the calibration. ``training``: the training agents are the first
     ``min(J, K)`` simulated experts (truth the agent's reward, data its first ``n`` training
     pairs), each scored by the CKDE without its own pairs (leave-one-out), which saves their
-    solves and rollouts (:func:`kdbirl.likelihood.tempering.training_simulations`). Not the
-    default: at l = 64 it chose a ``tau`` about 30 % lower on every seed tried, a shift beyond
-    the calibration's noise whose cause is not found (``docs/calibration.md``)."""
+    solves and rollouts (:func:`kdbirl.likelihood.tempering.training_simulations`; where the
+    agents have fewer than ``n`` pairs, none), and the other truths are drawn from a stream
+    independent of the training set's. Under ``prior`` the fit's seed, which also seeds the
+    training set, makes the first ``K`` truths the training rewards themselves, scored with their
+    own agents' pairs: an optimistic calibration (tau 0.025 instead of about 0.016 at l = 64).
+    ``prior`` stays the default until ``training`` has passed the SBC acceptance runs
+    (``docs/calibration.md``, "The l = 64 calibration's cost")."""
 
     @pydantic.model_validator(mode="after")
     def _chees_needs_two_chains(self) -> KDBIRLSettings:
