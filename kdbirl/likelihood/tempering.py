@@ -480,15 +480,13 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
     else:
         likelihood.set_expert(unique, leave_out=unique_leave)
     # each set holds at most n of the n_u distinct rows, so its sum is not a dense [B, n_u] x [n_u, J] product
-    # (30x the work at l = 64, where n_u = 3900 and J = 200): every pair counting, the sets' n pairs are
-    # gathered and summed; otherwise (repeats: once) a SciPy sparse product with the counts
-    grouped = repeats == "count" and bool(torch.equal(owner, torch.arange(J).repeat_interleave(n)))
-    weights = None if grouped else sp.csr_matrix(counts.T.numpy())  # [J, rows]
+    # (30x the work at l = 64, where n_u = 3900 and J = 200) but SciPy's dense x CSR product with the counts
+    # (measured at l = 64: 0.03 s a block of 1024 rewards, against 0.16 s dense and 0.12 s for torch's
+    # gather of each set's columns)
+    weights = sp.csr_matrix(counts.T.numpy())  # [J, rows]
 
     def set_sums(L: Tensor) -> Tensor:  # [b, rows] per-row log densities -> [b, J]
-        if weights is None:
-            return L[:, inverse].view(L.shape[0], J, n).sum(2)
-        return torch.from_numpy(np.ascontiguousarray((weights @ np.ascontiguousarray(L.numpy().T)).T))
+        return torch.from_numpy(np.asarray(L.numpy() @ weights.T))
 
     def per_set(theta: Tensor) -> Tensor:  # [B, d] -> [B, J]: log L of every simulated set
         return torch.cat([set_sums(likelihood.per_pair(None, theta[i:i + block]).to(torch.float64))
