@@ -16,6 +16,15 @@ reward of 4 RBF bumps, gamma 0.95, n = 50 optimal pairs, truths drawn from the p
 
     PYTHONPATH=$PWD python scripts/birl_tuning.py --diagnose --seeds 1000 1001
     PYTHONPATH=$PWD python scripts/birl_tuning.py --config configs/gridworld-features-dev-birl.yaml
+
+3. ``--chains``: mixing. BIRL with ``--alpha``, ``--step``, ``--num-chains`` chains
+   from prior draws, per truth and chain: acceptance, the chain's mean parameters and
+   the nEVD of its mean reward, and ``log L`` at the chain's best visited point against
+   ``log L`` at the truth. Chains that end in different places, each with its best
+   ``log L`` below the truth's, are stuck (a mixing failure, not the likelihood's).
+
+    PYTHONPATH=$PWD python scripts/birl_tuning.py --config configs/scale-features-64.yaml \\
+        --chains --alpha 100 --step 0.2 --num-chains 4
 """
 from __future__ import annotations
 
@@ -63,6 +72,39 @@ def diagnose(cfg, seeds: list[int], alphas: list[float], draws: int) -> list[dic
     return rows
 
 
+def chains(cfg, alpha: float, step: float, num_chains: int, steps: int) -> list[dict]:
+    rows = []
+    for seed in cfg.seeds:
+        inputs = run_inputs(cfg, seed)
+        problem, _ = make_problem(cfg, inputs.model, inputs.family, inputs.reward, seed)
+        counts = ExpertCounts.from_demonstrations(inputs.expert, inputs.model.n_states, inputs.model.n_actions)
+        settings = {"alpha": alpha, "step_size": step, "num_samples": steps - steps // 4, "warmup_steps": steps // 4,
+                    "num_chains": num_chains, "init": "prior", "mode": "auto"}
+        t0 = time.perf_counter()
+        post = get_method("birl")(get_method("birl").Settings(**settings)).fit(problem, seed=seed, show_progress=False)
+        secs = time.perf_counter() - t0
+
+        def loglik(theta: torch.Tensor) -> float:
+            q = value_iteration(inputs.model, inputs.family.rewards(theta[None].to(inputs.reward.dtype))[0]).q_values
+            return counts.log_likelihood(q.reshape(-1).numpy(), alpha)
+
+        ll_truth = loglik(inputs.true_params)
+        by_chain = post.param_samples.reshape(num_chains, -1, inputs.family.dim)
+        dens = post.extras["log_density"].reshape(num_chains, -1)
+        acc = post.diagnostics["accept_prob_per_chain"]
+        for c in range(num_chains):
+            mean = by_chain[c].mean(0)
+            best = by_chain[c][int(dens[c].argmax())]
+            rows.append({"seed": seed, "chain": c, "accept": acc[c], "mean_params": [round(float(x), 3) for x in mean],
+                         "nevd_chain_mean": float(normalized_evd(inputs.model, inputs.reward, inputs.family.rewards(mean[None])[0])),
+                         "loglik_best_visited": loglik(best), "loglik_truth": ll_truth,
+                         "true_params": [round(float(x), 3) for x in inputs.true_params]})
+            print(json.dumps(rows[-1]), flush=True)
+        print(json.dumps({"seed": seed, "nevd_pooled_mean": float(normalized_evd(inputs.model, inputs.reward, post.mean_reward)),
+                          "seconds": secs}), flush=True)
+    return rows
+
+
 def dev_table(cfg, budget_s: float | None, keys: list[str] | None = None) -> dict:
     settings = {k: v for k, v in cfg.method_settings().items() if keys is None or k in keys}
     table = {}
@@ -98,6 +140,11 @@ def main() -> None:
     p.add_argument("--alphas", type=float, nargs="+", default=[1.0, 10.0, 30.0, 100.0])
     p.add_argument("--draws", type=int, default=200, help="prior draws for --diagnose")
     p.add_argument("--keys", nargs="+", default=None, help="run only these methods keys of the config")
+    p.add_argument("--chains", action="store_true", help="per-chain mixing check (see the docstring)")
+    p.add_argument("--alpha", type=float, default=100.0, help="--chains: BIRL's alpha")
+    p.add_argument("--step", type=float, default=0.2, help="--chains: BIRL's step size")
+    p.add_argument("--num-chains", type=int, default=4, help="--chains: chains from prior draws")
+    p.add_argument("--steps", type=int, default=2000, help="--chains: steps per chain, a quarter warm-up")
     p.add_argument("--budget-s", type=float, default=None, help="time budget per run for the rule")
     args = p.parse_args()
     use_single_thread()
@@ -105,7 +152,11 @@ def main() -> None:
     cfg = load_config(args.config)
     if args.seeds is not None:
         cfg = cfg.model_copy(update={"seeds": args.seeds})
-    if args.diagnose:
+    if cfg.sweep is not None:  # one sweep value: the last (the l = 64 config has only that)
+        cfg = cfg.with_sweep_value(cfg.sweep.values[-1])
+    if args.chains:
+        chains(cfg, args.alpha, args.step, args.num_chains, args.steps)
+    elif args.diagnose:
         diagnose(cfg, cfg.seeds, args.alphas, args.draws)
     else:
         dev_table(cfg, args.budget_s, args.keys)

@@ -1,0 +1,143 @@
+"""The tuning rule of docs/tuning.md, for every method, on a dev config (issue 24, item 3).
+
+A dev config (``configs/<family>-dev-<method or all>.yaml``) lists candidate settings as
+methods keys ``NAME@TAG`` (``birl@a100-s0.2``, ``kdbirl@h0.01``...); the keys of one
+method ``NAME`` compete. Every key runs on every dev truth (the config's seeds; every
+value of its sweep, e.g. ``env.size``), on the same expert data, and the script records
+the nEVD of the posterior mean and the wall seconds of the fit. Then, per sweep value and
+method, the rule stated before looking: among the candidates whose mean seconds per run
+are within ``--budget-s``, the lowest mean nEVD; the candidates within one standard error
+of it tie, and the cheapest of those is chosen.
+
+Results go to ``--out`` (JSON, written atomically after every run, so an interrupted
+grid resumes where it stopped: cells already there are not run again), and the table
+is printed in Markdown for docs/tuning.md.
+
+    PYTHONPATH=$PWD python scripts/tune.py --config configs/gridworld-features-dev-all.yaml \\
+        --budget-s 60 --out runs/tune/gridworld-features.json
+    PYTHONPATH=$PWD python scripts/tune.py --config ... --out ... --table-only
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kdbirl.config import load_config
+from kdbirl.harness import make_problem, run_inputs
+from kdbirl.io import atomic_write_text, dumps_json, read_json_object
+from kdbirl.methods import get_method
+from kdbirl.metrics import normalized_evd
+from kdbirl.threads import use_single_thread
+
+
+def cell_id(value, key: str, seed: int) -> str:
+    return f"{value}|{key}|{seed}"
+
+
+def run_grid(cfg, out: Path, keys: list[str] | None, budget_s: float | None) -> dict:
+    """Every (sweep value, key, seed) cell not yet in ``out``; returns the records."""
+    data = read_json_object(out) or {"config": cfg.name, "cells": {}}
+    cells = data["cells"]
+    values = cfg.sweep.values if cfg.sweep is not None else [None]
+    for value in values:
+        vcfg = cfg.with_sweep_value(value) if value is not None else cfg
+        settings = {k: s for k, s in vcfg.method_settings().items() if keys is None or k in keys}
+        for seed in vcfg.seeds:
+            todo = [k for k in settings if cell_id(value, k, seed) not in cells]
+            if not todo:
+                continue
+            inputs = run_inputs(vcfg, seed)
+            problem, _ = make_problem(vcfg, inputs.model, inputs.family, inputs.reward, seed)
+            for key in todo:
+                # a candidate already over budget on earlier truths of this value is not run again
+                done = [c["seconds"] for c in cells.values() if c["value"] == value and c["key"] == key]
+                if budget_s is not None and done and np.mean(done) > 2 * budget_s:
+                    continue
+                method = get_method(key.split("@", 1)[0])(settings[key])
+                t0 = time.perf_counter()
+                post = method.fit(problem, seed=seed, show_progress=False)
+                secs = time.perf_counter() - t0
+                nevd = float(normalized_evd(inputs.model, inputs.reward, post.mean_reward))
+                diag = post.diagnostics or {}
+                accept = diag.get("accept_prob")
+                cells[cell_id(value, key, seed)] = {
+                    "value": value, "key": key, "seed": seed, "nevd": nevd, "seconds": secs,
+                    "accept_prob": float(np.mean(accept)) if accept is not None else None,
+                    "settings": settings[key].model_dump(exclude_defaults=True),
+                }
+                print(dumps_json(cells[cell_id(value, key, seed)]), flush=True)
+                atomic_write_text(out, dumps_json(data, indent=1))
+    return data
+
+
+def summarise(data: dict, budget_s: float | None) -> tuple[list[dict], dict]:
+    """Rows per (value, key) and the rule's choice per (value, method name)."""
+    groups: dict[tuple, list[dict]] = {}
+    for c in data["cells"].values():
+        groups.setdefault((c["value"], c["key"]), []).append(c)
+    rows = []
+    for (value, key), cs in groups.items():
+        cs = sorted(cs, key=lambda c: c["seed"])
+        nevd = np.array([c["nevd"] for c in cs])
+        rows.append({
+            "value": value, "key": key, "method": key.split("@", 1)[0], "seeds": [c["seed"] for c in cs],
+            "nevd": nevd.tolist(), "mean_nevd": float(nevd.mean()),
+            "se": float(nevd.std(ddof=1) / math.sqrt(len(nevd))) if len(nevd) > 1 else float("nan"),
+            "mean_s": float(np.mean([c["seconds"] for c in cs])),
+            "accept": [c["accept_prob"] for c in cs if c["accept_prob"] is not None],
+        })
+    full = {}
+    for r in rows:
+        full.setdefault((r["value"], r["method"]), []).append(r)
+    chosen = {}
+    for (value, name), rs in full.items():
+        n_max = max(len(r["nevd"]) for r in rs)
+        # only candidates run on every dev truth, within the budget
+        ok = [r for r in rs if len(r["nevd"]) == n_max and (budget_s is None or r["mean_s"] <= budget_s)]
+        if not ok:
+            continue
+        best = min(ok, key=lambda r: r["mean_nevd"])
+        se = 0.0 if math.isnan(best["se"]) else best["se"]
+        tied = [r for r in ok if r["mean_nevd"] <= best["mean_nevd"] + se]
+        chosen[(value, name)] = {"best": best["key"], "chosen": min(tied, key=lambda r: r["mean_s"])["key"]}
+    return rows, chosen
+
+
+def markdown(rows: list[dict], chosen: dict) -> str:
+    lines = ["| size / value | setting | nEVD per truth | mean nEVD | s.e. | mean s per run |",
+             "|---|---|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: (str(r["value"]), r["key"])):
+        mark = " **(chosen)**" if chosen.get((r["value"], r["method"]), {}).get("chosen") == r["key"] else ""
+        lines.append(f"| {r['value']} | `{r['key']}`{mark} | {', '.join(f'{x:.3f}' for x in r['nevd'])} | "
+                     f"{r['mean_nevd']:.3f} | {r['se']:.3f} | {r['mean_s']:.1f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--config", required=True)
+    p.add_argument("--out", required=True, help="JSON of the cells (resumed if it exists)")
+    p.add_argument("--keys", nargs="+", default=None, help="run only these methods keys")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="override the config's seeds")
+    p.add_argument("--budget-s", type=float, default=None, help="time budget: mean seconds per run")
+    p.add_argument("--table-only", action="store_true", help="no runs; the table of --out")
+    args = p.parse_args()
+    use_single_thread()
+    cfg = load_config(args.config)
+    if args.seeds is not None:
+        cfg = cfg.model_copy(update={"seeds": args.seeds})
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    data = read_json_object(out) if args.table_only else run_grid(cfg, out, args.keys, args.budget_s)
+    rows, chosen = summarise(data, args.budget_s)
+    print(markdown(rows, chosen))
+    for (value, name), c in sorted(chosen.items(), key=lambda kv: str(kv[0])):
+        print(f"{value} {name}: best {c['best']}, chosen {c['chosen']}")
+
+
+if __name__ == "__main__":
+    main()
