@@ -4,9 +4,12 @@ A dev config (``configs/<family>-dev-<method or all>.yaml``) lists candidate set
 methods keys ``NAME@TAG`` (``birl@a100-s0.2``, ``kdbirl@h0.01``...); the keys of one
 method ``NAME`` compete. Every key runs on every dev truth (the config's seeds; every
 value of its sweep, e.g. ``env.size``), on the same expert data, and the script records
-the nEVD of the posterior mean and the wall seconds of the fit. Then, per sweep value and
-method, the rule stated before looking: among the candidates whose mean seconds per run
-are within ``--budget-s``, the lowest mean nEVD; the candidates within one standard error
+the nEVD of the posterior mean and the CPU and wall seconds of the fit. Then, per sweep value and
+method, the rule stated before looking (and once more with every
+size's truths pooled, ``all``: the family's choice, as one setting serves a sweep over sizes):
+among the candidates whose mean CPU seconds per
+run are within ``--budget-s`` (CPU, not wall: the fits are single-threaded, and on the
+shared machine the others' load stretches wall time 2-5x), the lowest mean nEVD; the candidates within one standard error
 of it tie, and the cheapest of those is chosen.
 
 Results go to ``--out`` (JSON, written atomically after every run, so an interrupted
@@ -54,18 +57,19 @@ def run_grid(cfg, out: Path, keys: list[str] | None, budget_s: float | None) -> 
             problem, _ = make_problem(vcfg, inputs.model, inputs.family, inputs.reward, seed)
             for key in todo:
                 # a candidate already over budget on earlier truths of this value is not run again
-                done = [c["seconds"] for c in cells.values() if c["value"] == value and c["key"] == key]
+                done = [c["cpu_seconds"] for c in cells.values()
+                        if c["value"] == value and c["key"] == key and "cpu_seconds" in c]
                 if budget_s is not None and done and np.mean(done) > 2 * budget_s:
                     continue
                 method = get_method(key.split("@", 1)[0])(settings[key])
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 post = method.fit(problem, seed=seed, show_progress=False)
-                secs = time.perf_counter() - t0
+                secs, cpu = time.perf_counter() - t0, time.process_time() - c0
                 nevd = float(normalized_evd(inputs.model, inputs.reward, post.mean_reward))
                 diag = post.diagnostics or {}
                 accept = diag.get("accept_prob")
                 cells[cell_id(value, key, seed)] = {
-                    "value": value, "key": key, "seed": seed, "nevd": nevd, "seconds": secs,
+                    "value": value, "key": key, "seed": seed, "nevd": nevd, "seconds": secs, "cpu_seconds": cpu,
                     "accept_prob": float(np.mean(accept)) if accept is not None else None,
                     "settings": settings[key].model_dump(exclude_defaults=True),
                 }
@@ -77,17 +81,23 @@ def run_grid(cfg, out: Path, keys: list[str] | None, budget_s: float | None) -> 
 def summarise(data: dict, budget_s: float | None) -> tuple[list[dict], dict]:
     """Rows per (value, key) and the rule's choice per (value, method name)."""
     groups: dict[tuple, list[dict]] = {}
+    values = {c["value"] for c in data["cells"].values()}
     for c in data["cells"].values():
         groups.setdefault((c["value"], c["key"]), []).append(c)
+        if len(values) > 1:  # the family's choice: every size's truths pooled
+            groups.setdefault(("all", c["key"]), []).append(c)
     rows = []
     for (value, key), cs in groups.items():
-        cs = sorted(cs, key=lambda c: c["seed"])
+        cs = sorted(cs, key=lambda c: (str(c["value"]), c["seed"]))
         nevd = np.array([c["nevd"] for c in cs])
         rows.append({
             "value": value, "key": key, "method": key.split("@", 1)[0], "seeds": [c["seed"] for c in cs],
             "nevd": nevd.tolist(), "mean_nevd": float(nevd.mean()),
             "se": float(nevd.std(ddof=1) / math.sqrt(len(nevd))) if len(nevd) > 1 else float("nan"),
             "mean_s": float(np.mean([c["seconds"] for c in cs])),
+            # the budget's measure: CPU seconds of the (single-threaded) fit, which the other
+            # sessions' load on the shared machine inflates far less than wall time
+            "mean_cpu_s": float(np.mean([c.get("cpu_seconds", c["seconds"]) for c in cs])),
             "accept": [c["accept_prob"] for c in cs if c["accept_prob"] is not None],
         })
     full = {}
@@ -97,23 +107,23 @@ def summarise(data: dict, budget_s: float | None) -> tuple[list[dict], dict]:
     for (value, name), rs in full.items():
         n_max = max(len(r["nevd"]) for r in rs)
         # only candidates run on every dev truth, within the budget
-        ok = [r for r in rs if len(r["nevd"]) == n_max and (budget_s is None or r["mean_s"] <= budget_s)]
+        ok = [r for r in rs if len(r["nevd"]) == n_max and (budget_s is None or r["mean_cpu_s"] <= budget_s)]
         if not ok:
             continue
         best = min(ok, key=lambda r: r["mean_nevd"])
         se = 0.0 if math.isnan(best["se"]) else best["se"]
         tied = [r for r in ok if r["mean_nevd"] <= best["mean_nevd"] + se]
-        chosen[(value, name)] = {"best": best["key"], "chosen": min(tied, key=lambda r: r["mean_s"])["key"]}
+        chosen[(value, name)] = {"best": best["key"], "chosen": min(tied, key=lambda r: r["mean_cpu_s"])["key"]}
     return rows, chosen
 
 
 def markdown(rows: list[dict], chosen: dict) -> str:
-    lines = ["| size / value | setting | nEVD per truth | mean nEVD | s.e. | mean s per run |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| size / value | setting | nEVD per truth | mean nEVD | s.e. | mean CPU s | mean wall s |",
+             "|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (str(r["value"]), r["key"])):
         mark = " **(chosen)**" if chosen.get((r["value"], r["method"]), {}).get("chosen") == r["key"] else ""
         lines.append(f"| {r['value']} | `{r['key']}`{mark} | {', '.join(f'{x:.3f}' for x in r['nevd'])} | "
-                     f"{r['mean_nevd']:.3f} | {r['se']:.3f} | {r['mean_s']:.1f} |")
+                     f"{r['mean_nevd']:.3f} | {r['se']:.3f} | {r['mean_cpu_s']:.1f} | {r['mean_s']:.1f} |")
     return "\n".join(lines)
 
 
