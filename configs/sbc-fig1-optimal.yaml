@@ -10,5 +10,5 @@ methods:
   kdbirl@grid: {inference: grid}
   kdbirl@paper: {inference: grid, calibration: none, likelihood: joint}
   birl: {alpha: 1.0, step_size: 0.05, num_samples: 18000, warmup_steps: 2000}
-  avril: {}
+  avril: {steps: 2000}   # docs/tuning.md (Gridworld linear)
 show_progress: true

@@ -7,10 +7,11 @@
 # posterior). Two KD-BIRL variants: `kdbirl`, the default (likelihood tempered, tau calibrated by 200
 # simulated experts, each an MDP solve), and `kdbirl@paper`, the paper's plain CKDE posterior
 # (calibration: none; same training set, so the same posterior mean up to the power). BIRL picks
-# tracked or cold planning per size (mode auto) with alpha = 100, step 0.2: the Gridworld-features
-# setting chosen on held-out truths (configs/gridworld-features-dev-birl.yaml, docs/tuning.md; the
-# optimal experts' choices are nearly deterministic at this reward scale, so alpha = 1 leaves the
-# likelihood flat: nEVD 0.35 against 0.09 for alpha = 10 at l = 16 before); AVRIL
+# tracked or cold planning per size (mode auto) with alpha = 100, step 0.1: the Gridworld-features
+# setting chosen on held-out truths at l = 16 and 32 (configs/gridworld-features-dev-all.yaml,
+# docs/tuning.md; step 0.2, chosen at l = 40, left chains stuck on some truths here; the optimal
+# experts' choices are nearly deterministic at this reward scale, so alpha = 1 leaves the
+# likelihood flat); AVRIL
 # gets 2000 updates (its nEVD stays above 0.5 here either way). Measured time: docs/scale.md.
 name: scale-features
 seeds: [0, 1, 2]
@@ -25,6 +26,6 @@ metrics: {posterior_evd_samples: 100, posterior_evd_rel_se: 0.05}   # each sampl
 methods:
   kdbirl: {inference: smc, smc_kernel: rwm, num_samples: 1000}
   kdbirl@paper: {inference: smc, smc_kernel: rwm, num_samples: 1000, calibration: none, likelihood: joint}
-  birl: {alpha: 100.0, step_size: 0.2, num_samples: 1500, warmup_steps: 500, mode: auto}
+  birl: {alpha: 100.0, step_size: 0.1, num_samples: 1500, warmup_steps: 500, mode: auto}   # docs/tuning.md
   avril: {steps: 2000}
 show_progress: false

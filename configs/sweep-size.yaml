@@ -11,5 +11,5 @@ sweep: {key: env.size, values: [4, 8, 16]}
 methods:
   kdbirl: {}
   kdbirl@nuts: {inference: nuts}
-  avril: {}
+  avril: {steps: 2000}   # docs/tuning.md (Gridworld linear)
   birl: {alpha: 1.0, step_size: 0.05, num_samples: 18000, warmup_steps: 2000}

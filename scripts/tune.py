@@ -10,7 +10,9 @@ size's truths pooled, ``all``: the family's choice, as one setting serves a swee
 among the candidates whose mean CPU seconds per
 run are within ``--budget-s`` (CPU, not wall: the fits are single-threaded, and on the
 shared machine the others' load stretches wall time 2-5x), the lowest mean nEVD; the candidates within one standard error
-of it tie, and the cheapest of those is chosen.
+of it tie, and the cheapest of those is chosen; costs within 25 % are the same cost (candidates
+that do the same nominal work, such as BIRL's chains of one length, differ only by noise), and
+then the smaller ``alpha`` wins (the rule's own second tie-break), then the current setting.
 
 Results go to ``--out`` (JSON, written atomically after every run, so an interrupted
 grid resumes where it stopped: cells already there are not run again), and the table
@@ -37,16 +39,23 @@ from kdbirl.metrics import normalized_evd
 from kdbirl.threads import use_single_thread
 
 
+COST_TIE = 0.25
+"""Mean CPU seconds within 25 % of the cheapest tied candidate's count as the same cost."""
+
+
 def cell_id(value, key: str, seed: int) -> str:
     return f"{value}|{key}|{seed}"
 
 
-def run_grid(cfg, out: Path, keys: list[str] | None, budget_s: float | None) -> dict:
+def run_grid(cfg, out: Path, keys: list[str] | None, budget_s: float | None,
+             only_values: list[str] | None = None) -> dict:
     """Every (sweep value, key, seed) cell not yet in ``out``; returns the records."""
     data = read_json_object(out) or {"config": cfg.name, "cells": {}}
     cells = data["cells"]
     values = cfg.sweep.values if cfg.sweep is not None else [None]
     for value in values:
+        if only_values is not None and str(value) not in only_values:
+            continue
         vcfg = cfg.with_sweep_value(value) if value is not None else cfg
         settings = {k: s for k, s in vcfg.method_settings().items() if keys is None or k in keys}
         for seed in vcfg.seeds:
@@ -99,6 +108,7 @@ def summarise(data: dict, budget_s: float | None) -> tuple[list[dict], dict]:
             # sessions' load on the shared machine inflates far less than wall time
             "mean_cpu_s": float(np.mean([c.get("cpu_seconds", c["seconds"]) for c in cs])),
             "accept": [c["accept_prob"] for c in cs if c["accept_prob"] is not None],
+            "alpha": float(cs[0]["settings"].get("alpha", 0.0)),
         })
     full = {}
     for r in rows:
@@ -113,7 +123,12 @@ def summarise(data: dict, budget_s: float | None) -> tuple[list[dict], dict]:
         best = min(ok, key=lambda r: r["mean_nevd"])
         se = 0.0 if math.isnan(best["se"]) else best["se"]
         tied = [r for r in ok if r["mean_nevd"] <= best["mean_nevd"] + se]
-        chosen[(value, name)] = {"best": best["key"], "chosen": min(tied, key=lambda r: r["mean_cpu_s"])["key"]}
+        cheapest = min(r["mean_cpu_s"] for r in tied)
+        # equally cheap: within COST_TIE of the cheapest (same nominal work, e.g. one chain length;
+        # the CPU seconds then differ by noise): the smaller alpha, then the current (untagged) setting
+        same_cost = [r for r in tied if r["mean_cpu_s"] <= cheapest * (1 + COST_TIE)]
+        pick = min(same_cost, key=lambda r: (r["alpha"], "@" in r["key"], r["mean_cpu_s"]))
+        chosen[(value, name)] = {"best": best["key"], "chosen": pick["key"]}
     return rows, chosen
 
 
@@ -132,6 +147,7 @@ def main() -> None:
     p.add_argument("--config", required=True)
     p.add_argument("--out", required=True, help="JSON of the cells (resumed if it exists)")
     p.add_argument("--keys", nargs="+", default=None, help="run only these methods keys")
+    p.add_argument("--values", nargs="+", default=None, help="run only these sweep values")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="override the config's seeds")
     p.add_argument("--budget-s", type=float, default=None, help="time budget: mean seconds per run")
     p.add_argument("--table-only", action="store_true", help="no runs; the table of --out")
@@ -142,7 +158,7 @@ def main() -> None:
         cfg = cfg.model_copy(update={"seeds": args.seeds})
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    data = read_json_object(out) if args.table_only else run_grid(cfg, out, args.keys, args.budget_s)
+    data = read_json_object(out) if args.table_only else run_grid(cfg, out, args.keys, args.budget_s, args.values)
     rows, chosen = summarise(data, args.budget_s)
     print(markdown(rows, chosen))
     for (value, name), c in sorted(chosen.items(), key=lambda kv: str(kv[0])):

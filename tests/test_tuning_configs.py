@@ -20,9 +20,17 @@ REPORTED = [p for p in ALL if "-dev-" not in p.name]
 
 # The rule's choices (docs/tuning.md) and the family configs that must use them.
 CHOSEN = {
-    # Gridworld features: BIRL on the 40 x 40 RBF dev set (gridworld-features-dev-birl.yaml)
-    "birl": ({"alpha": 100.0, "step_size": 0.2},
+    # Gridworld features (gridworld-features-dev-all.yaml, l = 16 and 32 pooled): BIRL
+    "birl": ({"alpha": 100.0, "step_size": 0.1},
              ["scale-features.yaml", "scale-features-64.yaml", "scale-features-128.yaml"]),
+    # Gridworld linear (gridworld-linear-dev-all.yaml, l = 4 and 6 pooled): AVRIL's updates
+    "avril": ({"steps": 2000},
+              ["sbc-fig1-optimal.yaml", "sbc-linear6.yaml", "sbc-linear5-slip.yaml", "sweep-size.yaml",
+               "scale-features.yaml", "scale-features-64.yaml", "scale-features-128.yaml"]),
+    # Gridworld linear: MaxEnt's iterations, NPE's budget and width, NLE's width (Figure 1 configs)
+    "maxent": ({"max_iter": 200}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
+    "npe": ({"simulations": 1000, "hidden_features": 100}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
+    "nle": ({"hidden_features": 100}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
 }
 
 

@@ -11,8 +11,8 @@ methods:
   kdbirl@paper: {inference: nuts, state_bandwidth: 0.03, reward_bandwidth: 0.03, num_samples: 1000, warmup_steps: 500, calibration: none}
   avril: {}
   birl: {alpha: 1.0, step_size: 0.05, num_samples: 18000, warmup_steps: 2000}
-  maxent: {}
-  npe: {}
-  nle: {}
+  maxent: {max_iter: 200}   # docs/tuning.md (Gridworld linear)
+  npe: {simulations: 1000, hidden_features: 100}   # docs/tuning.md
+  nle: {hidden_features: 100}   # docs/tuning.md
 # decisions from every posterior: the BROIL frontier (CVaR at 95 %), the mean policy's 95 % loss bound
 decisions: {alpha: 0.95, lam: [0.0, 0.5, 1.0], delta: 0.05, baseline: none}
