@@ -3,13 +3,16 @@
 Checked here: every ``configs/*-dev-*.yaml`` validates; its seeds (the held-out truths)
 are disjoint from the seeds of every config that is not a dev config, so no reported
 figure was chosen on its own truths; the dev grids follow the ``NAME@TAG`` convention
-that ``scripts/tune.py`` groups by; and the family configs use the values the rule chose.
+that ``scripts/tune.py`` groups by; the family configs use the values the rule chose; and the
+rule itself (``scripts/tune.py``'s ``summarise``) on made-up tables, examples and properties.
 """
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from kdbirl.config import ConfigError, load_config, parse_config
 
@@ -83,3 +86,72 @@ def test_a_bad_dev_value_fails_in_one_line(tmp_path):
         parse_config(cfg)
     msg = str(err.value)
     assert "methods.birl@a10-s0.1" in msg and "step_size" in msg and "\n" not in msg
+
+
+# --- the rule itself (scripts/tune.py's summarise) ---------------------------------------------
+
+
+def _tune():
+    spec = importlib.util.spec_from_file_location("tune", CONFIGS.parent / "scripts" / "tune.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+TUNE = _tune()
+
+
+def _cells(table: dict[str, tuple[list[float], float]], alphas: dict[str, float] | None = None) -> dict:
+    cells = {}
+    for key, (nevd, cpu) in table.items():
+        for i, x in enumerate(nevd):
+            cells[f"16|{key}|{i}"] = {"value": 16, "key": key, "seed": 1100 + i, "nevd": x, "seconds": 3 * cpu,
+                                       "cpu_seconds": cpu, "accept_prob": None,
+                                       "settings": {"alpha": (alphas or {}).get(key, 1.0)}}
+    return {"cells": cells}
+
+
+def test_rule_takes_the_cheapest_within_one_standard_error_and_respects_the_budget():
+    data = _cells({
+        "m": ([0.30, 0.32, 0.31], 5.0),            # current, worse
+        "m@best": ([0.10, 0.14, 0.12], 50.0),       # lowest mean within budget, s.e. 0.012
+        "m@tied": ([0.12, 0.13, 0.125], 10.0),      # within one s.e. of the best, cheaper: chosen
+        "m@fast-bad": ([0.20, 0.21, 0.22], 1.0),    # cheapest, not tied
+        "m@over": ([0.0, 0.0, 0.0], 100.0),         # best of all, over the 60 s budget
+        "m@partial": ([0.0], 1.0),                  # not run on every truth
+    })
+    rows, chosen = TUNE.summarise(data, budget_s=60.0)
+    assert chosen[(16, "m")] == {"best": "m@best", "chosen": "m@tied"}
+    _, unbudgeted = TUNE.summarise(data, budget_s=None)
+    assert unbudgeted[(16, "m")]["chosen"] == "m@over"
+
+
+def test_rule_equal_cost_ties_go_to_the_smaller_alpha_then_the_current_setting():
+    data = _cells({"b": ([0.0, 0.0], 1.0), "b@a10": ([0.0, 0.0], 0.9), "b@a100": ([0.0, 0.0], 0.85)},
+                  alphas={"b": 1.0, "b@a10": 10.0, "b@a100": 100.0})
+    assert TUNE.summarise(data, None)[1][(16, "b")]["chosen"] == "b"
+    data = _cells({"k": ([0.0, 0.0], 1.0), "k@x": ([0.0, 0.0], 0.9)})
+    assert TUNE.summarise(data, None)[1][(16, "k")]["chosen"] == "k"
+    data = _cells({"k": ([0.0, 0.0], 1.0), "k@x": ([0.0, 0.0], 0.5)})  # measurably cheaper
+    assert TUNE.summarise(data, None)[1][(16, "k")]["chosen"] == "k@x"
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.dictionaries(st.sampled_from(["m", "m@a", "m@b", "m@c", "m@d"]),
+                       st.tuples(st.lists(st.floats(0, 2), min_size=3, max_size=3), st.floats(0.01, 120)),
+                       min_size=1),
+       st.one_of(st.none(), st.floats(1, 100)))
+def test_rule_properties(table, budget):
+    rows, chosen = TUNE.summarise(_cells(table), budget)
+    ok = {k: v for k, v in table.items() if budget is None or v[1] <= budget}
+    if not ok:
+        assert (16, "m") not in chosen
+        return
+    row = {r["key"]: r for r in rows if r["value"] == 16}
+    pick, best = chosen[(16, "m")]["chosen"], chosen[(16, "m")]["best"]
+    assert pick in ok and best in ok
+    assert row[best]["mean_nevd"] == min(row[k]["mean_nevd"] for k in ok)
+    assert row[pick]["mean_nevd"] <= row[best]["mean_nevd"] + row[best]["se"] + 1e-12
+    # nothing tied with the best is cheaper than the pick by more than the cost tie
+    tied = [k for k in ok if row[k]["mean_nevd"] <= row[best]["mean_nevd"] + row[best]["se"]]
+    assert row[pick]["mean_cpu_s"] <= min(row[k]["mean_cpu_s"] for k in tied) * (1 + TUNE.COST_TIE) + 1e-12
