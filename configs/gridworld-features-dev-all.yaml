@@ -7,6 +7,10 @@
 # time per run is within the budget of 60 s, the lowest mean nEVD of the posterior mean; candidates
 # within one standard error of it tie, and the cheapest of those is chosen. Keys NAME@TAG of one
 # method compete; the untagged key is the method's current setting in the family's configs.
+# Chosen (every size pooled; docs/tuning.md has the table): BIRL alpha 100, step 0.1; KD-BIRL, AVRIL
+# and NLE unchanged; MaxEnt max_iter 200; NPE simulations 1000, hidden_features 100. The untagged keys
+# are the settings before this table (BIRL's was alpha 100, step 0.2). Candidates not run on every
+# truth (the session's CPU ran out) are listed in docs/tuning.md.
 #   PYTHONPATH=$PWD python scripts/tune.py --config configs/gridworld-features-dev-all.yaml \
 #       --budget-s 60 --out runs/tune/gridworld-features.json
 name: gridworld-features-dev-all

@@ -3,6 +3,7 @@
 # pairs) with held-out truths drawn from the prior box [-1, 1]^4, to see whether the setting chosen at
 # l = 16 / 32 carries over to l = 64. Seeds 1100-1102, disjoint from every reported config's.
 # Rule as in configs/gridworld-features-dev-all.yaml (budget 60 CPU s per run).
+# Result (docs/tuning.md): step 0.1 at alpha 100 (mean nEVD 0.026) and 10 (0.043) tie; step 0.2: 0.119.
 #   PYTHONPATH=$PWD python scripts/tune.py --config configs/gridworld-features-dev-birl64.yaml \
 #       --budget-s 60 --out runs/tune/gridworld-features-64.json
 name: gridworld-features-dev-birl64

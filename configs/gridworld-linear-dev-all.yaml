@@ -7,6 +7,8 @@
 # time per run is within the budget of 60 s, the lowest mean nEVD of the posterior mean; candidates
 # within one standard error of it tie, and the cheapest of those is chosen. Keys NAME@TAG of one
 # method compete; the untagged key is the method's current setting in the family's configs.
+# Chosen (both sizes pooled; docs/tuning.md has the table): AVRIL steps 2000; MaxEnt max_iter 200; NPE
+# simulations 1000, hidden_features 100; NLE hidden_features 100; BIRL and KD-BIRL unchanged.
 #   PYTHONPATH=$PWD python scripts/tune.py --config configs/gridworld-linear-dev-all.yaml \
 #       --budget-s 60 --out runs/tune/gridworld-linear.json
 name: gridworld-linear-dev-all
