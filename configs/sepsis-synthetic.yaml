@@ -40,7 +40,7 @@ demos:
   training_rewards: auto
 methods:
   kdbirl: {inference: smc, state_bandwidth: 0.03, reward_bandwidth: 0.03, calibration: none, training_matches: 12}
-  birl: {num_samples: 200, warmup_steps: 100, step_size: 0.1}
-  avril: {encoding: coords, steps: 2000}
+  birl: {num_samples: 200, warmup_steps: 100, step_size: 0.1, alpha: 10.0}   # docs/tuning.md (ICU-Sepsis)
+  avril: {encoding: coords, steps: 2000, lam: 0.1}   # docs/tuning.md (ICU-Sepsis)
 metrics: {posterior_evd_samples: 100}
 show_progress: false

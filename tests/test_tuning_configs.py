@@ -22,7 +22,7 @@ DEV = [p for p in ALL if "-dev-" in p.name]
 REPORTED = [p for p in ALL if "-dev-" not in p.name]
 
 # The rule's choices (docs/tuning.md) and the family configs that must use them.
-CHOSEN = {
+CHOSEN = {  # method (or method@family) -> (values, family configs)
     # Gridworld features (gridworld-features-dev-all.yaml, l = 16 and 32 pooled): BIRL
     "birl": ({"alpha": 100.0, "step_size": 0.1},
              ["scale-features.yaml", "scale-features-64.yaml", "scale-features-128.yaml"]),
@@ -30,6 +30,9 @@ CHOSEN = {
     "avril": ({"steps": 2000},
               ["sbc-fig1-optimal.yaml", "sbc-linear6.yaml", "sbc-linear5-slip.yaml", "sweep-size.yaml",
                "scale-features.yaml", "scale-features-64.yaml", "scale-features-128.yaml"]),
+    # ICU-Sepsis synthetic (sepsis-dev-baselines.yaml): BIRL's alpha, AVRIL's regulariser
+    "birl@sepsis": ({"alpha": 10.0, "step_size": 0.1}, ["sepsis-synthetic.yaml"]),
+    "avril@sepsis": ({"lam": 0.1, "steps": 2000}, ["sepsis-synthetic.yaml"]),
     # Gridworld linear: MaxEnt's iterations, NPE's budget and width, NLE's width (Figure 1 configs)
     "maxent": ({"max_iter": 200}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
     "npe": ({"simulations": 1000, "hidden_features": 100}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
@@ -74,7 +77,7 @@ def test_family_configs_use_the_chosen_values(method):
     values, files = CHOSEN[method]
     for name in files:
         cfg = load_config(CONFIGS / name)
-        s = cfg.method_settings()[method]
+        s = cfg.method_settings()[method.split("@", 1)[0]]  # NAME@FAMILY: the config's NAME entry
         got = {k: getattr(s, k) for k in values}
         assert got == values, f"{name}: methods.{method} has {got}, docs/tuning.md chose {values}"
 
