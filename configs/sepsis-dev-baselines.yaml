@@ -4,7 +4,7 @@
 # held-out truths, seeds 1300-1302, disjoint from every other config's (tests/test_tuning_configs.py).
 # KD-BIRL's settings were chosen before (sepsis-dev-bandwidths.yaml, sepsis-dev-sizing.yaml).
 # Rule as in configs/gridworld-features-dev-all.yaml; budget 60 CPU s per run. Chosen: BIRL alpha 10,
-# AVRIL lam 0.1 (both worse than uniform on 2 of 3 truths); MaxEnt dropped (over budget). The untagged keys
+# AVRIL lam 0.1 (either AVRIL setting is worse than uniform on 2 of 3 truths); MaxEnt dropped (over budget). The untagged keys
 # are sepsis-synthetic.yaml's settings (MaxEnt's: the method's defaults).
 #   PYTHONPATH=$PWD python scripts/tune.py --config configs/sepsis-dev-baselines.yaml \
 #       --budget-s 60 --out runs/tune/sepsis.json
