@@ -4,15 +4,16 @@ A dev config (``configs/<family>-dev-<method or all>.yaml``) lists candidate set
 methods keys ``NAME@TAG`` (``birl@a100-s0.2``, ``kdbirl@h0.01``...); the keys of one
 method ``NAME`` compete. Every key runs on every dev truth (the config's seeds; every
 value of its sweep, e.g. ``env.size``), on the same expert data, and the script records
-the nEVD of the posterior mean and the CPU and wall seconds of the fit. Then, per sweep value and
-method, the rule stated before looking (and once more with every
-size's truths pooled, ``all``: the family's choice, as one setting serves a sweep over sizes):
-among the candidates whose mean CPU seconds per
-run are within ``--budget-s`` (CPU, not wall: the fits are single-threaded, and on the
-shared machine the others' load stretches wall time 2-5x), the lowest mean nEVD; the candidates within one standard error
-of it tie, and the cheapest of those is chosen; costs within 25 % are the same cost (candidates
-that do the same nominal work, such as BIRL's chains of one length, differ only by noise), and
-then the smaller ``alpha`` wins (the rule's own second tie-break), then the current setting.
+the nEVD of the posterior mean and the CPU and wall seconds of the fit. Then, per sweep
+value and method, and once more with every size's truths pooled (``all``: the family's
+choice, as one setting serves a sweep over sizes), the rule stated before looking: among
+the candidates run on every truth whose mean CPU seconds per run are within
+``--budget-s`` (CPU, not wall: the fits are single-threaded, and on the shared machine
+the others' load stretches wall time 2-5x), the lowest mean nEVD; the candidates within
+one standard error of it tie, and the cheapest of those is chosen. Costs within 25 % are
+the same cost (candidates doing the same nominal work, such as BIRL's chains of one
+length, differ only by noise); among those the smaller ``alpha`` wins (the rule's own
+second tie-break), then the current (untagged) setting.
 
 Results go to ``--out`` (JSON, written atomically after every run, so an interrupted
 grid resumes where it stopped: cells already there are not run again), and the table
