@@ -1,5 +1,5 @@
 # The crossover study (issue "KD-BIRL at scale"): a feature reward with D = 4 Gaussian bumps on a
-# 2 x 2 lattice over the grid (width 0.25 of the side), l = 8 .. 64, 3 seeds, all three methods
+# 2 x 2 lattice over the grid (width 0.25 of the side), l = 8 .. 64, 3 seeds, every method
 # (l = 128: configs/scale-features-128.yaml, the same settings on one seed).
 # KD-BIRL sizes its training set by the rule in kdbirl.pipeline.training_set_size (demos.training_*
 # left at auto: K = 158, m = 2 S / f with f = 0.064) and samples by tempered SMC with random-walk moves
@@ -12,7 +12,9 @@
 # docs/tuning.md; step 0.2, chosen at l = 40, left chains stuck on some truths here; the optimal
 # experts' choices are nearly deterministic at this reward scale, so alpha = 1 leaves the
 # likelihood flat); AVRIL
-# gets 2000 updates (its nEVD stays above 0.5 here either way). Measured time: docs/scale.md.
+# gets 2000 updates (its nEVD stays above 0.5 here either way); MaxEnt and NPE at their Gridworld-features
+# settings (docs/tuning.md; NLE was not tuned on this family and is left out). Measured time: docs/scale.md,
+# and the re-run with every peer in docs/tuning.md ("The crossover with tuned peers").
 name: scale-features
 seeds: [0, 1, 2]
 env: {size: 8, slip: 0.0, gamma: 0.9}
@@ -28,4 +30,6 @@ methods:
   kdbirl@paper: {inference: smc, smc_kernel: rwm, num_samples: 1000, calibration: none, likelihood: joint}
   birl: {alpha: 100.0, step_size: 0.1, num_samples: 1500, warmup_steps: 500, mode: auto}   # docs/tuning.md
   avril: {steps: 2000}
+  maxent: {max_iter: 200}   # docs/tuning.md (Gridworld features)
+  npe: {simulations: 1000, hidden_features: 100}   # docs/tuning.md (Gridworld features)
 show_progress: false
