@@ -160,7 +160,9 @@ def test_cli_lists_failed_runs_and_exits_1(tmp_path, capsys, monkeypatch):
 @pytest.mark.slow
 def test_ctrl_c_on_the_process_executor_exits_130_and_kills_every_worker(tmp_path):
     """A real SIGINT to the whole process group, as a terminal sends it."""
-    data = dict(CONFIG, seeds=list(range(6)), sweep=None, methods={"birl": {"num_samples": 19900, "warmup_steps": 100}})
+    # 24 runs, so that work is left when the first run file appears even on a loaded machine (with 6,
+    # once the metrics got faster, a fresh-clone CI run had finished them all before the signal: exit 0)
+    data = dict(CONFIG, seeds=list(range(24)), sweep=None, methods={"birl": {"num_samples": 19900, "warmup_steps": 100}})
     cfg = tmp_path / "c.yaml"
     cfg.write_text(json.dumps(data))
     out = tmp_path / "out"
