@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -158,6 +159,15 @@ def test_cli_lists_failed_runs_and_exits_1(tmp_path, capsys, monkeypatch):
 
 
 @pytest.mark.slow
+def _sigint_ignored() -> bool | None:
+    """Whether this process ignores SIGINT at the OS level (``/proc``; ``None`` where unknown)."""
+    try:
+        mask = next(line for line in Path("/proc/self/status").read_text().splitlines() if line.startswith("SigIgn:"))
+    except (OSError, StopIteration):
+        return None
+    return bool(int(mask.split()[1], 16) & (1 << (signal.SIGINT - 1)))
+
+
 def test_ctrl_c_on_the_process_executor_exits_130_and_kills_every_worker(tmp_path):
     """A real SIGINT to the whole process group, as a terminal sends it."""
     # 24 runs, so that work is left when the first run file appears even on a loaded machine (with 6,
@@ -166,15 +176,20 @@ def test_ctrl_c_on_the_process_executor_exits_130_and_kills_every_worker(tmp_pat
     cfg = tmp_path / "c.yaml"
     cfg.write_text(json.dumps(data))
     out = tmp_path / "out"
+    # a shell starts a foreground job with SIGINT at its default; a disposition this test process
+    # may have inherited or been given (SIG_IGN survives exec, and Python then installs no
+    # KeyboardInterrupt handler) is not the CLI's to see
+    ignored = _sigint_ignored()
     proc = subprocess.Popen([sys.executable, "-m", "kdbirl.cli", "run", str(cfg), "--out", str(out),
                              "--executor", "process", "--workers", "2"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while not list((out / "runs").glob("*.json")) and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    assert proc.returncode == 130, f"{err} (SIGINT ignored in the test process: {ignored})"
     assert err.strip().splitlines()[-1].startswith("kdbirl: interrupted; finished runs are saved")
     assert not (out / "results.json").exists()
     assert all(p.suffix == ".json" and not p.name.startswith(".") for p in (out / "runs").iterdir())
