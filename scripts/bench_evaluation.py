@@ -13,7 +13,7 @@ reward column and 1 policy x 100 columns, against the same routes.
 from __future__ import annotations
 
 import argparse
-import time
+import timeit
 
 import torch
 
@@ -21,12 +21,8 @@ from kdbirl.threads import use_single_thread
 
 
 def _best(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
+    """Best of ``repeats`` single calls (``timeit``'s convention)."""
+    return min(timeit.repeat(fn, number=1, repeat=repeats))
 
 
 def main() -> None:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import argparse
 import platform
-import time
+import timeit
 
 import torch
 
@@ -27,12 +27,8 @@ from kdbirl.threads import use_single_thread
 
 
 def _best(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
+    """Best of ``repeats`` single calls (``timeit``'s convention)."""
+    return min(timeit.repeat(fn, number=1, repeat=repeats))
 
 
 def main() -> None:
