@@ -348,6 +348,9 @@ def _run_entry(cfg: ExperimentConfig, seed: int, show_progress: bool) -> dict[st
         "feature_names": inputs.environment.feature_names() if family.basis is not None else None,
         "methods": {},
     }
+    t_truth = time.perf_counter()
+    metrics.truth_returns(model, reward)  # the truth's references, once per run, not one method's cost
+    entry["truth_metrics_s"] = time.perf_counter() - t_truth
     for key, post in posteriors.items():
         ref = reference if reference is not None and post is not reference else None
         t2 = time.perf_counter()

@@ -37,11 +37,13 @@ def run(config: str, seed: int) -> dict:
                    "nevd": m["metrics"]["nevd"], "evd_posterior": m["metrics"]["evd_posterior"],
                    "solves": m["diagnostics"].get("mdp_solves")}
                for k, m in entry["methods"].items()}
-    return {"wall": wall, "methods": methods}
+    return {"wall": wall, "methods": methods, "truth_metrics": entry.get("truth_metrics_s")}
 
 
 def show(name: str, result: dict) -> None:
-    print(f"{name}: whole run {result['wall']:.1f} s")
+    truth = result.get("truth_metrics")
+    once = "" if truth is None else f" (of which the truth's returns, once per run: {truth:.2f} s)"
+    print(f"{name}: whole run {result['wall']:.1f} s{once}")
     print(f"  {'method':8s} {'total s':>8s} {'metrics s':>10s} {'share':>6s} {'nEVD':>8s} {'post. EVD':>10s}")
     for k, m in result["methods"].items():
         share = m["metrics"] / (m["total"] + m["metrics"])

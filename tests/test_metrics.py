@@ -17,7 +17,7 @@ import torch
 from kdbirl.envs import gridworld_model
 from kdbirl.metrics import (
     action_loss, canonicalize, cosine_similarity, coverage, epic_distance, evd, normalized_evd, pearson,
-    posterior_coverage, posterior_evd, sbc_histogram, sbc_ranks, summarize,
+    posterior_coverage, posterior_evd, sbc_histogram, sbc_ranks, summarize, truth_returns,
     wasserstein1,
 )
 from kdbirl.posterior import Posterior
@@ -107,6 +107,35 @@ def test_normalized_evd_of_random_rewards_is_non_negative_and_finite():
 
 
 # --------------------------------------------------------------------------- action loss
+
+
+def test_truth_returns_match_hand_computation(grid):
+    optimal, uniform = truth_returns(grid, e(3))
+    assert optimal == pytest.approx(1.125, abs=1e-10)
+    assert uniform == pytest.approx(0.5, abs=1e-10)
+
+
+def test_truth_returns_on_a_slip_grid_equal_dense_solves_and_leave_metrics_unchanged():
+    from kdbirl.mdp.planning import greedy_policy, q_from_values, uniform_policy, value_iteration
+
+    model = gridworld_model(3, gamma=0.9, slip=0.2)
+    r = torch.linspace(-1.0, 1.0, 9, dtype=F64)
+    fresh = gridworld_model(3, gamma=0.9, slip=0.2)  # no cached references
+    estimate = torch.roll(r, 1)
+    before = normalized_evd(fresh, r, estimate)
+    optimal, uniform = truth_returns(model, r)
+    P = model.transitions  # [S, A, S]
+    def dense_return(pi):
+        P_pi = torch.einsum("sa,sat->st", pi, P)
+        V = torch.linalg.solve(torch.eye(9, dtype=F64) - 0.9 * P_pi, r)
+        return float(model.start_distribution @ V)
+    V = value_iteration(model, r).values.reshape(1, -1)
+    pi_star = greedy_policy(q_from_values(model, r[None], V))[0]
+    assert optimal == pytest.approx(dense_return(pi_star), abs=1e-9)
+    assert uniform == pytest.approx(dense_return(uniform_policy(model)), abs=1e-9)
+    assert normalized_evd(model, r, estimate) == pytest.approx(before, abs=1e-10)
+    with pytest.raises(ValueError, match="tie_tol"):
+        truth_returns(model, r, tie_tol=-1.0)
 
 
 def test_action_loss_zero_for_truth(grid):

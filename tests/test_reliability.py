@@ -360,3 +360,17 @@ def test_an_unwritable_out_is_one_line_exit_2_and_writes_nothing(tmp_path, monke
     assert captured.out == ""
     assert sorted(str(p) for p in tmp_path.rglob("*")) == before  # nothing written here (nor a probe left)
     assert not Path("/proc/kdbirl-test").exists()
+
+
+def test_the_truths_returns_are_timed_once_per_run_and_leave_each_methods_metrics_as_alone():
+    from kdbirl import metrics
+    from kdbirl.envs import gridworld_model
+
+    cfg = parse_config({**TINY, "env": {**TINY["env"], "slip": 0.1}, "seeds": [0]})
+    entry = harness.run_one(cfg, 0, show_progress=False)
+    assert entry["truth_metrics_s"] >= 0.0
+    truth = torch.tensor(entry["true_reward"], dtype=torch.float64)
+    fresh = gridworld_model(3, gamma=0.9, slip=0.1)  # a model with nothing cached
+    mean = torch.tensor(entry["methods"]["kdbirl@grid"]["posterior_mean_reward"], dtype=torch.float64)
+    assert entry["methods"]["kdbirl@grid"]["metrics"]["nevd"] == pytest.approx(
+        float(metrics.normalized_evd(fresh, truth, mean)), abs=1e-10)

@@ -30,13 +30,15 @@ from kdbirl.metrics.calibration import (
     wasserstein1,
 )
 from kdbirl.metrics.distances import canonicalize, cosine_similarity, epic_distance, pearson
-from kdbirl.metrics.policy import PosteriorEVD, action_loss, evd, normalized_evd, posterior_evd, posterior_evd_estimate
+from kdbirl.metrics.policy import (
+    PosteriorEVD, action_loss, evd, normalized_evd, posterior_evd, posterior_evd_estimate, truth_returns,
+)
 from kdbirl.posterior import Posterior
 
 __all__ = [
     "PosteriorEVD", "action_loss", "canonicalize", "cosine_similarity", "coverage", "epic_distance", "evd", "normalized_evd",
     "pearson", "posterior_coverage", "posterior_evd", "posterior_evd_estimate", "posterior_wasserstein1", "sbc_histogram", "sbc_ranks",
-    "summarize", "wasserstein1",
+    "summarize", "truth_returns", "wasserstein1",
 ]
 
 

@@ -140,6 +140,25 @@ def _uniform_return(model: TabularMDP, true_reward: Tensor) -> Tensor:
     return value
 
 
+def truth_returns(model: TabularMDP, true_reward: Tensor, *, tie_tol: float = 1e-8) -> tuple[float, float]:
+    """``(optimal, uniform)``: the exact returns of the true reward's optimal policy and of the
+    uniform-random policy under it, the two references every method's EVD and nEVD subtract from.
+
+    They depend on the truth only, not on any method, so the harness computes them once per run
+    (recorded as the run's ``truth_metrics_s``) before it scores the methods; both are cached on
+    ``model`` for the last truth, so each method's metrics then reuse them (on ICU-Sepsis they
+    cost about as much as one method's own posterior EVD).
+
+    Args:
+        model: the tabular model.
+        true_reward: ``[S]`` the true reward.
+        tie_tol: as for :func:`evd`.
+    """
+    r_true = _state_reward("true_reward", true_reward, model)
+    tie_tol = check_float("tie_tol", tie_tol, low=0.0)
+    return float(_optimal_return(model, r_true, tie_tol)), float(_uniform_return(model, r_true))
+
+
 def evd(
     model: TabularMDP,
     true_reward: Tensor,
