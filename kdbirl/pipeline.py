@@ -267,18 +267,18 @@ class KDBIRLSettings(MethodSettings):
     tried (``docs/calibration.md``). Raise it where the calibration's own noise matters more."""
     calibration_points: int = pydantic.Field(4096, ge=16)
     """Prior draws on which the simulated tempered posteriors are estimated."""
-    calibration_truths: Literal["prior", "training"] = "prior"
-    """``prior`` (default): all ``calibration_sims`` truths are prior draws, solved and
-    rolled out for the calibration. ``training``: the training agents are the first
-    ``min(J, K)`` simulated experts (truth the agent's reward, data its first ``n`` training
-    pairs), each scored by the CKDE without its own pairs (leave-one-out), which saves their
-    solves and rollouts (:func:`kdbirl.likelihood.tempering.training_simulations`; where the
-    agents have fewer than ``n`` pairs, none), and the other truths are drawn from a stream
-    independent of the training set's. Under ``prior`` the fit's seed, which also seeds the
-    training set, makes the first ``K`` truths the training rewards themselves, scored with their
-    own agents' pairs: an optimistic calibration (tau 0.025 instead of about 0.016 at l = 64).
-    ``prior`` stays the default until ``training`` has passed the SBC acceptance runs
-    (``docs/calibration.md``, "The l = 64 calibration's cost")."""
+    calibration_truths: Literal["prior", "training"] = "training"
+    """``training`` (default): the training agents are the first ``min(J, K)`` simulated
+    experts (truth the agent's reward, data its first ``n`` training pairs), each scored by the
+    CKDE without its own pairs (leave-one-out), which saves their solves and rollouts
+    (:func:`kdbirl.likelihood.tempering.training_simulations`; where the agents have fewer than
+    ``n`` pairs, none), and the other truths are drawn from a stream independent of the training
+    set's. ``prior``: all ``calibration_sims`` truths are prior draws, solved and rolled out for
+    the calibration, from the fit's seed, which also seeds the training set: the first ``K``
+    truths are then the training rewards themselves, scored with their own agents' pairs, an
+    optimistic calibration (tau 0.025 instead of about 0.016 at l = 64). It was the default
+    until the SBC acceptance runs had passed with ``training`` (``docs/calibration.md``, "The
+    l = 64 calibration's cost"), and stays for reproducing the figures measured with it."""
 
     @pydantic.model_validator(mode="after")
     def _chees_needs_two_chains(self) -> KDBIRLSettings:

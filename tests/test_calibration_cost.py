@@ -225,7 +225,7 @@ def test_calibration_truths_setting_picks_the_route(monkeypatch):
     assert seen[0] is None and seen[1] is not None
     with pytest.raises(ValueError, match="calibration_truths"):
         KDBIRLSettings(calibration_truths="fresh")
-    assert KDBIRLSettings().calibration_truths == "prior"
+    assert KDBIRLSettings().calibration_truths == "training"
 
 
 def test_the_pruned_kernel_gives_the_same_calibration(monkeypatch):
