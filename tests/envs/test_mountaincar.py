@@ -211,3 +211,36 @@ def test_continuous_ckde_prefers_the_true_reward_to_its_opposite():
     lik.set_expert(car.task.encode(demos.observations, demos.actions))
     ll = lik(None, torch.stack([truth, -truth]))
     assert float(ll[0]) > float(ll[1]) + 100.0  # measured margins 900-1400 nats over training seeds 0-2
+
+
+@pytest.mark.parametrize("method", ["npe", "nle"])
+def test_sbi_methods_refuse_the_control_task_in_one_line_through_the_cli(tmp_path, capsys, method):
+    """NPE/NLE simulate the tabular model's agents, whose pairs have no continuous states."""
+    pytest.importorskip("sbi")
+    import yaml
+
+    path = tmp_path / "mc.yaml"
+    path.write_text(yaml.safe_dump({**MC, "methods": {method: {}}}))
+    assert main(["run", str(path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"methods.{method}.simulator: got a control task with continuous observations" in err[0]
+    assert not (tmp_path / "o" / "results.json").exists()
+
+
+def test_maxent_runs_on_the_control_task_through_the_harness(tmp_path):
+    """MaxEnt fits on the interpolation MDP (the pairs' node states), as BIRL does, and its
+    point estimate's apprentice is scored in the continuous task."""
+    car_cfg = {**MC, "env": {**MC["env"], "bins": [15, 15], "bias": True},
+               "reward": {"family": "features", "true": [0.0, 0.0, 0.0, 0.0, -1.0]},
+               "demos": {**MC["demos"], "expert_trajectories": 3}, "methods": {"maxent": {"max_iter": 100}}}
+    results = harness.load_results(harness.run_experiment(parse_config(car_cfg), tmp_path / "run",
+                                                          show_progress=False))
+    entry = results["runs"][0]
+    rec = entry["methods"]["maxent"]
+    theta = rec["posterior_mean_params"]
+    assert len(theta) == 5 and all(-1.0 <= x <= 1.0 for x in theta)
+    assert rec["posterior_interval_params"][0] == rec["posterior_interval_params"][1] == theta  # one sample
+    assert rec["metrics"]["coverage_90"] is None  # a point estimate has no credible region
+    assert theta[4] < 0.0  # gymnasium's -1 per step: the bias the expert pays to reach the flag
+    control = entry["control"]["methods"]["maxent"]
+    assert np.isfinite(control["return"]) and np.isfinite(control["normalised"])
