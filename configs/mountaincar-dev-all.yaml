@@ -36,11 +36,17 @@ methods:
   kdbirl@r0.1:     {inference: nuts, calibration: none, state_bandwidth: 0.002, reward_bandwidth: 0.1, num_samples: 200, warmup_steps: 100}
   kdbirl@r0.3:     {inference: nuts, calibration: none, state_bandwidth: 0.002, reward_bandwidth: 0.3, num_samples: 200, warmup_steps: 100}
   kdbirl@n100:     {inference: nuts, calibration: none, state_bandwidth: 0.002, num_samples: 100, warmup_steps: 50}
+  # added after the first table was seen: h = 0.01 was the grid's edge, and it combined with h' = 0.1
+  kdbirl@h0.03:    {inference: nuts, calibration: none, state_bandwidth: 0.03, num_samples: 200, warmup_steps: 100}
+  kdbirl@h0.01-r0.1: {inference: nuts, calibration: none, state_bandwidth: 0.01, reward_bandwidth: 0.1, num_samples: 200, warmup_steps: 100}
   # BIRL: Boltzmann confidence x lattice step, 120 PolicyWalk steps each (the config's chain)
   birl:            {num_samples: 80, warmup_steps: 40, step_size: 0.1}
   birl@a10-s0.1:   {num_samples: 80, warmup_steps: 40, step_size: 0.1, alpha: 10.0}
   birl@a100-s0.1:  {num_samples: 80, warmup_steps: 40, step_size: 0.1, alpha: 100.0}
   birl@a10-s0.05:  {num_samples: 80, warmup_steps: 40, step_size: 0.05, alpha: 10.0}
+  # added after the first table was seen (BIRL's 120 steps cost 1 CPU s, far under the budget): 1000 steps
+  birl@a1-c1000:   {num_samples: 800, warmup_steps: 200, step_size: 0.1}
+  birl@a10-c1000:  {num_samples: 800, warmup_steps: 200, step_size: 0.1, alpha: 10.0}
   # AVRIL: regulariser lam (default 1) x updates
   avril:           {steps: 2000}
   avril@l0.1:      {steps: 2000, lam: 0.1}

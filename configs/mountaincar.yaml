@@ -28,9 +28,13 @@ sweep:
   key: demos.expert_trajectories
   values: [1, 3, 7, 10, 15]
 methods:
-  kdbirl: {inference: nuts, calibration: none, state_bandwidth: 0.002, num_samples: 200, warmup_steps: 100}
-  birl: {num_samples: 80, warmup_steps: 40, step_size: 0.1}
+  # settings chosen on held-out truths (configs/mountaincar-dev-all.yaml, docs/tuning.md, "MountainCar:
+  # every method"): KD-BIRL's h' = 0.3 (was the family default 0.03), BIRL's chain of 1000 steps (was
+  # 120), AVRIL unchanged, MaxEnt (new here) max_iter 200
+  kdbirl: {inference: nuts, calibration: none, state_bandwidth: 0.002, reward_bandwidth: 0.3, num_samples: 200, warmup_steps: 100}
+  birl: {num_samples: 800, warmup_steps: 200, step_size: 0.1}
   avril: {steps: 2000}
+  maxent: {max_iter: 200}
 metrics:
   posterior_evd_samples: 20
 show_progress: false

@@ -37,13 +37,19 @@ CHOSEN = {  # method (or method@family) -> (values, family configs)
     "maxent": ({"max_iter": 200}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
     "npe": ({"simulations": 1000, "hidden_features": 100}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
     "nle": ({"hidden_features": 100}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
+    # MountainCar (mountaincar-dev-all.yaml): KD-BIRL's h', BIRL's chain, AVRIL unchanged, MaxEnt's iterations
+    "kdbirl@mountaincar": ({"state_bandwidth": 0.002, "reward_bandwidth": 0.3}, ["mountaincar.yaml"]),
+    "birl@mountaincar": ({"alpha": 1.0, "step_size": 0.1, "num_samples": 800, "warmup_steps": 200},
+                         ["mountaincar.yaml"]),
+    "avril@mountaincar": ({"lam": 1.0, "steps": 2000}, ["mountaincar.yaml"]),
+    "maxent@mountaincar": ({"lr": 0.05, "max_iter": 200}, ["mountaincar.yaml"]),
 }
 
 
 def test_there_are_dev_configs_for_both_gridworld_families():
     names = {p.name for p in DEV}
     assert {"gridworld-features-dev-all.yaml", "gridworld-linear-dev-all.yaml",
-            "gridworld-features-dev-birl.yaml"} <= names
+            "gridworld-features-dev-birl.yaml", "mountaincar-dev-all.yaml"} <= names
 
 
 @pytest.mark.parametrize("path", DEV, ids=lambda p: p.name)
@@ -70,6 +76,18 @@ def test_dev_seed_check_would_catch_a_clash():
     # the check above compares the integers the harness seeds truths with: seed 0 is every config's
     reported = {s for p in REPORTED for s in load_config(p).seeds}
     assert 0 in reported and 1100 not in reported and 1200 not in reported
+    assert not reported & set(range(1400, 1403))  # MountainCar's dev truths
+
+
+def test_mountaincar_dev_config_draws_its_truths_from_the_prior_on_the_reported_problem():
+    dev, rep = load_config(CONFIGS / "mountaincar-dev-all.yaml"), load_config(CONFIGS / "mountaincar.yaml")
+    assert dev.seeds == [1400, 1401, 1402] and dev.reward.true == "sample"
+    assert dev.env == rep.env and dev.reward.family == rep.reward.family  # the same task and reward family
+    # every method the reported config runs has candidates, its current setting among them (untagged)
+    names = {k.split("@", 1)[0] for k in dev.method_settings()}
+    assert names == set(rep.method_settings()) == {"kdbirl", "birl", "avril", "maxent"}
+    for name in rep.method_settings():
+        assert sum(k.split("@", 1)[0] == name for k in dev.method_settings()) >= 3
 
 
 @pytest.mark.parametrize("method", sorted(CHOSEN))
