@@ -9,7 +9,9 @@
 # nEVD of the posterior mean (on the discretisation, as the harness reports it); candidates within
 # one standard error of it tie, and the cheapest of those is chosen (costs within 25 % are one cost:
 # then the smaller alpha, then the current setting). Keys NAME@TAG of one method compete; the
-# untagged key is the method's current setting in configs/mountaincar.yaml.
+# untagged key is the method's current setting in configs/mountaincar.yaml (before this table).
+# Chosen (docs/tuning.md has the table): KD-BIRL reward_bandwidth 0.3; BIRL 1000 steps (800 + 200) at
+# alpha 1, step 0.1; AVRIL unchanged; MaxEnt max_iter 200. NPE and NLE refuse the task (docs/sbi.md).
 #   PYTHONPATH=$PWD nice -n 10 python scripts/tune.py --config configs/mountaincar-dev-all.yaml \
 #       --budget-s 120 --out runs/tune/mountaincar.json
 name: mountaincar-dev-all

@@ -7,7 +7,8 @@
 # (kdbirl/envs/control.py, kdbirl/envs/mountaincar.py).
 # AVRIL's protocol: 1, 3, 7, 10, 15 expert trajectories of gymnasium's 200 steps; each method's
 # apprentice (planning on its posterior-mean reward) is scored by its discounted return under the
-# true reward, beside the expert's and a random agent's (report section "control").
+# true reward, beside the expert's and a random agent's (report section "control"). NPE and NLE refuse
+# this task in one line (their simulator is the tabular model's agents; docs/sbi.md).
 name: mountaincar
 seeds: [0, 1]
 env:
