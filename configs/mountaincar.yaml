@@ -7,7 +7,8 @@
 # (kdbirl/envs/control.py, kdbirl/envs/mountaincar.py).
 # AVRIL's protocol: 1, 3, 7, 10, 15 expert trajectories of gymnasium's 200 steps; each method's
 # apprentice (planning on its posterior-mean reward) is scored by its discounted return under the
-# true reward, beside the expert's and a random agent's (report section "control").
+# true reward, beside the expert's and a random agent's (report section "control"). NPE and NLE refuse
+# this task in one line (their simulator is the tabular model's agents; docs/sbi.md).
 name: mountaincar
 seeds: [0, 1]
 env:
@@ -28,9 +29,13 @@ sweep:
   key: demos.expert_trajectories
   values: [1, 3, 7, 10, 15]
 methods:
-  kdbirl: {inference: nuts, calibration: none, state_bandwidth: 0.002, num_samples: 200, warmup_steps: 100}
-  birl: {num_samples: 80, warmup_steps: 40, step_size: 0.1}
+  # settings chosen on held-out truths (configs/mountaincar-dev-all.yaml, docs/tuning.md, "MountainCar:
+  # every method"): KD-BIRL's h' = 0.3 (was the family default 0.03), BIRL's chain of 1000 steps (was
+  # 120), AVRIL unchanged, MaxEnt (new here) max_iter 200
+  kdbirl: {inference: nuts, calibration: none, state_bandwidth: 0.002, reward_bandwidth: 0.3, num_samples: 200, warmup_steps: 100}
+  birl: {num_samples: 800, warmup_steps: 200, step_size: 0.1}
   avril: {steps: 2000}
+  maxent: {max_iter: 200}
 metrics:
   posterior_evd_samples: 20
 show_progress: false
