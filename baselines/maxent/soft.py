@@ -26,8 +26,8 @@ set of pairs, which is what the harness's demonstrations are.
 
 No dense ``S x S`` system is formed: the backup is the model's
 (:func:`kdbirl.mdp.planning.backup_operator`, successor lists or CSR) and the visits are
-accumulated by scattering along the successor lists, ``O(S A k)`` per sweep, batched over
-``K`` rewards. Written by hand because no maintained library does soft value iteration on
+summed with ``P_pi`` in CSR form (:func:`kdbirl.mdp.sparse.policy_matrix`), ``O(nnz(P_pi))``
+per term, batched over ``K`` rewards. Written by hand because no maintained library does soft value iteration on
 a sparse tabular model in torch (``imitation``'s ``mce_irl`` is dense NumPy, finite
 horizon, and pins gymnasium 0.29; ``docs/maxent.md`` compares the two).
 """
@@ -35,7 +35,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -43,7 +45,12 @@ from kdbirl.demos import Demonstrations
 from kdbirl.mdp.model import TabularMDP
 from kdbirl.mdp.planning import PlanningError, backup_operator, sweep_cap
 from kdbirl.mdp.checks import check_reward
+from kdbirl.mdp.sparse import policy_matrix
 from kdbirl.validate import check_float
+
+
+VisitsRoute = Literal["csr", "padded"]
+"""How :func:`discounted_visits` sums its series (both give the same values)."""
 
 
 @dataclass(frozen=True)
@@ -112,36 +119,77 @@ def soft_value_iteration(model: TabularMDP, rewards: Tensor, *, alpha: float = 1
 
 
 def discounted_visits(model: TabularMDP, policy: Tensor, start: Tensor, *, tol: float = 1e-10,
-                      max_iter: int | None = None) -> Tensor:
+                      max_iter: int | None = None, route: VisitsRoute = "csr") -> Tensor:
     """``x = start (I - gamma P_pi)^{-1}``: expected discounted visits of ``policy`` from a start measure.
 
     ``x = sum_t gamma^t start P_pi^t``, summed until the tail bound
-    ``gamma^t ||start P_pi^t||_1 / (1 - gamma)`` is below ``tol``. ``start`` may be
+    ``gamma^t ||start P_pi^t||_1 / (1 - gamma)`` is below ``tol`` (per policy): the sum of
+    the terms after the last one added is below ``tol`` in the L1 norm. ``start`` may be
     signed (the gradient's ``gamma v - c``) or a distribution (the start distribution:
     then ``x @ Phi`` is the policy's expected discounted feature counts).
+
+    Two routes sum the same series term by term (equal up to the rounding of the sums'
+    order, about ``1e-15`` relative; ``tests/baselines/test_maxent.py``):
+
+    - ``"csr"`` (default): ``P_pi`` built once per call as CSR
+      (:func:`kdbirl.mdp.sparse.policy_matrix`, block-diagonal over the ``K`` policies, its
+      rows the union of a state's successors weighted by the policy) and each term one
+      product with its transpose (SciPy's sparse product), ``O(nnz(P_pi))`` per term;
+    - ``"padded"``: each term scattered along the model's padded successor lists
+      (``[K, S, A, k]`` per term), the route before the CSR one, kept as the benchmark's
+      reference (``scripts/bench_maxent.py``). On ICU-Sepsis (``k = 213`` padded entries per
+      pair, 93 admissible on average, and the states' successors overlap across actions) a
+      term costs about 60 times the CSR one.
 
     Args:
         model: the tabular model.
         policy: ``[K, S, A]`` stochastic policies.
         start: ``[K, S]`` start measures (or ``[S]``, shared).
+        route: ``"csr"`` or ``"padded"`` (above).
 
     Returns:
         ``[K, S]`` discounted visits.
+
+    Raises:
+        PlanningError: the tail bound is still above ``tol`` after ``max_iter`` terms.
+        ValueError: an unknown ``route``.
     """
-    index, prob = model.successors()  # [S, A, k]
-    S, A, k = index.shape
+    if route not in ("csr", "padded"):
+        raise ValueError(f"route: got {route!r}, expected 'csr' or 'padded'")
+    S = model.n_states
     K = policy.shape[0]
     term = start.to(torch.float64).expand(K, S).clone()
-    visits = term.clone()
-    flat_index = index.reshape(1, -1).expand(K, -1)
     gamma = model.gamma
     cap = sweep_cap(max_iter, gamma, tol, term.abs().sum(-1), minimum=10_000)
+    if route == "csr":
+        return _visits_csr(model, policy, term, gamma, tol, cap)
+    index, prob = model.successors()  # [S, A, k]
+    visits = term.clone()
+    flat_index = index.reshape(1, -1).expand(K, -1)
     for _ in range(cap):
         flow = (term[:, :, None] * policy)[..., None] * prob  # [K, S, A, k]
         term = gamma * torch.zeros(K, S, dtype=torch.float64).scatter_add_(1, flat_index, flow.reshape(K, -1))
         visits += term
         if float(term.abs().sum(-1).max()) / (1.0 - gamma) < tol:
             return visits
+    raise PlanningError(f"discounted visits did not converge in max_iter={cap} sweeps")
+
+
+def _visits_csr(model: TabularMDP, policy: Tensor, term: Tensor, gamma: float, tol: float, cap: int) -> Tensor:
+    """:func:`discounted_visits`' series with ``P_pi`` as SciPy CSR (transposed: the terms are row vectors)."""
+    import scipy.sparse as sp  # a core dependency (kdbirl.mdp.direct uses it too)
+
+    K, S = term.shape
+    P = policy_matrix(model, policy.to(torch.float64))  # [K S, K S] block-diagonal CSR
+    P_t = sp.csr_matrix((P.values().numpy(), P.col_indices().numpy(), P.crow_indices().numpy()),
+                        shape=tuple(P.shape)).T.tocsr()
+    t = term.reshape(-1).numpy().copy()
+    visits = t.copy()
+    for _ in range(cap):
+        t = gamma * (P_t @ t)
+        visits += t
+        if float(np.abs(t).reshape(K, S).sum(-1).max()) / (1.0 - gamma) < tol:
+            return torch.from_numpy(visits.reshape(K, S))
     raise PlanningError(f"discounted visits did not converge in max_iter={cap} sweeps")
 
 
@@ -214,6 +262,6 @@ def expected_feature_counts(model: TabularMDP, policy: Tensor, features: Tensor,
 
 
 __all__ = [
-    "ExpertStatistics", "SoftPlanningResult", "discounted_visits", "expected_feature_counts", "log_likelihood",
+    "ExpertStatistics", "SoftPlanningResult", "VisitsRoute", "discounted_visits", "expected_feature_counts", "log_likelihood",
     "reward_gradient", "soft_value_iteration",
 ]

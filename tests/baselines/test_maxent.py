@@ -82,6 +82,46 @@ def test_discounted_visits_solve_the_occupancy_system():
     assert torch.allclose(counts, torch.full((2, 1), 1 / (1 - 0.8), dtype=torch.float64))
 
 
+def _random_stochastic_model(S=12, A=4, seed=0, gamma=0.95):
+    """A dense random stochastic model with some successors impossible and one masked action per state."""
+    from kdbirl.mdp.model import TabularMDP
+
+    gen = torch.Generator().manual_seed(seed)
+    P = torch.rand(S, A, S, generator=gen, dtype=torch.float64)
+    P = torch.where(P > 0.6, P, torch.zeros(()))  # sparse rows, as an estimated model's
+    P[:, :, 0] += 1e-3  # no empty row
+    P = P / P.sum(-1, keepdim=True)
+    mask = torch.ones(S, A, dtype=torch.bool)
+    mask[torch.arange(S), torch.randint(A, (S,), generator=gen)] = False
+    coords = torch.randn(S, 2, generator=gen, dtype=torch.float64)
+    return TabularMDP(P, gamma, torch.full((S,), 1 / S, dtype=torch.float64), coords, coords.clone(),
+                      action_mask=mask)
+
+
+@pytest.mark.parametrize("model", [_random_stochastic_model(), gridworld_model(4, slip=0.3, gamma=0.9)],
+                         ids=["random-masked", "slip-grid"])
+def test_visits_csr_route_sums_the_padded_routes_series(model):
+    """The CSR route (the default) against the padded route it replaced: the same series, so the
+    same values up to the rounding of the sums' order (1e-12 here), and both within tol of the solve."""
+    S = model.n_states
+    rewards = torch.randn(3, S, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    policy = soft_value_iteration(model, rewards, alpha=2.0, tol=1e-12).policy  # [3, S, A], masked actions 0
+    start = torch.randn(3, S, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+    csr = discounted_visits(model, policy, start, tol=1e-9)
+    padded = discounted_visits(model, policy, start, tol=1e-9, route="padded")
+    assert torch.allclose(csr, padded, rtol=0, atol=1e-12)
+    P_pi = torch.einsum("ksa,sat->kst", policy, model.transitions.to(torch.float64))
+    exact = torch.linalg.solve((torch.eye(S, dtype=torch.float64) - model.gamma * P_pi).transpose(-1, -2), start)
+    assert float((csr - exact).abs().sum(-1).max()) < 1e-9  # the stated L1 tolerance
+
+
+def test_visits_reject_an_unknown_route():
+    model = gridworld_model(2, gamma=0.9)
+    policy = torch.full((1, 4, 5), 0.2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="route: got 'dense'"):
+        discounted_visits(model, policy, torch.ones(4, dtype=torch.float64), route="dense")
+
+
 @settings(max_examples=20, deadline=None)
 @given(st.lists(st.floats(-2.0, 2.0), min_size=4, max_size=4), st.floats(0.2, 5.0))
 def test_log_likelihood_is_never_above_zero_and_its_gradient_sums_to_zero(reward, alpha):
