@@ -19,6 +19,15 @@ Results go to ``--out`` (JSON, written atomically after every run, so an interru
 grid resumes where it stopped: cells already there are not run again), and the table
 is printed in Markdown for docs/tuning.md.
 
+``--stop-at-cpu-s X`` stops a fit once its CPU time passes ``X`` (a CPU-time timer,
+``signal.ITIMER_PROF``, checked between Python operations, so a long native call ends
+first): the cell is recorded as stopped, with no nEVD, counts as over the budget, and
+the candidate is not run on the other truths of that value (choose ``X`` above the budget;
+right above it only for candidates whose cost does not depend on the truth, such as NPE's
+and NLE's simulations and training). For methods whose cost on a problem is unknown
+beforehand (NPE and NLE on ICU-Sepsis), so that one of them cannot hold the shared
+machine for long.
+
     PYTHONPATH=$PWD python scripts/tune.py --config configs/gridworld-features-dev-all.yaml \\
         --budget-s 60 --out runs/tune/gridworld-features.json
     PYTHONPATH=$PWD python scripts/tune.py --config ... --out ... --table-only
@@ -27,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
 import time
 from pathlib import Path
 
@@ -44,12 +54,33 @@ COST_TIE = 0.25
 """Mean CPU seconds within 25 % of the cheapest tied candidate's count as the same cost."""
 
 
+class _Stopped(BaseException):
+    """A fit ran past ``--stop-at-cpu-s`` (a BaseException: no ``except Exception`` in a method swallows it)."""
+
+
+def _raise_stopped(signum, frame):
+    raise _Stopped
+
+
+def _fit_within(method, problem, seed: int, stop_cpu_s: float | None):
+    """``method.fit``, stopped with :class:`_Stopped` once it has used ``stop_cpu_s`` CPU seconds."""
+    if stop_cpu_s is None:
+        return method.fit(problem, seed=seed, show_progress=False)
+    previous = signal.signal(signal.SIGPROF, _raise_stopped)
+    signal.setitimer(signal.ITIMER_PROF, stop_cpu_s)
+    try:
+        return method.fit(problem, seed=seed, show_progress=False)
+    finally:
+        signal.setitimer(signal.ITIMER_PROF, 0)
+        signal.signal(signal.SIGPROF, previous)
+
+
 def cell_id(value, key: str, seed: int) -> str:
     return f"{value}|{key}|{seed}"
 
 
 def run_grid(cfg, out: Path, keys: list[str] | None, budget_s: float | None,
-             only_values: list[str] | None = None) -> dict:
+             only_values: list[str] | None = None, stop_cpu_s: float | None = None) -> dict:
     """Every (sweep value, key, seed) cell not yet in ``out``; returns the records."""
     data = read_json_object(out) or {"config": cfg.name, "cells": {}}
     cells = data["cells"]
@@ -71,9 +102,21 @@ def run_grid(cfg, out: Path, keys: list[str] | None, budget_s: float | None,
                         if c["value"] == value and c["key"] == key and "cpu_seconds" in c]
                 if budget_s is not None and done and np.mean(done) > 2 * budget_s:
                     continue
+                if any(c.get("stopped") for c in cells.values() if c["value"] == value and c["key"] == key):
+                    continue  # over the budget on an earlier truth already
                 method = get_method(key.split("@", 1)[0])(settings[key])
                 t0, c0 = time.perf_counter(), time.process_time()
-                post = method.fit(problem, seed=seed, show_progress=False)
+                try:
+                    post = _fit_within(method, problem, seed, stop_cpu_s)
+                except _Stopped:
+                    cells[cell_id(value, key, seed)] = {
+                        "value": value, "key": key, "seed": seed, "nevd": None, "stopped": True,
+                        "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
+                        "accept_prob": None, "settings": settings[key].model_dump(exclude_defaults=True),
+                    }
+                    print(dumps_json(cells[cell_id(value, key, seed)]), flush=True)
+                    atomic_write_text(out, dumps_json(data, indent=1))
+                    continue
                 secs, cpu = time.perf_counter() - t0, time.process_time() - c0
                 nevd = float(normalized_evd(inputs.model, inputs.reward, post.mean_reward))
                 diag = post.diagnostics or {}
@@ -99,6 +142,12 @@ def summarise(data: dict, budget_s: float | None) -> tuple[list[dict], dict]:
     rows = []
     for (value, key), cs in groups.items():
         cs = sorted(cs, key=lambda c: (str(c["value"]), c["seed"]))
+        if any(c.get("stopped") for c in cs):  # over the budget: shown, never chosen
+            rows.append({"value": value, "key": key, "method": key.split("@", 1)[0], "stopped": True,
+                         "seeds": [c["seed"] for c in cs], "nevd": [], "mean_nevd": math.nan, "se": math.nan,
+                         "mean_s": float(np.mean([c["seconds"] for c in cs])),
+                         "mean_cpu_s": float(np.mean([c["cpu_seconds"] for c in cs])), "accept": [], "alpha": 0.0})
+            continue
         nevd = np.array([c["nevd"] for c in cs])
         rows.append({
             "value": value, "key": key, "method": key.split("@", 1)[0], "seeds": [c["seed"] for c in cs],
@@ -116,6 +165,9 @@ def summarise(data: dict, budget_s: float | None) -> tuple[list[dict], dict]:
         full.setdefault((r["value"], r["method"]), []).append(r)
     chosen = {}
     for (value, name), rs in full.items():
+        rs = [r for r in rs if not r.get("stopped")]
+        if not rs:
+            continue
         n_max = max(len(r["nevd"]) for r in rs)
         # only candidates run on every dev truth, within the budget
         ok = [r for r in rs if len(r["nevd"]) == n_max and (budget_s is None or r["mean_cpu_s"] <= budget_s)]
@@ -138,6 +190,10 @@ def markdown(rows: list[dict], chosen: dict) -> str:
              "|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (str(r["value"]), r["key"])):
         mark = " **(chosen)**" if chosen.get((r["value"], r["method"]), {}).get("chosen") == r["key"] else ""
+        if r.get("stopped"):
+            lines.append(f"| {r['value']} | `{r['key']}` | stopped at {r['mean_cpu_s']:.0f} CPU s "
+                         f"(truth {r['seeds'][0]}) | - | - | {r['mean_cpu_s']:.1f} | {r['mean_s']:.1f} |")
+            continue
         lines.append(f"| {r['value']} | `{r['key']}`{mark} | {', '.join(f'{x:.3f}' for x in r['nevd'])} | "
                      f"{r['mean_nevd']:.3f} | {r['se']:.3f} | {r['mean_cpu_s']:.1f} | {r['mean_s']:.1f} |")
     return "\n".join(lines)
@@ -151,6 +207,8 @@ def main() -> None:
     p.add_argument("--values", nargs="+", default=None, help="run only these sweep values")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="override the config's seeds")
     p.add_argument("--budget-s", type=float, default=None, help="time budget: mean seconds per run")
+    p.add_argument("--stop-at-cpu-s", type=float, default=None,
+                   help="stop a fit past this many CPU seconds (recorded as stopped, over the budget)")
     p.add_argument("--table-only", action="store_true", help="no runs; the table of --out")
     args = p.parse_args()
     use_single_thread()
@@ -159,7 +217,7 @@ def main() -> None:
         cfg = cfg.model_copy(update={"seeds": args.seeds})
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    data = read_json_object(out) if args.table_only else run_grid(cfg, out, args.keys, args.budget_s, args.values)
+    data = read_json_object(out) if args.table_only else run_grid(cfg, out, args.keys, args.budget_s, args.values, args.stop_at_cpu_s)
     rows, chosen = summarise(data, args.budget_s)
     print(markdown(rows, chosen))
     for (value, name), c in sorted(chosen.items(), key=lambda kv: str(kv[0])):

@@ -158,3 +158,39 @@ def test_rule_properties(table, budget):
     # nothing tied with the best is cheaper than the pick by more than the cost tie
     tied = [k for k in ok if row[k]["mean_nevd"] <= row[best]["mean_nevd"] + row[best]["se"]]
     assert row[pick]["mean_cpu_s"] <= min(row[k]["mean_cpu_s"] for k in tied) * (1 + TUNE.COST_TIE) + 1e-12
+
+
+def test_a_stopped_candidate_is_shown_but_never_chosen():
+    data = _cells({"n": ([0.3, 0.3, 0.3], 10.0), "n@big": ([0.0], 65.2)})
+    data["cells"]["16|n@big|0"].update(nevd=None, stopped=True)
+    rows, chosen = TUNE.summarise(data, budget_s=None)  # even with no budget: stopped means over it
+    assert chosen[(16, "n")]["chosen"] == "n"
+    table = TUNE.markdown(rows, chosen)
+    assert "| 16 | `n@big` | stopped at 65 CPU s (truth 1100) | - | - | 65.2 |" in table
+    data = _cells({"n@big": ([0.0], 65.2)})
+    data["cells"]["16|n@big|0"].update(nevd=None, stopped=True)
+    assert TUNE.summarise(data, budget_s=None)[1] == {}
+
+
+def test_fit_within_stops_a_fit_past_its_cpu_seconds_and_restores_the_handler():
+    import signal
+    import time
+
+    class Spin:
+        def fit(self, problem, *, seed, show_progress):
+            t0 = time.process_time()
+            while time.process_time() - t0 < 30.0:  # busy: CPU time passes
+                sum(range(1000))
+            return "finished"
+
+    class Quick:
+        def fit(self, problem, *, seed, show_progress):
+            return seed
+
+    before = signal.getsignal(signal.SIGPROF)
+    c0 = time.process_time()
+    with pytest.raises(TUNE._Stopped):
+        TUNE._fit_within(Spin(), None, 0, 0.3)
+    assert time.process_time() - c0 < 5.0
+    assert signal.getsignal(signal.SIGPROF) == before and signal.getitimer(signal.ITIMER_PROF) == (0.0, 0.0)
+    assert TUNE._fit_within(Quick(), None, 7, 0.3) == 7 and TUNE._fit_within(Quick(), None, 8, None) == 8
