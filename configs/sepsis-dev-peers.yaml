@@ -10,7 +10,8 @@
 # (NPE's and NLE's cost does not depend on the truth: the same simulations and training for each). NPE's candidates: the default budget (as many simulations as KD-BIRL's default
 # sizing has agents), 200 and 1000 simulations, and the Gridworld families' choice (1000, 100 hidden
 # units); NLE's: its default (KD-BIRL's default sizing) and the sizing sepsis-synthetic.yaml's
-# KD-BIRL uses (K = 158, m = 135116); MaxEnt's: its defaults, fewer steps, a larger step size.
+# KD-BIRL uses (K = 158, m = 135116); MaxEnt's: its defaults, fewer steps, a larger step size, and
+# (added after the first truth's MaxEnt rows, 0.46-0.47, by BIRL's finding on this family) alpha 10.
 # Choice among those within the budget by the rule of configs/gridworld-features-dev-all.yaml.
 #   PYTHONPATH=$PWD nice -n 10 python scripts/tune.py --config configs/sepsis-dev-peers.yaml \
 #       --budget-s 60 --stop-at-cpu-s 65 --out runs/tune/sepsis-peers.json
@@ -34,6 +35,7 @@ methods:
   maxent:          {}
   maxent@it200:    {max_iter: 200}
   maxent@lr0.2:    {lr: 0.2}
+  maxent@a10:      {alpha: 10.0}      # added after truth 1300's MaxEnt rows (docs/tuning.md)
   npe:             {}
   npe@s200:        {simulations: 200}
   npe@s1000:       {simulations: 1000}
