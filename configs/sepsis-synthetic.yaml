@@ -19,11 +19,13 @@
 #   inference by tempered SMC (1000 particles), which samples the same posterior as NUTS
 #   in a fraction of the time;
 # - BIRL: lattice step 0.1 = 1/20 of the box side, 300 steps of which 100 warm-up;
+# - BIRL's alpha, AVRIL's lam, MaxEnt's alpha and NPE's budget: chosen on held-out truths
+#   (seeds 1300-1302, sepsis-dev-baselines.yaml and sepsis-dev-peers.yaml; docs/tuning.md);
 # - posterior EVD over at most 100 systematic posterior draws, stopping once its Monte Carlo
 #   standard error is 5 % of its value (as configs/scale-features*.yaml; results.json records
 #   evd_posterior_se and the draws used); each draw is one MDP solve, by the low-rank route near
 #   the posterior mean's policy (docs/evaluation.md).
-# Needs the extra: pip install -e '.[sepsis]'.
+# Needs the extras: pip install -e '.[sepsis,sbi]' (sbi for npe).
 name: sepsis-synthetic
 seeds: [0, 1, 2]
 env:
@@ -44,5 +46,8 @@ methods:
   kdbirl: {inference: smc, state_bandwidth: 0.03, reward_bandwidth: 0.03, calibration: none, training_matches: 12}
   birl: {num_samples: 200, warmup_steps: 100, step_size: 0.1, alpha: 10.0}   # docs/tuning.md (ICU-Sepsis)
   avril: {encoding: coords, steps: 2000, lam: 0.1}   # docs/tuning.md (ICU-Sepsis)
+  maxent: {alpha: 10.0}   # docs/tuning.md (ICU-Sepsis; sepsis-dev-peers.yaml)
+  npe: {}                 # docs/tuning.md (ICU-Sepsis): the default budget, worse than uniform at every budget tried
+  # nle: over the 60 CPU s budget on ICU-Sepsis at both sizings tried (docs/tuning.md), so not run here
 metrics: {posterior_evd_samples: 100, posterior_evd_rel_se: 0.05}
 show_progress: false

@@ -33,6 +33,9 @@ CHOSEN = {  # method (or method@family) -> (values, family configs)
     # ICU-Sepsis synthetic (sepsis-dev-baselines.yaml): BIRL's alpha, AVRIL's regulariser
     "birl@sepsis": ({"alpha": 10.0, "step_size": 0.1}, ["sepsis-synthetic.yaml"]),
     "avril@sepsis": ({"lam": 0.1, "steps": 2000}, ["sepsis-synthetic.yaml"]),
+    # ICU-Sepsis synthetic (sepsis-dev-peers.yaml): MaxEnt's alpha, NPE's budget (the default: K simulations)
+    "maxent@sepsis": ({"alpha": 10.0, "max_iter": 500, "lr": 0.05}, ["sepsis-synthetic.yaml"]),
+    "npe@sepsis": ({"simulations": None, "hidden_features": 50}, ["sepsis-synthetic.yaml"]),
     # Gridworld linear: MaxEnt's iterations, NPE's budget and width, NLE's width (Figure 1 configs)
     "maxent": ({"max_iter": 200}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
     "npe": ({"simulations": 1000, "hidden_features": 100}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
@@ -64,6 +67,16 @@ def test_dev_seeds_are_disjoint_from_every_reported_config():
     for p in DEV:
         clash = {s: reported[s] for s in load_config(p).seeds if s in reported}
         assert not clash, f"{p.name}: dev seeds also used by {clash}"
+
+
+def test_sepsis_peers_dev_config_shares_the_family_problem_and_lists_every_peer():
+    dev = load_config(CONFIGS / "sepsis-dev-peers.yaml")
+    family = load_config(CONFIGS / "sepsis-synthetic.yaml")
+    assert dev.seeds == load_config(CONFIGS / "sepsis-dev-baselines.yaml").seeds == [1300, 1301, 1302]
+    assert dev.env == family.env and dev.reward == family.reward and dev.demos == family.demos
+    names = {k.split("@", 1)[0] for k in dev.method_settings()}
+    assert names == {"maxent", "npe", "nle"}
+    assert "nle" not in family.method_settings()  # over the budget (docs/tuning.md)
 
 
 def test_dev_seed_check_would_catch_a_clash():
