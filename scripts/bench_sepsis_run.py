@@ -1,12 +1,15 @@
-"""ICU-Sepsis with a synthetic truth, one seed, serial, all three methods at the config's defaults:
+"""ICU-Sepsis with a synthetic truth, one seed, serial, issue 25's three methods at the config's defaults:
 the whole run's wall time and each method's metric time against its own (needs kdbirl[sepsis]).
+
+The three are KD-BIRL, BIRL and AVRIL (``--methods``; the config also runs MaxEnt and NPE since
+issue 24, which the issue-25 figures did not include).
 
 Issue 25's targets: 150 s or less in all, the metrics at most 10 % of each method's run
 (``metrics / (total + metrics)``). With ``--reference DIR`` the same run is made first with the
 code of another checkout (``PYTHONPATH=DIR``, e.g. the commit before the direct solve) in a
 fresh process, so both sets of figures come from the same machine state.
 
-``python scripts/bench_sepsis_run.py [--config configs/sepsis-synthetic.yaml] [--seed 0] [--reference DIR]``
+``python scripts/bench_sepsis_run.py [--config configs/sepsis-synthetic.yaml] [--seed 0] [--reference DIR] [--methods ...]``
 """
 from __future__ import annotations
 
@@ -21,8 +24,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run(config: str, seed: int) -> dict:
-    """One seed of ``config`` through :func:`kdbirl.harness.run_one`: wall seconds and per-method figures."""
+ISSUE25_METHODS = ["kdbirl", "birl", "avril"]
+
+
+def run(config: str, seed: int, methods: list[str] | None = None) -> dict:
+    """One seed of ``config`` (only its ``methods`` keys, if given) through :func:`kdbirl.harness.run_one`:
+    wall seconds and per-method figures."""
     from kdbirl.threads import use_single_thread
 
     use_single_thread()
@@ -30,6 +37,8 @@ def run(config: str, seed: int) -> dict:
     from kdbirl.harness import run_one
 
     cfg = load_config(config)
+    if methods is not None:
+        cfg = cfg.model_copy(update={"methods": {k: v for k, v in cfg.methods.items() if k in methods}})
     t0 = time.perf_counter()
     entry = run_one(cfg, seed, show_progress=False)
     wall = time.perf_counter() - t0
@@ -53,19 +62,21 @@ def main() -> None:
     p.add_argument("--config", default=str(ROOT / "configs" / "sepsis-synthetic.yaml"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--reference", help="a checkout whose code gives the reference figures")
+    p.add_argument("--methods", nargs="+", default=ISSUE25_METHODS, help="the config's methods keys to run")
     p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # the reference's child process
     args = p.parse_args()
     args.config = str(Path(args.config).resolve())
     if args.json:
-        print(json.dumps(run(args.config, args.seed)))
+        print(json.dumps(run(args.config, args.seed, args.methods)))
         return
     if args.reference:
         env = {**os.environ, "PYTHONPATH": str(Path(args.reference).resolve())}
-        out = subprocess.run([sys.executable, __file__, "--config", args.config, "--seed", str(args.seed), "--json"],
+        out = subprocess.run([sys.executable, __file__, "--config", args.config, "--seed", str(args.seed), "--json",
+                              "--methods", *args.methods],
                              env=env, check=True, capture_output=True, text=True, cwd=args.reference).stdout
         reference = json.loads(out.strip().splitlines()[-1])
         show(f"reference ({args.reference})", reference)
-    current = run(args.config, args.seed)
+    current = run(args.config, args.seed, args.methods)
     show("this checkout", current)
     if args.reference:
         print(f"whole run: {reference['wall'] / current['wall']:.2f}x faster")
