@@ -6,7 +6,10 @@ Rows, each beside its reference on the same machine state (CPU seconds, best of 
 - ``discounted_visits`` of one soft-optimal policy from a signed start (what each gradient step
   computes) on ICU-Sepsis (716 states, 25 actions, 213 padded successors per pair), on a 32 x 32
   Gridworld with slip 0.1 and on a deterministic 64 x 64 Gridworld; the largest difference of
-  the two routes' values is printed (both sum the same series to ``tol``);
+  the two routes' values is printed (both sum the same series to ``tol``); and, as a third
+  candidate that was not taken, the sparse direct solve of ``(I - gamma P_pi)^T x = start``
+  (SciPy's ``splu`` of :func:`kdbirl.mdp.direct.system_matrix`, as the policy evaluation's direct
+  route factors it) against the CSR series, with their largest difference (the series' truncation);
 - one MaxEnt fit on ``configs/sepsis-synthetic.yaml``'s problem (the dev truth of seed 1300) for
   ``--fit-iter`` Adam steps with each route, and the CSR route's fit at the method's defaults
   (to its stop rule), with the split between soft value iteration and the visits.
@@ -14,7 +17,7 @@ Rows, each beside its reference on the same machine state (CPU seconds, best of 
 The padded route is swapped into the fit by patching the module's ``discounted_visits`` with
 its ``route="padded"`` form (the method has no setting for it: the CSR route is the only one
 it needs). Needs kdbirl[sepsis]. Single-threaded.
-``PYTHONPATH=$PWD python scripts/bench_maxent.py [--repeats 3] [--fit-iter 20]``
+``PYTHONPATH=$PWD python scripts/bench_maxent.py [--repeats 3] [--fit-iter 20] [--visits-only]``
 """
 from __future__ import annotations
 
@@ -39,6 +42,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=3, help="timings per visits row (the best is printed)")
     p.add_argument("--fit-iter", type=int, default=20, help="Adam steps of the fits timed with both routes")
+    p.add_argument("--visits-only", action="store_true", help="the visits rows only (no fits)")
     args = p.parse_args()
     use_single_thread()
 
@@ -48,10 +52,13 @@ def main() -> None:
     from kdbirl.envs import gridworld_model
     from kdbirl.envs.sepsis import Sepsis
     from kdbirl.harness import make_problem, run_inputs
+    from kdbirl.mdp.direct import system_matrix
+    from scipy.sparse.linalg import splu
 
     gen = torch.Generator().manual_seed(0)
     print(f"# torch {torch.__version__}, {platform.machine()}, 1 thread; CPU seconds, best of {args.repeats}")
-    print(f"{'row':58s} {'csr s':>9s} {'padded s':>10s} {'speed-up':>9s} {'max |diff|':>11s}")
+    print(f"{'row':58s} {'csr s':>9s} {'other s':>10s} {'speed-up':>9s} {'max |diff|':>11s}")
+    print("# other: the padded route (the direct solve in the indented rows)")
     models = {
         "ICU-Sepsis (gamma 0.9, restricted)": Sepsis({"inadmissible": "restrict", "gamma": 0.9}).model(),
         "Gridworld 32 x 32, slip 0.1 (gamma 0.9)": gridworld_model(32, slip=0.1, gamma=0.9),
@@ -68,6 +75,15 @@ def main() -> None:
         t_ref = _best(lambda: discounted_visits(model, policy, start, tol=1e-8, route="padded"), args.repeats)
         print(f"{'visits, ' + name:58s} {t_new:9.4f} {t_ref:10.4f} {t_ref / t_new:8.1f}x "
               f"{float((new - ref).abs().max()):11.1e}")
+
+        def direct():
+            return splu(system_matrix(model, policy[0])).solve(start.numpy(), trans="T")
+
+        t_dir = _best(direct, args.repeats)
+        print(f"{'  direct solve instead (splu), ' + name:58s} {t_new:9.4f} {t_dir:10.4f} {t_dir / t_new:8.1f}x "
+              f"{float(abs(direct() - new[0].numpy()).max()):11.1e}")
+    if args.visits_only:
+        return
 
     cfg = load_config("configs/sepsis-synthetic.yaml")
     inputs = run_inputs(cfg, 1300)
