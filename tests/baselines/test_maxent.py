@@ -115,11 +115,18 @@ def test_visits_csr_route_sums_the_padded_routes_series(model):
     assert float((csr - exact).abs().sum(-1).max()) < 1e-9  # the stated L1 tolerance
 
 
-def test_visits_reject_an_unknown_route():
+@settings(max_examples=30, deadline=None)
+@given(st.one_of(st.text(max_size=8), st.none(), st.integers()))
+def test_visits_accept_exactly_the_two_routes(route):
     model = gridworld_model(2, gamma=0.9)
     policy = torch.full((1, 4, 5), 0.2, dtype=torch.float64)
-    with pytest.raises(ValueError, match="route: got 'dense'"):
-        discounted_visits(model, policy, torch.ones(4, dtype=torch.float64), route="dense")
+    start = torch.ones(4, dtype=torch.float64)
+    if route in ("csr", "padded"):
+        visits = discounted_visits(model, policy, start, route=route)
+        assert torch.allclose(visits.sum(), torch.tensor(4 / (1 - 0.9), dtype=torch.float64))
+    else:
+        with pytest.raises(ValueError, match=r"^route: got .*, expected 'csr' or 'padded'$"):
+            discounted_visits(model, policy, start, route=route)
 
 
 @settings(max_examples=20, deadline=None)
