@@ -13,6 +13,8 @@
 # KD-BIRL uses (K = 158, m = 135116); MaxEnt's: its defaults, fewer steps, a larger step size, and
 # (added after the first truth's MaxEnt rows, 0.46-0.47, by BIRL's finding on this family) alpha 10.
 # Choice among those within the budget by the rule of configs/gridworld-features-dev-all.yaml.
+# Chosen: MaxEnt alpha 10 (0.019); NPE its default budget (every candidate worse than uniform,
+# 1.05-1.30); NLE none (both sizings over the budget). Applied to sepsis-synthetic.yaml.
 #   PYTHONPATH=$PWD nice -n 10 python scripts/tune.py --config configs/sepsis-dev-peers.yaml \
 #       --budget-s 60 --stop-at-cpu-s 65 --out runs/tune/sepsis-peers.json
 name: sepsis-dev-peers

@@ -1,7 +1,7 @@
 """Why NPE is worse than a uniform policy on ICU-Sepsis synthetic (docs/tuning.md, "ICU-Sepsis synthetic").
 
 Fits NPE (``--settings``, JSON; default the method's defaults) on ``configs/sepsis-dev-peers.yaml``'s
-dev truths and prints per truth: the summary NPE used, the simulations and training epochs, the nEVD of
+dev truths and prints per truth: the summary NPE used, the simulations, training epochs and CPU seconds of the fit, the nEVD of
 the posterior mean, the cosine of the posterior mean's weights to the truth's, the posterior mean's
 norm against the truth's, and the posterior's sd per weight against the prior's (0.577 for the
 box [-1, 1]): how far the flow moved from the prior.
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 
 import torch
 
@@ -35,17 +36,19 @@ def main() -> None:
     cfg = load_config(args.config)
     settings = json.loads(args.settings)
     print(f"# npe {settings}")
-    print("| truth | summary | simulations | epochs | nEVD | cos(w) | norm mean / truth | posterior sd per weight |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| truth | summary | simulations | epochs | CPU s | nEVD | cos(w) | norm mean / truth | posterior sd per weight |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for seed in args.seeds:
         inputs = run_inputs(cfg, seed)
         problem, _ = make_problem(cfg, inputs.model, inputs.family, inputs.reward, seed)
+        c0 = time.process_time()
         post = get_method("npe")(settings).fit(problem, seed=seed, show_progress=False)
+        cpu = time.process_time() - c0
         w = inputs.true_params.to(torch.float64)
         mean = post.mean_params.to(torch.float64)
         sd = post.param_samples.to(torch.float64).std(0)
         d = post.diagnostics or {}
-        print(f"| {seed} | {d.get('summary')} | {d.get('simulations')} | {d.get('epochs')} | "
+        print(f"| {seed} | {d.get('summary')} | {d.get('simulations')} | {d.get('epochs')} | {cpu:.1f} | "
               f"{float(normalized_evd(inputs.model, inputs.reward, post.mean_reward)):.3f} | "
               f"{float(torch.nn.functional.cosine_similarity(mean, w, dim=0)):.2f} | "
               f"{float(mean.norm()):.2f} / {float(w.norm()):.2f} | "
