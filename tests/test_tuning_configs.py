@@ -33,6 +33,9 @@ CHOSEN = {  # method (or method@family) -> (values, family configs)
     # ICU-Sepsis synthetic (sepsis-dev-baselines.yaml): BIRL's alpha, AVRIL's regulariser
     "birl@sepsis": ({"alpha": 10.0, "step_size": 0.1}, ["sepsis-synthetic.yaml"]),
     "avril@sepsis": ({"lam": 0.1, "steps": 2000}, ["sepsis-synthetic.yaml"]),
+    # ICU-Sepsis synthetic (sepsis-dev-peers.yaml): MaxEnt's alpha, NPE's budget (the default: K simulations)
+    "maxent@sepsis": ({"alpha": 10.0, "max_iter": 500, "lr": 0.05}, ["sepsis-synthetic.yaml"]),
+    "npe@sepsis": ({"simulations": None, "hidden_features": 50}, ["sepsis-synthetic.yaml"]),
     # Gridworld linear: MaxEnt's iterations, NPE's budget and width, NLE's width (Figure 1 configs)
     "maxent": ({"max_iter": 200}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
     "npe": ({"simulations": 1000, "hidden_features": 100}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
@@ -70,6 +73,16 @@ def test_dev_seeds_are_disjoint_from_every_reported_config():
     for p in DEV:
         clash = {s: reported[s] for s in load_config(p).seeds if s in reported}
         assert not clash, f"{p.name}: dev seeds also used by {clash}"
+
+
+def test_sepsis_peers_dev_config_shares_the_family_problem_and_lists_every_peer():
+    dev = load_config(CONFIGS / "sepsis-dev-peers.yaml")
+    family = load_config(CONFIGS / "sepsis-synthetic.yaml")
+    assert dev.seeds == load_config(CONFIGS / "sepsis-dev-baselines.yaml").seeds == [1300, 1301, 1302]
+    assert dev.env == family.env and dev.reward == family.reward and dev.demos == family.demos
+    names = {k.split("@", 1)[0] for k in dev.method_settings()}
+    assert names == {"maxent", "npe", "nle"}
+    assert "nle" not in family.method_settings()  # over the budget (docs/tuning.md)
 
 
 def test_dev_seed_check_would_catch_a_clash():
@@ -176,3 +189,39 @@ def test_rule_properties(table, budget):
     # nothing tied with the best is cheaper than the pick by more than the cost tie
     tied = [k for k in ok if row[k]["mean_nevd"] <= row[best]["mean_nevd"] + row[best]["se"]]
     assert row[pick]["mean_cpu_s"] <= min(row[k]["mean_cpu_s"] for k in tied) * (1 + TUNE.COST_TIE) + 1e-12
+
+
+def test_a_stopped_candidate_is_shown_but_never_chosen():
+    data = _cells({"n": ([0.3, 0.3, 0.3], 10.0), "n@big": ([0.0], 65.2)})
+    data["cells"]["16|n@big|0"].update(nevd=None, stopped=True)
+    rows, chosen = TUNE.summarise(data, budget_s=None)  # even with no budget: stopped means over it
+    assert chosen[(16, "n")]["chosen"] == "n"
+    table = TUNE.markdown(rows, chosen)
+    assert "| 16 | `n@big` | stopped at 65 CPU s (truth 1100) | - | - | 65.2 |" in table
+    data = _cells({"n@big": ([0.0], 65.2)})
+    data["cells"]["16|n@big|0"].update(nevd=None, stopped=True)
+    assert TUNE.summarise(data, budget_s=None)[1] == {}
+
+
+def test_fit_within_stops_a_fit_past_its_cpu_seconds_and_restores_the_handler():
+    import signal
+    import time
+
+    class Spin:
+        def fit(self, problem, *, seed, show_progress):
+            t0 = time.process_time()
+            while time.process_time() - t0 < 30.0:  # busy: CPU time passes
+                sum(range(1000))
+            return "finished"
+
+    class Quick:
+        def fit(self, problem, *, seed, show_progress):
+            return seed
+
+    before = signal.getsignal(signal.SIGPROF)
+    c0 = time.process_time()
+    with pytest.raises(TUNE._Stopped):
+        TUNE._fit_within(Spin(), None, 0, 0.3)
+    assert time.process_time() - c0 < 5.0
+    assert signal.getsignal(signal.SIGPROF) == before and signal.getitimer(signal.ITIMER_PROF) == (0.0, 0.0)
+    assert TUNE._fit_within(Quick(), None, 7, 0.3) == 7 and TUNE._fit_within(Quick(), None, 8, None) == 8
