@@ -21,6 +21,12 @@ ALL = sorted(CONFIGS.rglob("*.yaml"))
 DEV = [p for p in ALL if "-dev-" in p.name]
 REPORTED = [p for p in ALL if "-dev-" not in p.name]
 
+# The SBC problems re-run with every method at its tuned default (issue 24, item 5): each has a
+# `-peers` config beside the KD-BIRL acceptance config it shares its problem and seed with.
+SBC_PROBLEMS = ["sbc-fig1-optimal", "sbc-fig1-boltzmann", "sbc-linear6", "sbc-linear5-slip",
+                "sbc-grid16-one-trajectory"]
+PEERS = [f"{name}-peers.yaml" for name in SBC_PROBLEMS]
+
 # The rule's choices (docs/tuning.md) and the family configs that must use them.
 CHOSEN = {  # method (or method@family) -> (values, family configs)
     # Gridworld features (gridworld-features-dev-all.yaml, l = 16 and 32 pooled): BIRL
@@ -29,14 +35,18 @@ CHOSEN = {  # method (or method@family) -> (values, family configs)
     # Gridworld linear (gridworld-linear-dev-all.yaml, l = 4 and 6 pooled): AVRIL's updates
     "avril": ({"steps": 2000},
               ["sbc-fig1-optimal.yaml", "sbc-linear6.yaml", "sbc-linear5-slip.yaml", "sweep-size.yaml",
-               "scale-features.yaml", "scale-features-64.yaml", "scale-features-128.yaml"]),
+               "scale-features.yaml", "scale-features-64.yaml", "scale-features-128.yaml", *PEERS]),
+    # Gridworld linear: BIRL unchanged (every setting tied at nEVD 0; the SBC configs' chains)
+    "birl@linear": ({"alpha": 1.0, "step_size": 0.05, "num_samples": 18000, "warmup_steps": 2000},
+                    ["sbc-fig1-optimal.yaml", "sbc-linear6.yaml", "sbc-linear5-slip.yaml", *PEERS]),
     # ICU-Sepsis synthetic (sepsis-dev-baselines.yaml): BIRL's alpha, AVRIL's regulariser
     "birl@sepsis": ({"alpha": 10.0, "step_size": 0.1}, ["sepsis-synthetic.yaml"]),
     "avril@sepsis": ({"lam": 0.1, "steps": 2000}, ["sepsis-synthetic.yaml"]),
     # Gridworld linear: MaxEnt's iterations, NPE's budget and width, NLE's width (Figure 1 configs)
-    "maxent": ({"max_iter": 200}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
-    "npe": ({"simulations": 1000, "hidden_features": 100}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
-    "nle": ({"hidden_features": 100}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml"]),
+    "maxent": ({"max_iter": 200}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml", *PEERS]),
+    "npe": ({"simulations": 1000, "hidden_features": 100},
+            ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml", *PEERS]),
+    "nle": ({"hidden_features": 100}, ["default/fig1-beta-pos.yaml", "default/fig1-beta-neg.yaml", *PEERS]),
 }
 
 
@@ -80,6 +90,26 @@ def test_family_configs_use_the_chosen_values(method):
         s = cfg.method_settings()[method.split("@", 1)[0]]  # NAME@FAMILY: the config's NAME entry
         got = {k: getattr(s, k) for k in values}
         assert got == values, f"{name}: methods.{method} has {got}, docs/tuning.md chose {values}"
+
+
+PEER_METHODS = {"kdbirl", "birl", "avril", "maxent", "npe", "nle"}
+
+
+@pytest.mark.parametrize("name", SBC_PROBLEMS)
+def test_sbc_peers_config_is_its_problem_with_every_method(name):
+    # same problem and first seed: `kdbirl sbc` draws the same truths and expert data (its seeds come
+    # from the config's first seed and the simulation index), so the tables compare methods on one set
+    base, peers = load_config(CONFIGS / f"{name}.yaml"), load_config(CONFIGS / f"{name}-peers.yaml")
+    assert peers.seeds[0] == base.seeds[0]
+    for part in ("env", "reward", "demos"):
+        assert getattr(peers, part) == getattr(base, part), f"{name}-peers.yaml: {part} differs from {name}.yaml"
+    got, want = peers.method_settings(), base.method_settings()
+    assert {k.split("@", 1)[0] for k in got} == PEER_METHODS
+    # KD-BIRL's keys are the acceptance config's, with the same settings (its default on the grid, the paper's)
+    assert {"kdbirl@grid", "kdbirl@paper"} <= set(got)
+    for key in ("kdbirl@grid", "kdbirl@paper"):
+        if key in want:
+            assert got[key] == want[key], f"{name}-peers.yaml: methods.{key} differs from {name}.yaml"
 
 
 def test_a_bad_dev_value_fails_in_one_line(tmp_path):

@@ -1,0 +1,21 @@
+# SBC of every method at its tuned default (issue 24, item 5; docs/calibration.md, "SBC with every
+# method at the tuned defaults") on a 16x16 deterministic grid, n = 30 optimal pairs from one trajectory of horizon 64, training set by the sizing rule: the problem and the seed of
+# configs/sbc-grid16-one-trajectory.yaml, so the simulations draw the same truths and data; KD-BIRL's keys as there.
+# The Gridworld linear family's tuned settings (docs/tuning.md): BIRL as in the SBC configs, AVRIL
+# 2000 updates, MaxEnt 200 iterations (a point estimate: kdbirl sbc leaves it out, its SBC is blank),
+# NPE 1000 simulations with 100 hidden features, NLE 100 hidden features. npe and nle need kdbirl[sbi].
+# Run: kdbirl sbc configs/sbc-grid16-one-trajectory-peers.yaml --sims 200 --out runs/sbc-grid16-one-trajectory-peers --executor process --workers 2
+name: sbc-grid16-one-trajectory-peers
+seeds: [0]
+env: {size: 16, slip: 0.0, gamma: 0.9, horizon: 64}
+reward: {family: linear, true: [0.5, 1.0], prior: {low: -1.0, high: 1.0}}
+demos: {expert_pairs: 30, agent: optimal}
+methods:
+  kdbirl@grid: {inference: grid}
+  kdbirl@paper: {inference: grid, calibration: none, likelihood: joint}
+  birl: {alpha: 1.0, step_size: 0.05, num_samples: 18000, warmup_steps: 2000}
+  avril: {steps: 2000}   # docs/tuning.md (Gridworld linear)
+  maxent: {max_iter: 200}   # docs/tuning.md (Gridworld linear); a point estimate, no SBC
+  npe: {simulations: 1000, hidden_features: 100}   # docs/tuning.md (Gridworld linear)
+  nle: {hidden_features: 100}   # docs/tuning.md (Gridworld linear)
+show_progress: true
