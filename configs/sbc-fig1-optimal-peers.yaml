@@ -4,6 +4,7 @@
 # The Gridworld linear family's tuned settings (docs/tuning.md): BIRL as in the SBC configs, AVRIL
 # 2000 updates, MaxEnt 200 iterations (a point estimate: kdbirl sbc leaves it out, its SBC is blank),
 # NPE 1000 simulations with 100 hidden features, NLE 100 hidden features. npe and nle need kdbirl[sbi].
+# npe@Nk: NPE at larger budgets (the issue's SBC target for NPE on Figure 1), not a tuned default.
 # Run: kdbirl sbc configs/sbc-fig1-optimal-peers.yaml --sims 200 --out runs/sbc-fig1-optimal-peers --executor process --workers 2
 name: sbc-fig1-optimal-peers
 seeds: [0]
@@ -18,4 +19,5 @@ methods:
   maxent: {max_iter: 200}   # docs/tuning.md (Gridworld linear); a point estimate, no SBC
   npe: {simulations: 1000, hidden_features: 100}   # docs/tuning.md (Gridworld linear)
   nle: {hidden_features: 100}   # docs/tuning.md (Gridworld linear)
+  npe@5k: {simulations: 5000, hidden_features: 100}   # the budget study (docs/calibration.md)
 show_progress: true
