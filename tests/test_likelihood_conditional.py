@@ -249,7 +249,9 @@ def test_issue27_seed0_right_wall_expert_is_covered_by_the_conditional_posterior
     """Issue 27's seed 0: on 32 x 32 the expert starts at the right wall and moves up 30 times.
     Every direction in (0, 135) degrees explains that; the joint CKDE's posterior is confident
     and wrong (training agents pointing right end up at the right wall), the conditional one
-    holds the truth's 63.4 degrees in its 90 % interval."""
+    holds the truth's 63.4 degrees in its 90 % interval. Since the calibration's truths are
+    independent of the training set (24 Dec), the joint's tempered interval reaches the truth at
+    its upper end (-12 to 63.4 degrees), but its mean stays about 35 degrees off (28 degrees)."""
     from kdbirl import LinearReward, expert_demonstrations
     from kdbirl.envs import gridworld_model
     from kdbirl.pipeline import KDBIRL
@@ -260,15 +262,18 @@ def test_issue27_seed0_right_wall_expert_is_covered_by_the_conditional_posterior
     expert = expert_demonstrations(model, family.rewards(beta), 30, horizon=64, seed=0)
     assert bool((expert.states // 32 == 31).all()) and len(set(expert.actions.tolist())) == 1
     truth = math.degrees(math.atan2(1.0, 0.5))
-    intervals = {}
+    intervals, means = {}, {}
     for likelihood in ("joint", "conditional"):
         kd = KDBIRL(model, family, horizon=64, likelihood=likelihood, inference="grid")
         post = kd.fit(expert, seed=0, show_progress=False)
         intervals[likelihood] = _direction_interval(post.param_samples, post.weights)
+        ang = torch.rad2deg(torch.atan2(post.param_samples[:, 1], post.param_samples[:, 0]))
+        means[likelihood] = float((post.weights / post.weights.sum() * ang).sum())
     lo, hi = intervals["conditional"]
     assert lo <= truth <= hi and hi - lo > 20.0, intervals
-    lo, hi = intervals["joint"]
-    assert not lo <= truth <= hi, intervals  # the failure the conditional density removes
+    assert abs(means["conditional"] - truth) < 10.0, means
+    assert abs(means["joint"] - truth) > 25.0, means  # the failure the conditional density removes
+    assert intervals["joint"][1] <= truth + 1e-9, intervals  # at most reaching the truth at its edge
 
 
 def test_simulated_experts_follow_the_real_trajectory_structure() -> None:
