@@ -346,10 +346,16 @@ def training_set(
     chunk_size: int = 256,
     show_progress: bool = True,
     executor: Executor | None = None,
+    reward_params: Tensor | None = None,
 ) -> TrainingSet:
     """Draw ``K = n_rewards`` parameters from the prior, solve them in chunks,
     roll out, and keep ``m = n_pairs`` pairs in all (``ceil(m / K)`` per reward,
     the surplus trimmed from the last rewards' trajectories' ends).
+
+    ``reward_params`` (``[K, d]``, optional): the training rewards' parameters given instead of
+    drawn (KD-BIRL's second round draws them from a truncated prior,
+    :class:`kdbirl.pipeline.KDBIRL` with ``rounds: 2``); their agents are solved and rolled out
+    exactly as drawn ones, ``seed`` then seeding only the rollouts.
 
     Seeding: ``seed`` draws the ``K`` parameters, then one rollout seed per
     chunk of ``chunk_size`` rewards; each chunk is rolled out from its own
@@ -363,7 +369,14 @@ def training_set(
     horizon = check_int("horizon", horizon, minimum=1)
     chunk_size = check_int("chunk_size", chunk_size, minimum=1)
     gen = as_generator(seed)
-    params = family.sample_prior(K, generator=gen)
+    if reward_params is None:
+        params = family.sample_prior(K, generator=gen)
+    else:
+        params = torch.as_tensor(reward_params)
+        if params.shape != (K, family.dim) or not params.is_floating_point() or not bool(torch.isfinite(params).all()):
+            raise ValueError(f"reward_params: got shape {tuple(params.shape)} ({params.dtype}), expected finite "
+                             f"floats of shape [{K}, {family.dim}] (n_rewards, the family's dimension)")
+        params = params.to(torch.float64)
     rewards = family.rewards(params)
     per_reward = math.ceil(m / K)
     n_traj = math.ceil(per_reward / horizon)
@@ -383,6 +396,30 @@ def training_set(
         drop = (rank == per_reward - 1) & (owner >= K - excess)
         pairs, owner = pairs.subset(~drop), owner[~drop]
     return TrainingSet(pairs, params, rewards, owner, model)
+
+
+def join_training_sets(parts: list[TrainingSet]) -> TrainingSet:
+    """One training set holding the rewards and pairs of ``parts`` in order (all on one model).
+
+    Reward ``k`` of part ``p`` becomes reward ``K_0 + ... + K_{p-1} + k``; trajectory ids are
+    shifted so that no two parts share one. The pairs stay grouped by reward, in each agent's
+    trajectory order, as :func:`training_set` keeps them (what the calibration's training agents
+    need, :func:`kdbirl.likelihood.tempering.training_simulations`).
+    """
+    if not parts:
+        raise ValueError("parts: got an empty list, expected at least one TrainingSet")
+    model = parts[0].model
+    if any(p.model is not model for p in parts):
+        raise ValueError("parts: got training sets on different models, expected one model")
+    pairs, owners, shift_r, shift_t = [], [], 0, 0
+    for p in parts:
+        q = p.pairs
+        pairs.append(Demonstrations(q.states, q.actions, q.next_states, q.next_actions, q.trajectory_ids + shift_t))
+        owners.append(p.reward_index + shift_r)
+        shift_r += p.reward_params.shape[0]
+        shift_t += int(q.trajectory_ids.max()) + 1 if len(q) else 0
+    return TrainingSet(concat_demonstrations(pairs), torch.cat([p.reward_params for p in parts]),
+                       torch.cat([p.rewards for p in parts]), torch.cat(owners), model)
 
 
 def concat_demonstrations(parts: list[Demonstrations]) -> Demonstrations:

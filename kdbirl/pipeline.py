@@ -6,9 +6,11 @@
 The likelihood needs no planning once fitted; the only MDP solves are the
 ``K`` batched ones that build the training set.
 
-Size: about 630 lines, because this is where the validated settings,
-the sizing rule, the calibration and the dispatch to six inference routes meet;
-each route itself lives in ``kdbirl.inference`` or ``kdbirl.samplers``.
+Size: about 760 lines, because this is where the validated settings,
+the sizing rule, the calibration, the optional second round of training rewards
+(``rounds: 2``, whose rules live in ``kdbirl.likelihood.truncation``) and the
+dispatch to six inference routes meet; each route itself lives in
+``kdbirl.inference`` or ``kdbirl.samplers``.
 
 Family defaults. Settings left at ``None`` take the reward family's default
 from :data:`FAMILY_DEFAULTS`; ``KDBIRL``'s ``training_rewards`` and
@@ -38,12 +40,13 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable, Literal, Union
+from typing import TYPE_CHECKING, Annotated, Any, Callable, Literal, Union
 
 import pydantic
 import torch
 
-from kdbirl.demos import Agent, Demonstrations, TrainingSet, encode_pairs, encoding_action_dims, training_set
+from kdbirl.demos import (Agent, Demonstrations, TrainingSet, encode_pairs, encoding_action_dims,
+                          join_training_sets, training_set)
 from kdbirl.mdp.model import TabularMDP
 from kdbirl.inference import GRID_MAX_DIM, grid_posterior, make_model, run_mcmc, run_svi
 from kdbirl.likelihood import CKDELikelihood, cosine_distance, euclidean_distance, merge_training_pairs
@@ -56,6 +59,7 @@ from kdbirl.rewards import RewardFamily
 from kdbirl.validate import check_float, check_int
 from kdbirl.samplers import sample_chees, sample_smc
 from kdbirl.likelihood.tempering import Tempering, calibrate_tempering, trajectory_structure
+from kdbirl.likelihood.truncation import hpd_threshold, neighbour_bandwidth, truncated_prior_draws
 
 if TYPE_CHECKING:
     from kdbirl.envs.control import ControlTask
@@ -280,6 +284,28 @@ class KDBIRLSettings(MethodSettings):
     until the SBC acceptance runs had passed with ``training`` (``docs/calibration.md``, "The
     l = 64 calibration's cost"), and stays for reproducing the figures measured with it."""
 
+    rounds: Literal[1, 2] = 1
+    """``1`` (default): one training set of ``K`` prior draws. ``2``: after the first round's
+    posterior, ``second_round_rewards`` more training rewards are drawn from the prior restricted
+    to the first posterior's highest-density region holding ``truncation_mass`` of it (Deistler
+    et al. 2022's truncation), their agents solved and rolled out as the first round's, and the
+    CKDE refitted and recalibrated on the union; the posterior is the prior times the tempered
+    union CKDE (:mod:`kdbirl.likelihood.truncation`; measured in ``docs/calibration.md``,
+    "Second round of training rewards")."""
+    truncation_mass: float = pydantic.Field(0.999, gt=0.0, lt=1.0)
+    """``rounds: 2``: the share of the first posterior the truncated region holds (TSNPE's
+    ``1 - epsilon``; it used ``epsilon = 1e-4`` with 10^4-10^5 posterior draws, and 1e-3 is the
+    finest quantile 1000 SMC particles resolve)."""
+    second_round_rewards: pydantic.PositiveInt | None = None
+    """``rounds: 2``: ``K_2``, the second round's training rewards; ``None``: the first round's ``K``.
+    Each gets the first round's pairs per reward (``ceil(m K_2 / K)`` pairs in all)."""
+    second_round_bandwidth: Literal["neighbours", "keep"] | Annotated[
+        float, pydantic.Field(gt=0.0, allow_inf_nan=False)] = "neighbours"
+    """``rounds: 2``: the union's ``h'``. ``neighbours`` (default): the narrower ``h'`` at which a
+    second-round reward has as many training rewards within one kernel as a first-round reward
+    had (:func:`kdbirl.likelihood.truncation.neighbour_bandwidth`: the sizing rule's neighbour
+    count kept on the denser design); ``keep``: the first round's; or a number."""
+
     @pydantic.model_validator(mode="after")
     def _chees_needs_two_chains(self) -> KDBIRLSettings:
         if self.inference == "chees" and self.num_chains is not None and self.num_chains < 2:
@@ -348,7 +374,14 @@ class KDBIRL:
         self.reused_s = {"data": 0.0, "fit": 0.0}
         """Seconds that :mod:`kdbirl.reuse` saved in the last fit: building the training set
         (``data``) and calibrating (``fit``), as they took when first done."""
+        self.first_round: tuple[CKDELikelihood, TrainingSet] | None = None
+        """``rounds: 2``: the first round's likelihood and training set (each fit's first round
+        starts from them; :attr:`likelihood` and :attr:`training_data` then hold the union's)."""
+        self._prior_agents: int | None = None  # the calibration's training truths: the first this many agents
         self._check_start()
+        if self.settings.rounds == 2 and simulator is not None:
+            raise ValueError("rounds: got 2, expected 1 on a control task (the second round's agents are "
+                             "tabular training agents)")
 
     def _sizing_rule(self) -> TrainingSetSize:
         """:func:`training_set_size` for these settings (a rule-of-thumb ``h'`` or ``h``
@@ -394,11 +427,8 @@ class KDBIRL:
         ``alpha``, ``seed``) is reused instead of drawn again.
         """
         s = self.settings
-        kernel = dict(encoding=s.encoding, state_bandwidth=s.state_bandwidth, reward_bandwidth=self.reward_bandwidth,
-                      reward_metric=s.reward_metric or self.family.reward_metric,
-                      memory_budget_bytes=s.memory_budget_mb * 2**20, conditional=s.likelihood == "conditional",
-                      action_dims=encoding_action_dims(
-                          self.model if self.simulator is None else self.simulator.dynamics, s.encoding))
+        kernel = self._kernel_options(self.reward_bandwidth)
+        self.first_round = None
         sizes = dict(horizon=self.horizon, agent=self.agent, alpha=self.alpha, seed=seed)
         if self.simulator is not None:
             self._check_continuous()
@@ -423,6 +453,15 @@ class KDBIRL:
         if expert_pairs is not None:
             self.calibrate(expert_pairs, seed=seed)
         return self.likelihood
+
+    def _kernel_options(self, reward_bandwidth: float | str) -> dict[str, Any]:
+        """The CKDE's keyword arguments for these settings with the reward bandwidth ``reward_bandwidth``."""
+        s = self.settings
+        return dict(encoding=s.encoding, state_bandwidth=s.state_bandwidth, reward_bandwidth=reward_bandwidth,
+                    reward_metric=s.reward_metric or self.family.reward_metric,
+                    memory_budget_bytes=s.memory_budget_mb * 2**20, conditional=s.likelihood == "conditional",
+                    action_dims=encoding_action_dims(
+                        self.model if self.simulator is None else self.simulator.dynamics, s.encoding))
 
     def _check_continuous(self) -> None:
         if self.settings.calibration != "none":
@@ -479,6 +518,8 @@ class KDBIRL:
             options["trajectory_lengths"] = tuple(trajectory_lengths)
         if s.repeats != "count":
             options["repeats"] = s.repeats
+        if self._prior_agents is not None:  # rounds: 2: only the first round's agents are prior draws
+            options["training_agents"] = self._prior_agents
         lik = self.likelihood
         training = self.training_data if s.calibration_truths == "training" and self.simulator is None else None
         key = (lik.defining_state(), self.model, self.family, options, training is not None)
@@ -499,7 +540,87 @@ class KDBIRL:
         """Fit the likelihood (if not yet) and infer the posterior for ``expert``.
 
         ``seed`` seeds the training set (when it is generated here) and the sampler.
+        With ``rounds: 2`` a second round follows (:meth:`_fit_two_rounds`).
         """
+        if self.settings.rounds == 2:
+            return self._fit_two_rounds(expert, seed=seed, show_progress=show_progress)
+        return self._fit_round(expert, seed=seed, show_progress=show_progress)
+
+    def _fit_two_rounds(self, expert: Demonstrations, *, seed: int, show_progress: bool) -> Posterior:
+        """Round 1 as :meth:`fit` with ``rounds: 1``; then the truncated second round and the union's posterior.
+
+        The region is the first posterior's highest-density set holding ``truncation_mass``
+        (:func:`~kdbirl.likelihood.truncation.hpd_threshold` on ``log prior + tau_1 log L_1`` at its
+        points); ``K_2`` prior draws inside it (:func:`~kdbirl.likelihood.truncation.truncated_prior_draws`,
+        from a stream of their own) get agents solved and rolled out as the first round's
+        (:func:`kdbirl.demos.training_set` with ``reward_params``, the first round's pairs per reward);
+        the CKDE is refitted on the union (``second_round_bandwidth``'s ``h'``) and its power
+        recalibrated with truths from the prior: the first round's agents (left out one at a
+        time, ``calibration_truths: training``) and fresh prior draws, never the second round's
+        agents, which are not prior draws. The posterior is the prior times the tempered union CKDE.
+        """
+        s = self.settings
+        t0 = time.perf_counter()
+        if self.first_round is not None:  # a later fit: its first round is the first round's CKDE again
+            self.likelihood, self.training_data = self.first_round
+        self._prior_agents = None
+        first = self._fit_round(expert, seed=seed, show_progress=show_progress)
+        lik1, train1 = self.likelihood, self.training_data
+        if train1 is None:
+            raise ValueError("rounds: got 2, expected 1 for a likelihood without its training set (a loaded "
+                             "CKDE; fit_likelihood() builds one)")
+        self.first_round = (lik1, train1)
+        tau1, t1 = self.tau, time.perf_counter()
+        first_ll, prior = self.log_likelihood(), self.reward_prior()
+
+        def log_density(theta: torch.Tensor) -> torch.Tensor:  # log prior + tau_1 log L_1, batched
+            theta = theta.detach().to(torch.float64)
+            with torch.no_grad():
+                return torch.cat([first_ll(b) + prior.log_prob(b) for b in theta.split(4096)])
+
+        threshold = hpd_threshold(log_density(first.param_samples), first.weights, s.truncation_mass)
+        K1 = int(train1.reward_params.shape[0])
+        K2 = s.second_round_rewards or K1
+        m2 = math.ceil(len(train1) * K2 / K1)
+        draw_seed, rollout_seed = second_round_seeds(seed)
+        gen = torch.Generator().manual_seed(draw_seed)
+        if prior.kind == "uniform":  # the family's draws, as the training set's (none where d_r is undefined)
+            def propose(b: int) -> torch.Tensor:
+                return self.family.sample_prior(b, generator=gen)
+        else:
+            def propose(b: int) -> torch.Tensor:
+                return prior.sample(b, generator=gen)
+        params2, share = truncated_prior_draws(log_density, propose, K2, threshold)
+        train2 = training_set(self.model, self.family, K2, m2, horizon=self.horizon, agent=self.agent,
+                              alpha=self.alpha, seed=rollout_seed, reward_params=params2, show_progress=show_progress)
+        union = join_training_sets([train1, train2])
+        h1, metric = lik1.reward_bandwidth, s.reward_metric or self.family.reward_metric
+        if s.second_round_bandwidth == "neighbours":
+            h2 = neighbour_bandwidth(train1.reward_params, params2, h1, metric)
+        else:
+            h2 = h1 if s.second_round_bandwidth == "keep" else float(s.second_round_bandwidth)
+        t2 = time.perf_counter()
+        self.likelihood = CKDELikelihood.from_training_set(union, **self._kernel_options(h2))
+        self.training_data = union
+        t3 = time.perf_counter()
+        self._prior_agents = K1
+        try:
+            post = self._fit_round(expert, seed=seed, show_progress=show_progress)
+        finally:
+            self._prior_agents = None
+        post.diagnostics.update(
+            rounds=2, first_round_tau=tau1, first_round_reward_bandwidth=h1, truncation_mass=s.truncation_mass,
+            truncation_threshold=threshold, truncation_prior_share=share, second_round_rewards=K2,
+            second_round_pairs=len(train2))
+        for key in ("data", "fit", "sample"):
+            post.timings[key] = post.timings.get(key, 0.0) + first.timings.get(key, 0.0)
+        post.timings["data"] += t2 - t1  # the region, the draws and the second round's agents
+        post.timings["fit"] += t3 - t2  # the union's CKDE
+        post.timings["first_round"] = t1 - t0
+        return post
+
+    def _fit_round(self, expert: Demonstrations, *, seed: int, show_progress: bool) -> Posterior:
+        """One round: the likelihood (fitted here if not yet), its power, and the posterior."""
         s = self.settings
         expert.validate_for(self.model.n_states, self.model.n_actions)
         t0 = time.perf_counter()
@@ -605,6 +726,17 @@ class KDBIRL:
                        max_tree_depth=s.max_tree_depth, jit_compile=s.jit_compile, seed=seed,
                        show_progress=show_progress)
         return res.samples.reshape(-1, d), None, res.samples.shape[0], res.diagnostics, {}
+
+
+def second_round_seeds(seed: int) -> tuple[int, int]:
+    """Two seeds for ``rounds: 2``, unrelated to ``seed``'s stream (the training set's and the
+    sampler's) and to the calibration's (:func:`kdbirl.likelihood.tempering.independent_seed`):
+    the truncated prior draws', and the second round's rollouts'. NumPy's ``SeedSequence``
+    hashes ``(seed, tag)``."""
+    import numpy as np
+
+    state = np.random.SeedSequence([check_int("seed", seed, minimum=0), 0x7472756E63]).generate_state(2, np.uint64)
+    return int(state[0] >> 1), int(state[1] >> 1)
 
 
 class KDBIRLMethod(Method):

@@ -31,6 +31,13 @@ VARIANTS = {
     "conditional-once": {"likelihood": "conditional", "repeats": "once"},
     "joint-h0.003": {"likelihood": "joint", "reward_bandwidth": 0.003},
     "conditional-h0.003": {"likelihood": "conditional", "reward_bandwidth": 0.003},
+    # issue 27 item 3: a second round of K training rewards in the first posterior's 0.999 HPD region
+    "joint-rounds2": {"likelihood": "joint", "rounds": 2},
+    "joint-rounds2-keep": {"likelihood": "joint", "rounds": 2, "second_round_bandwidth": "keep"},
+    "joint-rounds2-h0.003": {"likelihood": "joint", "rounds": 2, "reward_bandwidth": 0.003},
+    "joint-rounds2-K300": {"likelihood": "joint", "rounds": 2, "second_round_rewards": 300},
+    "joint-rounds2-m0.99": {"likelihood": "joint", "rounds": 2, "truncation_mass": 0.99},
+    "conditional-rounds2": {"likelihood": "conditional", "rounds": 2},
 }
 
 
@@ -94,7 +101,9 @@ def main() -> None:
                 nevd = float(normalized_evd(model, truth, post.mean_reward))
                 covers = direction_interval_covers(post.param_samples, post.weights, beta)
                 row = dict(seed=seed, nevd=nevd, covers=covers, tau=kd.tau, seconds=time.perf_counter() - t0,
-                           K=kd.training_rewards, m=kd.training_pairs)
+                           K=kd.training_rewards, m=kd.training_pairs,
+                           reward_bandwidth=post.diagnostics.get("reward_bandwidth"),
+                           region_share=post.diagnostics.get("truncation_prior_share"))
                 rows[name].append(row)
                 print(f"{seed:4d} {name:>17s} {nevd:8.4f} {str(covers):>6s} {kd.tau:7.4f} {row['seconds']:6.1f}",
                       flush=True)

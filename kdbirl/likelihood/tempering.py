@@ -392,7 +392,7 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
                         design_points: int = 4096, seed: int = 0, block: int = 1024,
                         marginals: bool = False, standardized: bool = True,
                         trajectory_lengths: tuple[int, ...] | None = None, repeats: str = "count",
-                        training: TrainingSet | None = None) -> Tempering:
+                        training: TrainingSet | None = None, training_agents: int | None = None) -> Tempering:
     """Choose the power ``tau`` of a fitted CKDE likelihood by simulation on the prior.
 
     Args:
@@ -421,6 +421,9 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
             ``J - K`` are drawn and solved here. A truth then faces ``K - 1`` training agents
             instead of ``K``. Given at all, the fresh truths (all ``J`` where the training set
             cannot serve) come from :func:`independent_seed`'s stream, not ``seed``'s.
+        training_agents: how many of the training set's first agents may serve as simulated
+            experts (those whose rewards are prior draws; KD-BIRL's second round adds agents drawn
+            from a truncated prior, which must not be truths); ``None``: all ``K``.
 
     Returns:
         :class:`Tempering`.
@@ -436,7 +439,9 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
         raise ValueError(f"training: got a {type(training).__name__}, expected a kdbirl.demos.TrainingSet or None")
     trained = None
     if training is not None and reward_prior.kind == "uniform" and trajectory_lengths is None:
-        trained = training_simulations(likelihood, training, min(J, training.reward_params.shape[0]), n)
+        agents = training.reward_params.shape[0] if training_agents is None else \
+            min(check_int("training_agents", training_agents, minimum=0), training.reward_params.shape[0])
+        trained = training_simulations(likelihood, training, min(J, agents), n)
     J_t = 0 if trained is None else trained[0].shape[0]
     if training is not None:  # fresh truths from a stream of their own: `seed`'s is the training set's when both
         gen = torch.Generator().manual_seed(independent_seed(seed))  # get the fit's seed (independent_seed)

@@ -1,0 +1,12 @@
+# SBC of KD-BIRL's second round of training rewards (issue 27 item 3) on the paper's Figure 1 problem
+# (optimal experts), beside the default one-round KD-BIRL in the same run: 4x4 grid, linear reward, n = 30.
+# Run: kdbirl sbc configs/sbc-fig1-optimal-rounds2.yaml --sims 100 --out runs/sbc-fig1-optimal-rounds2
+name: sbc-fig1-optimal-rounds2
+seeds: [0]
+env: {size: 4, slip: 0.0, gamma: 0.9, horizon: 8}
+reward: {family: linear, true: [-1.0, 1.0], prior: {low: -1.0, high: 1.0}}
+demos: {expert_pairs: 30, agent: optimal, training_pairs: 1000, training_rewards: 100}
+methods:
+  kdbirl@grid: {inference: grid}
+  kdbirl@r2: {inference: grid, rounds: 2}
+show_progress: false
