@@ -9,4 +9,5 @@ demos: {expert_pairs: 30, agent: boltzmann, alpha: 1.0, training_pairs: 1000, tr
 methods:
   kdbirl@grid: {inference: grid}
   kdbirl@r2: {inference: grid, rounds: 2}
+  kdbirl@cr2: {inference: grid, likelihood: conditional, rounds: 2}
 show_progress: false

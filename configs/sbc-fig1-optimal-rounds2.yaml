@@ -9,4 +9,5 @@ demos: {expert_pairs: 30, agent: optimal, training_pairs: 1000, training_rewards
 methods:
   kdbirl@grid: {inference: grid}
   kdbirl@r2: {inference: grid, rounds: 2}
+  kdbirl@cr2: {inference: grid, likelihood: conditional, rounds: 2}
 show_progress: false

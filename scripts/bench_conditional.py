@@ -13,10 +13,15 @@ Usage::
 
     PYTHONPATH=$PWD python scripts/bench_conditional.py --size 32 --seeds 20
     PYTHONPATH=$PWD python scripts/bench_conditional.py --variants joint,conditional --truths prior
+    PYTHONPATH=$PWD python scripts/bench_conditional.py --variants joint,joint-rounds2 --seeds 3 --fresh
+
+Under :func:`kdbirl.reuse.reusing` (the default) a later variant reuses the first's training set and
+any calibration it shares, so its seconds leave those out; ``--fresh`` times whole fits.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import time
@@ -70,6 +75,8 @@ def main() -> None:
                    help="fixed: beta = [0.5, 1]; prior: seed s's truth drawn from the prior box")
     p.add_argument("--exact", action="store_true", help="also the exact posterior on a 101^2 grid")
     p.add_argument("--json", default=None, help="write the per-seed figures here")
+    p.add_argument("--fresh", action="store_true",
+                   help="no training set or calibration shared between variants: each row's seconds are a whole fit's")
     args = p.parse_args()
     use_single_thread()
 
@@ -93,7 +100,7 @@ def main() -> None:
             beta = family.sample_prior(1, generator=torch.Generator().manual_seed(10_000 + seed))[0]
         truth = family.rewards(beta)
         expert = expert_demonstrations(model, truth, args.pairs, horizon=args.horizon, seed=seed)
-        with reusing():  # one training set per seed, shared by the variants
+        with (contextlib.nullcontext() if args.fresh else reusing()):  # one training set per seed, shared
             for name in names:
                 t0 = time.perf_counter()
                 kd = KDBIRL(model, family, horizon=args.horizon, **VARIANTS[name])
