@@ -291,7 +291,10 @@ class KDBIRLSettings(MethodSettings):
     et al. 2022's truncation), their agents solved and rolled out as the first round's, and the
     CKDE refitted and recalibrated on the union; the posterior is the prior times the tempered
     union CKDE (:mod:`kdbirl.likelihood.truncation`; measured in ``docs/calibration.md``,
-    "Second round of training rewards")."""
+    "Second round of training rewards"). On issue 27's 32 x 32 one-trajectory problem (20 expert
+    seeds) it halved the joint's mean nEVD (0.109 to 0.055, 8 to 4 seeds above 0.01) and took the
+    conditional's from 0.166 to 0.015 (1 / 20), at 1.7-2.6x a one-round fit's cost; it stays off by
+    default until SBC has been run on every acceptance problem."""
     truncation_mass: float = pydantic.Field(0.999, gt=0.0, lt=1.0)
     """``rounds: 2``: the share of the first posterior the truncated region holds (TSNPE's
     ``1 - epsilon``; it used ``epsilon = 1e-4`` with 10^4-10^5 posterior draws, and 1e-3 is the
