@@ -10,4 +10,5 @@ methods:
   kdbirl@grid: {inference: grid}
   kdbirl@r2: {inference: grid, rounds: 2}
   kdbirl@cr2: {inference: grid, likelihood: conditional, rounds: 2}
+  kdbirl@cr2r: {inference: grid, likelihood: conditional, rounds: 2, second_round_calibration: region}
 show_progress: false

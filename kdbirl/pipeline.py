@@ -309,6 +309,13 @@ class KDBIRLSettings(MethodSettings):
     had (:func:`kdbirl.likelihood.truncation.neighbour_bandwidth`: the sizing rule's neighbour
     count kept on the denser design); ``keep``: the first round's; or a number."""
 
+    second_round_calibration: Literal["prior", "region"] = "prior"
+    """``rounds: 2``: how the union's power is calibrated. ``prior`` (default): truths from the
+    whole prior (the first round's agents left out one at a time, and fresh draws), the posterior
+    the prior times the tempered union CKDE. ``region``: the truncated problem's calibration (TSNPE's
+    view, in which the truncated prior is round 2's prior): truths and design points are prior
+    draws inside the region, and the posterior is restricted to the region."""
+
     @pydantic.model_validator(mode="after")
     def _chees_needs_two_chains(self) -> KDBIRLSettings:
         if self.inference == "chees" and self.num_chains is not None and self.num_chains < 2:
@@ -381,6 +388,7 @@ class KDBIRL:
         """``rounds: 2``: the first round's likelihood and training set (each fit's first round
         starts from them; :attr:`likelihood` and :attr:`training_data` then hold the union's)."""
         self._prior_agents: int | None = None  # the calibration's training truths: the first this many agents
+        self._region: Callable[[torch.Tensor], torch.Tensor] | None = None  # rounds: 2, region calibration
         self._check_start()
         if self.settings.rounds == 2 and simulator is not None:
             raise ValueError("rounds: got 2, expected 1 on a control task (the second round's agents are "
@@ -525,6 +533,11 @@ class KDBIRL:
             options["training_agents"] = self._prior_agents
         lik = self.likelihood
         training = self.training_data if s.calibration_truths == "training" and self.simulator is None else None
+        if self._region is not None:  # rounds: 2, the truncated problem (a callable: not memoised)
+            self.tempering = calibrate_tempering(lik, self.model, self.family, **options, training=training,
+                                                 region=self._region)
+            self.likelihood.tempering[expert_pairs] = self.tempering
+            return self.tempering
         key = (lik.defining_state(), self.model, self.family, options, training is not None)
         built = memoised("tempering", key, lambda: calibrate_tempering(lik, self.model, self.family, **options,
                                                                        training=training))
@@ -607,10 +620,15 @@ class KDBIRL:
         self.training_data = union
         t3 = time.perf_counter()
         self._prior_agents = K1
+        if s.second_round_calibration == "region":
+            def region(theta: torch.Tensor) -> torch.Tensor:
+                return log_density(theta) >= threshold
+
+            self._region = region
         try:
             post = self._fit_round(expert, seed=seed, show_progress=show_progress)
         finally:
-            self._prior_agents = None
+            self._prior_agents, self._region = None, None
         post.diagnostics.update(
             rounds=2, first_round_tau=tau1, first_round_reward_bandwidth=h1, truncation_mass=s.truncation_mass,
             truncation_threshold=threshold, truncation_prior_share=share, second_round_rewards=K2,
@@ -673,7 +691,7 @@ class KDBIRL:
         """
         if self.likelihood is None:
             raise ValueError("likelihood: not fitted yet, call fit_likelihood() first")
-        lik, tau = self.likelihood, self.tau
+        lik, tau, region = self.likelihood, self.tau, self._region
         metric = self.settings.reward_metric or self.family.reward_metric
 
         def log_likelihood(theta: torch.Tensor) -> torch.Tensor:
@@ -681,6 +699,9 @@ class KDBIRL:
             if tau != 1.0:
                 ll = tau * ll
             defined = self.family.distance_defined(theta.detach(), metric)
+            if region is not None:  # rounds: 2 with the region's calibration: the posterior inside it
+                inside = region(theta.detach().reshape(-1, theta.shape[-1])).reshape(defined.shape)
+                defined = defined & inside
             return ll if bool(defined.all()) else torch.where(defined, ll, torch.full_like(ll, -math.inf))
 
         return log_likelihood

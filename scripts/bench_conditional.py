@@ -43,6 +43,8 @@ VARIANTS = {
     "joint-rounds2-K300": {"likelihood": "joint", "rounds": 2, "second_round_rewards": 300},
     "joint-rounds2-m0.99": {"likelihood": "joint", "rounds": 2, "truncation_mass": 0.99},
     "conditional-rounds2": {"likelihood": "conditional", "rounds": 2},
+    "joint-rounds2-region": {"likelihood": "joint", "rounds": 2, "second_round_calibration": "region"},
+    "conditional-rounds2-region": {"likelihood": "conditional", "rounds": 2, "second_round_calibration": "region"},
 }
 
 

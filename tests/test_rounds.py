@@ -230,3 +230,47 @@ def test_rounds_validation(problem):
     with pytest.raises(ValueError, match="^rounds: got 2, expected 1 on a control task"):
         KDBIRL(car.model(), make_reward_family("features", car.model()), horizon=car.horizon, simulator=car.task,
                calibration="none", rounds=2)
+
+
+def test_region_calibration_draws_truths_and_design_inside_the_region(problem):
+    """``calibrate_tempering(region=...)``: every reward the calibration scores (design points and
+    truths) lies in the region, and the result differs from the whole prior's."""
+    model, family, _ = problem
+    ts = training_set(model, family, 40, 400, horizon=HORIZON, seed=0, show_progress=False)
+    lik = CKDELikelihood.from_training_set(ts, reward_bandwidth=0.03)
+    seen = []
+    per_pair = lik.per_pair
+
+    def recording(expert, theta):
+        seen.append(theta.detach().clone())
+        return per_pair(expert, theta)
+
+    lik.per_pair = recording
+
+    def region(theta):
+        return theta[:, 1] > 0.5
+
+    common = dict(expert_pairs=20, horizon=HORIZON, simulations=40, design_points=256, seed=3)
+    inside = tempering_module.calibrate_tempering(lik, model, family, region=region, training=ts, **common)
+    scored = torch.cat(seen)
+    assert scored.shape[0] == 256 + 40 and bool((scored[:, 1] > 0.5).all())
+    seen.clear()
+    whole = tempering_module.calibrate_tempering(lik, model, family, training=ts, **common)
+    assert bool((torch.cat(seen)[:, 1] <= 0.5).any())
+    assert (inside.tau, inside.coverage_error) != (whole.tau, whole.coverage_error)
+    with pytest.raises(ValueError, match="^region: "):
+        tempering_module.calibrate_tempering(lik, model, family, region=lambda t: t[:, 0] > 2.0, **common)
+
+
+def test_region_calibration_keeps_the_posterior_in_the_region(problem):
+    model, family, expert = problem
+    kd = KDBIRL(model, family, horizon=HORIZON, num_samples=300, rounds=2, second_round_calibration="region")
+    post = kd.fit(expert, seed=0, show_progress=False)
+    lik1, _ = kd.first_round
+    tau1, t = post.diagnostics["first_round_tau"], post.diagnostics["truncation_threshold"]
+    theta = post.param_samples
+    assert bool((tau1 * lik1(None, theta) + kd.reward_prior().log_prob(theta) >= t).all())
+    assert abs(float(angle(theta.mean(0))) - 135.0) < 15.0
+    # the same settings with the whole prior's calibration: another power
+    kd_prior = KDBIRL(model, family, horizon=HORIZON, num_samples=300, rounds=2)
+    assert kd_prior.fit(expert, seed=0, show_progress=False).diagnostics["tau"] != post.diagnostics["tau"]

@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -392,7 +392,8 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
                         design_points: int = 4096, seed: int = 0, block: int = 1024,
                         marginals: bool = False, standardized: bool = True,
                         trajectory_lengths: tuple[int, ...] | None = None, repeats: str = "count",
-                        training: TrainingSet | None = None, training_agents: int | None = None) -> Tempering:
+                        training: TrainingSet | None = None, training_agents: int | None = None,
+                        region: Callable[[Tensor], Tensor] | None = None) -> Tempering:
     """Choose the power ``tau`` of a fitted CKDE likelihood by simulation on the prior.
 
     Args:
@@ -424,6 +425,10 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
         training_agents: how many of the training set's first agents may serve as simulated
             experts (those whose rewards are prior draws; KD-BIRL's second round adds agents drawn
             from a truncated prior, which must not be truths); ``None``: all ``K``.
+        region: a membership test ``theta [B, d] -> bool [B]``, or ``None``. Given, the
+            calibration is the truncated problem's: truths and design points are prior draws inside
+            the region (rejection; the design's scrambled-Sobol points kept where inside, from a
+            sequence long enough to keep ``P``), and no training agent serves as a truth.
 
     Returns:
         :class:`Tempering`.
@@ -438,22 +443,45 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
     if training is not None and not isinstance(training, TrainingSet):
         raise ValueError(f"training: got a {type(training).__name__}, expected a kdbirl.demos.TrainingSet or None")
     trained = None
-    if training is not None and reward_prior.kind == "uniform" and trajectory_lengths is None:
+    if training is not None and reward_prior.kind == "uniform" and trajectory_lengths is None and region is None:
         agents = training.reward_params.shape[0] if training_agents is None else \
             min(check_int("training_agents", training_agents, minimum=0), training.reward_params.shape[0])
         trained = training_simulations(likelihood, training, min(J, agents), n)
     J_t = 0 if trained is None else trained[0].shape[0]
     if training is not None:  # fresh truths from a stream of their own: `seed`'s is the training set's when both
         gen = torch.Generator().manual_seed(independent_seed(seed))  # get the fit's seed (independent_seed)
-    if reward_prior.kind == "uniform":  # the family's draws: no truth where its reward distance is undefined
-        truths = family.sample_prior(J - J_t, generator=gen)
-    else:
-        truths = reward_prior.sample(J - J_t, generator=gen)
+    def draw(count: int) -> Tensor:
+        if reward_prior.kind == "uniform":  # the family's draws: no truth where its reward distance is undefined
+            return family.sample_prior(count, generator=gen)
+        return reward_prior.sample(count, generator=gen)
+
+    share = 1.0
+    if region is None:
+        truths = draw(J - J_t)
+    else:  # the truncated prior: prior draws inside the region, in proposal order
+        kept, proposed = [], 0
+        while sum(k.shape[0] for k in kept) < J - J_t:
+            if proposed >= 2**21:
+                raise ValueError(f"region: got a region holding under {J / 2**21:.1e} of the prior, expected one "
+                                 f"that {J} prior draws can fill")
+            theta = draw(4096)
+            proposed += theta.shape[0]
+            kept.append(theta[region(theta)])
+        truths = torch.cat(kept)[:J - J_t]
+        share = max(sum(k.shape[0] for k in kept) / proposed, 1e-6)
     if J_t < J:
         pairs, owner = simulate_experts(model, family.rewards(truths), n, horizon=horizon, agent=agent, alpha=alpha,
                                         generator=gen, trajectory_lengths=trajectory_lengths)
-    design = prior_design(family, P, prior=reward_prior, seed=int(torch.randint(0, 2**31 - 1, (1,),
-                                                                                                 generator=gen)))
+    design_seed = int(torch.randint(0, 2**31 - 1, (1,), generator=gen))
+    if region is None:
+        design = prior_design(family, P, prior=reward_prior, seed=design_seed)
+    else:  # a Sobol sequence about 2 / share times as long, its points inside the region, the first P kept
+        size = 2 ** math.ceil(math.log2(max(P, 2.0 * P / share)))
+        design = prior_design(family, min(size, 2**22), prior=reward_prior, seed=design_seed)
+        design = design[region(design)][:P]
+        if design.shape[0] < 16:
+            raise ValueError(f"region: got {design.shape[0]} design points inside it, expected at least 16")
+        P = design.shape[0]
     if trained is None:
         leave = None
     else:  # the training agents first (sets 0..J_t-1, each leaving its own agent out), then the fresh ones

@@ -1,5 +1,5 @@
 """KD-BIRL's second-round settings (``rounds``, ``truncation_mass``, ``second_round_rewards``,
-``second_round_bandwidth``) at the config boundary and at the truncation rules' own inputs."""
+``second_round_bandwidth``, ``second_round_calibration``) at the config boundary and at the truncation rules' own inputs."""
 from __future__ import annotations
 
 import copy
@@ -22,10 +22,10 @@ BASE = {
     "methods": {"kdbirl": {"inference": "grid", "grid_resolution": 11}},
     "show_progress": False,
 }
-KEYS = ["rounds", "truncation_mass", "second_round_rewards", "second_round_bandwidth"]
+KEYS = ["rounds", "truncation_mass", "second_round_rewards", "second_round_bandwidth", "second_round_calibration"]
 values = (st.none() | st.booleans() | st.integers(min_value=-5, max_value=2**70)
           | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=6)
-          | st.sampled_from(["neighbours", "keep", "1", "2", "0.5", "1e-3", "nan", "inf", ""])
+          | st.sampled_from(["neighbours", "keep", "prior", "region", "1", "2", "0.5", "1e-3", "nan", "inf", ""])
           | st.lists(st.integers(), max_size=2))
 
 
@@ -41,6 +41,7 @@ def test_round_settings_validate_or_name_the_key(boundary, settings):
         assert s.second_round_rewards is None or (type(s.second_round_rewards) is int and s.second_round_rewards >= 1)
         bw = s.second_round_bandwidth
         assert bw in ("neighbours", "keep") or (isinstance(bw, float) and math.isfinite(bw) and bw > 0)
+        assert s.second_round_calibration in ("prior", "region")
     else:
         assert str(result).startswith("methods.kdbirl."), str(result)
 
