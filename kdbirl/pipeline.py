@@ -6,7 +6,7 @@
 The likelihood needs no planning once fitted; the only MDP solves are the
 ``K`` batched ones that build the training set.
 
-Size: about 760 lines, because this is where the validated settings,
+Size: about 790 lines, because this is where the validated settings,
 the sizing rule, the calibration, the optional second round of training rewards
 (``rounds: 2``, whose rules live in ``kdbirl.likelihood.truncation``) and the
 dispatch to six inference routes meet; each route itself lives in

@@ -34,9 +34,13 @@ inference method or ``n``. With the likelihood's training set given, its agents
 serve as the first ``min(J, K)`` simulated experts, each scored leaving its own
 pairs out (:func:`training_simulations`), and only the others are solved.
 
-Size: a little over 500 lines, because the search, its statistics and both ways of
-drawing the simulated experts (fresh, and the training agents left out one at a
-time) belong to one procedure whose parts share its seeding and protocol.
+A truncated prior region (``region``, KD-BIRL's second round) calibrates the truncated
+problem instead: truths and design points are the prior's draws inside it.
+
+Size: about 550 lines, because the search, its statistics and the ways of
+drawing the simulated experts (fresh, the training agents left out one at a
+time, and inside a truncated region) belong to one procedure whose parts share
+its seeding and protocol.
 """
 from __future__ import annotations
 
