@@ -293,8 +293,9 @@ class KDBIRLSettings(MethodSettings):
     union CKDE (:mod:`kdbirl.likelihood.truncation`; measured in ``docs/calibration.md``,
     "Second round of training rewards"). On issue 27's 32 x 32 one-trajectory problem (20 expert
     seeds) it halved the joint's mean nEVD (0.109 to 0.055, 8 to 4 seeds above 0.01) and took the
-    conditional's from 0.166 to 0.015 (1 / 20), at 1.7-2.6x a one-round fit's cost; it stays off by
-    default until SBC has been run on every acceptance problem."""
+    conditional's from 0.166 to 0.015 (1 / 20), at 1.7-2.3x a one-round fit's cost. SBC passes on the
+    problems run, but on Figure 1 with Boltzmann experts the posterior's direction is wider than
+    asked (MRL 0.74-0.79 against 0.8), so it stays off by default."""
     truncation_mass: float = pydantic.Field(0.999, gt=0.0, lt=1.0)
     """``rounds: 2``: the share of the first posterior the truncated region holds (TSNPE's
     ``1 - epsilon``; it used ``epsilon = 1e-4`` with 10^4-10^5 posterior draws, and 1e-3 is the
