@@ -11,4 +11,5 @@ methods:
   kdbirl@r2: {inference: grid, rounds: 2}
   kdbirl@cr2: {inference: grid, likelihood: conditional, rounds: 2}
   kdbirl@cr2r: {inference: grid, likelihood: conditional, rounds: 2, second_round_calibration: region}
+  kdbirl@cr2r99: {inference: grid, likelihood: conditional, rounds: 2, second_round_calibration: region, truncation_mass: 0.99}
 show_progress: false
