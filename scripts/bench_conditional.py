@@ -13,10 +13,15 @@ Usage::
 
     PYTHONPATH=$PWD python scripts/bench_conditional.py --size 32 --seeds 20
     PYTHONPATH=$PWD python scripts/bench_conditional.py --variants joint,conditional --truths prior
+    PYTHONPATH=$PWD python scripts/bench_conditional.py --variants joint,joint-rounds2 --seeds 3 --fresh
+
+Under :func:`kdbirl.reuse.reusing` (the default) a later variant reuses the first's training set and
+any calibration it shares, so its seconds leave those out; ``--fresh`` times whole fits.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import time
@@ -31,6 +36,17 @@ VARIANTS = {
     "conditional-once": {"likelihood": "conditional", "repeats": "once"},
     "joint-h0.003": {"likelihood": "joint", "reward_bandwidth": 0.003},
     "conditional-h0.003": {"likelihood": "conditional", "reward_bandwidth": 0.003},
+    # issue 27 item 3: a second round of K training rewards in the first posterior's 0.999 HPD region
+    "joint-rounds2": {"likelihood": "joint", "rounds": 2},
+    "joint-rounds2-keep": {"likelihood": "joint", "rounds": 2, "second_round_bandwidth": "keep"},
+    "joint-rounds2-h0.003": {"likelihood": "joint", "rounds": 2, "reward_bandwidth": 0.003},
+    "joint-rounds2-K300": {"likelihood": "joint", "rounds": 2, "second_round_rewards": 300},
+    "joint-rounds2-m0.99": {"likelihood": "joint", "rounds": 2, "truncation_mass": 0.99},
+    "conditional-rounds2": {"likelihood": "conditional", "rounds": 2},
+    "joint-rounds2-region": {"likelihood": "joint", "rounds": 2, "second_round_calibration": "region"},
+    "conditional-rounds2-region": {"likelihood": "conditional", "rounds": 2, "second_round_calibration": "region"},
+    "conditional-rounds2-region-m0.99": {"likelihood": "conditional", "rounds": 2,
+                                         "second_round_calibration": "region", "truncation_mass": 0.99},
 }
 
 
@@ -63,6 +79,8 @@ def main() -> None:
                    help="fixed: beta = [0.5, 1]; prior: seed s's truth drawn from the prior box")
     p.add_argument("--exact", action="store_true", help="also the exact posterior on a 101^2 grid")
     p.add_argument("--json", default=None, help="write the per-seed figures here")
+    p.add_argument("--fresh", action="store_true",
+                   help="no training set or calibration shared between variants: each row's seconds are a whole fit's")
     args = p.parse_args()
     use_single_thread()
 
@@ -86,7 +104,7 @@ def main() -> None:
             beta = family.sample_prior(1, generator=torch.Generator().manual_seed(10_000 + seed))[0]
         truth = family.rewards(beta)
         expert = expert_demonstrations(model, truth, args.pairs, horizon=args.horizon, seed=seed)
-        with reusing():  # one training set per seed, shared by the variants
+        with (contextlib.nullcontext() if args.fresh else reusing()):  # one training set per seed, shared
             for name in names:
                 t0 = time.perf_counter()
                 kd = KDBIRL(model, family, horizon=args.horizon, **VARIANTS[name])
@@ -94,7 +112,9 @@ def main() -> None:
                 nevd = float(normalized_evd(model, truth, post.mean_reward))
                 covers = direction_interval_covers(post.param_samples, post.weights, beta)
                 row = dict(seed=seed, nevd=nevd, covers=covers, tau=kd.tau, seconds=time.perf_counter() - t0,
-                           K=kd.training_rewards, m=kd.training_pairs)
+                           K=kd.training_rewards, m=kd.training_pairs,
+                           reward_bandwidth=post.diagnostics.get("reward_bandwidth"),
+                           region_share=post.diagnostics.get("truncation_prior_share"))
                 rows[name].append(row)
                 print(f"{seed:4d} {name:>17s} {nevd:8.4f} {str(covers):>6s} {kd.tau:7.4f} {row['seconds']:6.1f}",
                       flush=True)
