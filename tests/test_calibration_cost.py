@@ -285,3 +285,55 @@ def test_with_a_training_set_no_fresh_truth_is_a_training_reward(monkeypatch):
     assert torch.equal(drawn[0][:30], training_rewards)  # the default protocol: the same draws (docs/calibration.md)
     assert drawn[1].shape[0] == 40
     assert not (drawn[1][:, None, :] == training_rewards[None]).all(-1).any()
+
+
+# ----------------------------------------------------------------------------- the folded set sums
+
+
+def _random_sets(n: int, J: int, seed: int):
+    import scipy.sparse as sp
+
+    g = torch.Generator().manual_seed(seed)
+    counts = (torch.rand(J, n, generator=g) < 0.3).double() * torch.randint(1, 4, (J, n), generator=g).double()
+    return sp.csr_matrix(counts.numpy()), counts
+
+
+@pytest.mark.parametrize("kind", ["joint", "conditional", "leave_out"])
+def test_set_log_likelihoods_equal_the_per_pair_sums(kind):
+    train, params, index, expert = lattice_problem(4)
+    lik = fit(train, params, index, **({"conditional": True, "action_dims": 2} if kind == "conditional" else {}))
+    x = torch.unique(expert, dim=0)
+    if kind == "leave_out":
+        leave = torch.arange(x.shape[0]) % (params.shape[0] + 1) - 1  # -1: none left out
+        lik.set_expert(x, leave_out=leave)
+    else:
+        lik.set_expert(x)
+    weights, counts = _random_sets(x.shape[0], 7, 5)
+    rewards = torch.randn(50, 3, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+    folded = lik.set_log_likelihoods(rewards, weights)
+    direct = lik.per_pair(None, rewards) @ counts.T
+    finite = torch.isfinite(direct)
+    assert folded.shape == (50, 7) and torch.equal(finite, torch.isfinite(folded))
+    torch.testing.assert_close(folded[finite], direct[finite], rtol=1e-12, atol=1e-9)
+    with pytest.raises(ValueError, match="weights: got shape"):
+        lik.set_log_likelihoods(rewards, weights[:, :-1])
+
+
+def test_the_folded_set_sums_give_the_same_calibration():
+    from kdbirl.likelihood.tempering import calibrate_tempering
+
+    class PerPairOnly:  # the CKDE's interface without the folded sums (as sbi's cell likelihood)
+        def __init__(self, inner):
+            self._inner = inner
+
+        def __getattr__(self, name):
+            if name == "set_log_likelihoods":
+                raise AttributeError(name)
+            return getattr(self._inner, name)
+
+    kd = small_kdbirl(2)
+    options = dict(expert_pairs=12, horizon=8, simulations=40, design_points=256, seed=4, training=kd.training_data)
+    folded = calibrate_tempering(kd.likelihood, kd.model, kd.family, **options)
+    plain = calibrate_tempering(PerPairOnly(kd.likelihood), kd.model, kd.family, **options)
+    assert folded.tau == plain.tau and folded.coverage_90 == plain.coverage_90
+    assert folded.coverage_error == pytest.approx(plain.coverage_error, rel=1e-9, abs=1e-12)

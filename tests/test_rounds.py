@@ -239,13 +239,13 @@ def test_region_calibration_draws_truths_and_design_inside_the_region(problem):
     ts = training_set(model, family, 40, 400, horizon=HORIZON, seed=0, show_progress=False)
     lik = CKDELikelihood.from_training_set(ts, reward_bandwidth=0.03)
     seen = []
-    per_pair = lik.per_pair
+    set_sums = lik.set_log_likelihoods  # the calibration scores every reward through the folded set sums
 
-    def recording(expert, theta):
+    def recording(theta, weights):
         seen.append(theta.detach().clone())
-        return per_pair(expert, theta)
+        return set_sums(theta, weights)
 
-    lik.per_pair = recording
+    lik.set_log_likelihoods = recording
 
     def region(theta):
         return theta[:, 1] > 0.5

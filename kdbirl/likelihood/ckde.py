@@ -667,6 +667,44 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         out = parts[0] if len(parts) == 1 else torch.cat(parts)
         return second_order_exact(out[0] if single else out, rewards, self._exact_per_pair)
 
+    @torch.no_grad()
+    def set_log_likelihoods(self, rewards: Tensor, weights: Any) -> Tensor:
+        """``[B, J]`` weighted sums of the per-pair log densities, ``per_pair(None, rewards) @ weights.T``.
+
+        ``weights`` is a SciPy sparse ``[J, n]`` matrix over the cached expert pairs (in the order
+        :meth:`set_expert` got them): the simulated sets of a calibration, each row one set's
+        counts. The ``[B, n]`` per-pair scores are never formed: each pair's weight goes to its
+        numerator row (+) and its denominator row (-), so each chunk of rewards is one sparse
+        product with the rows' log sums (the per-reward constant of :meth:`_log_numerators`
+        cancels, every pair carrying +w and -w). The same sums as :meth:`per_pair`'s to rounding;
+        about a quarter of the calibration's CKDE time at l = 64 is the scores this skips. On
+        another device than the CPU, :meth:`per_pair` and a dense product.
+
+        Args:
+            rewards: ``[B, d_r]`` rewards.
+            weights: SciPy sparse ``[J, n]``, ``n`` the cached pairs.
+        """
+        import numpy as np
+        import scipy.sparse as sp
+
+        R, _ = self._check_rewards(rewards)
+        inverse = self.expert_inverse
+        n = inverse.shape[0]
+        if weights.ndim != 2 or weights.shape[1] != n:
+            raise ValueError(f"weights: got shape {tuple(weights.shape)}, expected [J, {n}] over the cached pairs")
+        if R.device.type != "cpu":
+            dense = torch.as_tensor(weights.toarray(), dtype=R.dtype, device=R.device)
+            return self.per_pair(None, R) @ dense.T
+        rows = self.expert_log_kernel.shape[0]
+        num = inverse.cpu().numpy()
+        den = self.expert_den_index.cpu().numpy()[num]
+        signs = np.concatenate([np.ones(n), -np.ones(n)])
+        pair = np.concatenate([np.arange(n), np.arange(n)])
+        to_rows = sp.csr_matrix((signs, (pair, np.concatenate([num, den]))), shape=(n, rows))
+        folded = (sp.csr_matrix(weights, dtype=np.float64) @ to_rows).tocsr()  # [J, rows]
+        parts = [torch.from_numpy(np.asarray(folded @ L.double().numpy().T).T.copy()) for L in self._log_numerators(R)]
+        return parts[0] if len(parts) == 1 else torch.cat(parts)
+
     def _pair_scores(self, L: Tensor) -> Tensor:
         """``[B, n]`` per-pair log densities from the rows' log sums ``L [B, rows]``: each unique
         pair's numerator row less its denominator row (the normaliser, or its state's)."""

@@ -525,7 +525,12 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
     def set_sums(L: Tensor) -> Tensor:  # [b, rows] per-row log densities -> [b, J]
         return torch.from_numpy(np.asarray(L.numpy() @ weights.T))
 
+    folded = getattr(likelihood, "set_log_likelihoods", None)  # the CKDE's: no [B, n] per-pair scores
+
     def per_set(theta: Tensor) -> Tensor:  # [B, d] -> [B, J]: log L of every simulated set
+        if folded is not None:
+            return torch.cat([folded(theta[i:i + block], weights).to(torch.float64)
+                              for i in range(0, theta.shape[0], block)])
         return torch.cat([set_sums(likelihood.per_pair(None, theta[i:i + block]).to(torch.float64))
                           for i in range(0, theta.shape[0], block)])
 
