@@ -9,7 +9,7 @@ general, batched, memory-bounded evaluation (:meth:`CKDELikelihood.forward`,
 :mod:`kdbirl.likelihood.fast_path` (both mixed into the class); the numerics of the shifted product in
 :mod:`kdbirl.likelihood.kernels`; the file format in :mod:`kdbirl.likelihood.storage`.
 
-Size: about 760 lines, because the expert cache of both densities (the joint's rows, its
+Size: about 800 lines, because the expert cache of both densities (the joint's rows, its
 leave-one-out rows, the conditional's numerator and per-state denominator rows, the coverage test
 and the action prior) and the state kernel's two routes (log space, and linear space with the
 entries no density can see dropped) are built here, beside the buffers whose meaning it defines; split off, the cache's rows and the

@@ -102,3 +102,29 @@ def test_leave_out_succeeds_or_names_the_field(boundary, leave_out, conditional,
     per_pair = lik.per_pair(None, rewards)
     assert per_pair.shape == (5, 3) and not torch.isnan(per_pair).any()
     torch.testing.assert_close(per_pair.sum(1), lik(None, rewards), rtol=1e-9, atol=1e-9)
+
+
+_SETS_LIK = CKDELikelihood(torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]], dtype=torch.float64),
+                           torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [-1.0, 0.5]], dtype=torch.float64),
+                           state_bandwidth=0.3, reward_bandwidth=0.2)
+_SETS_LIK.set_expert(torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.5, 0.5]], dtype=torch.float64))
+
+
+@given(st.integers(1, 4), st.integers(0, 5), hnp.arrays(np.float64, st.integers(1, 6), elements=st.floats(0, 3)))
+def test_set_log_likelihoods_sum_the_pairs_or_name_the_weights(J, n, values):
+    """``set_log_likelihoods`` over random sparse weights: the per-pair sums for ``[J, 3]``, else one ValueError."""
+    import scipy.sparse as sp
+
+    dense = np.resize(values, (J, n))
+    rewards = torch.tensor([[0.5, 0.5], [-1.0, 0.2]], dtype=torch.float64)
+    if n != 3:
+        try:
+            _SETS_LIK.set_log_likelihoods(rewards, sp.csr_matrix(dense))
+        except ValueError as err:
+            assert str(err).startswith("weights: got shape")
+        else:
+            raise AssertionError("a wrong weights shape was accepted")
+        return
+    out = _SETS_LIK.set_log_likelihoods(rewards, sp.csr_matrix(dense))
+    expected = _SETS_LIK.per_pair(None, rewards) @ torch.as_tensor(dense).T
+    torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-9)
