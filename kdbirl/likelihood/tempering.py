@@ -57,6 +57,7 @@ from kdbirl.validate import check_int, check_seed
 from kdbirl.demos import (Agent, Demonstrations, TrainingSet, agent_policy, concat_demonstrations, encode_pairs,
                           rollout)
 from kdbirl.mdp.model import TabularMDP
+from kdbirl.likelihood.truncation import MAX_PROPOSALS, draws_inside
 from kdbirl.priors import Prior, RewardPrior, as_reward_prior
 from kdbirl.rewards import RewardFamily
 
@@ -463,16 +464,11 @@ def calibrate_tempering(likelihood, model: TabularMDP, family: RewardFamily, *, 
     if region is None:
         truths = draw(J - J_t)
     else:  # the truncated prior: prior draws inside the region, in proposal order
-        kept, proposed = [], 0
-        while sum(k.shape[0] for k in kept) < J - J_t:
-            if proposed >= 2**21:
-                raise ValueError(f"region: got a region holding under {J / 2**21:.1e} of the prior, expected one "
-                                 f"that {J} prior draws can fill")
-            theta = draw(4096)
-            proposed += theta.shape[0]
-            kept.append(theta[region(theta)])
-        truths = torch.cat(kept)[:J - J_t]
-        share = max(sum(k.shape[0] for k in kept) / proposed, 1e-6)
+        truths, accepted, proposed = draws_inside(region, draw, J - J_t)
+        if truths is None:
+            raise ValueError(f"region: got a region holding under {J / MAX_PROPOSALS:.1e} of the prior, expected one "
+                             f"that {J} prior draws can fill")
+        share = max(accepted / proposed, 1e-6)
     if J_t < J:
         pairs, owner = simulate_experts(model, family.rewards(truths), n, horizon=horizon, agent=agent, alpha=alpha,
                                         generator=gen, trajectory_lengths=trajectory_lengths)

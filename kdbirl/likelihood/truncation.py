@@ -90,21 +90,40 @@ def truncated_prior_draws(log_density: Callable[[Tensor], Tensor], propose: Call
             within ``max_proposals``.
     """
     count = check_int("second_round_rewards", count, minimum=1)
+
+    def inside(theta: Tensor) -> Tensor:
+        with torch.no_grad():
+            return log_density(theta) >= threshold
+
+    draws, have, proposed = draws_inside(inside, propose, count, batch=batch, max_proposals=max_proposals)
+    if draws is None:
+        raise ValueError(f"truncation_mass: got a region holding about {have / max(proposed, 1):.2e} of the "
+                         f"prior ({have} of {proposed} prior draws), expected one that {count} draws can fill "
+                         f"within {max_proposals} proposals (raise truncation_mass)")
+    return draws, have / proposed
+
+
+def draws_inside(inside: Callable[[Tensor], Tensor], propose: Callable[[int], Tensor], count: int, *,
+                 batch: int = 4096, max_proposals: int = MAX_PROPOSALS) -> tuple[Tensor | None, int, int]:
+    """Rejection from ``propose`` into the set ``inside`` (``theta [B, d] -> bool [B]``), batch by batch.
+
+    Returns:
+        ``(draws [count, d], accepted, proposed)``: the first ``count`` accepted draws in proposal
+        order, and how many of how many proposals were accepted; ``draws`` is ``None`` when
+        ``max_proposals`` did not fill it (the caller names its own setting).
+    """
     batch = check_int("batch", batch, minimum=1)
     kept: list[Tensor] = []
     have = proposed = 0
     while have < count:
         if proposed >= max_proposals:
-            raise ValueError(f"truncation_mass: got a region holding about {have / max(proposed, 1):.2e} of the "
-                             f"prior ({have} of {proposed} prior draws), expected one that {count} draws can fill "
-                             f"within {max_proposals} proposals (raise truncation_mass)")
+            return None, have, proposed
         theta = propose(batch)
         proposed += theta.shape[0]
-        with torch.no_grad():
-            inside = log_density(theta) >= threshold
-        kept.append(theta[inside])
-        have += int(inside.sum())
-    return torch.cat(kept)[:count], have / proposed
+        mask = inside(theta)
+        kept.append(theta[mask])
+        have += int(mask.sum())
+    return torch.cat(kept)[:count], have, proposed
 
 
 def _kernel_sq_distances(rows: Tensor, columns: Tensor, metric: str) -> Tensor:
@@ -157,4 +176,4 @@ def neighbour_bandwidth(first: Tensor, second: Tensor, bandwidth: float, metric:
     return math.exp(hi)
 
 
-__all__ = ["MAX_PROPOSALS", "hpd_threshold", "mean_neighbours", "neighbour_bandwidth", "truncated_prior_draws"]
+__all__ = ["MAX_PROPOSALS", "draws_inside", "hpd_threshold", "mean_neighbours", "neighbour_bandwidth", "truncated_prior_draws"]
