@@ -78,14 +78,25 @@ def config_hash(cfg: ExperimentConfig) -> str:
     return hashlib.sha256(json.dumps(_hashed_config(cfg), sort_keys=True).encode()).hexdigest()[:16]
 
 
+def resolved_settings(cfg: ExperimentConfig) -> dict[str, dict[str, Any]]:
+    """Every method's settings as its run uses them: the config's keys with the defaults of this
+    release filled in (``{key: settings}``, JSON-ready). A config names only what it changes, so a
+    default that changed between releases (``calibration_truths`` did) changes this, not the config."""
+    return {key: settings.model_dump(mode="json") for key, settings in cfg.method_settings().items()}
+
+
 def run_digest(cfg: ExperimentConfig, seed: int) -> str:
     """SHA-256 (hex) of what one run depends on: its variant's config (as :func:`config_hash` sees
-    it, ``show_progress`` left out) and its seed, from which every seed of its data derives (the
+    it, ``show_progress`` left out), every method's settings with this release's defaults
+    (:func:`resolved_settings`), and its seed, from which every seed of its data derives (the
     truth drawn from the prior, the expert's pairs, the held-out pairs, each method's). Each run
-    record carries it as ``run_sha256``; a saved record whose digest is not its run's is run again."""
+    record carries it as ``run_sha256``; a saved record whose digest is not its run's is run again,
+    so a run saved before a method's default changed is not reused after it. (Code changes that no
+    setting names, such as a new solver, are not seen: delete the folder to redo such runs.)"""
     data = _hashed_config(cfg)
     data.pop("show_progress", None)
-    return hashlib.sha256(json.dumps({"config": data, "seed": seed}, sort_keys=True).encode()).hexdigest()
+    content = {"config": data, "seed": seed, "settings": resolved_settings(cfg)}
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
 
 
 def _hashed_config(cfg: ExperimentConfig) -> dict[str, Any]:

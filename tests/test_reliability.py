@@ -249,6 +249,53 @@ def test_run_digest_depends_on_config_and_seed_not_on_progress_bars():
     assert harness.run_digest(parse_config({**TINY, "demos": {**TINY["demos"], "expert_pairs": 21}}), 0) != d
 
 
+def _changed_default(monkeypatch):
+    """KD-BIRL's settings with another default for a key TINY does not set (as after an upgrade)."""
+    from typing import Literal
+
+    from kdbirl.pipeline import KDBIRLMethod, KDBIRLSettings
+
+    class Upgraded(KDBIRLSettings):
+        calibration_truths: Literal["prior", "training"] = "prior"
+
+    assert KDBIRLSettings().calibration_truths == "training"
+    monkeypatch.setattr(KDBIRLMethod, "Settings", Upgraded)
+
+
+def test_run_digest_sees_a_changed_default_that_the_config_does_not_name(monkeypatch):
+    cfg = parse_config(TINY)
+    before = harness.run_digest(cfg, 0)
+    assert harness.resolved_settings(cfg)["kdbirl@grid"]["calibration_truths"] == "training"
+    _changed_default(monkeypatch)
+    assert harness.resolved_settings(cfg)["kdbirl@grid"]["calibration_truths"] == "prior"
+    assert harness.run_digest(cfg, 0) != before
+    assert harness.config_hash(cfg) == "f17e3b6aaadc58bb"  # results.json's own hash is the config's alone
+
+
+def test_runs_saved_before_a_default_changed_are_run_again(tiny_run, tmp_path, monkeypatch):
+    out = tmp_path / "upgraded"
+    (out / "runs").mkdir(parents=True)
+    for seed in (0, 1):
+        (out / "runs" / f"seed-{seed}.json").write_text((tiny_run / "runs" / f"seed-{seed}.json").read_text())
+    _changed_default(monkeypatch)
+    ran = []
+    real = harness.run_one
+    monkeypatch.setattr(harness, "run_one", lambda cfg, seed, **kw: ran.append(seed) or real(cfg, seed, **kw))
+    results = harness.load_results(harness.run_experiment(parse_config(TINY), out))
+    assert ran == [0, 1]
+    assert [r["run_sha256"] for r in results["runs"]] == [harness.run_digest(parse_config(TINY), s) for s in (0, 1)]
+
+
+def test_sbc_records_see_a_changed_default(monkeypatch):
+    from kdbirl.studies.sbc import record_digest
+
+    cfg = parse_config(TINY)
+    before = record_digest(cfg, "kdbirl@grid")
+    assert len(before) == 16
+    _changed_default(monkeypatch)
+    assert record_digest(cfg, "kdbirl@grid") != before
+
+
 def test_config_hash_is_unchanged_by_the_run_digests():
     # the hash of a config saved before the digests: results saved then are still reused
     assert harness.config_hash(parse_config(TINY)) == "f17e3b6aaadc58bb"

@@ -25,6 +25,8 @@ validity, amortised timings) share their seeds and hashes, and read best in one 
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import time
 from dataclasses import dataclass
@@ -41,7 +43,7 @@ from kdbirl.config import ExperimentConfig, as_config
 from kdbirl.decisions import evd_distribution, order_statistic_index
 from kdbirl.diagnostics import ess_bulk
 from kdbirl.executors import Executor, SerialExecutor, Task, TaskOutcome, raise_failures
-from kdbirl.harness import check_methods, config_hash, environment, make_problem, package_versions
+from kdbirl.harness import check_methods, config_hash, environment, make_problem, package_versions, resolved_settings
 from kdbirl.mdp.planning import greedy_policy, value_iteration
 from kdbirl.methods import get_method
 from kdbirl.metrics import sbc_ranks
@@ -341,10 +343,13 @@ def plan_sbc(cfg: ExperimentConfig, sims: int, methods: Iterable[str] | None = N
 def record_digest(cfg: ExperimentConfig, method_key: str) -> str:
     """What a simulation record of ``method_key`` depends on: the config with only
     that method (and ``show_progress`` at a fixed value), hashed as
-    :func:`kdbirl.harness.config_hash` hashes a config. Adding, removing or
-    retuning another method keeps this method's records valid on a rerun."""
+    :func:`kdbirl.harness.config_hash` hashes a config, and the method's settings with this
+    release's defaults (:func:`kdbirl.harness.resolved_settings`: a record simulated before a
+    default changed is simulated again). Adding, removing or retuning another method keeps this
+    method's records valid on a rerun."""
     only = cfg.model_copy(update={"methods": {method_key: cfg.methods[method_key]}, "show_progress": True})
-    return config_hash(only)
+    content = {"config": config_hash(only), "settings": resolved_settings(only)}
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _load_record(path: Path, digest: str, num_draws: int) -> dict[str, Any] | None:
