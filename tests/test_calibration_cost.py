@@ -137,11 +137,8 @@ def test_bad_leave_out_is_one_value_error(leave_out, fragment):
     assert fragment in str(err.value) and "\n" not in str(err.value)
 
 
-def test_leave_out_is_refused_by_the_conditional_likelihood_and_with_one_agent():
+def test_leave_out_is_refused_with_one_agent():
     train, params, index, _ = lattice_problem(10, K=4)
-    conditional = fit(train, params, index, conditional=True, action_dims=2)
-    with pytest.raises(ValueError, match="leave_out: given, expected None for the conditional"):
-        conditional.set_expert(train[:3], leave_out=torch.zeros(3, dtype=torch.long))
     one = fit(train[:15], params[:1], index[:15])
     with pytest.raises(ValueError, match="leave_out: got a training reward to leave out"):
         one.set_expert(train[:3], leave_out=torch.zeros(3, dtype=torch.long))

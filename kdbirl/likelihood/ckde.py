@@ -9,9 +9,9 @@ general, batched, memory-bounded evaluation (:meth:`CKDELikelihood.forward`,
 :mod:`kdbirl.likelihood.fast_path` (both mixed into the class); the numerics of the shifted product in
 :mod:`kdbirl.likelihood.kernels`; the file format in :mod:`kdbirl.likelihood.storage`.
 
-Size: about 800 lines, because the expert cache of both densities (the joint's rows, its
-leave-one-out rows, the conditional's numerator and per-state denominator rows, the coverage test
-and the action prior) and the state kernel's two routes (log space, and linear space with the
+Size: about 920 lines, because the expert cache of both densities (the joint's rows, the
+conditional's numerator and per-state denominator rows, both densities' leave-one-out rows, the
+coverage test with and without an agent and the action prior) and the state kernel's two routes (log space, and linear space with the
 entries no density can see dropped) are built here, beside the buffers whose meaning it defines; split off, the cache's rows and the
 module's ``per_pair`` / ``load_state_dict`` handling of them would live in two files.
 """
@@ -175,7 +175,8 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         self._fast_cache: tuple | None = None
         self.uncovered_states: Tensor | None = None
         """Conditional density: ``[k, d_s]`` the cached expert set's uncovered states (their pairs
-        score the action prior, :meth:`action_log_prior`); ``None`` before :meth:`set_expert` or for the joint."""
+        score the action prior, :meth:`action_log_prior`); with ``leave_out``, those uncovered for at least
+        one of their pairs' densities. ``None`` before :meth:`set_expert` or for the joint."""
         self.register_buffer("train_unique_inputs", merged.unique_inputs.to(dtype))
         self.register_buffer("training_rewards", merged.rewards.to(dtype))
         self.register_buffer("pair_input_index", merged.pair_input_index)
@@ -366,7 +367,8 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
                 without training reward ``leave_out[i]`` (same bandwidths), as if that agent had
                 never been in the training set. The tempering calibration uses it to take training
                 agents as simulated experts (:func:`kdbirl.likelihood.tempering.calibrate_tempering`).
-                Joint density only; ``None``: no pair leaves anything out.
+                Both densities; for the conditional one the refitted CKDE's coverage test and action
+                prior too (:meth:`_conditional_leave_out_rows`). ``None``: no pair leaves anything out.
         """
         x = _check_matrix("expert_inputs", expert_inputs, width=self.input_dim, width_of=" (the width of train_inputs)")
         if leave_out is not None:
@@ -376,8 +378,6 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
 
     def _check_leave_out(self, leave_out: Any, n: int) -> Tensor:
         K = self.num_training_rewards
-        if self._conditional:
-            raise ValueError("leave_out: given, expected None for the conditional likelihood (joint density only)")
         try:
             lo = leave_out if isinstance(leave_out, Tensor) else torch.as_tensor(leave_out)
         except (TypeError, ValueError, RuntimeError, OverflowError):
@@ -400,7 +400,9 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         unique, inverse, counts = torch.unique(x, dim=0, return_inverse=True, return_counts=True)
         n_u = unique.shape[0]
         self._expert_pruned = prune_margin_holds(self._reward_metric, self._reward_bandwidth)
-        if self._conditional:
+        if self._conditional and leave_out is not None:
+            log_kernel, weights, den_index, inverse = self._conditional_leave_out_rows(unique, inverse, leave_out)
+        elif self._conditional:
             log_kernel, weights, den_index = self._conditional_rows(unique, counts)
         elif leave_out is not None:
             log_kernel, weights, den_index, inverse = self._leave_out_rows(unique, inverse, leave_out)
@@ -429,17 +431,8 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         G, near = self._state_log_kernel(unique, nearest=True)  # [n_u + 1, K], the normaliser last
         keys, row_of, row_counts = torch.unique(torch.stack([inverse, leave_out], 1), dim=0, return_inverse=True,
                                                 return_counts=True)
-        if prune_margin_holds(self._reward_metric, self._reward_bandwidth) and G.shape[1] > 1:
-            # a pruned entry is more than -PRUNED_LOG_KERNEL below the nearest input's kernel, which may belong
-            # to the reward left out: where the row's largest other entry is not high enough for the entries
-            # dropped to stay invisible (prune_margin_holds), that pair's row is computed without pruning
-            best = G[:-1].topk(2, dim=1)
-            x_of, k_of = keys[:, 0], keys[:, 1]
-            other = torch.where(best.indices[x_of, 0] == k_of, best.values[x_of, 1], best.values[x_of, 0])
-            slack = -PRUNED_LOG_KERNEL - PRUNE_SAFETY - 2.0 / self._reward_bandwidth
-            redo = torch.unique(x_of[(k_of >= 0) & (other < near[x_of] - slack)])
-            if redo.numel():
-                G[redo] = self._state_log_kernel(unique[redo], normaliser=False, prune=False)
+        self._unprune_left_out(G, near, keys, lambda redo: self._state_log_kernel(
+            unique[redo], normaliser=False, prune=False))
         values, den_of = torch.unique(keys[:, 1], return_inverse=True)
         n_rows, n_den = keys.shape[0], values.shape[0]
         numerators = G[keys[:, 0]]
@@ -450,6 +443,118 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         normalisers[torch.nonzero(left).reshape(-1), values[left]] = -math.inf
         den_counts = torch.zeros(n_den, dtype=row_counts.dtype, device=G.device).index_add_(0, den_of, row_counts)
         return (torch.cat([numerators, normalisers]), torch.cat([row_counts, -den_counts]), den_of + n_rows, row_of)
+
+    def _unprune_left_out(self, G: Tensor, near: Tensor, keys: Tensor, exact: Callable[[Tensor], Tensor]) -> None:
+        """Recompute without pruning the rows of ``G`` (``[r, K]``, rows past ``near``'s ignored) that a
+        left-out reward would leave with visible entries dropped; ``keys [rows, 2]`` are (row of ``G``,
+        reward left out or -1), ``exact(rows)`` computes those rows unpruned.
+
+        A pruned entry is more than ``-PRUNED_LOG_KERNEL`` below the nearest input's kernel, which may
+        belong to the reward left out: where the row's largest other entry is not high enough for the
+        entries dropped to stay invisible (:func:`~.kernels.prune_margin_holds`), the row is redone."""
+        if not prune_margin_holds(self._reward_metric, self._reward_bandwidth) or G.shape[1] < 2:
+            return
+        n = near.shape[0]
+        best = G[:n].topk(2, dim=1)
+        x_of, k_of = keys[:, 0], keys[:, 1]
+        other = torch.where(best.indices[x_of, 0] == k_of, best.values[x_of, 1], best.values[x_of, 0])
+        slack = -PRUNED_LOG_KERNEL - PRUNE_SAFETY - 2.0 / self._reward_bandwidth
+        redo = torch.unique(x_of[(k_of >= 0) & (other < near[x_of] - slack)])
+        if redo.numel():
+            G[redo] = exact(redo)
+
+    def _conditional_leave_out_rows(self, unique: Tensor, inverse: Tensor,
+                                    leave_out: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The conditional density's cache when pairs leave training rewards out: ``(log_kernel,
+        weights, den_index, inverse)``, pair ``i`` scoring what the conditional CKDE refitted without
+        reward ``leave_out[i]`` scores (:meth:`_conditional_rows` of that fit).
+
+        One numerator row per distinct (pair, left-out reward), one denominator row per distinct
+        (state, left-out reward), each its full fit's row with the left-out reward's entry ``-inf``
+        (its sums have no terms); both kernels are computed once per distinct pair or state. The
+        refit's coverage test sees only the other rewards' inputs: a state whose inputs within
+        :data:`UNCOVERED_LOG_KERNEL` all belong to the reward left out is uncovered for that key
+        (:meth:`_covered_without`), and its pairs score the refit's action prior (the training
+        action frequencies without that reward's pairs, :meth:`_action_log_prior_without`).
+        """
+        d_s = self.input_dim - self._action_dims
+        states, state_of = torch.unique(unique[:, :d_s], dim=0, return_inverse=True)
+        keys, row_of, row_counts = torch.unique(torch.stack([inverse, leave_out], 1), dim=0, return_inverse=True,
+                                                return_counts=True)
+        den_keys, den_of = torch.unique(torch.stack([state_of[keys[:, 0]], keys[:, 1]], 1), dim=0,
+                                        return_inverse=True)
+        G, near_g = self._state_log_kernel(unique, normaliser=False, nearest=True)
+        D, near_d = self._state_log_kernel(states, columns=d_s, normaliser=False, nearest=True)
+        self._unprune_left_out(G, near_g, keys, lambda redo: self._state_log_kernel(
+            unique[redo], normaliser=False, prune=False))
+        self._unprune_left_out(D, near_d, den_keys, lambda redo: self._state_log_kernel(
+            states[redo], columns=d_s, normaliser=False, prune=False))
+        uncovered = ~self._covered_without(states, D, near_d, den_keys)  # [n_den]
+        numerators, denominators = G[keys[:, 0]], D[den_keys[:, 0]]
+        at = uncovered[den_of]
+        if bool(at.any()):
+            numerators[at] = self._action_log_prior_without(unique[keys[at, 0]][:, d_s:], keys[at, 1])[:, None]
+            denominators[uncovered] = 0.0
+        drop = keys[:, 1] >= 0
+        numerators[torch.nonzero(drop).reshape(-1), keys[drop, 1]] = -math.inf
+        left = den_keys[:, 1] >= 0
+        denominators[torch.nonzero(left).reshape(-1), den_keys[left, 1]] = -math.inf
+        self.uncovered_states = torch.unique(states[den_keys[uncovered, 0]], dim=0)
+        n_rows = keys.shape[0]
+        den_counts = torch.zeros(den_keys.shape[0], dtype=row_counts.dtype, device=G.device).index_add_(
+            0, den_of, row_counts)
+        return (torch.cat([numerators, denominators]), torch.cat([row_counts, -den_counts]), den_of + n_rows, row_of)
+
+    def _covered_without(self, states: Tensor, D: Tensor, near: Tensor, keys: Tensor) -> Tensor:
+        """``[rows]`` whether state ``keys[:, 0]`` (of ``states``) is covered by the training inputs
+        of the rewards other than ``keys[:, 1]`` (all of them for -1): the refitted CKDE's coverage test.
+
+        ``D [n_s, K]`` are the states' denominator rows, ``near [n_s]`` the largest log state kernel
+        to any training input. A state not covered by all inputs is covered by none of a subset; one
+        covered by all is covered without reward ``k`` for sure where another reward ``j`` has
+        ``D_sj - log n_j >= UNCOVERED_LOG_KERNEL`` (its sum of ``n_j`` terms bounds its largest term
+        from below). Only the rest, keys whose covering inputs may all be reward ``k``'s, take the
+        exact test: the largest state kernel to an input that some other reward holds."""
+        s_of, k_of = keys[:, 0], keys[:, 1]
+        covered = near[s_of] >= UNCOVERED_LOG_KERNEL
+        K = D.shape[1]
+        check = covered & (k_of >= 0)
+        if not bool(check.any()):
+            return covered
+        totals = torch.zeros(K, dtype=torch.float64, device=D.device).index_add_(
+            0, self.pair_reward_index, self.pair_counts.double())
+        bound = D - totals.log()[None]  # [n_s, K] lower bounds of each reward's largest term
+        best = bound.topk(min(2, K), dim=1)
+        other = torch.where(best.indices[s_of, 0] == k_of, best.values[s_of, -1], best.values[s_of, 0])
+        exact = torch.nonzero(check & ~(other >= UNCOVERED_LOG_KERNEL)).reshape(-1)
+        if exact.numel():
+            covered[exact] = self._nearest_without(states[s_of[exact]], k_of[exact]) >= UNCOVERED_LOG_KERNEL
+        return covered
+
+    def _nearest_without(self, states: Tensor, left_out: Tensor) -> Tensor:
+        """``[r]`` the largest log state kernel from each of ``states [r, d_s]`` to a training input
+        that a reward other than ``left_out [r]`` holds (the refitted CKDE's ``nearest``)."""
+        d_s = states.shape[1]
+        U, K = self.train_unique_inputs.shape[0], self.num_training_rewards
+        per_input = torch.zeros(U, dtype=torch.long, device=states.device).index_add_(
+            0, self.pair_input_index, torch.ones_like(self.pair_input_index))
+        sole = torch.full((U,), -2, dtype=torch.long, device=states.device)  # the one reward holding it, if one
+        one = per_input[self.pair_input_index] == 1
+        sole[self.pair_input_index[one]] = self.pair_reward_index[one]
+        shared = per_input >= 2
+        train = self.train_unique_inputs.double()[:, :d_s]
+        center = train.mean(0) if self._state_metric == "euclidean" else None
+        xs = _prepare(self._state_metric, states.double(), center)
+        train = _prepare(self._state_metric, train, center)
+        out = torch.empty(states.shape[0], dtype=torch.float64, device=states.device)
+        rows = max(1, min(states.shape[0], self._chunk_elements(8, _KERNEL_CHUNK_CAP_BYTES) // (2 * U)))
+        coef = -0.5 / self._state_bandwidth
+        for r0 in range(0, states.shape[0], rows):
+            log_state, row_term = _log_state_kernel(self._state_metric, xs[r0:r0 + rows], train, coef)  # [U, r]
+            other = shared[:, None] | (sole[:, None] != left_out[None, r0:r0 + rows])
+            top = log_state.masked_fill_(~other, -math.inf).amax(0)
+            out[r0:r0 + top.shape[0]] = top if row_term is None else top + row_term
+        return out
 
     def _conditional_rows(self, unique: Tensor, counts: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """The conditional density's cache: ``(log_kernel [n_u + n_s, K], weights, den_index [n_u])``.
@@ -490,19 +595,32 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
         """
         if self._action_dims is None:
             raise ValueError("action_dims: got None, expected the action's columns to be known")
+        a = torch.as_tensor(actions, dtype=torch.float64, device=self.pair_counts.device)
+        return self._action_log_prior_without(a.reshape(-1, self._action_dims), None)
+
+    def _action_log_prior_without(self, actions: Tensor, left_out: Tensor | None) -> Tensor:
+        """:meth:`action_log_prior` of ``actions [r, d_a]``, row ``i`` that of the CKDE refitted without
+        training reward ``left_out[i]`` (``-1`` or ``left_out=None``: none): its pairs' counts leave
+        the action frequencies, an action only that reward took has none left (adds nothing)."""
         d_s = self.input_dim - self._action_dims
         train = self.train_unique_inputs.double()[:, d_s:]
         acts, act_of = torch.unique(train, dim=0, return_inverse=True)
-        in_counts = torch.zeros(train.shape[0], dtype=torch.float64, device=train.device).index_add_(
-            0, self.pair_input_index, self.pair_counts.double())
+        pair_act, counts = act_of[self.pair_input_index], self.pair_counts.double()
         act_counts = torch.zeros(acts.shape[0], dtype=torch.float64, device=train.device).index_add_(
-            0, act_of, in_counts)
-        a = torch.as_tensor(actions, dtype=torch.float64, device=train.device).reshape(-1, self._action_dims)
+            0, pair_act, counts)
+        a = actions.to(dtype=torch.float64, device=train.device)
         center = acts.mean(0) if self._state_metric == "euclidean" else None
         sq = _prepared_squared_distance(self._state_metric, _prepare(self._state_metric, a, center),
                                         _prepare(self._state_metric, acts, center))  # [r, A]
-        log_k = sq * (-0.5 / self._state_bandwidth) + act_counts.log()
-        return torch.logsumexp(log_k, dim=1) - math.log(float(act_counts.sum()))
+        if left_out is None:
+            row_counts = act_counts.expand(a.shape[0], -1)
+        else:  # [r, A]: the counts less those of each row's left-out reward (a [K + 1, A] table, row -1 zero)
+            K = self.num_training_rewards
+            by_reward = torch.zeros(K + 1, acts.shape[0], dtype=torch.float64, device=train.device).index_put_(
+                (self.pair_reward_index, pair_act), counts, accumulate=True)
+            row_counts = (act_counts[None] - by_reward[left_out]).clamp_min_(0.0)
+        log_k = sq * (-0.5 / self._state_bandwidth) + row_counts.log()
+        return torch.logsumexp(log_k, dim=1) - row_counts.sum(1).log()
 
     @torch.no_grad()
     def _cache_scaled_kernel(self, log_kernel: Tensor) -> None:

@@ -363,14 +363,14 @@ def training_simulations(likelihood, training: TrainingSet, count: int,
     independent prior draw and its data, as a fresh simulation's are, facing the other ``K - 1`` agents.
 
     ``None`` (simulate afresh instead) when the set does not fit: ``likelihood`` was not fitted on it
-    (other training rewards), it is conditional, an agent has fewer than ``n`` pairs, or the pairs
+    (other training rewards), an agent has fewer than ``n`` pairs, or the pairs
     are not grouped by agent. (The training set trims only the last pair of some agents' blocks,
     which an agent with at least ``n`` pairs left does not need.) The caller checks that the
     prior is the family's box and the expert structure the default one; the agent model, horizon and
     encoding must be the training set's (as :class:`~kdbirl.pipeline.KDBIRL` calls it).
     """
     K = training.reward_params.shape[0]
-    if count < 1 or likelihood.conditional or likelihood.num_training_rewards != K:
+    if count < 1 or likelihood.num_training_rewards != K:
         return None
     params = training.reward_params.detach().cpu().double()
     # the likelihood keeps its training rewards sorted (merge_training_pairs): agent k is column columns[k]
