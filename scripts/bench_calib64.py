@@ -16,6 +16,10 @@ the sums and the ratio KD-BIRL / BIRL of the summed totals, without and with eac
 ``--variants`` adds both ``calibration_truths`` protocols as two more methods of the same runs
 (``kdbirl@prior``, ``kdbirl@training``); they share the default's training set through
 :mod:`kdbirl.reuse`, which the figures charge back to each (``data_reused``, ``fit_reused``).
+``--likelihood conditional`` runs KD-BIRL (and the reference's, and the variants) with the
+state-conditional CKDE instead of the joint (issue 27):
+
+    python scripts/bench_calib64.py --likelihood conditional --reference /work/main
 """
 from __future__ import annotations
 
@@ -34,8 +38,9 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "scale-features-64.yaml"
 
 
-def run(config: str, seed: int, methods: list[str]) -> dict:
-    """One seed of ``config`` with only ``methods``: each method's seconds, nEVD and ``tau``."""
+def run(config: str, seed: int, methods: list[str], likelihood: str = "joint") -> dict:
+    """One seed of ``config`` with only ``methods`` (KD-BIRL's with ``likelihood``): each method's
+    seconds, nEVD and ``tau``."""
     from kdbirl.threads import use_single_thread
 
     use_single_thread()
@@ -47,6 +52,8 @@ def run(config: str, seed: int, methods: list[str]) -> dict:
     data = cfg.model_dump()
     variants = {"kdbirl@prior": "prior", "kdbirl@training": "training"}  # the calibration's two truth protocols
     data["methods"] = {k: v for k, v in data["methods"].items() if k in methods}
+    if likelihood != "joint" and "kdbirl" in data["methods"]:
+        data["methods"]["kdbirl"] = {**data["methods"]["kdbirl"], "likelihood": likelihood}
     data["methods"].update({k: {**data["methods"].get("kdbirl", {}), "calibration_truths": v}
                             for k, v in variants.items() if k in methods})
     data["sweep"] = None
@@ -61,9 +68,10 @@ def run(config: str, seed: int, methods: list[str]) -> dict:
     return out
 
 
-def reference_run(reference: str, config: str, seed: int) -> dict:
+def reference_run(reference: str, config: str, seed: int, likelihood: str = "joint") -> dict:
     env = {**os.environ, "PYTHONPATH": str(Path(reference).resolve())}
-    out = subprocess.run([sys.executable, __file__, "--config", config, "--seeds", str(seed), "--child"],
+    out = subprocess.run([sys.executable, __file__, "--config", config, "--seeds", str(seed), "--child",
+                          "--likelihood", likelihood],
                          env=env, check=True, capture_output=True, text=True, cwd=reference).stdout
     return json.loads(out.strip().splitlines()[-1])["kdbirl"]
 
@@ -76,13 +84,15 @@ def main() -> None:
     p.add_argument("--variants", action="store_true",
                    help="also both calibration_truths protocols (kdbirl@prior, kdbirl@training; their shared "
                         "training set charged to each)")
+    p.add_argument("--likelihood", choices=["joint", "conditional"], default="joint",
+                   help="KD-BIRL's CKDE: the joint density (default) or the state-conditional one")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)  # the reference's process
     args = p.parse_args()
     args.config = str(Path(args.config).resolve())
     if args.child:
-        print(json.dumps(run(args.config, args.seeds[0], ["kdbirl"])))
+        print(json.dumps(run(args.config, args.seeds[0], ["kdbirl"], args.likelihood)))
         return
-    print(f"load average {os.getloadavg()[0]:.1f} (2 cores)")
+    print(f"load average {os.getloadavg()[0]:.1f} (2 cores); KD-BIRL's likelihood: {args.likelihood}")
     head = (f"{'seed':>4} {'who':>9} {'data s':>7} {'fit s':>7} {'sample s':>8} {'total s':>8} {'metrics s':>9} "
             f"{'nEVD':>7} {'tau':>8}")
     print(head)
@@ -97,11 +107,11 @@ def main() -> None:
 
     for seed in args.seeds:
         if args.reference:
-            ref = reference_run(args.reference, args.config, seed)
+            ref = reference_run(args.reference, args.config, seed, args.likelihood)
             row(seed, "reference", ref)
             sums["ref"][0] += ref["total"]
             sums["ref"][1] += ref["metrics"]
-        current = run(args.config, seed, ["kdbirl", "birl", *extra])
+        current = run(args.config, seed, ["kdbirl", "birl", *extra], args.likelihood)
         row(seed, "kdbirl", current["kdbirl"])
         for key in extra:
             row(seed, key.split("@")[1], current[key])

@@ -104,6 +104,36 @@ def test_leave_out_succeeds_or_names_the_field(boundary, leave_out, conditional,
     torch.testing.assert_close(per_pair.sum(1), lik(None, rewards), rtol=1e-9, atol=1e-9)
 
 
+_LOO_G = torch.Generator().manual_seed(3)
+_LOO_TRAIN = torch.cat([torch.randint(0, 3, (16, 2), generator=_LOO_G).double(),
+                        torch.eye(2, dtype=torch.float64)[torch.randint(0, 2, (16,), generator=_LOO_G)]], 1)
+_LOO_TRAIN[12:] = torch.tensor([[9.0, 9.0, 1.0, 0.0], [9.0, 9.0, 0.0, 1.0], [9.0, 9.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+_LOO_PARAMS = torch.rand(4, 2, dtype=torch.float64, generator=_LOO_G) * 2 - 1
+_LOO_INDEX = torch.arange(4).repeat_interleave(4)  # agent 3 alone visits (9, 9)
+_LOO_EXPERT = torch.cat([_LOO_TRAIN[::3], torch.tensor([[9.0, 9.0, 0.0, 1.0], [5.0, 5.0, 1.0, 0.0]])])
+
+
+def _conditional_fit(keep: torch.Tensor, h: float) -> CKDELikelihood:
+    return CKDELikelihood(_LOO_TRAIN[keep], _LOO_PARAMS[_LOO_INDEX[keep]], conditional=True, action_dims=2,
+                          state_bandwidth=h, reward_bandwidth=0.4)
+
+
+@given(st.lists(st.integers(-1, 3), min_size=_LOO_EXPERT.shape[0], max_size=_LOO_EXPERT.shape[0]),
+       st.sampled_from([0.05, 0.3, 2.0]))
+def test_conditional_leave_out_equals_the_refits(leave_out, h):
+    """Any valid ``leave_out`` on the conditional CKDE: each pair scores the CKDE refitted without its agent."""
+    lik = _conditional_fit(torch.ones(16, dtype=torch.bool), h)
+    leave = torch.tensor(leave_out)
+    lik.set_expert(_LOO_EXPERT, leave_out=leave)
+    rewards = torch.tensor([[0.5, -0.2], [-1.0, 0.3], [0.1, 0.9]], dtype=torch.float64)
+    per_pair = lik.per_pair(None, rewards)
+    for k in torch.unique(leave).tolist():
+        agent = -1 if k < 0 else int(torch.nonzero((_LOO_PARAMS == lik.training_rewards[k]).all(1)).reshape(-1)[0])
+        refit = _conditional_fit(_LOO_INDEX != agent, h)
+        at = leave == k
+        torch.testing.assert_close(per_pair[:, at], refit.per_pair(_LOO_EXPERT[at], rewards), rtol=1e-12, atol=1e-10)
+
+
 _SETS_LIK = CKDELikelihood(torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]], dtype=torch.float64),
                            torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [-1.0, 0.5]], dtype=torch.float64),
                            state_bandwidth=0.3, reward_bandwidth=0.2)
