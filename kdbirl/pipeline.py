@@ -274,7 +274,7 @@ class KDBIRLSettings(MethodSettings):
     calibration_truths: Literal["prior", "training"] = "training"
     """``training`` (default): the training agents are the first ``min(J, K)`` simulated
     experts (truth the agent's reward, data its first ``n`` training pairs), each scored by the
-    CKDE without its own pairs (leave-one-out), which saves their solves and rollouts
+    CKDE without its own pairs (leave-one-out, either ``likelihood``), which saves their solves and rollouts
     (:func:`kdbirl.likelihood.tempering.training_simulations`; where the agents have fewer than
     ``n`` pairs, none), and the other truths are drawn from a stream independent of the training
     set's. ``prior``: all ``calibration_sims`` truths are prior draws, solved and rolled out for
