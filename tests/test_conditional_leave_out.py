@@ -223,3 +223,20 @@ def test_the_agents_as_truths_give_a_tau_near_the_fresh_truths(monkeypatch, seed
     monkeypatch.setattr(tempering, "training_simulations", lambda *a: None)
     fresh = tempering.calibrate_tempering(kd.likelihood, kd.model, kd.family, **options)
     assert abs(math.log10(with_agents.tau / fresh.tau)) <= 0.2
+
+
+def test_conditional_leave_out_survives_a_state_bandwidth_change_and_float32():
+    train, params, index, expert = shared_problem(11)
+    leave = torch.arange(expert.shape[0]) % 7 - 1
+    rewards = torch.rand(20, 3, generator=torch.Generator().manual_seed(12), dtype=torch.float64) * 2 - 1
+    lik = fit(train, params, index)
+    lik.set_expert(expert, leave_out=leave)
+    lik.state_bandwidth = 0.2
+    again = fit(train, params, index, state_bandwidth=0.2)
+    again.set_expert(expert, leave_out=leave)
+    torch.testing.assert_close(lik.per_pair(None, rewards), again.per_pair(None, rewards), rtol=0, atol=1e-12)
+    single = fit(train, params, index, state_bandwidth=0.2, dtype=torch.float32)
+    single.set_expert(expert, leave_out=leave)
+    value = single.per_pair(None, rewards.float())
+    assert value.dtype == torch.float32
+    torch.testing.assert_close(value.double(), again.per_pair(None, rewards), rtol=1e-4, atol=1e-4)
