@@ -271,13 +271,18 @@ class KDBIRLSettings(MethodSettings):
     tried (``docs/calibration.md``). Raise it where the calibration's own noise matters more."""
     calibration_points: int = pydantic.Field(4096, ge=16)
     """Prior draws on which the simulated tempered posteriors are estimated."""
-    calibration_truths: Literal["prior", "training"] = "training"
-    """``training`` (default): the training agents are the first ``min(J, K)`` simulated
+    calibration_truths: Literal["prior", "training", "fresh"] | None = None
+    """``None`` (default): ``training`` for the joint density, ``fresh`` for the conditional one.
+    ``training``: the training agents are the first ``min(J, K)`` simulated
     experts (truth the agent's reward, data its first ``n`` training pairs), each scored by the
     CKDE without its own pairs (leave-one-out, either ``likelihood``), which saves their solves and rollouts
     (:func:`kdbirl.likelihood.tempering.training_simulations`; where the agents have fewer than
     ``n`` pairs, none), and the other truths are drawn from a stream independent of the training
-    set's. ``prior``: all ``calibration_sims`` truths are prior draws, solved and rolled out for
+    set's. ``fresh``: all ``J`` truths from that independent stream, solved and rolled out (no agent
+    serves). The conditional density defaults to it: its leave-one-out rows (one per pair and agent,
+    never shared between sets) doubled its calibration's set sums where solves are cheap (32 x 32:
+    calibration 0.8 -> 1.6 s), while at l = 64 the agents saved 0.8 s of 3.8 s (``docs/calibration.md``),
+    and its measured figures were calibrated so. ``prior``: all ``calibration_sims`` truths are prior draws, solved and rolled out for
     the calibration, from the fit's seed, which also seeds the training set: the first ``K``
     truths are then the training rewards themselves, scored with their own agents' pairs, an
     optimistic calibration (tau 0.025 instead of about 0.016 at l = 64). It was the default
@@ -530,10 +535,13 @@ class KDBIRL:
             options["trajectory_lengths"] = tuple(trajectory_lengths)
         if s.repeats != "count":
             options["repeats"] = s.repeats
-        if self._prior_agents is not None:  # rounds: 2: only the first round's agents are prior draws
+        truths = self.calibration_truths
+        if truths == "fresh":  # the independent stream, no agent as a truth
+            options["training_agents"] = 0
+        elif self._prior_agents is not None:  # rounds: 2: only the first round's agents are prior draws
             options["training_agents"] = self._prior_agents
         lik = self.likelihood
-        training = self.training_data if s.calibration_truths == "training" and self.simulator is None else None
+        training = self.training_data if truths != "prior" and self.simulator is None else None
         if self._region is not None:  # rounds: 2, the truncated problem (a callable: not memoised)
             self.tempering = calibrate_tempering(lik, self.model, self.family, **options, training=training,
                                                  region=self._region)
@@ -547,6 +555,12 @@ class KDBIRL:
         if trajectory_lengths is None:  # the cache by n holds the default protocol's powers only
             self.likelihood.tempering[expert_pairs] = self.tempering  # saved and loaded with the likelihood
         return self.tempering
+
+    @property
+    def calibration_truths(self) -> str:
+        """The calibration's truth protocol in force: the setting, or its default for the likelihood."""
+        s = self.settings
+        return s.calibration_truths or ("fresh" if s.likelihood == "conditional" else "training")
 
     @property
     def tau(self) -> float:

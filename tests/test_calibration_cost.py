@@ -216,13 +216,19 @@ def test_calibration_truths_setting_picks_the_route(monkeypatch):
     calibrate = tempering.calibrate_tempering
     monkeypatch.setattr("kdbirl.pipeline.calibrate_tempering",
                         lambda *a, **k: seen.append(k["training"]) or calibrate(*a, **k))
-    for truths in ("prior", "training"):
+    agents = []
+    monkeypatch.setattr("kdbirl.pipeline.calibrate_tempering",
+                        lambda *a, **k: seen.append(k["training"]) or agents.append(k.get("training_agents"))
+                        or calibrate(*a, **k))
+    for truths in ("prior", "training", "fresh"):
         kd = small_kdbirl(2, calibration_truths=truths, calibration_sims=20, calibration_points=64)
         kd.calibrate(10, seed=0)
-    assert seen[0] is None and seen[1] is not None
+    assert seen[0] is None and seen[1] is not None and seen[2] is not None
+    assert agents == [None, None, 0]  # fresh: the training set's stream, but no agent as a truth
     with pytest.raises(ValueError, match="calibration_truths"):
-        KDBIRLSettings(calibration_truths="fresh")
-    assert KDBIRLSettings().calibration_truths == "training"
+        KDBIRLSettings(calibration_truths="leave-one-out")
+    assert KDBIRLSettings().calibration_truths is None
+    assert small_kdbirl(2).calibration_truths == "training"
 
 
 def test_the_pruned_kernel_gives_the_same_calibration(monkeypatch):

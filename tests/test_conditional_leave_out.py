@@ -240,3 +240,27 @@ def test_conditional_leave_out_survives_a_state_bandwidth_change_and_float32():
     value = single.per_pair(None, rewards.float())
     assert value.dtype == torch.float32
     torch.testing.assert_close(value.double(), again.per_pair(None, rewards), rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("setting, fresh_solves", [(None, 40), ("fresh", 40), ("training", 10)])
+def test_kdbirl_calibration_truths_default_is_per_likelihood(monkeypatch, setting, fresh_solves):
+    """The conditional density's default protocol is ``fresh`` (all J truths solved); ``training``
+    lets its K = 30 agents serve (10 solved); the joint's default stays ``training``."""
+    import kdbirl.likelihood.tempering as tempering
+    from kdbirl.envs import gridworld_model
+    from kdbirl.pipeline import KDBIRL
+    from kdbirl.rewards import LinearReward
+
+    model = gridworld_model(6)
+    kw = {} if setting is None else {"calibration_truths": setting}
+    kd = KDBIRL(model, LinearReward(model), horizon=8, inference="grid", training_rewards=30, training_pairs=600,
+                likelihood="conditional", calibration_sims=40, calibration_points=256, **kw)
+    kd.fit_likelihood(seed=2, show_progress=False)
+    assert kd.calibration_truths == (setting or "fresh")
+    solved = []
+    policy = tempering.agent_policy
+    monkeypatch.setattr(tempering, "agent_policy", lambda m, r, *a, **k: solved.append(r.shape[0]) or policy(m, r, *a, **k))
+    kd.calibrate(12, seed=3)
+    assert solved == [fresh_solves] and kd.tempering.simulations == 40
+    joint = KDBIRL(model, LinearReward(model), horizon=8, inference="grid", training_rewards=30, training_pairs=600)
+    assert joint.calibration_truths == "training"

@@ -258,14 +258,14 @@ def _changed_default(monkeypatch):
     class Upgraded(KDBIRLSettings):
         calibration_truths: Literal["prior", "training"] = "prior"
 
-    assert KDBIRLSettings().calibration_truths == "training"
+    assert KDBIRLSettings().calibration_truths is None  # the likelihood's own (training for the joint)
     monkeypatch.setattr(KDBIRLMethod, "Settings", Upgraded)
 
 
 def test_run_digest_sees_a_changed_default_that_the_config_does_not_name(monkeypatch):
     cfg = parse_config(TINY)
     before = harness.run_digest(cfg, 0)
-    assert harness.resolved_settings(cfg)["kdbirl@grid"]["calibration_truths"] == "training"
+    assert harness.resolved_settings(cfg)["kdbirl@grid"]["calibration_truths"] is None
     _changed_default(monkeypatch)
     assert harness.resolved_settings(cfg)["kdbirl@grid"]["calibration_truths"] == "prior"
     assert harness.run_digest(cfg, 0) != before
