@@ -86,6 +86,77 @@ def test_a_reward_bandwidth_that_breaks_the_margin_recomputes_a_pruned_cache():
     torch.testing.assert_close(lik(expert, rewards), fresh(expert, rewards), rtol=1e-12, atol=1e-9)
 
 
+def radius_route(lik: CKDELikelihood, on: bool) -> CKDELikelihood:
+    """This instance's pruned kernel by the radius search (``on``) or by the dense linear route, at any size."""
+    lik._radius_min_entries = 0
+    lik._radius_route_share = 1.0 if on else -1.0
+    return lik
+
+
+def continuous_problem(seed: int, K: int = 10, per: int = 40, size: float = 60.0, d: int = 4):
+    """Training inputs in clusters on a size x size square (continuous coordinates: no distance lands on the
+    pruning threshold), expert inputs near them and a few far from every training input."""
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.rand(K, d, generator=g, dtype=torch.float64) * size
+    train = (centres[:, None, :] + 3.0 * torch.randn(K, per, d, generator=g, dtype=torch.float64)).reshape(-1, d)
+    params = torch.randn(K, 3, generator=g, dtype=torch.float64)
+    index = torch.arange(K).repeat_interleave(per)
+    near = train[torch.randint(0, K * per, (60,), generator=g)] + 2.0 * torch.randn(60, d, generator=g, dtype=torch.float64)
+    far = size + 20.0 + 30.0 * torch.rand(5, d, generator=g, dtype=torch.float64)
+    return train, params, index, torch.cat([near, far])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_radius_route_equals_the_dense_pruned_kernel(seed):
+    """The radius search (kernels._radius_state_log_kernel) against the dense linear route and the log-space
+    kernel: the same -inf pattern, the same values to 1e-10 relative, the same nearest kernel values."""
+    train, params, index, expert = continuous_problem(seed, d=2 + seed % 3)
+    h = (0.03, 0.5, 2.0, 0.2)[seed]
+    x = torch.unique(expert, dim=0)
+    radius, dense = (radius_route(fit(train, params, index, state_bandwidth=h), on) for on in (True, False))
+    got, got_near = radius._state_log_kernel(x, nearest=True)
+    want, want_near = dense._state_log_kernel(x, nearest=True)
+    exact = dense._state_log_kernel(x, prune=False)
+    kept = torch.isfinite(want)
+    assert (~kept).any() and kept.sum() > x.shape[0]  # both dropped and kept entries are tested
+    assert torch.equal(torch.isfinite(got), kept)
+    torch.testing.assert_close(got[kept], want[kept], rtol=1e-10, atol=0.0)
+    torch.testing.assert_close(got[kept], exact[kept], rtol=1e-10, atol=0.0)
+    torch.testing.assert_close(got_near, want_near, rtol=1e-10, atol=1e-10)
+
+
+def test_the_radius_route_in_chunks_and_in_the_caches_gives_the_same_likelihood():
+    """A small memory budget (many chunks), the leave-one-out rows and the conditional density's rows."""
+    train, params, index, expert = continuous_problem(5)
+    rewards = torch.randn(50, 3, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+    leave = torch.arange(expert.shape[0]) % 10 - 1
+    for kwargs, leave_out in (({}, None), ({}, leave), ({"conditional": True, "action_dims": 2}, None)):
+        values = []
+        for on in (True, False):
+            lik = radius_route(fit(train, params, index, state_bandwidth=0.3, memory_budget_bytes=2**14, **kwargs), on)
+            lik.set_expert(expert, leave_out=leave_out)
+            values.append((lik(None, rewards), lik.per_pair(None, rewards)))
+        assert torch.isfinite(values[0][0]).all()
+        for got, want in zip(*values):
+            torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-9)
+
+
+def test_the_radius_route_is_taken_only_where_the_kernel_reaches_few_inputs():
+    train, params, index, expert = continuous_problem(7, K=20, per=60, size=200.0)
+    x = torch.unique(expert, dim=0)
+    for h, taken in ((0.03, True), (20.0, False)):  # reach sqrt(1400 h): 6.5 (a few % of the inputs), 167 (all)
+        lik = fit(train, params, index, state_bandwidth=h)
+        lik._radius_min_entries = 0
+        prepared = train - train.mean(0)
+        tree, per_row = lik._radius_tree(x - train.mean(0), prepared, -0.5 / h)
+        assert (tree is not None) == taken and (per_row > 0) == taken
+    cosine = fit(train, params, index, state_metric="cosine")
+    cosine._radius_min_entries = 0
+    assert cosine._radius_tree(x, train, -0.5 / 0.03) == (None, 0.0)
+    small = fit(train, params, index)  # 65 x 1200 entries: under _radius_min_entries, the dense route
+    assert small._radius_tree(x - train.mean(0), train - train.mean(0), -0.5 / 0.03) == (None, 0.0)
+
+
 @pytest.mark.parametrize("metric", ["cosine", "euclidean"])
 def test_leave_out_equals_the_ckde_fitted_without_that_agent(metric):
     train, params, index, expert = lattice_problem(5, K=8)

@@ -9,10 +9,10 @@ general, batched, memory-bounded evaluation (:meth:`CKDELikelihood.forward`,
 :mod:`kdbirl.likelihood.fast_path` (both mixed into the class); the numerics of the shifted product in
 :mod:`kdbirl.likelihood.kernels`; the file format in :mod:`kdbirl.likelihood.storage`.
 
-Size: about 800 lines, because the expert cache of both densities (the joint's rows, its
+Size: about 830 lines, because the expert cache of both densities (the joint's rows, its
 leave-one-out rows, the conditional's numerator and per-state denominator rows, the coverage test
-and the action prior) and the state kernel's two routes (log space, and linear space with the
-entries no density can see dropped) are built here, beside the buffers whose meaning it defines; split off, the cache's rows and the
+and the action prior) and the state kernel's routes (log space, and linear space with the
+entries no density can see dropped, dense or by a radius search) are built here, beside the buffers whose meaning it defines; split off, the cache's rows and the
 module's ``per_pair`` / ``load_state_dict`` handling of them would live in two files.
 """
 from __future__ import annotations
@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import torch
+from scipy.spatial import cKDTree
 from torch import Tensor, nn
 
 from kdbirl.likelihood.bandwidth import DEFAULT_BANDWIDTH, _check_bandwidth, _rule_bandwidth
@@ -38,7 +39,9 @@ from kdbirl.likelihood.general_path import _GeneralPath, second_order_exact
 from kdbirl.likelihood.kernels import (
     PRUNE_SAFETY,
     PRUNED_LOG_KERNEL,
+    RADIUS_ROUTE_SHARE,
     _linear_state_log_kernel,
+    _radius_state_log_kernel,
     _log_state_kernel,
     _logsumexp_,
     _reward_blocks,
@@ -47,6 +50,7 @@ from kdbirl.likelihood.kernels import (
     _segment_logsumexp,
     count_matrix,
     prune_margin_holds,
+    _radius_pairs_per_row,
 )
 from kdbirl.likelihood.pairs import MergedPairs, _check_matrix, _merge_pair_rewards, merge_training_pairs
 from kdbirl.likelihood.storage import DATA_BUFFERS, read_likelihood, save_likelihood
@@ -61,6 +65,7 @@ is *uncovered*, and each of its pairs scores the action prior instead of the ker
 _EXPERT_BUFFERS = ("expert_inputs", "expert_inverse", "expert_weights", "expert_log_kernel", "expert_den_index")
 _CHUNK_CAP_BYTES = 64 * 2**20  # bigger chunks gain nothing and each allocation costs fresh pages
 _KERNEL_CHUNK_CAP_BYTES = 8 * 2**20  # the state kernel's half-dozen passes over a chunk run from cache
+_RADIUS_PAIR_BYTES = 96  # the radius route's temporaries per pair within reach (indices, d^2, order, CSR copy)
 
 
 class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
@@ -106,6 +111,10 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
 
     # test hook: reductions with at most this many terms use a plain broadcast logsumexp
     _direct_max_elements = 0
+    # test hooks: the pruned state kernel takes the radius route (kernels._radius_state_log_kernel) for at
+    # least this many [U, r] entries (below, one dense chunk takes milliseconds) and at most this share within reach
+    _radius_min_entries = 2**20
+    _radius_route_share = RADIUS_ROUTE_SHARE
 
     def __init__(
         self,
@@ -579,25 +588,45 @@ class CKDELikelihood(_FastPath, _GeneralPath, nn.Module):
 
     def _linear_state_log_kernel(self, xs: Tensor, train: Tensor, counts: Tensor, normaliser: bool,
                                  nearest: bool) -> Tensor | tuple[Tensor, Tensor]:
-        """:meth:`_state_log_kernel` by :func:`~.kernels._linear_state_log_kernel`, in chunks of rows."""
+        """:meth:`_state_log_kernel` by :func:`~.kernels._linear_state_log_kernel`, in chunks of rows, or
+        where the Euclidean kernel reaches few training inputs by :func:`~.kernels._radius_state_log_kernel`
+        (the same values to rounding; :meth:`_radius_tree`)."""
         n_u, U, K = xs.shape[0], train.shape[0], self.num_training_rewards
         matrix = count_matrix(self.pair_input_index, self.pair_reward_index, counts, U, K)
         out = torch.empty(n_u + int(normaliser), K, dtype=torch.float64)
         near = torch.empty(n_u, dtype=torch.float64) if nearest else None
-        rows = max(1, min(n_u, self._chunk_elements(8, _KERNEL_CHUNK_CAP_BYTES) // (U + 2 * K)))
         coef = -0.5 / self._state_bandwidth
+        tree, per_row = self._radius_tree(xs, train, coef)
+        if tree is None:
+            rows = max(1, min(n_u, self._chunk_elements(8, _KERNEL_CHUNK_CAP_BYTES) // (U + 2 * K)))
+        else:
+            rows = max(1, min(n_u, int(self._chunk_elements(_RADIUS_PAIR_BYTES) // max(per_row, 1.0))))
         for r0 in range(0, n_u, rows):
-            log_state, row_term = _log_state_kernel(self._state_metric, xs[r0:r0 + rows], train, coef)  # [U, r]
-            G, top = _linear_state_log_kernel(log_state, matrix)
-            if row_term is not None:
-                G.add_(row_term[:, None])
-                top = top + row_term
+            if tree is not None:
+                G, top = _radius_state_log_kernel(xs[r0:r0 + rows], tree, matrix, coef)
+            else:
+                log_state, row_term = _log_state_kernel(self._state_metric, xs[r0:r0 + rows], train, coef)  # [U, r]
+                G, top = _linear_state_log_kernel(log_state, matrix)
+                if row_term is not None:
+                    G.add_(row_term[:, None])
+                    top = top + row_term
             out[r0:r0 + G.shape[0]] = G
             if near is not None:
                 near[r0:r0 + top.shape[0]] = top
         if normaliser:
             out[n_u] = torch.zeros(K, dtype=torch.float64).index_add_(0, self.pair_reward_index, counts).log_()
         return (out, near) if nearest else out
+
+    def _radius_tree(self, xs: Tensor, train: Tensor, coef: float) -> tuple[cKDTree | None, float]:
+        """``(cKDTree of the prepared training inputs, pairs within reach per row)`` where the radius route
+        pays, else ``(None, 0)``: the Euclidean metric, at least ``_radius_min_entries`` kernel entries,
+        and at most ``_radius_route_share`` of them within the kernel's reach by a count on a few rows
+        (:func:`~.kernels._radius_pairs_per_row`; at l = 64 3 %, at l = 16 most of the grid)."""
+        if self._state_metric != "euclidean" or xs.shape[0] * train.shape[0] < self._radius_min_entries:
+            return None, 0.0
+        tree = cKDTree(train.numpy())
+        per_row = _radius_pairs_per_row(xs.numpy(), tree, coef)
+        return (tree, per_row) if per_row <= self._radius_route_share * train.shape[0] else (None, 0.0)
 
     def _chunk_elements(self, itemsize: int, cap: int = 0) -> int:
         """Elements of temporaries one chunk may use: the budget, capped at ``cap`` (default ``_CHUNK_CAP_BYTES``)."""

@@ -14,6 +14,7 @@ from typing import NamedTuple
 import numpy as np
 import scipy.sparse as sp
 import torch
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 from kdbirl.likelihood.distances import MetricLike, _prepared_squared_distance
@@ -219,4 +220,92 @@ def _linear_state_log_kernel(log_state: Tensor, counts: sp.csr_matrix) -> tuple[
     e = log_state.sub_(top).clamp_min_(LINEAR_KERNEL_FLOOR).exp_()
     sums = torch.from_numpy(np.asarray(counts @ e.numpy()))  # [K, r]
     G = sums.log_().T
+    return G.masked_fill_(G < PRUNED_LOG_KERNEL, -math.inf).add_(top[:, None]), top
+
+
+RADIUS_ROUTE_SHARE = 0.05
+"""The radius route (:func:`_radius_state_log_kernel`) is taken where the Euclidean kernel's reach
+covers at most this share of the ``[U, r]`` (training input, row) entries. Measured at l = 64 (3888 rows,
+11564 training inputs, 3.3 % within reach): about 90 ns a pair within reach against 7 ns an entry for the
+dense route, so it pays below about 8 %; a margin is left for the count's sampling error."""
+RADIUS_GROUP_SPREAD = 1.1
+""":func:`_radius_state_log_kernel` searches rows in groups whose largest radius is at most this
+times their smallest (a row far from every training input has a wide radius; searching the others
+with it would find pairs only to floor them)."""
+RADIUS_SAMPLE_ROWS = 64
+"""Rows :func:`_radius_pairs_per_row` counts on."""
+
+
+def _kernel_reach(coef: float) -> float:
+    """``d^2 - d_min^2`` below which a term of ``exp(coef d^2)`` is within ``-LINEAR_KERNEL_FLOOR`` of its row's largest."""
+    return LINEAR_KERNEL_FLOOR / coef
+
+
+def _radius_pairs_per_row(x: np.ndarray, tree: cKDTree, coef: float, sample: int = RADIUS_SAMPLE_ROWS) -> float:
+    """Mean number of training inputs (``tree``'s points) within the pruned kernel's reach of a row of
+    ``x [r, d]`` (prepared Euclidean points, ``coef = -1 / (2 h)``), counted on ``sample`` evenly
+    spaced rows: what :func:`_radius_state_log_kernel` would find, for the choice of route."""
+    rows = x[np.unique(np.linspace(0, x.shape[0] - 1, min(sample, x.shape[0])).astype(np.int64))]
+    nearest, _ = tree.query(rows, k=1)
+    found = tree.query_ball_point(rows, np.sqrt(nearest * nearest + _kernel_reach(coef)), return_length=True)
+    return float(np.mean(found))
+
+
+def _radius_pairs(x: np.ndarray, tree: cKDTree, sq_nearest: np.ndarray, reach: float) -> tuple[np.ndarray, ...]:
+    """``(row, input, d^2)`` of every (row of ``x``, training input) pair within ``sqrt(d_min^2 + reach)``
+    of the row (and some just beyond it: rows are searched in groups, see :data:`RADIUS_GROUP_SPREAD`)."""
+    radius = np.sqrt(sq_nearest + reach)
+    order = np.argsort(radius, kind="stable")
+    ascending = radius[order]
+    ends = []
+    start = 0
+    while start < order.shape[0]:
+        start = int(np.searchsorted(ascending, ascending[start] * RADIUS_GROUP_SPREAD, side="right"))
+        ends.append(start)
+    parts, start = [], 0
+    for end in ends:
+        group = None if (start, end) == (0, x.shape[0]) else order[start:end]
+        found = cKDTree(x if group is None else x[group]).sparse_distance_matrix(
+            tree, float(radius[order[end - 1]]), output_type="ndarray")
+        row = found["i"].astype(np.int32) if group is None else group[found["i"]].astype(np.int32)
+        parts.append((row, found["j"], found["v"] * found["v"]))
+        start = end
+    if len(parts) == 1:
+        return parts[0]
+    return tuple(np.concatenate(p) for p in zip(*parts))
+
+
+def _radius_state_log_kernel(x: Tensor, tree: cKDTree, counts: sp.csr_matrix, coef: float) -> tuple[Tensor, Tensor]:
+    """``(G [r, K], top [r])`` of :func:`_linear_state_log_kernel` for the Euclidean metric, the row term
+    included (``top_i = coef d_min,i^2``), from the training inputs within the kernel's reach only.
+
+    ``x [r, d]``: prepared (centred) rows, CPU float64; ``tree``: a ``cKDTree`` of the prepared
+    training inputs; ``coef = -1 / (2 h)``. A term more than ``-LINEAR_KERNEL_FLOOR`` below its row's
+    largest lies beyond ``d^2 = d_min^2 + LINEAR_KERNEL_FLOOR / coef``: a radius search finds the pairs
+    within it (``cKDTree.sparse_distance_matrix``), their ``exp(coef (d^2 - d_min^2))`` (floored at
+    ``e^-700`` as the dense route floors) form a sparse ``[U, r]`` matrix, and the sums over each reward's
+    inputs are its product with the count matrix. The terms the search leaves out are the ones the dense
+    route counts as ``e^-700``: a kept sum (at least ``e^-600``) moves by at most ``n_k e^-100`` relative,
+    and only a sum within that of the ``PRUNED_LOG_KERNEL`` threshold can land on the other side of it.
+    Written by hand because no library computes a pruned Gaussian-kernel sum per (row, group of
+    training points): SciPy gives the pairs within a radius and the sparse product, not this
+    reduction; at l = 64 (3 % of the entries within reach) it takes 0.13 s against 0.3 s.
+    """
+    x_np = x.numpy()
+    nearest, _ = tree.query(x_np, k=1)
+    sq_nearest = nearest * nearest
+    row, inp, arg = _radius_pairs(x_np, tree, sq_nearest, _kernel_reach(coef))
+    arg -= sq_nearest[row]
+    arg *= coef
+    values = np.exp(np.maximum(arg, LINEAR_KERNEL_FLOOR, out=arg), out=arg)
+    n_inputs, r = counts.shape[1], x_np.shape[0]
+    # CSR rows by training input: a counting sort (NumPy's stable sort is a radix sort for 16-bit keys)
+    key = inp.astype(np.uint16) if n_inputs <= 2**16 else inp
+    order = np.argsort(key, kind="stable")
+    indptr = np.zeros(n_inputs + 1, dtype=np.int32 if values.shape[0] < 2**31 else np.int64)
+    np.cumsum(np.bincount(inp, minlength=n_inputs), out=indptr[1:])
+    kernel = sp.csr_matrix((values[order], row[order], indptr), shape=(n_inputs, r))
+    sums = torch.from_numpy(np.asarray((counts @ kernel).toarray()))  # [K, r]
+    G = sums.log_().T
+    top = torch.from_numpy(sq_nearest * coef)
     return G.masked_fill_(G < PRUNED_LOG_KERNEL, -math.inf).add_(top[:, None]), top
