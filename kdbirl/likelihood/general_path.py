@@ -136,10 +136,14 @@ class _GeneralPath:
             return torch.logsumexp(lk[:, None, :] + chunk.G, dim=-1), None
         factor, shift = self._reward_factor(Rp, k0, chunk)
         scaled = factor @ chunk.scaled_T
+        # without a graph to keep, the log and the offset overwrite the product: two fresh [B_c, rows]
+        # buffers fewer (fresh pages; at l = 64 a sixth of the set sums), the same values
+        in_place = not scaled.requires_grad and _has_storage(scaled)
         if float(scaled.detach().amin()) >= chunk.threshold:
-            return scaled.log() + chunk.offset, shift
+            return (scaled.log_().add_(chunk.offset) if in_place else scaled.log() + chunk.offset), shift
         underflow = scaled < chunk.threshold
-        L = scaled.clamp_min(chunk.threshold).log() + chunk.offset
+        L = (scaled.clamp_min_(chunk.threshold).log_().add_(chunk.offset) if in_place
+             else scaled.clamp_min(chunk.threshold).log() + chunk.offset)
         return self._exact_entries(L, underflow, Rp, k0, chunk.G, shift), shift
 
     def _log_reward_kernel(self, Rp: Tensor, k0: int, k1: int) -> Tensor:
