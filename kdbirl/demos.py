@@ -226,6 +226,16 @@ def _sample(probs: Tensor, generator: torch.Generator) -> Tensor:
     return idx.clamp_(max=probs.shape[-1] - 1)
 
 
+def _sample_one(probs: Tensor, n: int, generator: torch.Generator) -> Tensor:
+    """``n`` draws from one distribution ``probs [C]``: :func:`_sample` of ``probs`` repeated ``n``
+    times (the same uniforms, the same CDF, a row's cumulative sum being the same sequential sum),
+    by a binary search in the one CDF instead of ``n C`` comparisons (the start state of every
+    trajectory: ``n C`` is 4.5 million at l = 64 for the training set)."""
+    u = torch.rand(n, 1, dtype=probs.dtype, generator=generator)
+    idx = torch.searchsorted(probs.cumsum(-1), u[:, 0])  # the entries below u: the CDF does not decrease
+    return idx.clamp_(max=probs.shape[-1] - 1)
+
+
 def rollout(
     model: TabularMDP,
     policies: Tensor,
@@ -254,15 +264,16 @@ def rollout(
     if (S, A) != (model.n_states, model.n_actions):
         raise ValueError(f"policies: got shape {tuple(policies.shape)}, expected [K, {model.n_states}, {model.n_actions}]")
     pol = pol.to(torch.float64)
-    if (not bool(torch.isfinite(pol).all()) or bool((pol < 0).any())
-            or not torch.allclose(pol.sum(-1), torch.ones((), dtype=torch.float64), rtol=0.0, atol=_POLICY_ATOL)):
+    sums = pol.sum(-1)  # finite only where every entry of the row is (a NaN or an infinity reaches the sum)
+    if (not bool(torch.isfinite(sums).all()) or float(pol.amin()) < 0
+            or not torch.allclose(sums, torch.ones((), dtype=torch.float64), rtol=0.0, atol=_POLICY_ATOL)):
         raise ValueError("policies: got rows that are not probability distributions over actions, expected "
                          f"finite non-negative values summing to one (within {_POLICY_ATOL:g}) per state")
     owner = torch.arange(K).repeat_interleave(n_trajectories)
     N = owner.shape[0]
     states = torch.empty(N, horizon + 1, dtype=torch.long)
     actions = torch.empty(N, horizon, dtype=torch.long)
-    s = _sample(model.start_distribution.expand(N, S), gen)
+    s = _sample_one(model.start_distribution, N, gen)
     # next states by inverse CDF over the successor lists: O(k) per step, and the same draw as
     # over the dense row P[s, a] (the lists are in state order, see TabularMDP.successors)
     index, prob = model.successors()

@@ -60,6 +60,32 @@ def test_rollout_covers_start_distribution(model):
     assert torch.bincount(trajs.states[:, 0], minlength=16).min() > 5
 
 
+def test_start_draws_equal_the_per_row_inverse_cdf():
+    """rollout's start states (one CDF, a binary search) are the draws of the per-row inverse CDF."""
+    from kdbirl.demos import _sample, _sample_one
+
+    for seed in range(10):
+        g = torch.Generator().manual_seed(seed)
+        start = torch.rand(40, generator=g, dtype=torch.float64) ** 3
+        start[torch.rand(40, generator=g) < 0.4] = 0.0  # zero-probability states are never drawn
+        start[-3:] = 0.0 if seed % 2 else start[-3:]
+        start = start / start.sum()
+        got = _sample_one(start, 2000, torch.Generator().manual_seed(seed))
+        assert torch.equal(got, _sample(start.expand(2000, 40), torch.Generator().manual_seed(seed)))
+        assert bool((start[got] > 0).all())
+
+
+@pytest.mark.parametrize("value", [float("inf"), float("-inf"), float("nan"), -0.5])
+def test_rollout_rejects_one_bad_entry(model, value):
+    """One entry: infinite, NaN, or negative with its row still summing to one."""
+    pol = torch.full((3, 16, 5), 0.2, dtype=torch.float64)
+    pol[2, 7, 1] = value
+    if value == -0.5:
+        pol[2, 7, 2] = 0.9
+    with pytest.raises(ValueError, match="policies: got rows that are not probability distributions"):
+        rollout(model, pol, 2, 2)
+
+
 def test_encodings(model):
     states = torch.tensor([0, 7])
     actions = torch.tensor([1, 3])
