@@ -393,9 +393,11 @@ def _jump(gamma: float, succ: Tensor, greedy: Tensor, R: Tensor, V: Tensor, jump
         jump: ``[n]`` bool.
     """
     cols = jump.nonzero().squeeze(1)
-    nxt = succ.gather(1, greedy.index_select(1, cols))  # [S, j] the policies' maps
+    # [j, S] the policies' maps, a row each: the doubling's gathers then stay within a row (twice as
+    # fast as along the columns of [S, j] at l = 64; the same sums)
+    nxt = succ.gather(1, greedy.index_select(1, cols)).T.contiguous()
     V = V.clone()
-    V[:, cols] = _evaluate_paths(gamma, nxt, R.index_select(1, cols), 0.0, dim=0)
+    V[:, cols] = _evaluate_paths(gamma, nxt, R.index_select(1, cols).T.contiguous(), 0.0).T
     return V
 
 
