@@ -393,9 +393,7 @@ def _jump(gamma: float, succ: Tensor, greedy: Tensor, R: Tensor, V: Tensor, jump
         jump: ``[n]`` bool.
     """
     cols = jump.nonzero().squeeze(1)
-    # [j, S] the policies' maps, a row each: the doubling's gathers then stay within a row (twice as
-    # fast as along the columns of [S, j] at l = 64; the same sums)
-    nxt = succ.gather(1, greedy.index_select(1, cols)).T.contiguous()
+    nxt = succ.gather(1, greedy.index_select(1, cols)).T.contiguous()  # [j, S]: gathers within rows, 2x faster
     V = V.clone()
     V[:, cols] = _evaluate_paths(gamma, nxt, R.index_select(1, cols).T.contiguous(), 0.0).T
     return V
