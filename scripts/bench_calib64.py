@@ -16,6 +16,12 @@ the sums and the ratio KD-BIRL / BIRL of the summed totals, without and with eac
 ``--variants`` adds both ``calibration_truths`` protocols as two more methods of the same runs
 (``kdbirl@prior``, ``kdbirl@training``); they share the default's training set through
 :mod:`kdbirl.reuse`, which the figures charge back to each (``data_reused``, ``fit_reused``).
+``--method LABEL=JSON`` (repeatable) adds KD-BIRL with those settings changed as ``kdbirl@LABEL``,
+e.g. issue 27's two-round candidate::
+
+    python scripts/bench_calib64.py --method 'cr2r99={"likelihood": "conditional", "rounds": 2,
+        "second_round_calibration": "region", "truncation_mass": 0.99}'
+
 ``--likelihood conditional`` runs KD-BIRL (and the reference's, and the variants) with the
 state-conditional CKDE instead of the joint (issue 27):
 
@@ -38,9 +44,11 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "scale-features-64.yaml"
 
 
-def run(config: str, seed: int, methods: list[str], likelihood: str = "joint") -> dict:
-    """One seed of ``config`` with only ``methods`` (KD-BIRL's with ``likelihood``): each method's
-    seconds, nEVD and ``tau``."""
+def run(config: str, seed: int, methods: list[str], likelihood: str = "joint",
+        variants: dict[str, dict] | None = None) -> dict:
+    """One seed of ``config`` with only ``methods`` (KD-BIRL's with ``likelihood``), plus ``variants``
+    (``{key: settings}``: KD-BIRL's settings updated by these, as more methods of the same run): each
+    method's seconds, nEVD and ``tau``."""
     from kdbirl.threads import use_single_thread
 
     use_single_thread()
@@ -50,12 +58,10 @@ def run(config: str, seed: int, methods: list[str], likelihood: str = "joint") -
     cfg = load_config(config)
     cfg = cfg.with_sweep_value(cfg.sweep.values[0]) if cfg.sweep is not None else cfg
     data = cfg.model_dump()
-    variants = {"kdbirl@prior": "prior", "kdbirl@training": "training"}  # the calibration's two truth protocols
     data["methods"] = {k: v for k, v in data["methods"].items() if k in methods}
     if likelihood != "joint" and "kdbirl" in data["methods"]:
         data["methods"]["kdbirl"] = {**data["methods"]["kdbirl"], "likelihood": likelihood}
-    data["methods"].update({k: {**data["methods"].get("kdbirl", {}), "calibration_truths": v}
-                            for k, v in variants.items() if k in methods})
+    data["methods"].update({k: {**data["methods"].get("kdbirl", {}), **v} for k, v in (variants or {}).items()})
     data["sweep"] = None
     entry = run_one(ExperimentConfig(**data), seed, show_progress=False)
     out = {}
@@ -86,6 +92,9 @@ def main() -> None:
                         "training set charged to each)")
     p.add_argument("--likelihood", choices=["joint", "conditional"], default="joint",
                    help="KD-BIRL's CKDE: the joint density (default) or the state-conditional one")
+    p.add_argument("--method", action="append", default=[], metavar="LABEL=JSON",
+                   help="also KD-BIRL with these settings changed, as kdbirl@LABEL in the same runs, e.g. "
+                        "'cr2r99={\"likelihood\": \"conditional\", \"rounds\": 2}' (repeatable)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)  # the reference's process
     args = p.parse_args()
     args.config = str(Path(args.config).resolve())
@@ -96,9 +105,19 @@ def main() -> None:
     head = (f"{'seed':>4} {'who':>9} {'data s':>7} {'fit s':>7} {'sample s':>8} {'total s':>8} {'metrics s':>9} "
             f"{'nEVD':>7} {'tau':>8}")
     print(head)
-    sums = {"ref": [0.0, 0.0], "kd": [0.0, 0.0], "birl": [0.0, 0.0], "kdbirl@prior": [0.0, 0.0],
-            "kdbirl@training": [0.0, 0.0]}
-    extra = ["kdbirl@prior", "kdbirl@training"] if args.variants else []
+    variants = {"kdbirl@prior": {"calibration_truths": "prior"},  # the calibration's two truth protocols
+                "kdbirl@training": {"calibration_truths": "training"}} if args.variants else {}
+    for spec in args.method:
+        label, _, text = spec.partition("=")
+        try:
+            settings = json.loads(text)
+        except json.JSONDecodeError:
+            settings = None
+        if not label or not isinstance(settings, dict):
+            p.error(f"--method: got {spec!r}, expected LABEL={{JSON object of KD-BIRL settings}}")
+        variants[f"kdbirl@{label}"] = settings
+    extra = list(variants)
+    sums = {"ref": [0.0, 0.0], "kd": [0.0, 0.0], "birl": [0.0, 0.0], **{key: [0.0, 0.0] for key in extra}}
 
     def row(seed: int, who: str, m: dict) -> None:
         tau = "" if m.get("tau") is None else f"{m['tau']:.4g}"
@@ -111,7 +130,7 @@ def main() -> None:
             row(seed, "reference", ref)
             sums["ref"][0] += ref["total"]
             sums["ref"][1] += ref["metrics"]
-        current = run(args.config, seed, ["kdbirl", "birl", *extra], args.likelihood)
+        current = run(args.config, seed, ["kdbirl", "birl"], args.likelihood, variants)
         row(seed, "kdbirl", current["kdbirl"])
         for key in extra:
             row(seed, key.split("@")[1], current[key])
