@@ -245,11 +245,14 @@ def test_training_agents_are_the_simulated_experts_with_their_first_pairs():
     assert training_simulations(lik, other, 5, 12) is None  # not this likelihood's training set
 
 
-def test_training_truths_leave_each_agent_out_and_solve_only_the_rest(monkeypatch):
-    """J = 40 > K = 30: 10 fresh solves; each training set's truth log-likelihood is the CKDE's without its agent."""
+@pytest.mark.parametrize("likelihood", ["joint", "conditional"])
+def test_training_truths_leave_each_agent_out_and_solve_only_the_rest(monkeypatch, likelihood):
+    """J = 40 > K = 30: 10 fresh solves; each training set's truth log-likelihood is the CKDE's
+    (joint or conditional) refitted without its agent."""
     import kdbirl.likelihood.tempering as tempering
 
-    kd = small_kdbirl(1)
+    kd = small_kdbirl(1, likelihood=likelihood)
+    assert kd.likelihood.conditional == (likelihood == "conditional")
     solved = []
     policy = tempering.agent_policy
     monkeypatch.setattr(tempering, "agent_policy", lambda m, r, *a, **k: solved.append(r.shape[0]) or policy(m, r, *a, **k))
@@ -264,9 +267,10 @@ def test_training_truths_leave_each_agent_out_and_solve_only_the_rest(monkeypatc
     for k in (0, 7, 29):
         block = torch.nonzero(ts.reward_index == k).reshape(-1)[:12]
         keep = ts.reward_index != k
+        density = {"conditional": True, "action_dims": kd.likelihood.action_dims} if kd.likelihood.conditional else {}
         without = CKDELikelihood.from_merged(merge_training_pairs(inputs[keep], ts.reward_params, ts.reward_index[keep]),
                                              state_bandwidth=kd.likelihood.state_bandwidth,
-                                             reward_bandwidth=kd.likelihood.reward_bandwidth)
+                                             reward_bandwidth=kd.likelihood.reward_bandwidth, **density)
         value = without(inputs[block], ts.reward_params[k])
         assert float(captured["t"][k]) == pytest.approx(float(value), rel=1e-12, abs=1e-9)
 

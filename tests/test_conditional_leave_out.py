@@ -167,32 +167,8 @@ def conditional_kdbirl(seed: int = 0):
     return kd
 
 
-def test_training_truths_of_the_conditional_leave_their_agent_out(monkeypatch):
-    """J = 40 > K = 30: 10 fresh solves; each training set's truth log-likelihood is the conditional
-    CKDE's refitted without its agent."""
-    import kdbirl.likelihood.tempering as tempering
-    from kdbirl.demos import encode_pairs
-
-    kd = conditional_kdbirl(1)
-    assert kd.likelihood.conditional
-    solved, captured = [], {}
-    policy, search = tempering.agent_policy, tempering.search_tau
-    monkeypatch.setattr(tempering, "agent_policy", lambda m, r, *a, **k: solved.append(r.shape[0]) or policy(m, r, *a, **k))
-    monkeypatch.setattr(tempering, "search_tau", lambda d, t, *a: captured.update(d=d, t=t) or search(d, t, *a))
-    result = tempering.calibrate_tempering(kd.likelihood, kd.model, kd.family, expert_pairs=12, horizon=8,
-                                           simulations=40, design_points=256, seed=3, training=kd.training_data)
-    assert solved == [10] and result.simulations == 40 and 0 < result.tau <= 10
-    ts = kd.training_data
-    inputs = encode_pairs(kd.model, ts.pairs.states, ts.pairs.actions, "coords_move")
-    for k in (0, 7, 29):
-        block = torch.nonzero(ts.reward_index == k).reshape(-1)[:12]
-        keep = ts.reward_index != k
-        without = CKDELikelihood.from_merged(
-            merge_training_pairs(inputs[keep], ts.reward_params, ts.reward_index[keep]), conditional=True,
-            action_dims=kd.likelihood.action_dims, state_bandwidth=kd.likelihood.state_bandwidth,
-            reward_bandwidth=kd.likelihood.reward_bandwidth)
-        value = without(inputs[block], ts.reward_params[k])
-        assert float(captured["t"][k]) == pytest.approx(float(value), rel=1e-12, abs=1e-9)
+# the training agents as truths, each scored by the refit without it: tests/test_calibration_cost.py
+# (test_training_truths_leave_each_agent_out_and_solve_only_the_rest, both densities)
 
 
 def test_where_the_agents_cannot_serve_the_conditional_calibration_is_unchanged(monkeypatch):
