@@ -13,7 +13,8 @@ EXECUTOR ?= --executor process --workers 2
 ifeq ($(origin CONFIGS),file)
 SBC_CONFIG ?= configs/sbc-default.yaml
 endif
-SBC_SIMS ?= 100
+# 200: the acceptance protocol's (docs/calibration.md); at 100 the 20-bin chi-square has 5 expected per bin
+SBC_SIMS ?= 200
 SBC_OUT ?= $(OUT)/fig1-beta-neg
 
 BENCH := scripts/bench_planning.py scripts/bench_likelihood.py scripts/bench_inference.py scripts/bench_avril.py scripts/bench_birl.py

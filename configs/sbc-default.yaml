@@ -10,4 +10,4 @@ reward: {family: linear, true: [-1.0, 1.0], prior: {low: -1.0, high: 1.0}}
 demos: {expert_pairs: 30, agent: optimal, training_pairs: 1000, training_rewards: 100}
 methods:
   kdbirl: {}
-  kdbirl@paper: {inference: grid, calibration: none}
+  kdbirl@paper: {inference: grid, calibration: none, repeats: count}

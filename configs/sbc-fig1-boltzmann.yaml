@@ -8,7 +8,7 @@ reward: {family: linear, true: [-1.0, 1.0], prior: {low: -1.0, high: 1.0}}
 demos: {expert_pairs: 30, agent: boltzmann, alpha: 1.0, training_pairs: 1000, training_rewards: 100}
 methods:
   kdbirl@grid: {inference: grid}
-  kdbirl@paper: {inference: grid, calibration: none, likelihood: joint}
+  kdbirl@paper: {inference: grid, calibration: none, likelihood: joint, repeats: count}
   birl: {alpha: 1.0, step_size: 0.05, num_samples: 18000, warmup_steps: 2000}
   avril: {}
 show_progress: true

@@ -14,7 +14,7 @@ sweep: {key: env.size, values: [64]}
 metrics: {posterior_evd_samples: 100, posterior_evd_rel_se: 0.05}   # each sample one MDP solve; stop at 5 % s.e.
 methods:
   kdbirl: {inference: smc, smc_kernel: rwm, num_samples: 1000}
-  kdbirl@paper: {inference: smc, smc_kernel: rwm, num_samples: 1000, calibration: none, likelihood: joint}
+  kdbirl@paper: {inference: smc, smc_kernel: rwm, num_samples: 1000, calibration: none, likelihood: joint, repeats: count}
   birl: {alpha: 100.0, step_size: 0.1, num_samples: 1500, warmup_steps: 500, mode: auto}   # docs/tuning.md
   avril: {steps: 2000}
 show_progress: false

@@ -251,11 +251,14 @@ class KDBIRLSettings(MethodSettings):
     32 x 32 one-trajectory problem (20 expert seeds) the tempered joint had mean nEVD 0.109 (8 / 20
     seeds above 0.01), the tempered conditional 0.166 (12 / 20), though the conditional fixes the
     right-wall case the issue names (``docs/calibration.md``)."""
-    repeats: Literal["count", "once"] = "count"
-    """``count`` (default): every expert pair is a factor of the likelihood. ``once``: each
-    trajectory's distinct ``(s, a)`` is scored once (a trajectory that stays in a corner repeats
-    one pair many times), in the calibration's simulated experts too. Measured in
-    ``docs/calibration.md``."""
+    repeats: Literal["count", "once"] | None = None
+    """``count``: every expert pair is a factor of the likelihood. ``once``: each trajectory's
+    distinct ``(s, a)`` is scored once (a trajectory that stays in a corner repeats one pair many
+    times), in the calibration's simulated experts too. ``None`` (default): ``once`` for the optimal
+    agent, whose choice in a state is the same every time it returns there (a repeat tells nothing
+    new), ``count`` for the Boltzmann agent, whose every choice is a fresh draw. Measured in
+    ``docs/calibration.md`` ("Repeated pairs"): on the slip grid ``once`` passes SBC where
+    ``count`` fails."""
     calibration: Literal["tempering", "none"] = "tempering"
     """``tempering`` (default): the likelihood is raised to a power ``tau``
     chosen by simulation on the prior so that credible regions have their
@@ -499,7 +502,7 @@ class KDBIRL:
         """The encoded expert pairs the likelihood scores: all of them, or (``repeats: once``) each
         trajectory's distinct pairs once."""
         inputs = self._expert_inputs(expert)
-        if self.settings.repeats == "once":
+        if self.repeats == "once":
             keyed = torch.cat([expert.trajectory_ids[:, None].to(inputs.dtype), inputs], 1)
             inputs = torch.unique(keyed, dim=0)[:, 1:]
         return inputs
@@ -533,8 +536,8 @@ class KDBIRL:
                        design_points=s.calibration_points, seed=seed)
         if trajectory_lengths is not None:
             options["trajectory_lengths"] = tuple(trajectory_lengths)
-        if s.repeats != "count":
-            options["repeats"] = s.repeats
+        if self.repeats != "count":
+            options["repeats"] = self.repeats
         truths = self.calibration_truths
         if truths == "fresh":  # the independent stream, no agent as a truth
             options["training_agents"] = 0
@@ -555,6 +558,11 @@ class KDBIRL:
         if trajectory_lengths is None:  # the cache by n holds the default protocol's powers only
             self.likelihood.tempering[expert_pairs] = self.tempering  # saved and loaded with the likelihood
         return self.tempering
+
+    @property
+    def repeats(self) -> str:
+        """How repeated expert pairs count: the setting, or its default for the agent model."""
+        return self.settings.repeats or ("once" if self.agent == "optimal" else "count")
 
     @property
     def calibration_truths(self) -> str:

@@ -415,3 +415,21 @@ def test_the_folded_set_sums_give_the_same_calibration():
     plain = calibrate_tempering(PerPairOnly(kd.likelihood), kd.model, kd.family, **options)
     assert folded.tau == plain.tau and folded.coverage_90 == plain.coverage_90
     assert folded.coverage_error == pytest.approx(plain.coverage_error, rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.parametrize("agent, setting, expected", [("optimal", None, "once"), ("boltzmann", None, "count"),
+                                                      ("optimal", "count", "count"), ("boltzmann", "once", "once")])
+def test_repeats_default_is_per_agent_and_reaches_the_calibration(monkeypatch, agent, setting, expected):
+    """``repeats: None``: the optimal agent's repeated choice says nothing new (``once``), a Boltzmann
+    agent's is a fresh draw (``count``); the calibration's simulated sets are scored the same way."""
+    import kdbirl.likelihood.tempering as tempering
+
+    seen = []
+    calibrate = tempering.calibrate_tempering
+    monkeypatch.setattr("kdbirl.pipeline.calibrate_tempering",
+                        lambda *a, **k: seen.append(k.get("repeats", "count")) or calibrate(*a, **k))
+    kw = {} if setting is None else {"repeats": setting}
+    kd = small_kdbirl(2, agent=agent, calibration_sims=20, calibration_points=64, **kw)
+    assert KDBIRLSettings().repeats is None and kd.repeats == expected
+    kd.calibrate(10, seed=0)
+    assert seen == [expected]

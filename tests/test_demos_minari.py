@@ -121,7 +121,9 @@ def test_config_demos_minari_runs_and_a_bad_dataset_exits_2(datasets, tmp_path, 
 
     run = json.loads((tmp_path / "out" / "results.json").read_text())["runs"][0]
     assert [s for s, _ in run["expert_pairs"]] == np.concatenate([o[:-1] for o, _ in seen]).tolist()
-    assert run["methods"]["kdbirl"]["metrics"]["cosine"] > 0.9  # the posterior finds the direction (1, -1)
+    # the posterior finds the direction (1, -1): the moves right and down hold for any direction of that
+    # quadrant, and the stays at its corner count once (repeats: once, the optimal agent's default)
+    assert run["methods"]["kdbirl"]["metrics"]["cosine"] > 0.85
 
     _collect("CartPole-v1", "cartpole/short-v0", 1, lambda obs, rng: 0)
     cfg.write_text(CONFIG.format(dataset="cartpole/short-v0"))

@@ -84,8 +84,9 @@ def test_default_kdbirl_is_tempered_and_the_paper_setting_is_one_option_away(fig
     assert kd.tempering.tau < 0.5  # the plain CKDE is overconfident on this problem
     assert kd.tempering.coverage_error < kd.tempering.coverage_error_plain
     assert post.diagnostics["tau"] == kd.tempering.tau
-    plain = KDBIRL(model, family, horizon=8, inference="grid", calibration="none").fit(expert, seed=0,
-                                                                                         show_progress=False)
+    assert kd.repeats == "once"  # the optimal agent's default; the paper's CKDE counts every pair
+    plain = KDBIRL(model, family, horizon=8, inference="grid", calibration="none", repeats="count").fit(
+        expert, seed=0, show_progress=False)
     assert plain.diagnostics["tau"] == 1.0
     # tempering widens the posterior, it does not move its centre much
     assert float(post.std_reward.mean()) > 1.5 * float(plain.std_reward.mean())

@@ -74,7 +74,10 @@ def test_union_likelihood_equals_a_ckde_fitted_on_the_union_pairs(two_rounds, pr
     direct = CKDELikelihood(encode_pairs(model, union.pairs.states, union.pairs.actions),
                             union.pair_reward_params, state_bandwidth=0.03,
                             reward_bandwidth=lik.reward_bandwidth, reward_metric="cosine")
-    direct.set_expert(encode_pairs(model, expert.states, expert.actions))
+    inputs = encode_pairs(model, expert.states, expert.actions)
+    assert kd.repeats == "once"  # the optimal agent's default: each trajectory's distinct pairs once
+    keyed = torch.cat([expert.trajectory_ids[:, None].to(inputs.dtype), inputs], 1)
+    direct.set_expert(torch.unique(keyed, dim=0)[:, 1:])
     theta = family.sample_prior(257, generator=torch.Generator().manual_seed(3))
     theta = torch.cat([theta, union.reward_params[::7]])  # the training rewards themselves too
     torch.testing.assert_close(lik(None, theta), direct(None, theta), rtol=0.0, atol=1e-12)

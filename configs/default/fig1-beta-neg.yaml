@@ -8,7 +8,7 @@ demos: {expert_pairs: 30, agent: optimal, training_pairs: 1000, training_rewards
 methods:
   kdbirl: {}
   kdbirl@grid: {inference: grid, grid_resolution: 101}
-  kdbirl@paper: {inference: nuts, state_bandwidth: 0.03, reward_bandwidth: 0.03, num_samples: 1000, warmup_steps: 500, calibration: none}
+  kdbirl@paper: {inference: nuts, state_bandwidth: 0.03, reward_bandwidth: 0.03, num_samples: 1000, warmup_steps: 500, calibration: none, repeats: count}
   avril: {}
   birl: {alpha: 1.0, step_size: 0.05, num_samples: 18000, warmup_steps: 2000}
   maxent: {max_iter: 200}   # docs/tuning.md (Gridworld linear)

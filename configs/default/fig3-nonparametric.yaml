@@ -9,7 +9,7 @@ reward: {family: nonparametric, target: [3, 3]}
 demos: {expert_pairs: 30, agent: optimal, training_pairs: 10000, training_rewards: 1000}
 methods:
   kdbirl: {}
-  kdbirl@paper: {inference: nuts, calibration: none}
+  kdbirl@paper: {inference: nuts, calibration: none, repeats: count}
   avril: {}
   birl: {alpha: 1.0, step_size: 0.05, num_samples: 18000, warmup_steps: 2000}
   maxent: {}

@@ -8,6 +8,6 @@ demos: {expert_pairs: 30, agent: optimal, training_pairs: 1000, training_rewards
 sweep: {key: env.size, values: [4, 6, 8]}
 methods:
   kdbirl: {}
-  kdbirl@paper: {inference: nuts, num_samples: 500, warmup_steps: 300, calibration: none}
+  kdbirl@paper: {inference: nuts, num_samples: 500, warmup_steps: 300, calibration: none, repeats: count}
   avril: {}
   birl: {alpha: 1.0, step_size: 0.05, num_samples: 4000, warmup_steps: 1000}
