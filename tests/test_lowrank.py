@@ -131,6 +131,82 @@ def test_posterior_evd_equals_the_certified_value_iteration_route(monkeypatch):
                 assert abs(a - b) < 1e-8, (S, spread)
 
 
+@pytest.mark.parametrize("name, model", _models())
+def test_a_derived_inverse_equals_a_fresh_one(name, model):
+    """A reference near a factored one gets its inverse by a Woodbury step from it: the same ``G``
+    (to 1e-10 of its size) and the same certified values as a fresh factorisation."""
+    from kdbirl.mdp.lowrank import DERIVE_SHARE
+
+    gen = torch.Generator().manual_seed(5)
+    S = model.n_states
+    base_policy = _allowed_random_policy(model, 1, gen)[0]
+    R = torch.randn(3, S, generator=gen, dtype=torch.float64)
+    for changed in (1, max(1, int(DERIVE_SHARE * S)), S):
+        near = base_policy.clone()
+        where = torch.randperm(S, generator=gen)[:changed]
+        near[where] = _allowed_random_policy(model, 1, gen)[0][where]
+        base = ReferenceInverse(model, base_policy)
+        derived = ReferenceInverse(model, near, base)
+        fresh = ReferenceInverse(model, near)
+        assert derived.derived and not fresh.derived
+        scale = float(fresh._t.G.abs().max())
+        assert (derived._t.G - fresh._t.G).abs().max() <= 1e-10 * scale, (name, changed)
+        policies = _allowed_random_policy(model, 4, gen)
+        policies[0] = near
+        sol = derived.evaluate(policies, R[:1])
+        assert (sol.values - _dense_values(model, policies, R[:1])).abs().max() < 1e-8, (name, changed)
+
+
+def test_of_derives_near_a_factored_reference_and_keeps_it():
+    """``of`` derives a reference within DERIVE_SHARE of a cached factored one, factors a far one
+    afresh, never derives from a derived one, and keeps the last factored one beside the last two."""
+    from kdbirl.mdp.lowrank import DERIVE_SHARE
+
+    model = _random_mdp(40, 4, 0.9, seed=8)
+    gen = torch.Generator().manual_seed(6)
+    S = model.n_states
+    truth = _allowed_random_policy(model, 1, gen)[0]
+    first = ReferenceInverse.of(model, truth)
+    assert not first.derived
+
+    def moved(policy, k):
+        out = policy.clone()
+        out[:k] = (out[:k] + 1) % model.n_actions
+        return out
+    within = int(DERIVE_SHARE * S)
+    a = ReferenceInverse.of(model, moved(truth, within))
+    assert a.derived and model._reference_inverses == [first, a]
+    far = ReferenceInverse.of(model, moved(truth, within + 1))
+    assert not far.derived  # one state beyond the share: factored afresh
+    assert model._reference_inverses == [a, far]
+    b = ReferenceInverse.of(model, moved(far.reference, 3))  # near the new factored one
+    c = ReferenceInverse.of(model, moved(b.reference, 2))  # near b, which is derived: from ``far``
+    assert b.derived and c.derived
+    assert model._reference_inverses == [far, b, c]  # the last two, and the last factored one
+    assert ReferenceInverse.of(model, c.reference) is c
+    fresh = ReferenceInverse(model, c.reference)
+    assert (c._t.G - fresh._t.G).abs().max() <= 1e-10 * float(fresh._t.G.abs().max())
+
+
+def test_the_harness_truth_reference_leaves_the_posterior_evd_unchanged():
+    """The harness factors the truth's policy first (``truth_returns``) and each method's mean is
+    derived from it: the posterior EVD and nEVD equal those without it to 1e-9."""
+    from kdbirl.metrics import normalized_evd, posterior_evd, truth_returns
+
+    make = lambda: _random_mdp(50, 4, 0.9, seed=9)  # noqa: E731
+    gen = torch.Generator().manual_seed(3)
+    S = make().n_states
+    truth = torch.randn(S, generator=gen, dtype=torch.float64)
+    for spread in (0.05, 0.3, 3.0):
+        samples = truth + spread * torch.randn(50, S, generator=gen, dtype=torch.float64)
+        plain, shared = make(), make()
+        truth_returns(shared, truth)
+        assert len(shared._reference_inverses) == 1
+        a = (posterior_evd(plain, truth, samples), normalized_evd(plain, truth, samples.mean(0)))
+        b = (posterior_evd(shared, truth, samples), normalized_evd(shared, truth, samples.mean(0)))
+        assert abs(a[0] - b[0]) < 1e-9 and abs(a[1] - b[1]) < 1e-9, spread
+
+
 def test_bad_inputs_are_named():
     model = _random_mdp(10, 3, 0.9, seed=7, masked=True)
     S, A = model.n_states, model.n_actions

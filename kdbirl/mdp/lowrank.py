@@ -154,8 +154,15 @@ class ReferenceInverse:
     module docstring for the method and its error bound.
     """
 
-    def __init__(self, model: TabularMDP, reference: Tensor):
+    def __init__(self, model: TabularMDP, reference: Tensor, base: ReferenceInverse | None = None):
         """Factor the reference ``[S]`` (integer actions, allowed by the model's mask).
+
+        With ``base`` (a factored inverse on the same model whose reference differs from this one
+        at a few states ``D``), ``G`` is derived from it instead of inverted afresh: with
+        ``Delta = P[D] - P_base[D]`` and ``K = I_d - gamma Delta G_base[:, D]``,
+        ``G = G_base + gamma G_base[:, D] K^{-1} Delta G_base`` (Woodbury), ``S^2 d`` work where the
+        inverse costs ``2 S^3``. Its rounding is the base's times the conditioning of ``K``; the
+        values it gives are certified from their residuals against the model, as always.
 
         Raises:
             ValueError: a model the dense tables do not fit (:func:`fits`), or a bad reference.
@@ -166,24 +173,52 @@ class ReferenceInverse:
         S = model.n_states
         self.model = model
         self.reference = _check_reference(model, reference)
-        pair = _allowed_pairs(model)
-        P0 = policy_matrix(model, self.reference[None]).to_dense()
-        G = torch.linalg.inv(torch.eye(S, dtype=torch.float64) - model.gamma * P0).contiguous()
-        P = _compact_rows(transitions_csr(model), torch.nonzero(pair.reshape(-1) >= 0).squeeze(1))
+        self.derived = base is not None
+        if base is None:
+            pair = _allowed_pairs(model)
+            P = _compact_rows(transitions_csr(model), torch.nonzero(pair.reshape(-1) >= 0).squeeze(1))
+            P0 = policy_matrix(model, self.reference[None]).to_dense()
+            G = torch.linalg.inv(torch.eye(S, dtype=torch.float64) - model.gamma * P0).contiguous()
+        else:
+            pair, P, G = base._t.pair, base._t.P, base._derive(self.reference)
         self._t = _Tables(G, G.T.contiguous(), torch.empty(P.shape[0], S, dtype=torch.float64), P, pair)
         self._have = torch.zeros(P.shape[0], dtype=torch.bool)
         state, action = torch.nonzero(pair >= 0, as_tuple=True)  # pairs in row order, state-major
         self._pair_state, self._pair_action = state, action
 
+    def _derive(self, reference: Tensor) -> Tensor:
+        """``[S, S]`` the inverse of ``I - gamma P_reference`` by a Woodbury step from this one's ``G``."""
+        G, gamma = self._t.G, self.model.gamma
+        S = G.shape[0]
+        D = torch.nonzero(reference != self.reference).squeeze(1)
+        if D.numel() == 0:
+            return G.clone()
+        p = self._t.pair[D, reference[D]]
+        self._h_rows(p)
+        # Delta G = P[D] G - P_base[D] G, with P_base G = (G - I) / gamma
+        unit = torch.zeros(D.shape[0], S, dtype=torch.float64)
+        unit[torch.arange(D.shape[0]), D] = 1.0
+        dG = self._t.H.index_select(0, p) - (G.index_select(0, D) - unit) / gamma  # [d, S]
+        LU, pivots = torch.linalg.lu_factor(torch.eye(D.shape[0], dtype=torch.float64) - gamma * dG.index_select(1, D))
+        Y = torch.linalg.lu_solve(LU, pivots, dG)  # [d, S]
+        return torch.addmm(G, G.index_select(1, D), Y, alpha=gamma).contiguous()
+
     def backup(self, Vt: Tensor) -> Tensor:
         """``[pairs, K]`` ``P V`` on the allowed pairs for values ``Vt [S, K]`` (SciPy's CSR product)."""
         return torch.from_numpy(self._t.P @ Vt.numpy())
+
+    def best_value(self, Bc: Tensor) -> Tensor:
+        """``[S, K]`` the max of a backup ``Bc [pairs, K]`` over each state's pairs (:meth:`best`'s
+        first part: the warm sweeps and the certificate need no action)."""
+        where = self._pair_state[:, None].expand(-1, Bc.shape[1])
+        return torch.full((self.model.n_states, Bc.shape[1]), float("-inf"), dtype=Bc.dtype).scatter_reduce_(
+            0, where, Bc, "amax")
 
     def best(self, Bc: Tensor) -> tuple[Tensor, Tensor]:
         """``(max [S, K], first best action [S, K])`` of a backup ``Bc [pairs, K]`` over each state's pairs."""
         S, K = self.model.n_states, Bc.shape[1]
         where = self._pair_state[:, None].expand(-1, K)
-        top = torch.full((S, K), float("-inf"), dtype=Bc.dtype).scatter_reduce_(0, where, Bc, "amax")
+        top = self.best_value(Bc)
         pairs = Bc.shape[0]
         at = torch.where(Bc == top.gather(0, where), torch.arange(pairs)[:, None], pairs)
         first = torch.full((S, K), pairs, dtype=torch.long).scatter_reduce_(0, where, at, "amin")
@@ -201,7 +236,13 @@ class ReferenceInverse:
 
     @classmethod
     def of(cls, model: TabularMDP, reference: Tensor) -> ReferenceInverse:
-        """The (cached) :class:`ReferenceInverse` of ``reference [S]`` on ``model`` (the last two kept)."""
+        """The (cached) :class:`ReferenceInverse` of ``reference [S]`` on ``model``.
+
+        A new one whose reference differs from a cached factored one's at no more than
+        :data:`DERIVE_SHARE` of the states is derived from it (``__init__``'s ``base``). The cache
+        keeps the last two, and the last factored one besides (the truth's, which the harness
+        factors once per run so that each method's posterior mean is derived from it).
+        """
         cache = getattr(model, "_reference_inverses", None)
         if cache is None:
             cache = []
@@ -210,10 +251,29 @@ class ReferenceInverse:
         for item in cache:
             if torch.equal(item.reference, reference):
                 return item
-        item = cls(model, reference)
+        base, d = cls.nearest(model, reference)
+        item = cls(model, reference, base if base is not None and d <= DERIVE_SHARE * model.n_states else None)
         cache.append(item)
-        del cache[:-2]
+        factored = [x for x in cache if not x.derived]
+        keep = cache[-2:]
+        if factored and factored[-1] not in keep:
+            keep.insert(0, factored[-1])
+        cache[:] = keep
         return item
+
+    @staticmethod
+    def nearest(model: TabularMDP, policy: Tensor) -> tuple[ReferenceInverse | None, int]:
+        """``(inverse, d)``: of the factored (not derived) inverses cached on ``model`` by :meth:`of`,
+        the one whose reference differs from the deterministic ``policy [S]`` at the fewest states
+        ``d`` (``(None, S)`` if none)."""
+        best: tuple[ReferenceInverse | None, int] = (None, model.n_states)
+        for item in getattr(model, "_reference_inverses", None) or []:
+            if item.derived:
+                continue
+            d = int((item.reference != policy).sum())
+            if best[0] is None or d < best[1]:
+                best = (item, d)
+        return best
 
     @staticmethod
     def latest(model: TabularMDP) -> ReferenceInverse | None:
@@ -396,6 +456,12 @@ class ReferenceInverse:
             return base, None, states
         return base[:, 0::2].contiguous(), base[:, 1::2].contiguous(), states
 
+DERIVE_SHARE = 0.25
+"""A new reference differing from a factored one at no more than this share of the states is
+derived from it (:meth:`ReferenceInverse.of`): at ``d = S / 4`` the Woodbury step costs about
+``S^3 / 4`` multiply-adds against the inverse's ``2 S^3`` (ICU-Sepsis: KD-BIRL's and BIRL's
+posterior means' policies differ from the truth's at 56 and 39 of 716 states, AVRIL's at 364)."""
+
 _MAX_ROUNDS = 50
 """Policy-improvement rounds before the certification takes over from the last values."""
 
@@ -468,7 +534,7 @@ def optimal_policies_near(model: TabularMDP, rewards: Tensor, start: Tensor, *, 
         return X_all[:, take], HR_all[:, take]
     Vt = X_all[:, :K]
     for _ in range(_WARM_SWEEPS):
-        Vt = Rt + gamma * ref.best(ref.backup(Vt))[0]
+        Vt = Rt + gamma * ref.best_value(ref.backup(Vt))
     pol = ref.best(ref.backup(Vt))[1].T.contiguous()  # [K, S] greedy, allowed actions only
     sol, B, Ve, factors = ref._evaluate(pol, R, tol, evaluate, pre(torch.arange(K)))  # B [pairs, n]: P V
     V, bound = sol.values.clone(), sol.error_bound.clone()
@@ -571,7 +637,7 @@ def _certify(ref: ReferenceInverse, R: Tensor, V: Tensor, tie_tol: float, tol: f
     gamma = model.gamma
     Vt = V.T.contiguous()
     Bc = ref.backup(Vt)  # [pairs, K]
-    top = ref.best(Bc)[0]  # [S, K]
+    top = ref.best_value(Bc)  # [S, K]
     scale = Vt.abs().amax(0).clamp(min=1.0)
     eps = ((R.T + gamma * top - Vt).abs().amax(0) + _PRODUCT_ROUNDING * scale) / (1.0 - gamma)
     slack = 2.0 * gamma * eps + _PRODUCT_ROUNDING * scale  # [K]
@@ -589,4 +655,4 @@ def _certify(ref: ReferenceInverse, R: Tensor, V: Tensor, tie_tol: float, tol: f
         getattr(sets, name)[cols] = getattr(rest, name)
     return sets
 
-__all__ = ["MAX_STATES", "MAX_TABLE_ENTRIES", "NearOptimal", "ReferenceInverse", "fits", "optimal_policies_near"]
+__all__ = ["DERIVE_SHARE", "MAX_STATES", "MAX_TABLE_ENTRIES", "NearOptimal", "ReferenceInverse", "fits", "optimal_policies_near"]

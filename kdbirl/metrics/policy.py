@@ -156,6 +156,8 @@ def truth_returns(model: TabularMDP, true_reward: Tensor, *, tie_tol: float = 1e
     """
     r_true = _state_reward("true_reward", true_reward, model)
     tie_tol = check_float("tie_tol", tie_tol, low=0.0)
+    if _near_route(model):  # the truth's policy, factored once: each method's reference near it is derived from it
+        ReferenceInverse.of(model, _solve(model, r_true[None], tie_tol).first_action[0])
     return float(_optimal_return(model, r_true, tie_tol)), float(_uniform_return(model, r_true))
 
 
