@@ -6,10 +6,11 @@ issue 24, which the issue-25 figures did not include).
 
 Issue 25's targets: 150 s or less in all, the metrics at most 10 % of each method's run
 (``metrics / (total + metrics)``). With ``--reference DIR`` the same run is made first with the
-code of another checkout (``PYTHONPATH=DIR``, e.g. the commit before the direct solve) in a
-fresh process, so both sets of figures come from the same machine state.
+code of another checkout (``PYTHONPATH=DIR``, e.g. the commit before the direct solve); each side
+runs in a fresh process, so both sets of figures come from the same machine state.
 
-``python scripts/bench_sepsis_run.py [--config configs/sepsis-synthetic.yaml] [--seed 0] [--reference DIR] [--methods ...]``
+``python scripts/bench_sepsis_run.py [--config configs/sepsis-synthetic.yaml] [--seed 0] [--reference DIR] [--methods ...]
+[--repeats N]``
 """
 from __future__ import annotations
 
@@ -65,23 +66,32 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--reference", help="a checkout whose code gives the reference figures")
     p.add_argument("--methods", nargs="+", default=ISSUE25_METHODS, help="the config's methods keys to run")
+    p.add_argument("--repeats", type=int, default=1, help="alternate the two sides this many times")
     p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # the reference's child process
     args = p.parse_args()
     args.config = str(Path(args.config).resolve())
+    if args.repeats < 1:
+        p.error(f"--repeats: got {args.repeats}, expected at least 1")
     if args.json:
         print(json.dumps(run(args.config, args.seed, args.methods)))
         return
-    if args.reference:
-        env = {**os.environ, "PYTHONPATH": str(Path(args.reference).resolve())}
-        out = subprocess.run([sys.executable, __file__, "--config", args.config, "--seed", str(args.seed), "--json",
-                              "--methods", *args.methods],
-                             env=env, check=True, capture_output=True, text=True, cwd=args.reference).stdout
-        reference = json.loads(out.strip().splitlines()[-1])
-        show(f"reference ({args.reference})", reference)
-    current = run(args.config, args.seed, args.methods)
-    show("this checkout", current)
-    if args.reference:
-        print(f"whole run: {reference['wall'] / current['wall']:.2f}x faster")
+    def child(where: str) -> dict:
+        """One run in a fresh process with the code of ``where``: both sides start alike (the
+        parent's own process ran about 15 % slower than a fresh one, on every method)."""
+        env = {**os.environ, "PYTHONPATH": str(Path(where).resolve())}
+        out = subprocess.run([sys.executable, str(Path(where) / "scripts" / Path(__file__).name), "--config",
+                              args.config, "--seed", str(args.seed), "--json", "--methods", *args.methods],
+                             env=env, check=True, capture_output=True, text=True, cwd=where).stdout
+        return json.loads(out.strip().splitlines()[-1])
+    for repeat in range(args.repeats):
+        tag = f" [{repeat + 1}/{args.repeats}]" if args.repeats > 1 else ""
+        if args.reference:
+            reference = child(args.reference)
+            show(f"reference ({args.reference}){tag}", reference)
+        current = child(str(ROOT))
+        show(f"this checkout{tag}", current)
+        if args.reference:
+            print(f"whole run: {reference['wall'] / current['wall']:.2f}x faster")
 
 
 if __name__ == "__main__":

@@ -40,9 +40,15 @@ Size: the reference's tables, its two Woodbury steps, the residual certificate a
 iteration that uses them share their index tables and read best together; the metrics' use of
 them is in :mod:`kdbirl.metrics.policy`.
 
-Threads: ``G`` is one ``torch.linalg.inv`` of one matrix and each policy one
-``torch.linalg.lu_factor`` of one ``d x d`` matrix; torch 2.13's thread bug is in
-its *batched* LU (:mod:`kdbirl.threads`), which is never called here.
+References share work: a reference within :data:`DERIVE_SHARE` of the states of one already
+factored on the model gets its ``G`` from that one's by the same identity applied to the whole
+matrix, ``S^2 d`` work instead of the inverse's ``2 S^3``. The harness factors the truth's optimal
+policy once per run (:func:`kdbirl.metrics.truth_returns`), so each method whose posterior mean's
+policy is near the truth's derives its reference from it.
+
+Threads: ``G`` is one ``torch.linalg.inv`` of one matrix and each policy (and each derived
+reference) one ``torch.linalg.lu_factor`` of one ``d x d`` matrix; torch 2.13's thread bug is
+in its *batched* LU (:mod:`kdbirl.threads`), which is never called here.
 """
 from __future__ import annotations
 
@@ -308,10 +314,13 @@ class ReferenceInverse:
             self._have[missing] = True
 
     def _correction(self, policy: Tensor, X: Tensor, R: Tensor, HR: Tensor,
-                    rows_of: tuple[Tensor, Tensor, Tensor, Tensor] | None = None) -> tuple | None:
+                    rows_of: tuple[Tensor, Tensor, Tensor, Tensor] | None = None,
+                    cols: Tensor | None = None) -> tuple | None:
         """``(D [d], z [d, c], factors)`` with ``V = X + gamma G[:, D] z`` the values of one policy for
         rewards ``R [S, c]``, given ``X = G R`` and ``HR = P X`` (Woodbury; ``rows_of``: its
-        :meth:`_rows`, if the caller has them); ``None`` where it is the reference."""
+        :meth:`_rows`, if the caller has them; ``cols``: the ``c`` columns of ``X``, ``R`` and ``HR``
+        that are this policy's, if they hold more, so that only their rows ``D`` are copied);
+        ``None`` where it is the reference."""
         D, i, p, w = self._rows(policy) if rows_of is None else rows_of
         if D.numel() == 0:
             return None
@@ -326,10 +335,12 @@ class ReferenceInverse:
         GDD = G.view(-1).index_select(0, (D[:, None] * S + D[None, :]).view(-1)).view(d, d)
         # the capacitance I - gamma Delta G[:, D] = I - gamma new + (G[D, D] - I) = G[D, D] - gamma new
         # Delta X = P_pi[D] X - P_0[D] X, with P X = HR and P_0 X = (X - R) / gamma
-        newX = HR[p] if unit else torch.zeros(d, X.shape[1], dtype=torch.float64).index_add_(
-            0, i, w[:, None] * HR[p])
+        HRp, XD, RD = HR[p], X[D], R[D]
+        if cols is not None:
+            HRp, XD, RD = HRp[:, cols], XD[:, cols], RD[:, cols]
+        newX = HRp if unit else torch.zeros(d, HRp.shape[1], dtype=torch.float64).index_add_(0, i, w[:, None] * HRp)
         LU, pivots = torch.linalg.lu_factor(GDD - gamma * new)  # one matrix (never torch's batched LU)
-        z = torch.linalg.lu_solve(LU, pivots, newX - (X[D] - R[D]) / gamma)
+        z = torch.linalg.lu_solve(LU, pivots, newX - (XD - RD) / gamma)
         return D, z, ((D, p, LU, pivots) if unit else None)
 
     def _update(self, state: tuple[Tensor, Tensor, Tensor, Tensor], old: Tensor, new: Tensor, V1: Tensor,
@@ -428,21 +439,21 @@ class ReferenceInverse:
             out = X.clone()
             fix = self._correction(policies[0], X, Rt, HR)
             if fix is not None:
-                out += gamma * (self._t.G.index_select(1, fix[0]) @ fix[1])
+                out += gamma * (self._t.GT.index_select(0, fix[0]).T @ fix[1])  # rows of G^T: a contiguous gather
             V = out[:, :Kr].expand(-1, K).contiguous()
             return V, None if extra is None else out[:, Kr:].expand(-1, K).contiguous(), [None] * K
         import scipy.sparse as sp
 
         width = 1 if extra is None else 2
-        base = torch.empty(S, K * width, dtype=torch.float64)
         rows, cols, vals = [], [], []  # z as a sparse [K * width, S]: row k * width + j, right-hand side j of policy k
         states: list = [None] * K
         rows_of = [self._rows(policies[k]) for k in range(K)]
         self._h_rows(torch.cat([r[2] for r in rows_of]))  # every row of H the batch reads, in one product
+        own = torch.arange(K) if Kr > 1 else torch.zeros(K, dtype=torch.long)  # each column's reward
+        index = own[:, None] if extra is None else torch.stack([own, torch.full((K,), Kr)], 1)  # [K, width]
+        base = X.index_select(1, index.reshape(-1))
         for k in range(K):
-            j = [0 if Kr == 1 else k] + ([Kr] if extra is not None else [])
-            base[:, k * width : (k + 1) * width] = X[:, j]
-            fix = self._correction(policies[k], X[:, j], Rt[:, j], HR[:, j], rows_of[k])
+            fix = self._correction(policies[k], X, Rt, HR, rows_of[k], index[k])
             if fix is not None:
                 D, z, states[k] = fix
                 rows.append((k * width + torch.arange(width)).repeat(D.shape[0]))

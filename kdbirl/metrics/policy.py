@@ -147,7 +147,10 @@ def truth_returns(model: TabularMDP, true_reward: Tensor, *, tie_tol: float = 1e
     They depend on the truth only, not on any method, so the harness computes them once per run
     (recorded as the run's ``truth_metrics_s``) before it scores the methods; both are cached on
     ``model`` for the last truth, so each method's metrics then reuse them (on ICU-Sepsis they
-    cost about as much as one method's own posterior EVD).
+    cost about as much as one method's own posterior EVD). On a model the low-rank route serves
+    (:mod:`kdbirl.mdp.lowrank`) it also factors the truth's optimal policy as a reference, from
+    which each method's posterior-mean reference near it is derived (``S^2 d`` work instead of a
+    fresh ``2 S^3`` inverse per method).
 
     Args:
         model: the tabular model.
