@@ -122,7 +122,7 @@ def test_adaptive_posterior_evd_stops_at_its_standard_error_and_records_it():
     assert exact.samples == 400 and exact.value == pytest.approx(metrics.posterior_evd(model, truth, samples, max_samples=400))
     est = metrics.posterior_evd_estimate(model, truth, samples, max_samples=400, rel_se=0.2)
     assert est.samples % 16 == 0 and 16 <= est.samples < 400
-    assert est.solves <= est.samples
+    assert est.solves <= 4 * est.samples  # the used ones, and any solved ahead
     assert est.standard_error <= 0.2 * est.value  # the stopping rule
     assert abs(est.value - exact.value) <= 4 * est.standard_error  # and the error it states is honest
     again = metrics.posterior_evd_estimate(model, truth, samples, max_samples=400, rel_se=0.2)
@@ -134,6 +134,55 @@ def test_adaptive_posterior_evd_stops_at_its_standard_error_and_records_it():
     assert (single.samples, single.standard_error) == (1, 0.0)
     with pytest.raises(ValueError, match="rel_se: got 0"):
         metrics.posterior_evd_estimate(model, truth, samples, rel_se=0.0)
+
+
+@pytest.mark.parametrize("slip", [0.0, 0.2])
+def test_solving_ahead_leaves_the_adaptive_posterior_evd_unchanged(monkeypatch, slip):
+    """The adaptive estimate solves ahead to the count its last standard error predicts, in one
+    batch; its checks still come every 16 draws, so value, error and draws used are those of
+    solving 16 at a time, in fewer batched solves (deterministic model: the doubling route; slip:
+    the low-rank route)."""
+    import kdbirl.metrics.policy as policy_metrics
+
+    family = make_reward_family("features", gridworld_model(6), features=FeatureSpec(kind="rbf", count=4, width=0.25))
+    gen = torch.Generator().manual_seed(1)
+    truth = family.rewards(torch.tensor([1.0, -1.0, 0.5, -0.5], dtype=torch.float64))
+    theta = torch.tensor([1.0, -1.0, 0.5, -0.5], dtype=torch.float64) + 0.25 * torch.randn(300, 4, generator=gen)
+    samples = family.rewards(theta)
+    calls = {"n": 0}
+    for name in ("optimal_policies_near", "optimal_policies"):
+        def counted(*args, _f=getattr(policy_metrics, name), **kwargs):
+            calls["n"] += 1
+            return _f(*args, **kwargs)
+        monkeypatch.setattr(policy_metrics, name, counted)
+    runs = {}
+    for ahead in (True, False):
+        if not ahead:
+            monkeypatch.setattr(policy_metrics, "_solve_ahead", lambda used, *rest: used)
+        for rel_se in (0.3, 0.2):
+            calls["n"] = 0
+            fresh = gridworld_model(6, slip=slip, gamma=0.95)
+            est = metrics.posterior_evd_estimate(fresh, truth, samples, max_samples=300, rel_se=rel_se)
+            runs[ahead, rel_se] = (est, calls["n"])
+    for rel_se in (0.3, 0.2):
+        (a, calls_a), (b, calls_b) = runs[True, rel_se], runs[False, rel_se]
+        assert a.samples == b.samples and a.samples % 16 == 0 and 16 < a.samples < 300, rel_se
+        assert a.value == pytest.approx(b.value, rel=1e-12, abs=1e-12)
+        assert a.standard_error == pytest.approx(b.standard_error, rel=1e-9, abs=1e-12)
+        assert b.solves <= a.solves <= 4 * (a.samples - 16)
+        assert calls_a < calls_b, (rel_se, calls_a, calls_b)
+
+
+def test_solve_ahead_rule():
+    from kdbirl.metrics.policy import _solve_ahead
+
+    assert _solve_ahead(16, 100, float("nan"), float("nan"), 0.05) == 16  # the first block
+    assert _solve_ahead(32, 100, 1.0, 0.1, 0.05) == 64  # (0.1 / 0.05)^2 = 4x the 16 checked
+    assert _solve_ahead(32, 100, 1.0, 1.0, 0.05) == 64  # at most 4x the draws checked
+    assert _solve_ahead(32, 100, 1.0, 0.06, 0.05) == 32  # 23 predicted: the next block only
+    assert _solve_ahead(48, 40, 1.0, 1.0, 0.05) == 40  # never past the subsample
+    assert _solve_ahead(32, 100, 1.0, 0.1, None) == 32  # no adaptive stop: as asked
+    assert _solve_ahead(32, 100, 0.0, 0.1, 0.05) == 32  # a zero estimate predicts nothing
 
 
 def test_summarize_records_the_adaptive_posterior_evd():

@@ -12,6 +12,8 @@ metrics reuse that reference.
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import torch
@@ -232,7 +234,8 @@ class PosteriorEVD:
     samples: int
     """Samples (positions of the subsample) the mean is over."""
     solves: int
-    """Distinct rewards solved for them."""
+    """Distinct rewards solved: those of the samples used, and with ``rel_se`` those of the blocks
+    solved ahead of the stop (at most :data:`_AHEAD_GROWTH` times the samples checked before it)."""
 
 
 _EVD_BLOCK = 16
@@ -260,6 +263,25 @@ def _weighted_standard_error(w: Tensor, x: Tensor) -> float:
     p = w / w.sum()
     mean = p @ x
     return float(((p.square() @ (x - mean).square()) * k / (k - 1)).sqrt())
+
+
+_AHEAD_GROWTH = 4
+"""The adaptive posterior EVD solves ahead to at most this many times the draws it has checked."""
+
+
+def _solve_ahead(used: int, M: int, value: float, se: float, rel_se: float | None) -> int:
+    """How far into the draw order to solve when the check at ``used`` draws needs draws not yet
+    solved: ``used``, or, after a failed check at ``used - 16`` (``value``, ``se``), the count at
+    which ``se`` would reach ``rel_se * value`` by its ``1 / sqrt(n)`` law, in whole blocks, at most
+    :data:`_AHEAD_GROWTH` times the draws checked. The checks still come every 16 draws, so the
+    estimate and the draws it uses are the same; one batched solve of 48 costs about 60 % of three
+    of 16 (ICU-Sepsis: 0.074 s for 64 draws at once against 0.118 s in four calls)."""
+    checked = used - _EVD_BLOCK
+    if rel_se is None or checked <= 0 or not value > 0.0 or not math.isfinite(se):
+        return used
+    predicted = checked * (se / (rel_se * value)) ** 2
+    blocks = math.ceil(min(predicted, _AHEAD_GROWTH * checked) / _EVD_BLOCK)
+    return min(M, max(used, blocks * _EVD_BLOCK))
 
 
 def posterior_evd_estimate(
@@ -342,11 +364,16 @@ def posterior_evd_estimate(
     M = keep.shape[0]
     order = _spread_order(M) if rel_se is not None else torch.arange(M)
     per_unique = torch.full((unique.shape[0],), float("nan"), dtype=torch.float64)
-    used = 0
+    used = solved_to = 0
+    value = se = float("nan")
     while used < M:
         used = M if rel_se is None else min(M, used + _EVD_BLOCK)
-        need = torch.unique(inverse[order[:used]])
-        need = need[per_unique[need].isnan()]
+        if used <= solved_to:  # solved ahead already: only the check below
+            need = torch.empty(0, dtype=torch.long)
+        else:
+            solved_to = _solve_ahead(used, M, value, se, rel_se)
+            need = torch.unique(inverse[order[:solved_to]])
+            need = need[per_unique[need].isnan()]
         if need.numel():
             # (not through the solve cache: these are used once, and would evict the point estimates)
             if near:  # policy iteration from the mean's policy, exact low-rank evaluations (docs/evaluation.md)
