@@ -266,6 +266,38 @@ def test_property_woodbury_equals_dense(S, A, gamma, seed, changed, masked, stoc
 
 
 @settings(max_examples=40)
+@given(S=st.integers(2, 12), A=st.integers(1, 4), gamma=st.floats(0.05, 0.99), seed=st.integers(0, 2**16),
+       changed=st.floats(0.0, 1.0), masked=st.booleans())
+def test_property_derived_inverse_equals_a_fresh_one(S, A, gamma, seed, changed, masked):
+    model = _random_mdp(S, A, gamma, seed, masked=masked)
+    gen = torch.Generator().manual_seed(seed + 3)
+    base_policy = _allowed_random_policy(model, 1, gen)[0]
+    policy = base_policy.clone()
+    flip = torch.rand(S, generator=gen) < changed
+    policy[flip] = _allowed_random_policy(model, 1, gen)[0][flip]
+    fresh = ReferenceInverse(model, policy)
+    derived = ReferenceInverse(model, policy, ReferenceInverse(model, base_policy))
+    scale = float(fresh._t.G.abs().max())
+    assert (derived._t.G - fresh._t.G).abs().max() <= 1e-9 * scale
+    R = torch.randn(2, S, generator=gen, dtype=torch.float64)
+    assert (derived.evaluate(policy[None], R).values - _dense_values(model, policy[None], R)).abs().max() < 1e-8
+
+
+@given(base=st.one_of(st.none(), st.integers(), st.text(max_size=3), st.sampled_from(["other model"])))
+@settings(max_examples=20)
+def test_property_a_bad_base_is_named(base):
+    model = _random_mdp(6, 3, 0.9, seed=1)
+    reference = _first_allowed(model)
+    if base == "other model":
+        base = ReferenceInverse(_random_mdp(6, 3, 0.9, seed=2), reference)
+    if base is None:
+        assert not ReferenceInverse(model, reference, base).derived
+        return
+    with pytest.raises(ValueError, match="^base: got "):
+        ReferenceInverse(model, reference, base)
+
+
+@settings(max_examples=40)
 @given(S=st.integers(2, 10), A=st.integers(1, 4), seed=st.integers(0, 2**16), masked=st.booleans(),
        scale=st.sampled_from([0.0, 1e-9, 1.0, 100.0]))
 def test_property_near_sets_equal_the_certified_sets(S, A, seed, masked, scale):

@@ -171,8 +171,12 @@ class ReferenceInverse:
         values it gives are certified from their residuals against the model, as always.
 
         Raises:
-            ValueError: a model the dense tables do not fit (:func:`fits`), or a bad reference.
+            ValueError: a model the dense tables do not fit (:func:`fits`), a bad reference, or a
+                ``base`` that is not a :class:`ReferenceInverse` of this model.
         """
+        if base is not None and (not isinstance(base, ReferenceInverse) or base.model is not model):
+            got = type(base).__name__ if not isinstance(base, ReferenceInverse) else "a ReferenceInverse of another model"
+            raise ValueError(f"base: got {got}, expected a ReferenceInverse of this model or None")
         if not fits(model):
             raise ValueError(f"model: has {model.n_states} states and {model.n_actions} actions, expected at most "
                              f"{MAX_STATES} states and {MAX_TABLE_ENTRIES} allowed pairs times states")
