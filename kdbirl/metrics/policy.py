@@ -13,7 +13,6 @@ metrics reuse that reference.
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 
 import torch
