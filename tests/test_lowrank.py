@@ -51,6 +51,14 @@ def _allowed_random_policy(model: TabularMDP, K: int, gen: torch.Generator) -> t
     return score.argmax(-1)
 
 
+def _flipped(model: TabularMDP, reference: torch.Tensor, share: float, gen: torch.Generator) -> torch.Tensor:
+    """``reference`` with each state's action redrawn (allowed) with probability ``share``."""
+    policy = reference.clone()
+    flip = torch.rand(model.n_states, generator=gen) < share
+    policy[flip] = _allowed_random_policy(model, 1, gen)[0][flip]
+    return policy
+
+
 def _first_allowed(model: TabularMDP) -> torch.Tensor:
     if model.action_mask is None:
         return torch.zeros(model.n_states, dtype=torch.long)
@@ -251,9 +259,7 @@ def test_property_woodbury_equals_dense(S, A, gamma, seed, changed, masked, stoc
     model = _random_mdp(S, A, gamma, seed, masked=masked)
     gen = torch.Generator().manual_seed(seed + 1)
     reference = _allowed_random_policy(model, 1, gen)[0]
-    policy = reference.clone()
-    flip = torch.rand(S, generator=gen) < changed
-    policy[flip] = _allowed_random_policy(model, 1, gen)[0][flip]
+    policy = _flipped(model, reference, changed, gen)
     policies = policy[None]
     if stochastic:
         mix = torch.rand(1, S, A, generator=gen, dtype=torch.float64)
@@ -272,9 +278,7 @@ def test_property_derived_inverse_equals_a_fresh_one(S, A, gamma, seed, changed,
     model = _random_mdp(S, A, gamma, seed, masked=masked)
     gen = torch.Generator().manual_seed(seed + 3)
     base_policy = _allowed_random_policy(model, 1, gen)[0]
-    policy = base_policy.clone()
-    flip = torch.rand(S, generator=gen) < changed
-    policy[flip] = _allowed_random_policy(model, 1, gen)[0][flip]
+    policy = _flipped(model, base_policy, changed, gen)
     fresh = ReferenceInverse(model, policy)
     derived = ReferenceInverse(model, policy, ReferenceInverse(model, base_policy))
     scale = float(fresh._t.G.abs().max())

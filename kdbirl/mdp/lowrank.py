@@ -199,16 +199,14 @@ class ReferenceInverse:
     def _derive(self, reference: Tensor) -> Tensor:
         """``[S, S]`` the inverse of ``I - gamma P_reference`` by a Woodbury step from this one's ``G``."""
         G, gamma = self._t.G, self.model.gamma
-        S = G.shape[0]
         D = torch.nonzero(reference != self.reference).squeeze(1)
         if D.numel() == 0:
             return G.clone()
         p = self._t.pair[D, reference[D]]
         self._h_rows(p)
         # Delta G = P[D] G - P_base[D] G, with P_base G = (G - I) / gamma
-        unit = torch.zeros(D.shape[0], S, dtype=torch.float64)
-        unit[torch.arange(D.shape[0]), D] = 1.0
-        dG = self._t.H.index_select(0, p) - (G.index_select(0, D) - unit) / gamma  # [d, S]
+        dG = self._t.H.index_select(0, p) - G.index_select(0, D) / gamma  # [d, S]
+        dG[torch.arange(D.shape[0]), D] += 1.0 / gamma
         LU, pivots = torch.linalg.lu_factor(torch.eye(D.shape[0], dtype=torch.float64) - gamma * dG.index_select(1, D))
         Y = torch.linalg.lu_solve(LU, pivots, dG)  # [d, S]
         return torch.addmm(G, G.index_select(1, D), Y, alpha=gamma).contiguous()
