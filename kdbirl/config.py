@@ -180,13 +180,17 @@ class MetricsConfig(_Strict):
     value (samples taken 16 at a time, spread over the subsample; results then also record
     ``evd_posterior_se`` and ``evd_posterior_samples``); ``None``: every subsample sample."""
     reference: Literal["none", "exact"] = "none"
-    """``exact``: also compute the exact posterior of the expert model on a grid over the prior box
-    (:mod:`kdbirl.metrics.reference`; a known tabular agent model and at most 3 reward parameters)
-    and record each method's W1 distance to it and the exact posterior's own metrics
-    (``results.json``: ``reference`` per run, ``w1_exact_params`` / ``w1_exact_rewards`` /
-    ``nevd_minus_exact`` per method)."""
+    """``exact``: also compute the exact posterior of the expert model (:mod:`kdbirl.metrics.reference`;
+    a known tabular agent model): on a grid over the prior box for at most 3 reward parameters, by
+    random-walk Metropolis chains started at the truth beyond that; and record each method's W1
+    distance to it and the exact posterior's own metrics (``results.json``: ``reference`` per run,
+    ``w1_exact_params`` / ``w1_exact_rewards`` / ``nevd_minus_exact`` per method)."""
     reference_resolution: int = Field(101, ge=2)
-    """Grid points per parameter of the exact reference."""
+    """Grid points per parameter of the exact reference (at most 3 parameters)."""
+    reference_chains: int = Field(64, ge=2)
+    """Chains of the sampled exact reference (more than 3 parameters)."""
+    reference_draws: int = Field(200, ge=4)
+    """Draws per chain of the sampled exact reference, after as many warm-up steps."""
 
 
 class DecisionsConfig(_Strict):

@@ -67,7 +67,8 @@ def package_versions() -> dict[str, str]:
 
 
 _UNHASHED_DEFAULTS = {"demos": {"expert_trajectories": None}, "env": {"demo_start": None},
-                     "metrics": {"reference": "none", "reference_resolution": 101}}
+                     "metrics": {"reference": "none", "reference_resolution": 101, "reference_chains": 64,
+                                 "reference_draws": 200}}
 """Settings added after results were saved: left out of the hash at these values, so the
 runs saved before them still match their configs."""
 
@@ -404,7 +405,7 @@ def _run_entry(cfg: ExperimentConfig, seed: int, show_progress: bool) -> dict[st
         study["seconds"] = time.perf_counter() - t3
         entry["state_grid"] = study.pop("state_grid")
         entry["control"] = study
-    entry = attach_exact_reference(cfg, inputs, posteriors, entry)  # metrics.reference: exact
+    entry = attach_exact_reference(cfg, inputs, posteriors, entry, seed=seed)  # metrics.reference: exact
     return _with_decisions(cfg, seed, inputs, posteriors, entry)
 
 
