@@ -189,7 +189,7 @@ class MetricsConfig(_Strict):
     """Grid points per parameter of the exact reference (at most 3 parameters)."""
     reference_chains: int = Field(64, ge=2)
     """Chains of the sampled exact reference (more than 3 parameters)."""
-    reference_draws: int = Field(200, ge=4)
+    reference_draws: int = Field(400, ge=4)
     """Draws per chain of the sampled exact reference, after as many warm-up steps."""
 
 

@@ -68,7 +68,7 @@ def package_versions() -> dict[str, str]:
 
 _UNHASHED_DEFAULTS = {"demos": {"expert_trajectories": None}, "env": {"demo_start": None},
                      "metrics": {"reference": "none", "reference_resolution": 101, "reference_chains": 64,
-                                 "reference_draws": 200}}
+                                 "reference_draws": 400}}
 """Settings added after results were saved: left out of the hash at these values, so the
 runs saved before them still match their configs."""
 
