@@ -14,6 +14,11 @@ Usage::
     PYTHONPATH=$PWD python scripts/bench_conditional.py --size 32 --seeds 20
     PYTHONPATH=$PWD python scripts/bench_conditional.py --variants joint,conditional --truths prior
     PYTHONPATH=$PWD python scripts/bench_conditional.py --variants joint,joint-rounds2 --seeds 3 --fresh
+    PYTHONPATH=$PWD python scripts/bench_conditional.py --truths prior --seeds 40 --exact --json p.json --figure p.png
+
+With ``--exact`` the table also gives each variant's nEVD less the exact posterior's, seed by seed
+(issue 27's yardstick), and ``--figure`` plots one against the other; ``--from-json`` redoes the
+table and figure of a saved ``--json`` without fitting.
 
 Under :func:`kdbirl.reuse.reusing` (the default) a later variant reuses the first's training set and
 any calibration it shares, so its seconds leave those out; ``--fresh`` times whole fits.
@@ -25,6 +30,7 @@ import contextlib
 import json
 import math
 import time
+from pathlib import Path
 
 import torch
 
@@ -79,10 +85,17 @@ def main() -> None:
                    help="fixed: beta = [0.5, 1]; prior: seed s's truth drawn from the prior box")
     p.add_argument("--exact", action="store_true", help="also the exact posterior on a 101^2 grid")
     p.add_argument("--json", default=None, help="write the per-seed figures here")
+    p.add_argument("--figure", default=None,
+                   help="with --exact: a PNG of each variant's nEVD per seed against the exact posterior's")
+    p.add_argument("--from-json", default=None,
+                   help="no fits: print the table (and --figure) of a --json file written before")
     p.add_argument("--fresh", action="store_true",
                    help="no training set or calibration shared between variants: each row's seconds are a whole fit's")
     args = p.parse_args()
     use_single_thread()
+    if args.from_json:
+        summarise(json.loads(open(args.from_json).read()), args)
+        return
 
     from kdbirl import LinearReward, expert_demonstrations
     from kdbirl.envs import gridworld_model
@@ -128,19 +141,67 @@ def main() -> None:
             rows["exact"].append(dict(seed=seed, nevd=nevd, covers=covers, tau=1.0, seconds=time.perf_counter() - t0))
             print(f"{seed:4d} {'exact':>17s} {nevd:8.4f} {str(covers):>6s} {'':>7s} {rows['exact'][-1]['seconds']:6.1f}",
                   flush=True)
-    print()
-    print("| variant | seeds | mean nEVD | median nEVD | seeds with nEVD > 0.01 | 90 % direction interval covers | s / seed |")
-    print("|---|---|---|---|---|---|---|")
-    for name, rs in rows.items():
-        if not rs:
-            continue
-        v = torch.tensor([r["nevd"] for r in rs])
-        print(f"| {name} | {len(rs)} | {float(v.mean()):.4f} | {float(v.median()):.4f} | {int((v > 0.01).sum())} / "
-              f"{len(rs)} | {sum(r['covers'] for r in rs)} / {len(rs)} | {sum(r['seconds'] for r in rs) / len(rs):.1f} |")
     if args.json:
         from kdbirl.io import atomic_write_text
 
         atomic_write_text(args.json, json.dumps(rows, indent=1))
+    summarise(rows, args)
+
+
+def summarise(rows: dict[str, list[dict]], args: argparse.Namespace) -> None:
+    """The table over seeds (with the gap to the exact posterior where it is a row), and ``--figure``."""
+    print()
+    exact = {r["seed"]: r["nevd"] for r in rows.get("exact", [])}
+    gap_head = " mean nEVD - exact's | seeds > exact + 0.01 | seeds < exact - 0.01 |" if exact else ""
+    print("| variant | seeds | mean nEVD | median nEVD | seeds with nEVD > 0.01 | 90 % direction interval covers |"
+          f"{gap_head} s / seed |")
+    print("|---|---|---|---|---|---|" + ("---|---|---|" if exact else "") + "---|")
+    for name, rs in rows.items():
+        if not rs:
+            continue
+        v = torch.tensor([r["nevd"] for r in rs])
+        gap = ""
+        if exact:  # the yardstick of issue 27 item 5: how far each seed's nEVD is from the exact posterior's
+            g = v - torch.tensor([exact[r["seed"]] for r in rs])
+            gap = f" {float(g.mean()):+.4f} | {int((g > 0.01).sum())} | {int((g < -0.01).sum())} |"
+        print(f"| {name} | {len(rs)} | {float(v.mean()):.4f} | {float(v.median()):.4f} | {int((v > 0.01).sum())} / "
+              f"{len(rs)} | {sum(r['covers'] for r in rs)} / {len(rs)} |{gap} "
+              f"{sum(r['seconds'] for r in rs) / len(rs):.1f} |")
+    if args.figure:
+        plot_against_exact(rows, args.figure, title=f"{args.size}x{args.size}, {args.truths} truths")
+
+
+def plot_against_exact(rows: dict[str, list[dict]], path: str, *, title: str) -> None:
+    """Each variant's nEVD per seed against the exact posterior's (one panel per variant): points on the
+    diagonal match the exact posterior, points above it are worse. Written atomically."""
+    import matplotlib.pyplot as plt
+
+    from kdbirl.report.figures import save_png  # the Agg backend, an atomic PNG
+
+    exact = {r["seed"]: r["nevd"] for r in rows.get("exact", [])}
+    names = [n for n in rows if n != "exact" and rows[n]]
+    if not exact or not names:
+        raise ValueError("figure: got no exact row or no variant, expected --exact and at least one variant")
+    fig, axes = plt.subplots(1, len(names), figsize=(3.4 * len(names), 3.4), squeeze=False, sharey=True)
+    top = max(max(r["nevd"] for r in rs) for rs in rows.values()) * 1.08 + 0.02
+    for ax, name in zip(axes[0], names):
+        x = [exact[r["seed"]] for r in rows[name]]
+        y = [r["nevd"] for r in rows[name]]
+        rng = torch.Generator().manual_seed(0)  # a little jitter: nEVD takes few values here
+        jx = (torch.rand(len(x), generator=rng) - 0.5) * 0.02 * top
+        jy = (torch.rand(len(y), generator=rng) - 0.5) * 0.02 * top
+        ax.scatter([a + float(b) for a, b in zip(x, jx)], [a + float(b) for a, b in zip(y, jy)], s=14, alpha=0.7)
+        ax.plot([0, top], [0, top], color="grey", lw=0.8)
+        worse = sum(b > a + 0.01 for a, b in zip(x, y))
+        better = sum(b < a - 0.01 for a, b in zip(x, y))
+        ax.set_title(f"{name}\n{worse} worse, {better} better than exact", fontsize=8)
+        ax.set_xlabel("exact posterior's nEVD")
+        ax.set_xlim(-0.02, top)
+        ax.set_ylim(-0.02, top)
+    axes[0][0].set_ylabel("method's nEVD (posterior-mean reward)")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    print(f"wrote {save_png(fig, Path(path))}")
 
 
 if __name__ == "__main__":
