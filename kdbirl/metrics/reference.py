@@ -173,8 +173,8 @@ def sampled_reference_posterior(model: TabularMDP, family: RewardFamily, expert:
     diagnostics = chain_diagnostics(samples, seconds=seconds, accept_prob=accepted / draws)
     diagnostics.update(sampler="rwm", solves=solves, warmup=warmup)
     flat = samples.reshape(-1, d)
-    return Posterior("reference", family.rewards(flat), param_samples=flat, num_chains=chains,
-                     diagnostics=diagnostics)
+    rewards = {"reward_basis": family.basis} if family.basis is not None else {"reward_samples": family.rewards(flat)}
+    return Posterior("reference", param_samples=flat, num_chains=chains, diagnostics=diagnostics, **rewards)
 
 
 def reference_distance(posterior: Posterior, reference: Posterior) -> dict[str, float]:
