@@ -53,6 +53,8 @@ VARIANTS = {
     "conditional-rounds2-region": {"likelihood": "conditional", "rounds": 2, "second_round_calibration": "region"},
     "conditional-rounds2-region-m0.99": {"likelihood": "conditional", "rounds": 2,
                                          "second_round_calibration": "region", "truncation_mass": 0.99},
+    "conditional-rounds2-region-m0.9999": {"likelihood": "conditional", "rounds": 2,
+                                           "second_round_calibration": "region", "truncation_mass": 0.9999},
 }
 
 
