@@ -103,3 +103,16 @@ def test_the_harness_samples_the_reference_beyond_three_parameters() -> None:
     assert m["nevd_minus_exact"] == pytest.approx(m["nevd"] - ref["nevd"]) and m["w1_exact_params"] > 0.0
     with pytest.raises(Exception, match="reference_chains"):
         parse_config({**cfg.model_dump(mode="json"), "metrics": {"reference": "exact", "reference_chains": 1}})
+
+
+def test_a_truth_outside_the_box_is_no_start_and_a_reference_without_one_is_named() -> None:
+    data = {
+        "name": "ref-out", "seeds": [0], "env": {"size": 5, "horizon": 10},
+        "reward": {"family": "features", "features": {"kind": "rbf", "count": 4, "width": 0.3},
+                   "true": [1.5, -0.5, 0.2, 0.0]},
+        "demos": {"expert_pairs": 20, "training_pairs": 200, "training_rewards": 20},
+        "methods": {"kdbirl": {"inference": "smc", "num_samples": 200, "calibration": "none"}},
+        "metrics": {"reference": "exact", "reference_chains": 8, "reference_draws": 20}, "show_progress": False,
+    }
+    with pytest.raises(ValueError, match="^metrics.reference: got 'exact', but the truth lies outside the prior box"):
+        harness.run_one(parse_config(data), 0, show_progress=False)

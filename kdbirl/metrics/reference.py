@@ -191,13 +191,16 @@ def reference_distance(posterior: Posterior, reference: Posterior) -> dict[str, 
 def attach_exact_reference(cfg: Any, inputs: Any, posteriors: dict[str, Posterior],
                            entry: dict[str, Any], *, seed: int = 0) -> dict[str, Any]:
     """The harness's ``metrics.reference: exact`` (``entry`` unchanged otherwise): the exact posterior of
-    ``cfg``'s expert model for the run's expert data, recorded as ``entry["reference"]`` (its ``nevd``
-    against the true reward, mean parameters, support points, seconds), and each method's
+    ``cfg``'s expert model for the run's expert data (a grid up to 3 parameters, else
+    :func:`sampled_reference_posterior` started at the truth), recorded as ``entry["reference"]`` (its
+    ``nevd`` against the true reward, mean parameters, the grid's support points or the chains'
+    diagnostics, seconds), and each method's
     ``w1_exact_rewards``, ``w1_exact_params`` and ``nevd_minus_exact`` (its ``nevd`` less the exact
     posterior's) added to ``entry["methods"][key]["metrics"]``.
 
     Raises:
-        ValueError: demonstrations not simulated by the expert model.
+        ValueError: demonstrations not simulated by the expert model, or (more than 3 parameters) a truth
+            outside the prior box with no prior draw that explains the data.
     """
     if cfg.metrics.reference != "exact":
         return entry
@@ -213,10 +216,17 @@ def attach_exact_reference(cfg: Any, inputs: Any, posteriors: dict[str, Posterio
         record = {"method": "exact", "sampler": "grid", "grid_resolution": m.reference_resolution,
                   "support_points": ref.diagnostics["support_points"]}
     else:
-        ref = sampled_reference_posterior(model, family, expert, agent=cfg.demos.agent, alpha=cfg.demos.alpha,
-                                          initial=inputs.true_params, chains=m.reference_chains,
-                                          warmup=m.reference_draws, draws=m.reference_draws,
-                                          seed=seed)
+        start = _start(family, inputs.true_params)
+        try:
+            ref = sampled_reference_posterior(model, family, expert, agent=cfg.demos.agent, alpha=cfg.demos.alpha,
+                                              initial=start, chains=m.reference_chains, warmup=m.reference_draws,
+                                              draws=m.reference_draws, seed=seed)
+        except ValueError as exc:  # no start explains the data: say so in the config's terms
+            if start is not None or not str(exc).startswith("initial:"):
+                raise
+            raise ValueError(f"metrics.reference: got 'exact', but the truth lies outside the prior box and none of "
+                             f"{4 * m.reference_chains} prior draws explains the expert's pairs; expected a truth "
+                             "inside reward.prior (or more reference_chains)") from None
         dg = ref.diagnostics
         record = {"method": "exact", "sampler": "rwm", "chains": m.reference_chains, "draws": m.reference_draws,
                   "r_hat_max": dg["r_hat_max"], "ess_bulk_min": dg["ess_bulk_min"], "solves": dg["solves"]}
@@ -230,6 +240,13 @@ def attach_exact_reference(cfg: Any, inputs: Any, posteriors: dict[str, Posterio
             metrics["w1_exact_params"] = w1["params"]
     entry["reference"] = dict(record, runtime_s=time.perf_counter() - t0)
     return entry
+
+
+def _start(family: RewardFamily, truth: Tensor | None) -> Tensor | None:
+    """The truth's parameters as a starting point where the prior box holds them (else prior draws only)."""
+    if truth is None or truth.shape != (family.dim,) or not bool(family.in_support(truth[None].double()).all()):
+        return None
+    return truth
 
 
 __all__ = ["attach_exact_reference", "expert_log_likelihood", "reference_distance", "reference_posterior",
