@@ -6,8 +6,6 @@ import math
 
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from kdbirl import LinearReward, expert_demonstrations
 from kdbirl import harness
@@ -69,21 +67,6 @@ def test_bad_inputs_are_named() -> None:
     boxed = LinearReward(MODEL, low=[-1.0, -1.0], high=[-0.5, -0.5])
     with pytest.raises(ValueError, match="^initial: got None, and none of 16 prior draws"):
         sampled_reference_posterior(MODEL, boxed, expert, chains=4)
-
-
-@settings(deadline=None, max_examples=25, derandomize=True, database=None)
-@given(st.integers(-2, 6), st.integers(-2, 6), st.one_of(st.none(), st.lists(st.floats(-2.0, 2.0), max_size=4),
-                                                           st.just([math.nan, 0.5])))
-def test_property_bad_sampler_inputs_are_named_or_run(chains, draws, initial) -> None:
-    expert = _expert([0.5, 1.0])
-    init = None if initial is None else torch.tensor(initial, dtype=torch.float64)
-    try:
-        post = sampled_reference_posterior(MODEL, FAMILY, expert, chains=chains, warmup=2, draws=draws, initial=init)
-    except ValueError as exc:
-        assert str(exc).split(":")[0] in ("chains", "draws", "initial") and "expected" in str(exc)
-        return
-    assert chains >= 2 and draws >= 4
-    assert post.param_samples.shape == (chains * draws, 2) and torch.isfinite(post.param_samples).all()
 
 
 def test_the_harness_samples_the_reference_beyond_three_parameters() -> None:

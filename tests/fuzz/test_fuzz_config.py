@@ -38,7 +38,8 @@ PATHS = [
     ("sweep", "key"), ("sweep", "values"), ("show_progress",),
     # the blocks and settings later issues added: decisions, the exact reference, the conditional
     # likelihood, and the peers (MaxEnt; NPE/NLE validate without the sbi extra)
-    ("metrics", "reference"), ("metrics", "reference_resolution"), ("methods", "kdbirl", "likelihood"),
+    ("metrics", "reference"), ("metrics", "reference_resolution"), ("metrics", "reference_chains"),
+    ("metrics", "reference_draws"), ("methods", "kdbirl", "likelihood"),
     ("methods", "kdbirl", "repeats"), ("methods", "kdbirl", "calibration"), ("methods", "maxent"),
     ("methods", "maxent", "lr"), ("methods", "npe"), ("methods", "npe", "simulations"), ("methods", "nle"),
     ("decisions",), ("decisions", "alpha"), ("decisions", "lam"), ("decisions", "delta"), ("decisions", "baseline"),
