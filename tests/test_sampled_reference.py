@@ -3,6 +3,7 @@ apply, a harness record beyond 3 parameters, and one ValueError per bad input (i
 from __future__ import annotations
 
 import math
+import warnings
 
 import pytest
 import torch
@@ -75,11 +76,14 @@ def test_the_harness_samples_the_reference_beyond_three_parameters() -> None:
         "reward": {"family": "features", "features": {"kind": "rbf", "count": 4, "width": 0.3}, "true": "sample"},
         "demos": {"expert_pairs": 20, "training_pairs": 200, "training_rewards": 20},
         "methods": {"kdbirl": {"inference": "smc", "num_samples": 200, "calibration": "none"}},
-        "metrics": {"reference": "exact", "reference_chains": 8, "reference_draws": 20}, "show_progress": False,
+        "metrics": {"reference": "exact", "reference_chains": 16, "reference_draws": 400}, "show_progress": False,
     })
-    run = harness.run_one(cfg, 0, show_progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # 16 chains x 400 draws on this small grid mix: no warning
+        run = harness.run_one(cfg, 0, show_progress=False)
     ref = run["reference"]
-    assert ref["sampler"] == "rwm" and ref["chains"] == 8 and ref["draws"] == 20
+    assert ref["r_hat_max"] <= 1.1
+    assert ref["sampler"] == "rwm" and ref["chains"] == 16 and ref["draws"] == 400
     assert len(ref["posterior_mean_params"]) == 4
     assert 0.0 <= ref["nevd"] < 1.0 and ref["solves"] > 0 and math.isfinite(ref["r_hat_max"])
     m = run["methods"]["kdbirl"]["metrics"]
@@ -99,3 +103,17 @@ def test_a_truth_outside_the_box_is_no_start_and_a_reference_without_one_is_name
     }
     with pytest.raises(ValueError, match="^metrics.reference: got 'exact', but the truth lies outside the prior box"):
         harness.run_one(parse_config(data), 0, show_progress=False)
+
+
+def test_a_reference_that_has_not_mixed_is_warned_of() -> None:
+    cfg = parse_config({
+        "name": "ref-short", "seeds": [0], "env": {"size": 5, "horizon": 10},
+        "reward": {"family": "nonparametric", "target": [4, 4]},
+        "demos": {"expert_pairs": 20, "training_pairs": 200, "training_rewards": 20},
+        "methods": {"kdbirl": {"inference": "smc", "num_samples": 200, "calibration": "none"}},
+        "metrics": {"reference": "exact", "reference_chains": 4, "reference_draws": 4}, "show_progress": False,
+    })
+    with pytest.warns(UserWarning, match=r"^metrics.reference: the sampled exact reference has R-hat .* raise "
+                                         r"metrics.reference_draws \(now 4\)"):
+        run = harness.run_one(cfg, 0, show_progress=False)
+    assert not run["reference"]["r_hat_max"] <= 1.1

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from typing import Any
 
 import torch
@@ -38,6 +39,9 @@ from kdbirl.metrics.policy import normalized_evd
 from kdbirl.posterior import Posterior
 from kdbirl.rewards import RewardFamily
 from kdbirl.validate import check_int
+
+R_HAT_WARN = 1.1
+"""Above this R-hat (or where it is undefined) the harness warns that its sampled reference has not mixed."""
 
 TARGET_ACCEPTANCE = 0.234
 """The random-walk Metropolis acceptance rate the warm-up adapts the step towards
@@ -230,6 +234,10 @@ def attach_exact_reference(cfg: Any, inputs: Any, posteriors: dict[str, Posterio
         dg = ref.diagnostics
         record = {"method": "exact", "sampler": "rwm", "chains": m.reference_chains, "draws": m.reference_draws,
                   "r_hat_max": dg["r_hat_max"], "ess_bulk_min": dg["ess_bulk_min"], "solves": dg["solves"]}
+        if not dg["r_hat_max"] <= R_HAT_WARN:  # NaN too
+            warnings.warn(f"metrics.reference: the sampled exact reference has R-hat {dg['r_hat_max']:.3g} (above "
+                          f"{R_HAT_WARN}), its chains have not mixed; raise metrics.reference_draws (now "
+                          f"{m.reference_draws}) before reading its figures", UserWarning, stacklevel=2)
     record.update(nevd=float(normalized_evd(model, reward, ref.mean_reward)),
                   posterior_mean_params=ref.mean_params.tolist())
     for key, post in posteriors.items():
