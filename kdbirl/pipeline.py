@@ -610,13 +610,7 @@ class KDBIRL:
                              "CKDE; fit_likelihood() builds one)")
         self.first_round = (lik1, train1)
         tau1, t1 = self.tau, time.perf_counter()
-        first_ll, prior = self.log_likelihood(), self.reward_prior()
-
-        def log_density(theta: torch.Tensor) -> torch.Tensor:  # log prior + tau_1 log L_1, batched
-            theta = theta.detach().to(torch.float64)
-            with torch.no_grad():
-                return torch.cat([first_ll(b) + prior.log_prob(b) for b in theta.split(4096)])
-
+        log_density, prior = self.log_posterior_density(), self.reward_prior()  # log prior + tau_1 log L_1
         threshold = hpd_threshold(log_density(first.param_samples), first.weights, s.truncation_mass)
         K1 = int(train1.reward_params.shape[0])
         K2 = s.second_round_rewards or K1
@@ -728,6 +722,19 @@ class KDBIRL:
             return ll if bool(defined.all()) else torch.where(defined, ll, torch.full_like(ll, -math.inf))
 
         return log_likelihood
+
+    def log_posterior_density(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The unnormalised log posterior ``log prior + tau log L``, ``theta [B, d] -> [B]``, without a
+        gradient and in blocks of 4096 (the second round's region is a level set of it,
+        :meth:`_fit_two_rounds`)."""
+        log_likelihood, prior = self.log_likelihood(), self.reward_prior()
+
+        def log_density(theta: torch.Tensor) -> torch.Tensor:
+            theta = theta.detach().to(torch.float64)
+            with torch.no_grad():
+                return torch.cat([log_likelihood(b) + prior.log_prob(b) for b in theta.split(4096)])
+
+        return log_density
 
     def _reward_samples(self, theta: torch.Tensor) -> dict[str, torch.Tensor]:
         """The posterior's rewards: a basis for families linear in theta (kept lazy), else samples."""

@@ -49,12 +49,7 @@ def main() -> None:
         expert = expert_demonstrations(model, family.rewards(beta), 30, horizon=64, seed=seed)
         kd = KDBIRL(model, family, horizon=64, likelihood="conditional")
         first = kd.fit(expert, seed=seed, show_progress=False)
-        log_lik, prior = kd.log_likelihood(), kd.reward_prior()
-
-        def log_density(theta: torch.Tensor) -> torch.Tensor:  # the region's density, as _fit_two_rounds has it
-            with torch.no_grad():
-                return torch.cat([log_lik(b) + prior.log_prob(b) for b in theta.split(4096)])
-
+        log_density = kd.log_posterior_density()  # the density whose level set is the region
         ref = reference_posterior(model, family, expert)
         at_grid, at_truth, at_first = log_density(ref.param_samples), float(log_density(beta[None])), \
             log_density(first.param_samples)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections import deque
 from typing import Any
 
 import torch
@@ -146,7 +147,7 @@ def sampled_reference_posterior(model: TabularMDP, family: RewardFamily, expert:
     width = family.high - family.low
     chol = torch.diag(0.05 * width)
     log_scale = 0.0
-    kept, accepted, window = [], 0.0, []
+    kept, accepted, window = [], 0.0, deque(maxlen=100)  # the last 100 warm-up steps' positions
     from tqdm.auto import tqdm
 
     for step in tqdm(range(warmup + draws), desc="reference (RWM)", disable=not show_progress):
@@ -165,8 +166,8 @@ def sampled_reference_posterior(model: TabularMDP, family: RewardFamily, expert:
         if step < warmup:
             log_scale += (rate - TARGET_ACCEPTANCE) / (1.0 + step) ** 0.6
             window.append(theta)
-            if (step + 1) % 25 == 0:  # the pooled covariance of the last 100 steps' positions
-                x = torch.cat(window[-100:])
+            if (step + 1) % 25 == 0:  # their pooled covariance
+                x = torch.cat(list(window))
                 cov = torch.cov(x.T).reshape(d, d) + torch.diag((1e-6 * width) ** 2)
                 chol = 2.38 / math.sqrt(d) * torch.linalg.cholesky(cov)
         else:
