@@ -368,7 +368,8 @@ def _run_entry(cfg: ExperimentConfig, seed: int, show_progress: bool) -> dict[st
         t2 = time.perf_counter()
         m = metrics.summarize(model, reward, post, true_params=true_params if family.basis is not None else None,
                               reference=ref, max_samples=cfg.metrics.posterior_evd_samples,
-                              posterior_evd_rel_se=cfg.metrics.posterior_evd_rel_se)
+                              posterior_evd_rel_se=cfg.metrics.posterior_evd_rel_se,
+                              up_to_scale=family.reward_metric == "cosine")
         metrics_s = time.perf_counter() - t2
         t = post.timings
         rec: dict[str, Any] = {

@@ -244,17 +244,26 @@ class Posterior:
         """``[d]`` posterior mean parameters, where there are parameters."""
         return None if self.param_samples is None else self.sample_weights @ self.param_samples
 
-    def credible_interval(self, level: float = 0.9) -> tuple[Tensor, Tensor]:
+    def credible_interval(self, level: float = 0.9, *, up_to_scale: bool = False) -> tuple[Tensor, Tensor]:
         """Central credible interval per state, ``([S], [S])``.
 
         Samples with zero weight (most of a grid posterior's points) are
         dropped first, which leaves every quantile unchanged; the rest are
         sorted a block of states at a time, so no ``[N, S]`` matrix is formed.
+
+        ``up_to_scale``: the intervals of the unit-norm reward vector ``R / |R|_2`` (each sample
+        divided by its own norm over the states; samples with norm 0, which have no direction, are
+        dropped and the others' weights renormalised), for rewards seen only up to a positive scale
+        (a likelihood under the cosine reward distance). Always from the samples, also where a
+        Gaussian summary (AVRIL's) gives the plain intervals.
         """
         if not 0.0 < level < 1.0:
             raise ValueError(f"level: got {level}, expected a number in (0, 1)")
+        if not isinstance(up_to_scale, bool):
+            raise ValueError(f"up_to_scale: got {up_to_scale!r}, expected True or False")
         lo, hi = (1 - level) / 2, (1 + level) / 2
-        if self.mean_override is not None and self.std_override is not None and self.extras.get("gaussian") is not None:
+        if not up_to_scale and self.mean_override is not None and self.std_override is not None \
+                and self.extras.get("gaussian") is not None:
             normal = torch.distributions.Normal(self.mean_override, self.std_override.clamp_min(1e-300))
             return normal.icdf(torch.tensor(lo)), normal.icdf(torch.tensor(hi))
         if self.weights is None:
@@ -262,13 +271,39 @@ class Posterior:
         else:
             keep = torch.nonzero(self.weights > 0).squeeze(-1)
             w = self.weights[keep]
+        norms = None
+        if up_to_scale:
+            norms = self.reward_norms(keep)
+            if not bool((norms > 0).all()):
+                nonzero = norms > 0
+                if not bool(nonzero.any()):
+                    raise ValueError("up_to_scale: every sample's reward is zero, expected one with a direction")
+                keep, norms = keep[nonzero], norms[nonzero]
+                w = (torch.full((keep.shape[0],), 1.0 / keep.shape[0], dtype=torch.float64) if w is None
+                     else w[nonzero] / w[nonzero].sum())
         lower, upper = [], []
         for states in self.state_blocks(keep.shape[0]):
             R = self.reward_columns(states, keep)
+            if norms is not None:
+                R = R / norms[:, None]
             low, high = _weighted_quantiles(R, w, (lo, hi))
             lower.append(low)
             upper.append(high)
         return torch.cat(lower), torch.cat(upper)
+
+    def reward_norms(self, index: Tensor | None = None) -> Tensor:
+        """``[N]`` (or ``[M]`` for the samples ``index``) Euclidean norms of the reward samples over
+        the states, a block of states at a time; each sample's squares are taken of its values over
+        its largest absolute value, so that neither tiny nor huge rewards leave the float range."""
+        n = self.num_samples if index is None else index.shape[0]
+        top = torch.zeros(n, dtype=torch.float64)
+        for states in self.state_blocks(n):
+            top = torch.maximum(top, self.reward_columns(states, index).abs().amax(1))
+        unit = torch.where(top > 0, top, torch.ones_like(top))
+        sq = torch.zeros(n, dtype=torch.float64)
+        for states in self.state_blocks(n):
+            sq += (self.reward_columns(states, index) / unit[:, None]).square().sum(1)
+        return top * sq.sqrt()
 
     def param_interval(self, level: float = 0.9) -> tuple[Tensor, Tensor] | None:
         """Central credible interval per parameter, ``([d], [d])``; ``None`` without parameters."""

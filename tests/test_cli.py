@@ -100,6 +100,7 @@ def test_tiny_end_to_end_run_of_every_method(tiny_config, tmp_path):
             for name in ("evd", "evd_posterior", "nevd", "action_loss", "pearson", "epic", "coverage_90"):
                 assert isinstance(m[name], float)
             assert m["evd"] >= 0 and 0 <= m["action_loss"] <= 1 and 0 <= m["coverage_90"] <= 1
+            assert 0 <= m["coverage_90_up_to_scale"] <= 1  # the linear family is seen only up to scale
             reused = {"data_reused", "fit_reused"} if key.startswith("kdbirl") else set()  # kdbirl/reuse.py
             assert set(rec["runtime_s"]) == {"data", "fit", "sample", "total", "metrics"} | reused
             assert len(rec["posterior_mean_reward"]) == 9 and len(rec["posterior_std_reward"]) == 9

@@ -246,6 +246,68 @@ def test_posterior_coverage_uses_credible_interval():
     assert posterior_coverage(post, truth, 0.9) == pytest.approx(1 / 3)
 
 
+def _naive_unit_coverage(samples, weights, truth, level):
+    """Coverage of the unit-norm rewards, by a loop over states: each sample over its norm, the
+    weighted quantile the smallest value whose cumulative weight reaches the level."""
+    keep = [i for i in range(samples.shape[0]) if float(samples[i].norm()) > 0 and float(weights[i]) > 0]
+    unit = torch.stack([samples[i] / samples[i].norm() for i in keep])
+    w = torch.stack([weights[i] for i in keep])
+    w = w / w.sum()
+    t = truth / truth.norm()
+    inside = 0
+    for s in range(samples.shape[1]):
+        order = torch.argsort(unit[:, s])
+        cw = torch.cumsum(w[order], 0)
+        lo = unit[order[int((cw < (1 - level) / 2).sum())], s]
+        hi = unit[order[min(int((cw < (1 + level) / 2).sum()), len(keep) - 1)], s]
+        inside += int(lo <= t[s] <= hi)
+    return inside / samples.shape[1]
+
+
+def test_posterior_coverage_up_to_scale_ignores_each_samples_scale():
+    g = torch.Generator().manual_seed(0)
+    direction = torch.tensor([1.0, -2.0, 0.5, 0.0, 3.0, -1.5], dtype=F64)
+    samples = direction + 0.4 * torch.randn(400, 6, generator=g, dtype=F64)
+    scales = 0.05 + 0.95 * torch.rand(400, generator=g, dtype=F64)  # each sample's scale below the truth's
+    plain, scaled = Posterior("plain", samples), Posterior("scaled", samples * scales[:, None])
+    truth = 1.2 * direction
+    unit = posterior_coverage(scaled, truth, 0.9, up_to_scale=True)
+    assert unit == posterior_coverage(plain, truth, 0.9, up_to_scale=True)  # invariant to every sample's scale
+    assert unit == pytest.approx(_naive_unit_coverage(samples, torch.ones(400, dtype=F64), truth, 0.9))
+    assert unit == 1.0 and posterior_coverage(scaled, truth, 0.9) == pytest.approx(2 / 6)  # the two small states
+
+
+def test_posterior_coverage_up_to_scale_weights_and_zero_rewards():
+    g = torch.Generator().manual_seed(1)
+    samples = torch.randn(60, 5, generator=g, dtype=F64)
+    samples[[3, 17]] = 0.0  # no direction: dropped, the others' weights renormalised
+    weights = torch.rand(60, generator=g, dtype=F64)
+    weights[[5, 8, 40]] = 0.0
+    weights = weights / weights.sum()
+    truth = torch.tensor([0.3, -0.2, 0.1, 0.4, -0.5], dtype=F64)
+    post = Posterior("w", samples, weights=weights)
+    for level in (0.5, 0.9):
+        assert posterior_coverage(post, truth, level, up_to_scale=True) == pytest.approx(
+            _naive_unit_coverage(samples, weights, truth, level))
+    lo, hi = post.credible_interval(0.9, up_to_scale=True)
+    assert bool((lo >= -1).all() and (hi <= 1).all() and (lo <= hi).all())
+    tiny = Posterior("tiny", samples * 1e-200, weights=weights)  # a tiny reward keeps its direction
+    assert posterior_coverage(tiny, truth * 1e-200, 0.9, up_to_scale=True) == posterior_coverage(
+        post, truth, 0.9, up_to_scale=True)
+    assert posterior_coverage(post, torch.zeros(5, dtype=F64), 0.9, up_to_scale=True) is None  # no direction
+    with pytest.raises(ValueError, match="up_to_scale: every sample's reward is zero"):
+        Posterior("zero", torch.zeros(4, 5, dtype=F64)).credible_interval(0.9, up_to_scale=True)
+    with pytest.raises(ValueError, match="up_to_scale: got 'yes', expected True or False"):
+        post.credible_interval(0.9, up_to_scale="yes")
+
+
+def test_summarize_adds_coverage_up_to_scale_when_asked(grid):
+    post = Posterior("test", 0.5 * e(3).expand(10, 4).clone() + 0.01 * torch.arange(10.0)[:, None])
+    out = summarize(grid, e(3), post, up_to_scale=True)
+    assert out["coverage_90_up_to_scale"] == posterior_coverage(post, e(3), 0.9, up_to_scale=True)
+    assert "coverage_90_up_to_scale" not in summarize(grid, e(3), post)
+
+
 def test_sbc_ranks_count_samples_below_truth():
     assert int(sbc_ranks(torch.tensor(0.5), torch.tensor([0.1, 0.7, 0.3]))) == 2
     samples = torch.tensor([[0.0, 5.0], [1.0, 6.0], [2.0, 7.0]], dtype=F64)  # [L=3, d=2]

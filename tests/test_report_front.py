@@ -39,3 +39,13 @@ def test_the_recommendation_names_a_more_accurate_peer_and_the_calibration_verdi
     assert "Most accurate on these problems (mean nEVD over the experiments each ran): `birl` (0.1)" in text
     assert "More accurate here: `birl`." in text and "No peer here is faster." in text
     assert "passes for `kdbirl`; fails for `birl`" in text
+
+
+def test_the_summary_coverage_is_up_to_scale_where_the_harness_recorded_it():
+    runs = [_run(0, {"kdbirl": 0.0, "birl": 0.0}, {"kdbirl": 1.0, "birl": 2.0}, coverage=0.25),
+            _run(1, {"kdbirl": 0.0, "birl": 0.0}, {"kdbirl": 1.0, "birl": 2.0}, coverage=0.75)]
+    runs[0]["methods"]["kdbirl"]["metrics"]["coverage_90_up_to_scale"] = 1.0  # a linear family's record
+    runs[1]["methods"]["kdbirl"]["metrics"]["coverage_90_up_to_scale"] = 0.8
+    s = method_summary([_exp(runs, ["kdbirl", "birl"])])
+    assert math.isclose(s["kdbirl"]["coverage"], 0.9) and math.isclose(s["birl"]["coverage"], 0.5)
+    assert "90 % coverage 0.9" in "\n".join(recommendation(s, {}))

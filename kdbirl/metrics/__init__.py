@@ -52,6 +52,7 @@ def summarize(
     reference: Posterior | None = None,
     max_samples: int = 1000,
     posterior_evd_rel_se: float | None = None,
+    up_to_scale: bool = False,
 ) -> dict[str, float]:
     """The standard metric set of one posterior, as the harness records it.
 
@@ -66,6 +67,9 @@ def summarize(
       Monte Carlo standard error) and ``evd_posterior_samples`` (the samples used).
     - ``coverage_<round(100 level)>`` (``coverage_90`` by default):
       :func:`posterior_coverage` (``None`` for a point estimate).
+    - ``coverage_<round(100 level)>_up_to_scale``, only with ``up_to_scale`` (the harness sets it for
+      a family whose reward distance is the cosine, which sees rewards only up to a positive scale):
+      the same coverage of the unit-norm reward vectors.
     - ``cosine``, only when ``true_params`` is given and the posterior has
       parameters: :func:`cosine_similarity` of the mean parameters and the truth.
     - ``w1_reference``, only when a ``reference`` posterior is given: marginal
@@ -89,6 +93,9 @@ def summarize(
         "epic": epic_distance(model, r_true, r_hat),
         f"coverage_{round(level * 100)}": posterior_coverage(posterior, r_true, level),
     }
+    if up_to_scale:
+        out[f"coverage_{round(level * 100)}_up_to_scale"] = posterior_coverage(posterior, r_true, level,
+                                                                               up_to_scale=True)
     if posterior_evd_rel_se is not None:
         out["evd_posterior_se"], out["evd_posterior_samples"] = post_evd.standard_error, post_evd.samples
     if true_params is not None and posterior.mean_params is not None:

@@ -25,14 +25,31 @@ def coverage(true_reward: Tensor, lower: Tensor, upper: Tensor) -> float:
     return float(((lo <= r) & (r <= hi)).to(torch.float64).mean())
 
 
-def posterior_coverage(posterior: Posterior, true_reward: Tensor, level: float = 0.9) -> float | None:
+def posterior_coverage(posterior: Posterior, true_reward: Tensor, level: float = 0.9, *,
+                       up_to_scale: bool = False) -> float | None:
     """Share of states whose true reward lies in the posterior's central ``level`` interval
-    (``None`` for a point estimate, which has no interval: MaxEnt IRL)."""
+    (``None`` for a point estimate, which has no interval: MaxEnt IRL).
+
+    ``up_to_scale``: of the unit-norm reward vectors instead, ``R / |R|_2`` for the truth and for
+    every sample (:meth:`~kdbirl.posterior.Posterior.credible_interval`), the question a likelihood
+    that sees rewards only up to a positive scale can answer (KD-BIRL's under the cosine reward
+    distance: there the posterior's scale along a direction is the prior's, so the plain intervals
+    hold a truth at the prior box's corner, the paper's ``beta = [-1, 1]``, only where its state
+    reward is near 0). ``None`` also for a zero true reward, which has no direction.
+    """
     level = check_float("level", level, low=0.0, high=1.0, low_open=True, high_open=True)
     if posterior.point_estimate:
         return None
-    lo, hi = posterior.credible_interval(level)
-    return coverage(true_reward, lo, hi)
+    if not up_to_scale:
+        lo, hi = posterior.credible_interval(level)
+        return coverage(true_reward, lo, hi)
+    r = as_tensor("true_reward", true_reward, dtype=torch.float64, ndim=1)
+    top = float(r.abs().max()) if r.numel() else 0.0
+    if top == 0.0:
+        return None
+    unit = r / top  # over its largest entry first, so that a tiny or huge reward keeps its direction
+    lo, hi = posterior.credible_interval(level, up_to_scale=True)
+    return coverage(unit / unit.norm(), lo, hi)
 
 
 def sbc_ranks(true_value: Tensor, samples: Tensor) -> Tensor:

@@ -37,6 +37,14 @@ def _nevd(x: float) -> str:
     return "0" if math.isfinite(x) and abs(x) < NEVD_TIE else fmt(x)
 
 
+def _headline_coverage(rec: dict[str, Any]) -> float | None:
+    """A method record's 90 % coverage for the summary: of the unit-norm reward vector where the
+    harness recorded it (a family seen only up to scale, :func:`kdbirl.metrics.summarize`), else of
+    the state rewards."""
+    m = rec["metrics"]
+    return m["coverage_90_up_to_scale"] if "coverage_90_up_to_scale" in m else m.get("coverage_90")
+
+
 def method_summary(exps: Sequence[Experiment]) -> dict[str, dict[str, Any]]:
     """Per method key: mean nEVD, mean 90 % coverage, mean total seconds, experiments won, experiments run."""
     out: dict[str, dict[str, Any]] = {}
@@ -51,7 +59,7 @@ def method_summary(exps: Sequence[Experiment]) -> dict[str, dict[str, Any]]:
             row = out.setdefault(k, {"nevd": [], "coverage": [], "seconds": [], "won": 0, "experiments": 0})
             row["experiments"] += 1
             row["nevd"].append(scores[k])
-            row["coverage"].append(mean(per_method(runs, k, lambda rec: rec["metrics"].get("coverage_90"))))
+            row["coverage"].append(mean(per_method(runs, k, _headline_coverage)))
             row["seconds"].append(mean(per_method(runs, k, lambda rec: rec["runtime_s"]["total"])))
             row["won"] += int(k in finite and finite[k] <= best + NEVD_TIE)
     for row in out.values():
@@ -98,7 +106,7 @@ def recommendation(summary: dict[str, dict[str, Any]], verdicts: dict[str, dict[
                      + (f"More accurate here: {', '.join(f'`{k}`' for k in better)}. " if better else
                         "No peer here is more accurate. ")
                      + (f"Faster here: {', '.join(f'`{k}`' for k in faster)}. " if faster else "No peer here is faster. ")
-                     + (f"90 % coverage of the state rewards closer to 0.9 here: {', '.join(f'`{k}`' for k in covered)}."
+                     + (f"90 % coverage closer to 0.9 here: {', '.join(f'`{k}`' for k in covered)}."
                         if covered else ""))
     if verdicts:
         passed = [k for k, v in verdicts.items() if v["passed"]]
@@ -135,7 +143,10 @@ class FrontSummary(OverviewSection):
                            "lowest EVD in", "SBC"], rows), "",
                  "nEVD: the expected value difference of the posterior-mean reward's policy, normalised by the "
                  "uniform policy's (0 is the expert's value, 1 is no better than random); coverage: the share of "
-                 "states whose true reward lies in the central 90 % posterior interval. Look first at the reward "
+                 "states whose true reward lies in the central 90 % posterior interval; for a reward family seen "
+                 "only up to a positive scale (linear and feature rewards under the cosine distance, whose "
+                 "likelihood leaves the scale to the prior), of the unit-norm reward vector (the metrics tables "
+                 "give both). Look first at the reward "
                  "maps of each experiment (true reward, posterior means), the grid posteriors (Figure 2 style) and, "
                  "where present, the calibration figures.", ""]
         return lines

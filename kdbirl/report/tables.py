@@ -22,9 +22,9 @@ TIMINGS = ("data", "fit", "sample", "total")
 
 def metric_label(key: str) -> str:
     """The row label of a metric key (``coverage_90`` -> ``90% coverage (target 0.9)``)."""
-    m = re.fullmatch(r"coverage_(\d+)", key)
+    m = re.fullmatch(r"coverage_(\d+)(_up_to_scale)?", key)
     if m:
-        return f"{m.group(1)}% coverage (target {int(m.group(1)) / 100:g})"
+        return f"{m.group(1)}% coverage{' up to scale' if m.group(2) else ''} (target {int(m.group(1)) / 100:g})"
     return METRIC_LABELS.get(key, key)
 
 
@@ -38,7 +38,7 @@ def md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 def metric_keys(runs: Sequence[dict[str, Any]]) -> list[str]:
     """Every metric key of the runs: the known ones in a fixed order, then the rest alphabetically."""
     def rank(key: str) -> tuple[int, str]:
-        base = "coverage" if re.fullmatch(r"coverage_\d+", key) else key
+        base = "coverage" if re.fullmatch(r"coverage_\d+(_up_to_scale)?", key) else key
         return (METRIC_ORDER.index(base) if base in METRIC_ORDER else len(METRIC_ORDER), key)
 
     return sorted({m for r in runs for rec in r["methods"].values() for m in rec["metrics"]}, key=rank)

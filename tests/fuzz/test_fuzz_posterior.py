@@ -7,6 +7,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
@@ -66,3 +67,25 @@ def test_posteriors_are_built_or_name_the_field(boundary, kwargs, method):
         assert [p.name for p in Path(folder).iterdir()] == ["p.safetensors"]  # no temporary left
         back = Posterior.load(path)
         assert torch.equal(back.mean_reward, post.mean_reward)
+
+
+@given(posterior_args(), st.sampled_from([True, False, "yes", 1, None]))
+def test_intervals_up_to_scale_are_unit_bounded_or_name_the_field(kwargs, up_to_scale):
+    kwargs.pop("as_list")
+    try:
+        post = Posterior("m", **kwargs)
+    except ValueError:
+        return
+    if not isinstance(up_to_scale, bool):
+        with pytest.raises(ValueError, match="up_to_scale: got"):
+            post.credible_interval(0.9, up_to_scale=up_to_scale)
+        return
+    nonzero = bool((post.reward_norms()[post.sample_weights > 0] > 0).any())
+    if up_to_scale and not nonzero:
+        with pytest.raises(ValueError, match="up_to_scale: every sample's reward is zero"):
+            post.credible_interval(0.9, up_to_scale=True)
+        return
+    lo, hi = post.credible_interval(0.9, up_to_scale=up_to_scale)
+    assert lo.shape == hi.shape == (post.num_states,) and bool((lo <= hi).all())
+    if up_to_scale:
+        assert bool((lo >= -1 - 1e-12).all() and (hi <= 1 + 1e-12).all())
