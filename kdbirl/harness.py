@@ -337,6 +337,20 @@ def run_one(cfg: ExperimentConfig, seed: int, *, show_progress: bool = True) -> 
     return entry
 
 
+def _truth_on_boundary(family: Any, true_params: Any) -> bool | None:
+    """Whether a true parameter lies on a face of the family's prior box (``None`` without true
+    parameters): there no central credible interval of a posterior inside the box holds it, so the
+    plain coverage of such a run measures the truth's place, not the posterior (the report's summary
+    leaves it out; Figure 3's truth, 1 at the target and 0 elsewhere, is a vertex of ``[0, 1]^16``)."""
+    if true_params is None:
+        return None
+    theta = torch.as_tensor(true_params, dtype=torch.float64).reshape(-1)
+    if theta.shape[0] != family.dim:
+        return None
+    tol = 1e-12 * (1.0 + torch.maximum(family.low.abs(), family.high.abs()))
+    return bool(((theta - family.low).abs() <= tol).any() or ((family.high - theta).abs() <= tol).any())
+
+
 def _run_entry(cfg: ExperimentConfig, seed: int, show_progress: bool) -> dict[str, Any]:
     inputs = run_inputs(cfg, seed)
     model, family, reward, true_params = inputs.model, inputs.family, inputs.reward, inputs.true_params
@@ -355,6 +369,7 @@ def _run_entry(cfg: ExperimentConfig, seed: int, show_progress: bool) -> dict[st
         "state_coords": model.state_coords.long().tolist() if inputs.environment.name == "gridworld" else None,
         "true_reward": reward.tolist(),
         "true_params": None if true_params is None else true_params.tolist(),
+        "truth_on_prior_boundary": _truth_on_boundary(family, true_params),
         "expert_pairs": torch.stack([expert.states, expert.actions], 1).tolist(),
         "expert_data_s": expert_s,
         "feature_names": inputs.environment.feature_names() if family.basis is not None else None,

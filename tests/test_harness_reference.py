@@ -31,6 +31,23 @@ def test_exact_reference_is_recorded_per_run_and_method() -> None:
         assert m["nevd_minus_exact"] == pytest.approx(m["nevd"] - ref["nevd"])
     assert run["methods"]["kdbirl@cond"]["diagnostics"]["likelihood"] == "conditional"
     assert run["methods"]["kdbirl@grid"]["diagnostics"]["likelihood"] == "joint"  # the default
+    assert run["truth_on_prior_boundary"] is True  # beta = [-1, 1] is the box's corner
+    assert 0.0 <= run["methods"]["kdbirl@grid"]["metrics"]["coverage_90_up_to_scale"] <= 1.0  # linear: up to scale
+
+
+def test_truth_on_the_prior_boundary() -> None:
+    import torch
+
+    from kdbirl.envs.gridworld import gridworld_model
+    from kdbirl.rewards import LinearReward, NonparametricReward
+
+    linear, nonparametric = LinearReward(gridworld_model(3)), NonparametricReward(4)
+    assert harness._truth_on_boundary(linear, torch.tensor([-1.0, 1.0])) is True
+    assert harness._truth_on_boundary(linear, [0.5, 1.0]) is True  # one face is enough
+    assert harness._truth_on_boundary(linear, [0.5, -0.2]) is False
+    assert harness._truth_on_boundary(nonparametric, [0.0, 0.0, 1.0, 0.0]) is True  # Figure 3's vertex
+    assert harness._truth_on_boundary(nonparametric, [0.1, 0.5, 0.9, 0.3]) is False
+    assert harness._truth_on_boundary(linear, None) is None
 
 
 def test_reference_is_off_by_default_and_validated() -> None:

@@ -526,3 +526,19 @@ def test_drawn_lower_whiskers_never_go_below_the_smallest_seed():
         assert lows and min(lows) >= 0.0
         assert min(lows) == pytest.approx(2.25)  # the first quartile of {0, 9}
         plt.close(fig)
+
+
+def test_exact_reference_line_and_the_new_metric_labels():
+    from kdbirl.report.tables import exact_reference_text, metric_keys, metric_label
+
+    grid = [{"reference": {"method": "exact", "sampler": "grid", "nevd": v}} for v in (0.1, 0.3)]
+    text = exact_reference_text(grid)
+    assert "on a grid over the prior box" in text and "nEVD 0.2 ± 0.141" in text and "R-hat" not in text
+    rwm = [{"reference": {"method": "exact", "sampler": "rwm", "nevd": 0.0, "r_hat_max": h}} for h in (1.02, 1.07)]
+    assert "started at the truth" in exact_reference_text(rwm) and "largest R-hat 1.07" in exact_reference_text(rwm)
+    assert exact_reference_text([{"seed": 0}]) == ""
+    assert metric_label("w1_exact_rewards") == "W1 to exact, rewards ↓"
+    assert metric_label("coverage_90_up_to_scale") == "90% coverage up to scale (target 0.9)"
+    keys = metric_keys([{"methods": {"m": {"metrics": dict.fromkeys(
+        ["w1_exact_params", "coverage_90_up_to_scale", "nevd", "coverage_90", "nevd_minus_exact"], 0.0)}}}])
+    assert keys == ["nevd", "nevd_minus_exact", "coverage_90", "coverage_90_up_to_scale", "w1_exact_params"]

@@ -5,6 +5,7 @@ seeds: [0, 1]
 env: {size: 4, slip: 0.0, gamma: 0.9}
 reward: {family: linear, true: [1.0, 1.0]}
 demos: {expert_pairs: 30, agent: optimal, training_pairs: 1000, training_rewards: 100}
+metrics: {reference: exact}   # the expert model's exact posterior: each method's W1 to it (docs/calibration.md)
 sweep: {key: env.size, values: [4, 6, 8]}
 methods:
   kdbirl: {}

@@ -37,16 +37,23 @@ def _nevd(x: float) -> str:
     return "0" if math.isfinite(x) and abs(x) < NEVD_TIE else fmt(x)
 
 
-def _headline_coverage(rec: dict[str, Any]) -> float | None:
-    """A method record's 90 % coverage for the summary: of the unit-norm reward vector where the
+def _headline_coverage(run: dict[str, Any], key: str) -> float | None:
+    """A method's 90 % coverage in one run, for the summary: of the unit-norm reward vector where the
     harness recorded it (a family seen only up to scale, :func:`kdbirl.metrics.summarize`), else of
-    the state rewards."""
+    the state rewards, except where the truth lies on the prior box's boundary (the harness's
+    ``truth_on_prior_boundary``: no central interval inside the box holds it), which is left out."""
+    rec = run["methods"].get(key)
+    if rec is None:
+        return None
     m = rec["metrics"]
-    return m["coverage_90_up_to_scale"] if "coverage_90_up_to_scale" in m else m.get("coverage_90")
+    if "coverage_90_up_to_scale" in m:
+        return m["coverage_90_up_to_scale"]
+    return None if run.get("truth_on_prior_boundary") else m.get("coverage_90")
 
 
 def method_summary(exps: Sequence[Experiment]) -> dict[str, dict[str, Any]]:
-    """Per method key: mean nEVD, mean 90 % coverage, mean total seconds, experiments won, experiments run."""
+    """Per method key: mean nEVD, mean 90 % coverage, mean total seconds, experiments won, experiments run,
+    and ``w1_exact``: its mean W1 to the exact posterior per experiment (slug) that computed it."""
     out: dict[str, dict[str, Any]] = {}
     for exp in exps:
         runs = [r for _, rs in exp.groups for r in rs if r.get("true_reward") is not None]
@@ -56,10 +63,14 @@ def method_summary(exps: Sequence[Experiment]) -> dict[str, dict[str, Any]]:
         finite = {k: v for k, v in scores.items() if math.isfinite(v)}
         best = min(finite.values()) if finite else math.nan
         for k in exp.methods:
-            row = out.setdefault(k, {"nevd": [], "coverage": [], "seconds": [], "won": 0, "experiments": 0})
+            row = out.setdefault(k, {"nevd": [], "coverage": [], "seconds": [], "w1_exact": {}, "won": 0,
+                                     "experiments": 0})
             row["experiments"] += 1
             row["nevd"].append(scores[k])
-            row["coverage"].append(mean(per_method(runs, k, _headline_coverage)))
+            row["coverage"].append(mean([_headline_coverage(r, k) for r in runs]))
+            w1 = mean(per_method(runs, k, lambda rec: rec["metrics"].get("w1_exact_rewards")))
+            if math.isfinite(w1):
+                row["w1_exact"][exp.slug] = w1
             row["seconds"].append(mean(per_method(runs, k, lambda rec: rec["runtime_s"]["total"])))
             row["won"] += int(k in finite and finite[k] <= best + NEVD_TIE)
     for row in out.values():
@@ -108,6 +119,14 @@ def recommendation(summary: dict[str, dict[str, Any]], verdicts: dict[str, dict[
                      + (f"Faster here: {', '.join(f'`{k}`' for k in faster)}. " if faster else "No peer here is faster. ")
                      + (f"90 % coverage closer to 0.9 here: {', '.join(f'`{k}`' for k in covered)}."
                         if covered else ""))
+    with_w1 = {k: row["w1_exact"] for k, row in summary.items() if row.get("w1_exact")}
+    common = set.intersection(*(set(v) for v in with_w1.values())) if with_w1 else set()
+    if common:  # one set of experiments for every method ranked, so that no method is judged on easier ones
+        near = sorted((mean([w[e] for e in common]), k) for k, w in with_w1.items())
+        order = ", ".join(f"`{k}` ({fmt(v)})" for v, k in near)
+        lines.append("- Closest to the exact posterior of the expert model (`metrics.reference: exact`; W1 over the "
+                     f"state rewards, mean over {', '.join(f'`{e}`' for e in sorted(common))}, where every method "
+                     f"computed it): {order}.")
     if verdicts:
         passed = [k for k, v in verdicts.items() if v["passed"]]
         failed = [k for k, v in verdicts.items() if not v["passed"]]
@@ -146,7 +165,8 @@ class FrontSummary(OverviewSection):
                  "states whose true reward lies in the central 90 % posterior interval; for a reward family seen "
                  "only up to a positive scale (linear and feature rewards under the cosine distance, whose "
                  "likelihood leaves the scale to the prior), of the unit-norm reward vector (the metrics tables "
-                 "give both). Look first at the reward "
+                 "give both); runs whose true parameters lie on the prior box's boundary (Figure 3's 0 / 1 reward) "
+                 "are left out of it, since no central interval inside the box holds them. Look first at the reward "
                  "maps of each experiment (true reward, posterior means), the grid posteriors (Figure 2 style) and, "
                  "where present, the calibration figures.", ""]
         return lines

@@ -14,9 +14,12 @@ METRIC_LABELS = {
     "pearson": "Pearson r ↑", "epic": "EPIC distance ↓", "cosine": "cosine(β̂, β) ↑",
     "w1_reference": "W1 to reference ↓", "evd_posterior_se": "posterior EVD s.e.",
     "evd_posterior_samples": "posterior EVD samples",
+    "w1_exact_rewards": "W1 to exact, rewards ↓", "w1_exact_params": "W1 to exact, parameters ↓",
+    "nevd_minus_exact": "nEVD − exact's",
 }
-METRIC_ORDER = ("evd", "evd_posterior", "evd_posterior_se", "evd_posterior_samples", "nevd", "action_loss", "pearson", "epic", "cosine", "coverage",
-                "w1_reference")
+METRIC_ORDER = ("evd", "evd_posterior", "evd_posterior_se", "evd_posterior_samples", "nevd", "nevd_minus_exact",
+                "action_loss", "pearson", "epic", "cosine", "coverage", "w1_reference", "w1_exact_rewards",
+                "w1_exact_params")
 TIMINGS = ("data", "fit", "sample", "total")
 
 
@@ -75,6 +78,23 @@ def whole_run_text(runs: Sequence[dict[str, Any]], results: dict[str, Any]) -> s
     return ("; ".join(parts)[:1].upper() + "; ".join(parts)[1:] + ".") if parts else ""
 
 
+def exact_reference_text(runs: Sequence[dict[str, Any]]) -> str:
+    """The exact posterior's line (``metrics.reference: exact``): how it was computed, its own nEVD,
+    and what the W1 rows measure; ``""`` without one."""
+    refs = [r["reference"] for r in runs if isinstance(r.get("reference"), dict) and "nevd" in r["reference"]]
+    if not refs:
+        return ""
+    how = ("on a grid over the prior box" if refs[0].get("sampler") == "grid"
+           else "by random-walk Metropolis chains started at the truth")
+    r_hat = finite([ref.get("r_hat_max") for ref in refs])
+    return (f"Exact posterior: the expert model's own likelihood (its agent, solved for every reward) times the prior, "
+            f"{how}; its posterior-mean reward's nEVD {mean_pm_std([ref['nevd'] for ref in refs])}"
+            + (f", chains' largest R-hat {fmt(max(r_hat))}" if r_hat else "")
+            + ". W1 to exact: each method's Wasserstein-1 distance to it (rewards: mean over states of the "
+            "marginals'; parameters: mean over the parameters' marginals); nEVD − exact's: a method's nEVD less "
+            "the exact posterior's on the same data (below 0: better than the exact posterior's mean, by luck).")
+
+
 def reference_key(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str | None:
     """The method the others' ``w1_reference`` is measured against: the one result without it."""
     has = {k: any("w1_reference" in r["methods"].get(k, {}).get("metrics", {}) for r in runs) for k in methods}
@@ -105,6 +125,9 @@ class MetricTables(ExperimentSection):
             if ref:
                 lines += [f"W1 to reference: mean over states of the Wasserstein-1 distance between each state's "
                           f"reward marginal and that of `{ref}`.", ""]
+            exact = exact_reference_text(runs)
+            if exact:
+                lines += [exact, ""]
             data_s = finite([r.get("expert_data_s") for r in runs])
             lines += [f"### Timings{where}", "", "Wall time in seconds, mean ± sample std over seeds"
                       + (f"; expert demonstrations took {mean_pm_std(data_s)} s per seed, shared by all methods"
