@@ -44,7 +44,9 @@ def posterior_coverage(posterior: Posterior, true_reward: Tensor, level: float =
         lo, hi = posterior.credible_interval(level)
         return coverage(true_reward, lo, hi)
     r = as_tensor("true_reward", true_reward, dtype=torch.float64, ndim=1)
-    top = float(r.abs().max()) if r.numel() else 0.0
+    if r.shape[0] != posterior.num_states:
+        raise ValueError(f"true_reward: got shape {tuple(r.shape)}, expected [{posterior.num_states}] (the posterior's states)")
+    top = float(r.abs().max())
     if top == 0.0:
         return None
     unit = r / top  # over its largest entry first, so that a tiny or huge reward keeps its direction

@@ -89,3 +89,31 @@ def test_intervals_up_to_scale_are_unit_bounded_or_name_the_field(kwargs, up_to_
     assert lo.shape == hi.shape == (post.num_states,) and bool((lo <= hi).all())
     if up_to_scale:
         assert bool((lo >= -1 - 1e-12).all() and (hi <= 1 + 1e-12).all())
+
+
+@given(posterior_args(), arrays(st.sampled_from([(0,), (1,), (2,), (4,), (3, 1)])))
+def test_coverage_up_to_scale_is_a_share_or_none_or_names_the_field(kwargs, truth):
+    from kdbirl.metrics import posterior_coverage
+
+    kwargs.pop("as_list")
+    try:
+        post = Posterior("m", **kwargs)
+    except ValueError:
+        return
+    good_truth = truth.shape == (post.num_states,) and bool(np.isfinite(truth).all())
+    has_direction = bool((post.reward_norms()[post.sample_weights > 0] > 0).any())
+    if not good_truth:
+        with pytest.raises(ValueError, match="true_reward|lower, upper"):
+            posterior_coverage(post, torch.as_tensor(truth), up_to_scale=True)
+        return
+    if not np.any(truth):
+        assert posterior_coverage(post, torch.as_tensor(truth), up_to_scale=True) is None
+        return
+    if not has_direction:
+        with pytest.raises(ValueError, match="up_to_scale: every sample's reward is zero"):
+            posterior_coverage(post, torch.as_tensor(truth), up_to_scale=True)
+        return
+    share = posterior_coverage(post, torch.as_tensor(truth), up_to_scale=True)
+    assert 0.0 <= share <= 1.0
+    # the same truth at another positive scale covers the same states
+    assert posterior_coverage(post, torch.as_tensor(truth) * 7.0, up_to_scale=True) == share
