@@ -69,12 +69,19 @@ def test_posteriors_are_built_or_name_the_field(boundary, kwargs, method):
         assert torch.equal(back.mean_reward, post.mean_reward)
 
 
-@given(posterior_args(), st.sampled_from([True, False, "yes", 1, None]))
-def test_intervals_up_to_scale_are_unit_bounded_or_name_the_field(kwargs, up_to_scale):
+def _built(kwargs):
+    """The posterior of ``posterior_args``' fields, or ``None`` where they are invalid (the first test's case)."""
     kwargs.pop("as_list")
     try:
-        post = Posterior("m", **kwargs)
+        return Posterior("m", **kwargs)
     except ValueError:
+        return None
+
+
+@given(posterior_args(), st.sampled_from([True, False, "yes", 1, None]))
+def test_intervals_up_to_scale_are_unit_bounded_or_name_the_field(kwargs, up_to_scale):
+    post = _built(kwargs)
+    if post is None:
         return
     if not isinstance(up_to_scale, bool):
         with pytest.raises(ValueError, match="up_to_scale: got"):
@@ -95,10 +102,8 @@ def test_intervals_up_to_scale_are_unit_bounded_or_name_the_field(kwargs, up_to_
 def test_coverage_up_to_scale_is_a_share_or_none_or_names_the_field(kwargs, truth):
     from kdbirl.metrics import posterior_coverage
 
-    kwargs.pop("as_list")
-    try:
-        post = Posterior("m", **kwargs)
-    except ValueError:
+    post = _built(kwargs)
+    if post is None:
         return
     good_truth = truth.shape == (post.num_states,) and bool(np.isfinite(truth).all())
     has_direction = bool((post.reward_norms()[post.sample_weights > 0] > 0).any())
