@@ -293,16 +293,18 @@ class Posterior:
 
     def reward_norms(self, index: Tensor | None = None) -> Tensor:
         """``[N]`` (or ``[M]`` for the samples ``index``) Euclidean norms of the reward samples over
-        the states, a block of states at a time; each sample's squares are taken of its values over
-        its largest absolute value, so that neither tiny nor huge rewards leave the float range."""
+        the states, one pass over blocks of states; the squares are summed over each sample's largest
+        absolute value so far (rescaled when it grows, as LAPACK's ``nrm2`` does), so that neither tiny
+        nor huge rewards leave the float range."""
         n = self.num_samples if index is None else index.shape[0]
         top = torch.zeros(n, dtype=torch.float64)
-        for states in self.state_blocks(n):
-            top = torch.maximum(top, self.reward_columns(states, index).abs().amax(1))
-        unit = torch.where(top > 0, top, torch.ones_like(top))
         sq = torch.zeros(n, dtype=torch.float64)
         for states in self.state_blocks(n):
-            sq += (self.reward_columns(states, index) / unit[:, None]).square().sum(1)
+            R = self.reward_columns(states, index)
+            grown = torch.maximum(top, R.abs().amax(1))
+            unit = torch.where(grown > 0, grown, torch.ones_like(grown))
+            sq = sq * (top / unit).square() + (R / unit[:, None]).square().sum(1)
+            top = grown
         return top * sq.sqrt()
 
     def param_interval(self, level: float = 0.9) -> tuple[Tensor, Tensor] | None:
